@@ -38,7 +38,7 @@ def test_stack_reproduces_the_closed_form_exhic_solution(which):
     st_ = robot.state(q, v)
     qdd_exhic = pin.aba(robot.model, robot.create_data(), q, v, tau - st_.tip_jacobian[:3].T @ F)
     ex = ctrl.last.extras
-    ets, b = ex["ets"], ex["a_E"] - ex["h_E"]
+    ets, b = ctrl.decomposition(), ex["a_E"] - ex["h_E"]
     m = ets.m
     solver = PriorityQP(robot.nv, [LevelSpec("task"), LevelSpec("null")])
     sol = solver.solve([(np.vstack([ets.J_P, ets.J_F]), b[:m]), (ets.J_N, b[m:])],

@@ -138,7 +138,7 @@ def test_closed_loop_accelerations_equal_the_targets(which, task):
             tau = ctrl.compute(t, q, v, f_meas)
             ex = ctrl.last.extras
             qdd = pin.aba(robot.model, data, q, v, tau)
-            lhs = ex["ets"].J_E @ qdd + ex["h_E"]
+            lhs = ctrl.decomposition().J_E @ qdd + ex["h_E"]
             worst.append(np.abs(lhs - ex["a_E"]).max() / max(1.0, np.abs(ex["a_E"]).max()))
             return tau
 
@@ -171,7 +171,7 @@ def test_force_mode_accelerations_and_drifts_against_finite_differences(which, r
     t = 0.3
     tau = ctrl.compute(t, q, v, F)
     ex = ctrl.last.extras
-    ets = ex["ets"]
+    ets = ctrl.decomposition()
     st_ = robot.state(q, v)
     qdd = pin.aba(robot.model, robot.create_data(), q, v, tau - st_.tip_jacobian[:3].T @ F)
     np.testing.assert_allclose(ets.J_E @ qdd + ex["h_E"], ex["a_E"], rtol=1e-8, atol=1e-8)
@@ -201,7 +201,7 @@ def test_redundancy_zero_arm_works():
     ctrl = hi.ExHIC(ur5, task="pose", gains=spatial_gains())
     tau = ctrl.compute(0.0, q0, np.zeros(6), np.zeros(3))
     assert tau.shape == (6,) and np.all(np.isfinite(tau))
-    ets = ctrl.last.extras["ets"]
+    ets = ctrl.decomposition()
     assert ets.V.shape == (6, 0) and ets.J_N.shape == (0, 6) and ets.Lam_N.shape == (0, 0)
     log = hi.Simulator(ur5).run(ctrl, q0, duration=0.5, progress=False)
     assert np.abs(log.errors["position"]).max() < 1e-6  # holds its pose exactly

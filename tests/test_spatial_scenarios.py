@@ -78,7 +78,7 @@ def test_ur5_has_no_null_space_and_is_placed_generically():
     sc = hi.scenarios.build("panda_wipe", robot="ur5", controller="exhic")
     assert sc.robot.nv == 6 and "ur5" not in DEFAULT_Q0
     tau = sc.controller.compute(0.0, sc.q0, np.zeros(6), np.array([0.0, 0.0, -10.0]))
-    ets = sc.controller.last.extras["ets"]
+    ets = sc.controller.decomposition()
     assert np.all(np.isfinite(tau)) and ets.V.shape == (6, 0) and ets.J_N.shape == (0, 6)
 
 

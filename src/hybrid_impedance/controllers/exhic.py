@@ -29,16 +29,10 @@ from .._validation import as_gain, as_vector, positive
 from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
 from ..sim.contacts import Plane, Sphere, Surface
-from ..subspaces import (
-    ExtendedTaskSpace,
-    Metric,
-    NullSpaceBasis,
-    compute_drifts,
-    compute_extended_task_space,
-    damping_from_sigma,
-    weighted_sigma_min,
-)
+from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
+from ..subspaces import _kernels as _K
 from ..trajectories import Constant, Trajectory
+from ._exhic_kernel import ERR_INERTIA, exhic_step
 from .base import ControllerBase, ControlStep, Safety
 
 __all__ = ["ContactSwitch", "ExHIC", "ExHICGains", "TaskSpace"]
@@ -221,6 +215,22 @@ class ExHIC(ControllerBase):
         self.kappa = float(g.kappa)
         self._V = NullSpaceBasis("J")
         self._N = NullSpaceBasis("E_F")
+        # per-step constants of the compiled step
+        n = robot.nv
+        self._r = r
+        self._rows = np.array(self.task.rows)
+        self._all_rows = self.task.rows == (0, 1, 2, 3, 4, 5)
+        self._pos_index = np.array(self.task.pos_rows, dtype=np.intp)
+        self._pos_src = np.array([self.task.rows[i] for i in self.task.pos_rows], dtype=np.intp)
+        self._n_pos = len(self.task.pos_rows)
+        self._manip_index = np.array([i for i, row in enumerate(self.task.rows) if not robot.planar or row < 3],
+                                     dtype=np.intp)
+        self._zeros_0m = np.zeros((0, m))
+        self._zeros_km = np.zeros((1, m))
+        self._zeros_n = np.zeros(n)
+        self._no_force = np.full((1, 3), np.nan)
+        self._no_force.flags.writeable = False
+        self._zero_gain = {"P": np.zeros((m, m)), "F": np.zeros((1, 1)), "N": np.zeros((r, r))}
         self.reset()
 
     # -- state ------------------------------------------------------------
@@ -237,6 +247,7 @@ class ExHIC(ControllerBase):
         self._theta_d: float | None = None
         self._posture: np.ndarray | None = self._posture_arg
         self._mode_k: int | None = None
+        self._inputs: tuple | None = None
 
     @property
     def in_contact(self) -> bool:
@@ -320,24 +331,27 @@ class ExHIC(ControllerBase):
     def _task_vector(self, v3: np.ndarray) -> np.ndarray:
         """Embed a (3,) linear quantity into the m task rows (zeros on orientation rows)."""
         out = np.zeros(self.m)
-        out[list(self.task.pos_rows)] = v3[[self.task.rows[i] for i in self.task.pos_rows]]
+        out[self._pos_index] = v3[self._pos_src]
         return out
 
     def _compute(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray) -> np.ndarray:
-        """Torque (nv,) [Nm] at time t [s] from q (nq,), v (nv,) and the tip force reading forces[0] [N]."""
+        """Torque (nv,) [Nm] at time t [s] from q (nq,), v (nv,) and the tip force reading forces[0] [N].
+
+        The numerics run compiled (``_exhic_kernel.exhic_step``); this method gathers
+        the state, the contact geometry and the targets, and reports the result.
+        """
         t0 = time.perf_counter()
         st = self._state(q, v)
         self._initialise(st)
         F = forces[0]
-        rows = list(self.task.rows)
-        J = st.tip_jacobian[rows]
-        Jdot = st.tip_jacobian_dot[rows]
+        tip_J, tip_Jd = st.tip_jacobian, st.tip_jacobian_dot
+        J, Jdot = (tip_J, tip_Jd) if self._all_rows else (tip_J[self._rows], tip_Jd[self._rows])
         x = st.tip_position
         xdot = st.tip_velocity[:3]
 
         # contact mode and force directions E_F = n̂ᵀ (docs/theory.md §2.1)
         events: tuple[str, ...] = ()
-        n_hat = E_Fdot = None
+        n_hat = None
         if self.surface is not None:
             n_hat, n_dot = self._normal(x, xdot, t)
             if self._update_mode(t, float(-(n_hat @ F))):
@@ -346,85 +360,60 @@ class ExHIC(ControllerBase):
         if k != self._mode_k:
             self._N.reset()
             self._mode_k = k
+        has_Ed = False
         if k:
             E_F = self._task_vector(n_hat)[None, :]
-            E_Fdot = self._task_vector(n_dot)[None, :] if isinstance(self.surface, Sphere) else None
+            has_Ed = isinstance(self.surface, Sphere)
+            E_Fdot = self._task_vector(n_dot)[None, :] if has_Ed else self._zeros_km
         else:
-            E_F = np.zeros((0, self.m))
-
-        # decomposition (docs/theory.md §1–§3)
-        H_metric = Metric.from_cholesky(st.H_cho)
-        W = H_metric if self.metric == "H" else Metric.identity(self.robot.nv)
-        sigma0, lam_max = self.damping
-        lam = 0.0
-        if sigma0 > 0 and lam_max > 0:
-            lam = damping_from_sigma(weighted_sigma_min(J, W), threshold=sigma0, lambda_max=lam_max)
-        V = self._V.compute(J)
-        N = self._N.compute(E_F)
-        ets = compute_extended_task_space(J, W, H_metric, V, E_F, N, damping=lam)
+            E_F = E_Fdot = self._zeros_0m
+        V_prev = self._V.basis if self._V.basis is not None else self._V.compute(J)
+        N_prev = self._N.basis if self._N.basis is not None else self._N.compute(E_F)
 
         # desired motion, projected onto the surface in contact
         p_d, pd_dot, pd_ddot = self._traj(t)
         if k:
             p_d = self._project(p_d, t)
-        xd_dot = self._task_vector(pd_dot)
-        xd_ddot = self._task_vector(pd_ddot)
-        if k:  # tangential part only: the normal direction is force-controlled
-            proj = N @ N.T
-            xd_dot, xd_ddot = proj @ xd_dot, proj @ xd_ddot
-        dr = compute_drifts(ets, Jdot, st.v, Wdot=st.H_dot if self.metric == "H" else None,
-                            E_Fdot=E_Fdot, extra=xd_dot)
         xe = self._task_error(st, p_d)
-        x_dot = J @ st.v
-
-        # motion target a_P (docs/theory.md §2.5, §4.1)
-        e_P = N.T @ xe
-        e_P_dot = ets.E_P @ (xd_dot - x_dot)
-        r_Pd_ddot = ets.E_P @ xd_ddot + dr.E_P_dot_extra
-        wrench_P = (N.T @ self._B_P @ N) @ e_P_dot + (N.T @ self._K_P @ N) @ e_P
-        a_P = r_Pd_ddot + self._target_solve("P", ets.Lam_P, wrench_P, N)
-
-        # force target a_F, λ_F = E_F^#ᵀ F (docs/theory.md §2.3)
-        lam_F = ets.E_F_sharp.T @ self._task_vector(F)
+        grad = self._objective_gradient(st, t) if (self._r and self.null_objective is not None) else self._zeros_n
         f_d = self._force_desired(t)
-        e_F = -f_d * np.ones(k) - lam_F
-        r_F_dot = ets.E_F @ x_dot
-        a_F = self._target_solve("F", ets.Lam_F, self._K_F[:k, :k] @ e_F - self._B_F[:k, :k] @ r_F_dot)
-
-        # null-space target a_N (docs/theory.md §4.4): ẋ_Nd = κ Λ_N⁻¹ Vᵀ ∇w, ẍ_Nd = 0
-        r = self.robot.nv - self.m
-        x_N_dot = ets.J_N @ st.v
-        if r and self.null_objective is not None:
-            x_Nd_dot = self.kappa * np.linalg.solve(ets.Lam_N, V.T @ self._objective_gradient(st, t))
-        else:
-            x_Nd_dot = np.zeros(r)
-        e_N_dot = x_Nd_dot - x_N_dot
-        a_N = self._target_solve("N", ets.Lam_N, self._B_N @ e_N_dot)
-
-        # τ = J_Eᵀ blockdiag(Λ_P, Λ_F, Λ_N)(a_E − h_E) + C q̇ + g + Jᵀ F_meas (docs/theory.md §4.2)
-        tau = (ets.J_P.T @ (ets.Lam_P @ (a_P - dr.h_P)) + ets.J_F.T @ (ets.Lam_F @ (a_F - dr.h_F))
-               + ets.J_N.T @ (ets.Lam_N @ (a_N - dr.h_N)) + st.nle + st.tip_jacobian[:3].T @ F)
-        a_E = np.concatenate([a_P, a_F, a_N])
+        (status, tau, lam, V, N, a_E, h_E, e_P, e_F, lam_F, e_N_dot, x_N_dot, manip) = exhic_step(
+            st.H, st.C, st.g, st.v, J, Jdot, tip_J[:3].T @ F, V_prev, N_prev, E_F, E_Fdot, has_Ed,
+            self._task_vector(F), xe, self._task_vector(pd_dot), self._task_vector(pd_ddot), grad,
+            self._r > 0 and self.null_objective is not None, self._manip_index,
+            self._K_P, self._B_P, self._gain_or_zero("P"), self._M["P"] is not None,
+            self._K_F[:k, :k], self._B_F[:k, :k], self._gain_or_zero("F")[:k, :k], self._M["F"] is not None,
+            self._B_N, self._gain_or_zero("N"), self._M["N"] is not None,
+            self.metric == "H", self.damping[0], self.damping[1], f_d, self.kappa)
+        if status != _K.OK:
+            raise _kernel_error(status, lam)
+        self._V._V, self._N._V = V, N  # the transported bases (NullSpaceBasis state)
+        self._inputs = (J, st.H, V, E_F, N, lam)
         extras: dict[str, object] = {
             "mode": float(k), "damping": lam, "lambda_F": float(lam_F[0]) if k else 0.0,
-            "manipulability": st.manipulability(self._manip_rows()),
-            "a_E": a_E, "h_E": dr.h_E, "ets": ets, "solve_time": time.perf_counter() - t0,
+            "manipulability": manip, "a_E": a_E, "h_E": h_E, "solve_time": time.perf_counter() - t0,
         }
         if self.diagnostics:
+            ets = self.decomposition()
+            extras["ets"] = ets
             extras["coupling"] = ets.coupling()
-        tangential = float(np.linalg.norm(e_P[: len(self.task.pos_rows) - k])) if self.surface is not None else 0.0
+        tangential = float(np.linalg.norm(e_P[: self._n_pos - k])) if self.surface is not None else 0.0
         errors = {
-            "position": xe[list(self.task.pos_rows)].copy(),
+            "position": xe[self._pos_index],
             "tangential": np.array(tangential),
             "force": np.array(float(e_F[0]) if k else np.nan),
-            "null_velocity": e_N_dot.copy(),
-            "x_N_dot": x_N_dot.copy(),
+            "null_velocity": e_N_dot,
+            "x_N_dot": x_N_dot,
         }
         if self.task.kind == "pose":
             errors["orientation"] = np.array(float(np.linalg.norm(xe[3:])))
-        fd = (-f_d * n_hat)[None, :] if (k and n_hat is not None) else np.full((1, 3), np.nan)
+        fd = (-f_d * n_hat)[None, :] if (k and n_hat is not None) else self._no_force
         self._last = ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
         return tau
+
+    def _gain_or_zero(self, block: str) -> np.ndarray:
+        M = self._M[block]
+        return M if M is not None else self._zero_gain[block]
 
     def _target_solve(self, block: str, Lam: np.ndarray, wrench: np.ndarray,
                       N: np.ndarray | None = None) -> np.ndarray:
@@ -455,5 +444,25 @@ class ExHIC(ControllerBase):
         return self._V.basis
 
     def decomposition(self) -> ExtendedTaskSpace | None:
-        """The extended-task-space decomposition of the last step."""
-        return None if self._last is None else self._last.extras.get("ets")  # type: ignore[return-value]
+        """The extended-task-space decomposition of the last step (computed on request;
+        ``None`` before the first step)."""
+        if self._inputs is None:
+            return None
+        J, H, V, E_F, N, lam = self._inputs
+        metric = Metric.from_cholesky(np.linalg.cholesky(H)) if self.metric == "H" else Metric.identity(self.robot.nv)
+        return compute_extended_task_space(J, metric, metric if self.metric == "H" else H, V, E_F, N, damping=lam)
+
+
+def _kernel_error(status: int, lam: float) -> Exception:
+    """The library's exception for a kernel status code."""
+    from ..errors import TaskDefinitionError
+
+    if status == ERR_INERTIA:
+        return np.linalg.LinAlgError("H is not positive definite")
+    if status == _K.ERR_DAMPING:
+        return InvalidParameter("damping", lam, "> 0: J W⁻¹ Jᵀ is singular (J has rank < m), "
+                                "the undamped inverse does not exist")
+    what = {_K.ERR_FORCE: "E_F must have full row rank (E_F M⁻¹ E_Fᵀ is singular)",
+            _K.ERR_MOTION: "N must have full column rank",
+            _K.ERR_NULL: "V must have full column rank (Vᵀ W V is singular) and H positive definite"}
+    return TaskDefinitionError(what.get(status, f"decomposition failed (status {status})"))

@@ -1,0 +1,435 @@
+r"""Compiled (numba) kernels of the extended-task-space decomposition and its drifts (private).
+
+These are the numerics of :func:`~hybrid_impedance.subspaces.extended.compute_extended_task_space`,
+:func:`~hybrid_impedance.subspaces.drifts.compute_drifts` and the null-space
+transport, operation for operation (same QR factorisations of square roots, same
+order of products; docs/theory.md §1–§4), compiled so that a control step spends
+its time in arithmetic rather than in Python calls. The public functions validate
+their input and then call these; nothing here checks shapes.
+
+A metric W enters as ``(L, W, ident)``: its lower Cholesky factor, W itself, and
+a flag for W = I (then L and W are not read). Failures are returned as a status
+code instead of raised (numba): ``OK`` or one of the ``ERR_*`` values, which the
+callers turn into the library's exceptions.
+
+Every kernel accepts empty operands (k = 0, r = 0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+OK = 0
+#: λ = 0 with J W⁻¹ Jᵀ singular.
+ERR_DAMPING = 1
+#: E_F not of full row rank.
+ERR_FORCE = 2
+#: N not of full column rank.
+ERR_MOTION = 3
+#: V not of full column rank.
+ERR_NULL = 4
+
+#: A triangular factor whose Frobenius condition number exceeds this is singular
+#: (the same bound as ``_linalg._COND_MAX``).
+COND_MAX = 1e-2 / np.finfo(np.float64).eps
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@njit(**_JIT)
+def sym(A):
+    return 0.5 * (A + A.T)
+
+
+@njit(**_JIT)
+def mm(A, B):
+    """A @ B for any 2-D operands, empty ones included."""
+    if A.shape[0] == 0 or B.shape[1] == 0 or A.shape[1] == 0:
+        return np.zeros((A.shape[0], B.shape[1]))
+    return np.ascontiguousarray(A) @ np.ascontiguousarray(B)
+
+
+@njit(**_JIT)
+def mv(A, x):
+    """A @ x for a 2-D A and a 1-D x, empty ones included."""
+    out = np.zeros(A.shape[0])
+    for i in range(A.shape[0]):
+        s = 0.0
+        for j in range(A.shape[1]):
+            s += A[i, j] * x[j]
+        out[i] = s
+    return out
+
+
+@njit(**_JIT)
+def mtv(A, x):
+    """Aᵀ @ x for a 2-D A and a 1-D x."""
+    out = np.zeros(A.shape[1])
+    for i in range(A.shape[0]):
+        xi = x[i]
+        for j in range(A.shape[1]):
+            out[j] += A[i, j] * xi
+    return out
+
+
+@njit(**_JIT)
+def fro(A):
+    s = 0.0
+    for i in range(A.shape[0]):
+        for j in range(A.shape[1]):
+            s += A[i, j] * A[i, j]
+    return np.sqrt(s)
+
+
+@njit(**_JIT)
+def solve_lower(L, B):
+    """L⁻¹ B for lower-triangular L (n, n) and B (n, p)."""
+    n, p = B.shape
+    X = np.empty((n, p))
+    for j in range(p):
+        for i in range(n):
+            s = B[i, j]
+            for k in range(i):
+                s -= L[i, k] * X[k, j]
+            X[i, j] = s / L[i, i]
+    return X
+
+
+@njit(**_JIT)
+def solve_lower_t(L, B):
+    """L⁻ᵀ B for lower-triangular L (n, n) and B (n, p)."""
+    n, p = B.shape
+    X = np.empty((n, p))
+    for j in range(p):
+        for i in range(n - 1, -1, -1):
+            s = B[i, j]
+            for k in range(i + 1, n):
+                s -= L[k, i] * X[k, j]
+            X[i, j] = s / L[i, i]
+    return X
+
+
+@njit(**_JIT)
+def solve_lower_vec(L, b):
+    n = b.shape[0]
+    x = np.empty(n)
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    return x
+
+
+@njit(**_JIT)
+def solve_lower_t_vec(L, b):
+    n = b.shape[0]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x
+
+
+@njit(**_JIT)
+def cholesky_lower(A):
+    """Lower Cholesky factor of a symmetric positive definite A, and ok (False if not PD)."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return L, False
+        d = np.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    return L, True
+
+
+@njit(**_JIT)
+def upper_inverse(R):
+    """R⁻¹ of an upper-triangular R (b, b), and ok (False: exactly or numerically singular)."""
+    b = R.shape[0]
+    X = np.zeros((b, b))
+    for i in range(b):
+        if R[i, i] == 0.0:
+            return X, False
+    for j in range(b):
+        X[j, j] = 1.0 / R[j, j]
+        for i in range(j - 1, -1, -1):
+            s = 0.0
+            for k in range(i + 1, j + 1):
+                s += R[i, k] * X[k, j]
+            X[i, j] = -s / R[i, i]
+    ok = fro(R) * fro(X) <= COND_MAX  # also False for NaN
+    return X, ok
+
+
+@njit(**_JIT)
+def qr_factor(X):
+    """X = Q R (thin), RᵀR = XᵀX, and R⁻¹: ``(Q (a, b), R (b, b), R_inv (b, b), ok)``."""
+    a, b = X.shape
+    if b == 0:
+        return np.zeros((a, 0)), np.zeros((0, 0)), np.zeros((0, 0)), True
+    if a < b:
+        return np.zeros((a, b)), np.zeros((b, b)), np.zeros((b, b)), False
+    Q, R = np.linalg.qr(np.ascontiguousarray(X))
+    R_inv, ok = upper_inverse(R)
+    return Q, R, R_inv, ok
+
+
+@njit(**_JIT)
+def damped_right_inverse(A, lam):
+    """``(A⁺_λ (n, p), R, R_inv, ok)`` from the thin QR of [Aᵀ; λI] (see ``_linalg``)."""
+    p, n = A.shape
+    if p == 0:
+        return np.zeros((n, 0)), np.zeros((0, 0)), np.zeros((0, 0)), True
+    if lam > 0.0:
+        stacked = np.zeros((n + p, p))
+        stacked[:n] = A.T
+        for i in range(p):
+            stacked[n + i, i] = lam
+    else:
+        stacked = np.ascontiguousarray(A.T)
+    Q, R, R_inv, ok = qr_factor(stacked)
+    return mm(Q[:n], R_inv.T), R, R_inv, ok
+
+
+@njit(**_JIT)
+def weighted_sigma_min(J, L, ident):
+    """Smallest singular value of J L⁻ᵀ (0.0 when m > n or J is empty)."""
+    m, n = J.shape
+    if m > n or m == 0 or n == 0:
+        return 0.0
+    At = np.ascontiguousarray(J.T) if ident else solve_lower(L, np.ascontiguousarray(J.T))
+    s = np.linalg.svd(At)[1]
+    return s[-1]
+
+
+@njit(**_JIT)
+def damping_from_sigma(sigma, threshold, lambda_max):
+    """λ = λ_max √(1 − (σ/σ₀)²) below σ₀, 0 above (``weighted.damping_from_sigma``)."""
+    if sigma >= threshold:
+        return 0.0
+    return lambda_max * np.sqrt(1.0 - (sigma / threshold) ** 2)
+
+
+@njit(**_JIT)
+def task_factor(J, L, ident, lam):
+    """``(At = L⁻¹Jᵀ (n, m), A⁺_λ (n, m), R, R_inv, ok)``: RᵀR = J W⁻¹ Jᵀ + λ²I (``weighted.task_metric``)."""
+    Jt = np.ascontiguousarray(J.T)
+    At = Jt if ident else solve_lower(L, Jt)
+    A_pinv, R, R_inv, ok = damped_right_inverse(np.ascontiguousarray(At.T), lam)
+    return At, A_pinv, R, R_inv, ok
+
+
+@njit(**_JIT)
+def extended_task_space(J, L, W, ident, H, V, E, N, lam, consistent):
+    r"""The decomposition of ``compute_extended_task_space`` (docs/theory.md §1–§3).
+
+    Returns ``(status, J_pinv, M, M_inv, W_inv_Jt, J_N, WV, E_P, E_F_sharp, J_P, J_F,
+    J_E, J_E_inv, Lam_P, Lam_F, Lam_N, R, R_inv, R_F_inv, R_N_inv, R_V_inv)``.
+    """
+    At, A_pinv, R, R_inv, ok = task_factor(J, L, ident, lam)
+    return extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv, R, R_inv, ok)
+
+
+@njit(**_JIT)
+def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv, R, R_inv, ok):
+    """:func:`extended_task_space` from the factorisation of :func:`task_factor`."""
+    m, n = J.shape
+    k = E.shape[0]
+    r = V.shape[1]
+    status = OK if ok else ERR_DAMPING
+    both = np.empty((n, 2 * m))
+    both[:, :m] = A_pinv
+    both[:, m:] = At
+    if not ident:
+        both = solve_lower_t(L, both)
+    J_pinv = np.ascontiguousarray(both[:, :m])
+    W_inv_Jt = np.ascontiguousarray(both[:, m:])
+    M_inv = mm(At.T, At)
+    if lam > 0.0:
+        for i in range(m):
+            M_inv[i, i] += lam * lam
+    M_inv = sym(M_inv)
+    M = sym(mm(R_inv, R_inv.T))
+
+    # force coordinates: E_F^# = Rᵀ Q_F R_F⁻ᵀ with R E_Fᵀ = Q_F R_F
+    Q_F, R_F, R_F_inv, ok = qr_factor(mm(R, E.T))
+    if status == OK and not ok:
+        status = ERR_FORCE
+    E_F_sharp = mm(R.T, mm(Q_F, R_F_inv.T))
+
+    # motion coordinates: E_P = N⁺ (I − E_F^# E_F)
+    Q_N, R_N, R_N_inv, ok = qr_factor(N)
+    if status == OK and not ok:
+        status = ERR_MOTION
+    N_pinv = mm(R_N_inv, Q_N.T)
+    E_P = N_pinv - mm(mm(N_pinv, E_F_sharp), E)
+
+    # null-space coordinates: J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
+    LtV = np.ascontiguousarray(V) if ident else mm(L.T, V)
+    Q_V, R_V, R_V_inv, ok = qr_factor(LtV)
+    if status == OK and not ok:
+        status = ERR_NULL
+    LQ = Q_V if ident else mm(L, Q_V)
+    J_N = mm(R_V_inv, LQ.T)
+    WV = np.ascontiguousarray(V).copy() if ident else mm(W, V)
+
+    J_P = mm(E_P, J)
+    J_F = mm(E, J)
+    JpN = mm(J_pinv, N)
+    JpF = mm(J_pinv, E_F_sharp)
+    J_E = np.empty((n, n))
+    J_E[: m - k] = J_P
+    J_E[m - k: m] = J_F
+    J_E[m:] = J_N
+    J_E_inv = np.empty((n, n))
+    J_E_inv[:, : m - k] = JpN
+    J_E_inv[:, m - k: m] = JpF
+    J_E_inv[:, m:] = V
+    if consistent:
+        RiN = mm(R_inv.T, N)
+        Lam_P = sym(mm(RiN.T, RiN))
+        Lam_F = sym(mm(R_F_inv, R_F_inv.T))
+        Lam_N = sym(mm(R_V.T, R_V))
+    else:
+        Lam_P = sym(mm(JpN.T, mm(H, JpN)))
+        Lam_F = sym(mm(JpF.T, mm(H, JpF)))
+        Lam_N = sym(mm(V.T, mm(H, V)))
+    return (status, J_pinv, M, M_inv, W_inv_Jt, J_N, WV, E_P, E_F_sharp, J_P, J_F, J_E, J_E_inv,
+            Lam_P, Lam_F, Lam_N, R, R_inv, R_F_inv, R_N_inv, R_V_inv)
+
+
+@njit(**_JIT)
+def transport_derivative(J, Jdot, V, lam):
+    """V̇ = −J⁺_λ J̇ V (Moore–Penrose, damped); ``(V_dot, ok)``."""
+    if J.shape[0] == 0 or V.shape[1] == 0:
+        return np.zeros(V.shape), True
+    J_pinv, _, _, ok = damped_right_inverse(J, lam)
+    return -mm(J_pinv, mm(Jdot, V)), ok
+
+
+@njit(**_JIT)
+def _gram_inv(R_inv, y):
+    """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y."""
+    return mv(R_inv, mtv(R_inv, y))
+
+
+@njit(**_JIT)
+def _E_P_dot_times(y, E_F, R_F_inv, S, S_dot, E_Fs, N, N_dot, E_P, R_N_inv, Ed, has_Ed):
+    """Ė_P y (see ``drifts.compute_drifts``)."""
+    a = mv(E_F, y)
+    b = _gram_inv(R_F_inv, a)
+    Et_b = mtv(E_F, b)
+    c = mv(E_F, mv(S_dot, Et_b))
+    Ed_t_b = np.zeros(0)
+    if has_Ed:
+        Ed_t_b = mtv(Ed, b)
+        c = c + mv(Ed, mv(S, Et_b)) + mv(E_F, mv(S, Ed_t_b))
+    EFs_dot_a = mv(S_dot, Et_b) - mv(S, mtv(E_F, _gram_inv(R_F_inv, c)))
+    if has_Ed:
+        EFs_dot_a = EFs_dot_a + mv(S, Ed_t_b)
+    T_dot_y = -EFs_dot_a
+    if has_Ed:
+        T_dot_y = T_dot_y - mv(E_Fs, mv(Ed, y))
+    rhs_P = mtv(N, T_dot_y)
+    if has_Ed:
+        rhs_P = rhs_P - mtv(N, mv(N_dot, mv(E_P, y)))
+    return _gram_inv(R_N_inv, rhs_P)
+
+
+@njit(**_JIT)
+def drifts(J, Jd, v, W, ident, Wd, has_Wd, Ed, has_Ed, extra, has_extra,
+           N, V, E_P, B, S, E_F, E_Fs, R_F_inv, R_N_inv, R_V_inv, J_N, WV, lam):
+    r"""The drifts of ``compute_drifts`` (docs/theory.md §4).
+
+    Returns ``(status, h_P, h_F, h_N, Jdot_v, V_dot, N_dot, S_dot, E_P_dot_extra)``;
+    ``E_P_dot_extra`` is empty unless ``has_extra``.
+    """
+    x = mv(J, v)
+    Jdot_v = mv(Jd, v)
+    JdB = mm(Jd, B)
+    S_dot = JdB + JdB.T
+    if has_Wd:
+        S_dot = S_dot - mm(B.T, mm(Wd, B))
+    V_dot, ok = transport_derivative(J, Jd, V, lam)
+    status = OK if ok else ERR_DAMPING
+    if has_Ed:
+        N_dot, ok = transport_derivative(E_F, Ed, N, 0.0)
+        if status == OK and not ok:
+            status = ERR_FORCE
+    else:
+        N_dot = np.zeros(N.shape)
+    h_F = mv(E_F, Jdot_v)
+    if has_Ed:
+        h_F = h_F + mv(Ed, x)
+    h_P = _E_P_dot_times(x, E_F, R_F_inv, S, S_dot, E_Fs, N, N_dot, E_P, R_N_inv, Ed, has_Ed) + mv(E_P, Jdot_v)
+    E_P_dot_y = np.zeros(0)
+    if has_extra:
+        E_P_dot_y = _E_P_dot_times(extra, E_F, R_F_inv, S, S_dot, E_Fs, N, N_dot, E_P, R_N_inv, Ed, has_Ed)
+    u = mv(J_N, v)
+    w = v - mv(V, u)
+    Ww = w.copy() if ident else mv(W, w)
+    rhs_N = mtv(V_dot, Ww) - mtv(WV, mv(V_dot, u))
+    if has_Wd:
+        rhs_N = rhs_N + mtv(V, mv(Wd, w))
+    h_N = _gram_inv(R_V_inv, rhs_N)
+    return status, h_P, h_F, h_N, Jdot_v, V_dot, N_dot, S_dot, E_P_dot_y
+
+
+@njit(**_JIT)
+def polar(S):
+    """Orthogonal polar factor U Wᵀ of a square S (0×0 allowed)."""
+    if S.shape[0] == 0:
+        return np.zeros((0, 0))
+    U, _, Wt = np.linalg.svd(np.ascontiguousarray(S))
+    return U @ Wt
+
+
+@njit(**_JIT)
+def null_basis_aligned(A, previous):
+    """The null-space basis of A (p, n) closest to ``previous`` (n, n − p) (Procrustes)."""
+    p, n = A.shape
+    r = n - p
+    if r == 0:
+        return np.zeros((n, 0))
+    if p == 0:
+        Q = np.eye(n)
+    else:
+        Vt = np.linalg.svd(np.ascontiguousarray(A))[2]
+        Q = np.ascontiguousarray(Vt[p:].T)
+    return mm(Q, polar(mm(Q.T, previous)))
+
+
+@njit(**_JIT)
+def spd_solve(A, b):
+    """A⁻¹ b for a symmetric positive definite A (Cholesky; LU if A is not numerically PD)."""
+    if b.shape[0] == 0:
+        return np.zeros(0)
+    L, ok = cholesky_lower(A)
+    if not ok:
+        return np.linalg.solve(np.ascontiguousarray(A), b)
+    return solve_lower_t_vec(L, solve_lower_vec(L, b))
+
+
+@njit(**_JIT)
+def symmetrize_upper(M):
+    """The symmetric matrix whose upper triangle is M's (``pin.crba`` fills only that one)."""
+    n = M.shape[0]
+    H = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            H[i, j] = M[i, j]
+            H[j, i] = M[i, j]
+    return H
