@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .errors import DimensionError, InvalidGain, InvalidParameter, NonFiniteError
 
-__all__ = ["as_gain", "as_matrix", "as_vector", "positive"]
+__all__ = ["all_finite", "as_gain", "as_matrix", "as_vector", "positive"]
 
 
 def as_vector(name: str, value: object, size: int | None = None) -> np.ndarray:
@@ -19,9 +21,17 @@ def as_vector(name: str, value: object, size: int | None = None) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.ndim != 1 or (size is not None and arr.shape[0] != size):
         raise DimensionError(name, (size,) if size is not None else "(n,)", arr.shape)
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise NonFiniteError(name, f"{arr}")
     return arr
+
+
+def all_finite(arr: np.ndarray) -> bool:
+    """True when every entry of the float array is finite (one dot product in the usual case)."""
+    flat = arr.ravel()
+    if math.isfinite(flat.dot(flat)):
+        return True
+    return bool(np.isfinite(arr).all())  # the dot product overflowed, or there is a NaN/inf
 
 
 def as_matrix(name: str, value: object, shape: tuple[int | None, int | None]) -> np.ndarray:
@@ -29,7 +39,7 @@ def as_matrix(name: str, value: object, shape: tuple[int | None, int | None]) ->
     arr = np.asarray(value, dtype=float)
     if arr.ndim != 2 or any(s is not None and s != g for s, g in zip(shape, arr.shape, strict=True)):
         raise DimensionError(name, shape, arr.shape)
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise NonFiniteError(name)
     return arr
 

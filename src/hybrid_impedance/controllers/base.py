@@ -9,19 +9,20 @@ last step as a :class:`ControlStep`; ``controller.reset()`` clears internal stat
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from .._validation import as_vector
+from .._validation import all_finite, as_vector
 from ..errors import DimensionError, NonFiniteError
 from ..model import RobotModel, RobotState, Workspace
 
 __all__ = ["ControlStep", "Controller", "ControllerBase", "Safety", "as_force_array"]
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class ControlStep:
     """Diagnostics of one control step.
 
@@ -154,7 +155,7 @@ class ControllerBase:
         return None if self._bias_sum is None else self._bias_sum / max(self._bias_count, 1)
 
     def _state(self, q: object, v: object) -> RobotState:
-        return RobotState(self.robot, q, v, workspace=self.workspace)
+        return RobotState(self.robot, q, v, workspace=self.workspace, _checked=True)
 
     # -- the public step ----------------------------------------------------
 
@@ -165,17 +166,18 @@ class ControllerBase:
             DimensionError, NonFiniteError: bad t, q or v (force readings are never an error:
                 invalid ones are held, then trigger safe mode — see :class:`Safety`).
         """
-        if not np.isfinite(float(t)):
+        t = float(t)
+        if not math.isfinite(t):
             raise NonFiniteError("t", str(t))
         qv = as_vector("q", q, self.robot.nq)
         vv = as_vector("v", v, self.robot.nv)
         events: list[str] = []
-        forces, fault = self._clean(float(t), f_meas, events)
+        forces, fault = self._clean(t, f_meas, events)
         tau = None
         if not fault:
             try:
-                tau = np.asarray(self._compute(float(t), qv, vv, forces), dtype=float)
-                if tau.shape != (self.robot.nv,) or not np.all(np.isfinite(tau)):
+                tau = np.asarray(self._compute(t, qv, vv, forces), dtype=float)
+                if tau.shape != (self.robot.nv,) or not all_finite(tau):
                     events.append(f"non-finite torque from the law at t = {t:.4f} s: safe mode for this step")
                     tau = None
             except (np.linalg.LinAlgError, NonFiniteError, FloatingPointError) as err:
@@ -185,14 +187,14 @@ class ControllerBase:
         if tau is None:
             tau = self._safe_torque(qv, vv)
             if self._last is None or self._last.t != t:
-                self._last = ControlStep(t=float(t), tau=tau, extras={"safe_mode": 1.0})
-        tau = self._limit(float(t), tau, events)
+                self._last = ControlStep(t=t, tau=tau, extras={"safe_mode": 1.0})
+        tau = self._limit(t, tau, events)
         self.safe_mode = fault
-        last = self._last if self._last is not None else ControlStep(t=float(t), tau=tau)
+        last = self._last if self._last is not None else ControlStep(t=t, tau=tau)
         extras = dict(last.extras)
-        extras["safe_mode"] = 1.0 if (fault or "safe mode" in " ".join(events)) else 0.0
-        self._last = replace(last, t=float(t), tau=tau, extras=extras,
-                             events=tuple(last.events) + tuple(events))
+        extras["safe_mode"] = 1.0 if (fault or (events and "safe mode" in " ".join(events))) else 0.0
+        self._last = ControlStep(t=t, tau=tau, errors=last.errors, force_desired=last.force_desired,
+                                 extras=extras, events=last.events + tuple(events) if events else last.events)
         return tau
 
     def _compute(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray) -> np.ndarray:
@@ -204,6 +206,11 @@ class ControllerBase:
             F = np.full((1, 3), np.nan) if self.uses_force else np.zeros((1, 3))
         else:
             F = as_force_array(f_meas).copy()
+        if self.safety.tare <= 0 and all_finite(F):  # the usual case: valid readings, no tare
+            self._valid_forces, self._valid_time = F, t
+            if self.safe_mode:
+                events.append(f"force readings valid again at t = {t:.4f} s: leaving safe mode")
+            return F, False
         bad = ~np.all(np.isfinite(F), axis=1)
         if self.safety.tare > 0 and f_meas is not None:
             if t < self.safety.tare and not bad.any():

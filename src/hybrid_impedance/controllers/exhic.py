@@ -32,7 +32,7 @@ from ..sim.contacts import Plane, Sphere, Surface
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
 from ..subspaces import _kernels as _K
 from ..trajectories import Constant, Trajectory
-from ._exhic_kernel import ERR_INERTIA, exhic_step
+from ._exhic_kernel import ERR_INERTIA, KIND_CODES, P_THETA_D, exhic_step, out_size, pack_constants
 from .base import ControllerBase, ControlStep, Safety
 
 __all__ = ["ContactSwitch", "ExHIC", "ExHICGains", "TaskSpace"]
@@ -231,6 +231,20 @@ class ExHIC(ControllerBase):
         self._no_force = np.full((1, 3), np.nan)
         self._no_force.flags.writeable = False
         self._zero_gain = {"P": np.zeros((m, m)), "F": np.zeros((1, 1)), "N": np.zeros((r, r))}
+        self._zeros_3 = np.zeros(3)
+        self._sphere = isinstance(surface, Sphere)
+        self._kind = KIND_CODES[kind]
+        self._metric_H = metric == "H"
+        self._out_size = (out_size(n, m, 0), out_size(n, m, 1))
+        # out of exhic_step per k: τ, a_E, h_E, e_P, e_F, λ_F, ė_N, ẋ_N, x_d − x
+        self._slices = tuple(_out_slices(n, m, k) for k in (0, 1))
+        has_M = tuple(self._M[b] is not None for b in "PFN")
+        self._idx = pack_constants(self.task.rows, self._pos_index, self._pos_src, self._manip_index, self._kind,
+                                   self._metric_H, has_M)
+        self._GP = np.ascontiguousarray(np.stack([self._K_P, self._B_P, self._gain_or_zero("P")]))
+        self._GN = np.ascontiguousarray(np.stack([self._B_N, self._gain_or_zero("N")]))
+        self._par = np.array([self.damping[0], self.damping[1], self.kappa, 0.0, self._K_F[0, 0], self._B_F[0, 0],
+                              self._gain_or_zero("F")[0, 0]])
         self.reset()
 
     # -- state ------------------------------------------------------------
@@ -245,9 +259,12 @@ class ExHIC(ControllerBase):
         self._traj: Trajectory | Callable | None = self.trajectory
         self._R_d: np.ndarray | None = None
         self._theta_d: float | None = None
+        self._R_d_arr = np.eye(3)  # the kernel's R_d (a placeholder until initialised)
         self._posture: np.ndarray | None = self._posture_arg
         self._mode_k: int | None = None
         self._inputs: tuple | None = None
+        self._ready = False  # targets taken from the first state
+        self._E_prev = self._zeros_0m[:, :0]
 
     @property
     def in_contact(self) -> bool:
@@ -262,28 +279,34 @@ class ExHIC(ControllerBase):
             self._R_d = st.tip_rotation.copy() if R is None else np.asarray(R, dtype=float)
         if self.task.kind == "xytheta" and self._theta_d is None:
             self._theta_d = st.tip_angle if self._orientation_arg is None else float(self._orientation_arg)
+        if self._R_d is not None and self._R_d_arr is not self._R_d:
+            self._R_d = self._R_d_arr = np.ascontiguousarray(self._R_d, dtype=float)
+        if self._theta_d is not None:
+            self._par[P_THETA_D] = float(self._theta_d)
         if self._posture is None:
             self._posture = st.q.copy()
+        self._ready = True
 
     # -- contact geometry -------------------------------------------------
 
-    def _normal(self, x: np.ndarray, xdot: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Outward unit normal n̂ (3,) at x and its time derivative (3,)."""
+    def _normal(self, x: np.ndarray, st: RobotState, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Outward unit normal n̂ (3,) at the tip x and its time derivative (3,)."""
         s = self.surface
         if isinstance(s, Plane):
-            return s.normal, np.zeros(3)
+            return s.normal, self._zeros_3
         assert isinstance(s, Sphere)  # validated in __init__
         d = x - s.center_at(t)
         r = float(np.linalg.norm(d))
         n = d / r
-        rel = xdot - s.velocity
+        rel = st.tip_velocity[:3] - s.velocity
         return n, (rel - n * (n @ rel)) / r
 
     def _project(self, x: np.ndarray, t: float) -> np.ndarray:
         """Closest point of the surface to x (3,)."""
         s = self.surface
         if isinstance(s, Plane):
-            return x - (s.normal @ (x - s.point)) * s.normal
+            n = s.normal
+            return x - float(n @ (x - s.point)) * n
         assert isinstance(s, Sphere)
         c = s.center_at(t)
         d = x - c
@@ -337,77 +360,76 @@ class ExHIC(ControllerBase):
     def _compute(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray) -> np.ndarray:
         """Torque (nv,) [Nm] at time t [s] from q (nq,), v (nv,) and the tip force reading forces[0] [N].
 
-        The numerics run compiled (``_exhic_kernel.exhic_step``); this method gathers
-        the state, the contact geometry and the targets, and reports the result.
+        The numerics run compiled (``_exhic_kernel.exhic_step``, the law written out in
+        the module docstring); this method gathers the state, the contact geometry
+        and the targets, and unpacks what the kernel reports.
         """
         t0 = time.perf_counter()
         st = self._state(q, v)
-        self._initialise(st)
+        if not self._ready:
+            self._initialise(st)
         F = forces[0]
-        tip_J, tip_Jd = st.tip_jacobian, st.tip_jacobian_dot
-        J, Jdot = (tip_J, tip_Jd) if self._all_rows else (tip_J[self._rows], tip_Jd[self._rows])
         x = st.tip_position
-        xdot = st.tip_velocity[:3]
+        tip_J = st.tip_jacobian
 
-        # contact mode and force directions E_F = n̂ᵀ (docs/theory.md §2.1)
+        # contact mode and the normal n̂ (E_F = n̂ᵀ, docs/theory.md §2.1)
         events: tuple[str, ...] = ()
-        n_hat = None
+        n_hat = n_dot = self._zeros_3
         if self.surface is not None:
-            n_hat, n_dot = self._normal(x, xdot, t)
-            if self._update_mode(t, float(-(n_hat @ F))):
+            n_hat, n_dot = self._normal(x, st, t)
+            if self._update_mode(t, -float(n_hat @ F)):
                 events = (f"contact {'on' if self._in_contact else 'off'} at t = {t:.4f} s",)
         k = 1 if (self._in_contact and self.surface is not None) else 0
         if k != self._mode_k:
             self._N.reset()
             self._mode_k = k
-        has_Ed = False
-        if k:
-            E_F = self._task_vector(n_hat)[None, :]
-            has_Ed = isinstance(self.surface, Sphere)
-            E_Fdot = self._task_vector(n_dot)[None, :] if has_Ed else self._zeros_km
-        else:
-            E_F = E_Fdot = self._zeros_0m
-        V_prev = self._V.basis if self._V.basis is not None else self._V.compute(J)
-        N_prev = self._N.basis if self._N.basis is not None else self._N.compute(E_F)
+        if self._V.basis is None:
+            self._V.compute(tip_J[self._rows])
+        if self._N.basis is None:
+            E0 = self._zeros_0m if k == 0 else self._task_vector(n_hat)[None, :]
+            self._N.compute(E0)
+            self._E_prev = self._zeros_0m[:, :0]  # align the new basis once
 
-        # desired motion, projected onto the surface in contact
         p_d, pd_dot, pd_ddot = self._traj(t)
         if k:
             p_d = self._project(p_d, t)
-        xe = self._task_error(st, p_d)
-        grad = self._objective_gradient(st, t) if (self._r and self.null_objective is not None) else self._zeros_n
+        has_grad = self._r > 0 and self.null_objective is not None
+        grad = self._objective_gradient(st, t) if has_grad else self._zeros_n
         f_d = self._force_desired(t)
-        (status, tau, lam, V, N, a_E, h_E, e_P, e_F, lam_F, e_N_dot, x_N_dot, manip) = exhic_step(
-            st.H, st.C, st.g, st.v, J, Jdot, tip_J[:3].T @ F, V_prev, N_prev, E_F, E_Fdot, has_Ed,
-            self._task_vector(F), xe, self._task_vector(pd_dot), self._task_vector(pd_ddot), grad,
-            self._r > 0 and self.null_objective is not None, self._manip_index,
-            self._K_P, self._B_P, self._gain_or_zero("P"), self._M["P"] is not None,
-            self._K_F[:k, :k], self._B_F[:k, :k], self._gain_or_zero("F")[:k, :k], self._M["F"] is not None,
-            self._B_N, self._gain_or_zero("N"), self._M["N"] is not None,
-            self.metric == "H", self.damping[0], self.damping[1], f_d, self.kappa)
+        out = np.empty(self._out_size[k])
+        status, V, N, E_F = exhic_step(
+            st.H, st.C, st.g, st.v, tip_J, st.tip_jacobian_dot, F, self._V.basis, self._N.basis, self._E_prev,
+            k, self._sphere, n_hat, n_dot, x, st.tip_rotation, _f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr,
+            grad, has_grad, f_d, self._idx, self._par, self._GP, self._GN, out)
+        lam = float(out[-4])
         if status != _K.OK:
             raise _kernel_error(status, lam)
         self._V._V, self._N._V = V, N  # the transported bases (NullSpaceBasis state)
-        self._inputs = (J, st.H, V, E_F, N, lam)
+        self._E_prev = E_F
+        self._inputs = (tip_J, st.H, V, E_F, N, lam)
+
+        sl = self._slices[k]
+        e_F, lam_F, xe = out[sl[4]], out[sl[5]], out[sl[8]]
+        tau = out[sl[0]]
         extras: dict[str, object] = {
             "mode": float(k), "damping": lam, "lambda_F": float(lam_F[0]) if k else 0.0,
-            "manipulability": manip, "a_E": a_E, "h_E": h_E, "solve_time": time.perf_counter() - t0,
+            "manipulability": float(out[-3]), "a_E": out[sl[1]], "h_E": out[sl[2]],
+            "solve_time": time.perf_counter() - t0,
         }
         if self.diagnostics:
             ets = self.decomposition()
             extras["ets"] = ets
             extras["coupling"] = ets.coupling()
-        tangential = float(np.linalg.norm(e_P[: self._n_pos - k])) if self.surface is not None else 0.0
         errors = {
-            "position": xe[self._pos_index],
-            "tangential": np.array(tangential),
+            "position": xe[: self._n_pos],
+            "tangential": np.array(float(out[-2]) if self.surface is not None else 0.0),
             "force": np.array(float(e_F[0]) if k else np.nan),
-            "null_velocity": e_N_dot,
-            "x_N_dot": x_N_dot,
+            "null_velocity": out[sl[6]],
+            "x_N_dot": out[sl[7]],
         }
-        if self.task.kind == "pose":
-            errors["orientation"] = np.array(float(np.linalg.norm(xe[3:])))
-        fd = (-f_d * n_hat)[None, :] if (k and n_hat is not None) else self._no_force
+        if self._kind == 3:
+            errors["orientation"] = np.array(float(out[-1]))
+        fd = (-f_d * n_hat)[None, :] if k else self._no_force
         self._last = ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
         return tau
 
@@ -448,9 +470,22 @@ class ExHIC(ControllerBase):
         ``None`` before the first step)."""
         if self._inputs is None:
             return None
-        J, H, V, E_F, N, lam = self._inputs
+        tip_J, H, V, E_F, N, lam = self._inputs
+        J = tip_J[self._rows]
         metric = Metric.from_cholesky(np.linalg.cholesky(H)) if self.metric == "H" else Metric.identity(self.robot.nv)
         return compute_extended_task_space(J, metric, metric if self.metric == "H" else H, V, E_F, N, damping=lam)
+
+
+def _out_slices(n: int, m: int, k: int) -> tuple[slice, ...]:
+    """Slices of ``exhic_step``'s ``out``: τ, a_E, h_E, e_P, e_F, λ_F, ė_N, ẋ_N, x_d − x."""
+    sizes = (n, n, n, m - k, k, k, n - m, n - m, m)
+    ends = np.cumsum(sizes).tolist()
+    return tuple(slice(e - s, e) for s, e in zip(sizes, ends, strict=True))
+
+
+def _f3(p: object) -> np.ndarray:
+    """A trajectory's (3,) output as a float array (no copy when it already is one)."""
+    return p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float)  # type: ignore[return-value]
 
 
 def _kernel_error(status: int, lam: float) -> Exception:

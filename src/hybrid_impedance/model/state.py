@@ -11,17 +11,40 @@ the next state (a stale access raises instead of returning wrong numbers).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import cho_factor
 
 from .._validation import as_vector
+from ..subspaces._kernels import symmetrize_upper
 from ..errors import HybridImpedanceError
 from .robot import RobotModel
 
 __all__ = ["PointKinematics", "RobotState", "Workspace", "skew"]
+
+
+class cached_property:  # noqa: N801 - same role and name as functools.cached_property
+    """A lazily computed attribute: the first access stores the value in the instance.
+
+    ``functools.cached_property`` takes a lock on every first access (Python 3.11),
+    which costs microseconds per quantity in a 1 kHz loop.
+    """
+
+    def __init__(self, func):
+        self.func = func
+        self.name = func.__name__
+        self.__doc__ = func.__doc__
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        value = self.func(obj)
+        obj.__dict__[self.name] = value
+        return value
 
 _LWA = pin.LOCAL_WORLD_ALIGNED
 
@@ -84,11 +107,15 @@ class RobotState:
         v: object | None = None,
         *,
         workspace: Workspace | None = None,
+        _checked: bool = False,
     ) -> None:
         self.robot = robot
         model = robot.model
-        self.q = as_vector("q", q, robot.nq)
-        self.v = np.zeros(robot.nv) if v is None else as_vector("v", v, robot.nv)
+        if _checked:  # q, v already validated float arrays (controllers' hot path)
+            self.q, self.v = q, v  # type: ignore[assignment]
+        else:
+            self.q = as_vector("q", q, robot.nq)
+            self.v = np.zeros(robot.nv) if v is None else as_vector("v", v, robot.nv)
         ws = workspace if workspace is not None else Workspace(robot)
         ws.generation += 1
         self._ws = ws
@@ -96,13 +123,16 @@ class RobotState:
         self._points: dict[tuple, PointKinematics] = {}
         kin = ws.kin
         pin.computeJointJacobiansTimeVariation(model, kin, self.q, self.v)
-        pin.updateFramePlacements(model, kin)
         tip = robot.tip_id
-        self.tip_pose = pin.SE3(kin.oMf[tip])
-        self.tip_jacobian = pin.getFrameJacobian(model, kin, tip, _LWA)
-        self.tip_jacobian_dot = pin.getFrameJacobianTimeVariation(model, kin, tip, _LWA)
-        self.tip_velocity = self.tip_jacobian @ self.v
-        self.tip_drift = self.tip_jacobian_dot @ self.v
+        oMf = pin.updateFramePlacement(model, kin, tip)  # other frames: on request (frame_jacobian)
+        #: (3,) tip position in the world [m].
+        self.tip_position: np.ndarray = oMf.translation.copy()
+        #: (3, 3) tip orientation (world ← tip).
+        self.tip_rotation: np.ndarray = oMf.rotation.copy()
+        #: (6, nv) tip Jacobian, LOCAL_WORLD_ALIGNED.
+        self.tip_jacobian: np.ndarray = pin.getFrameJacobian(model, kin, tip, _LWA)
+        #: (6, nv) its time derivative.
+        self.tip_jacobian_dot: np.ndarray = pin.getFrameJacobianTimeVariation(model, kin, tip, _LWA)
 
     # -- bookkeeping ------------------------------------------------------
 
@@ -116,15 +146,20 @@ class RobotState:
 
     # -- tip --------------------------------------------------------------
 
-    @property
-    def tip_position(self) -> np.ndarray:
-        """(3,) tip position in the world [m]."""
-        return self.tip_pose.translation
+    @cached_property
+    def tip_pose(self) -> pin.SE3:
+        """The tip's placement in the world (world ← tip)."""
+        return pin.SE3(self.tip_rotation, self.tip_position)
 
-    @property
-    def tip_rotation(self) -> np.ndarray:
-        """(3, 3) tip orientation (world ← tip)."""
-        return self.tip_pose.rotation
+    @cached_property
+    def tip_velocity(self) -> np.ndarray:
+        """(6,) tip twist J q̇, LOCAL_WORLD_ALIGNED [m/s, rad/s]."""
+        return self.tip_jacobian @ self.v
+
+    @cached_property
+    def tip_drift(self) -> np.ndarray:
+        """(6,) classical tip acceleration at q̈ = 0: J̇ q̇ [m/s², rad/s²]."""
+        return self.tip_jacobian_dot @ self.v
 
     @cached_property
     def task_jacobian(self) -> np.ndarray:
@@ -162,9 +197,10 @@ class RobotState:
         fid = self.robot.frame_id(frame) if isinstance(frame, str) else int(frame)
         kin = self._kin()
         model = self.robot.model
+        pose = pin.SE3(pin.updateFramePlacement(model, kin, fid))
         J = pin.getFrameJacobian(model, kin, fid, _LWA)
         dJ = pin.getFrameJacobianTimeVariation(model, kin, fid, _LWA)
-        return pin.SE3(kin.oMf[fid]), J, dJ
+        return pose, J, dJ
 
     def point(self, frame: str | int, offset: object = (0.0, 0.0, 0.0)) -> PointKinematics:
         r"""Kinematics of the point ``p = o_f + R_f · offset`` fixed on a link.
@@ -208,8 +244,7 @@ class RobotState:
     @cached_property
     def H(self) -> np.ndarray:
         """(nv, nv) joint-space inertia, symmetrised (``crba`` fills the upper triangle only)."""
-        M = pin.crba(self.robot.model, self._ws.dyn, self.q)
-        return np.triu(M) + np.triu(M, 1).T
+        return symmetrize_upper(pin.crba(self.robot.model, self._ws.dyn, self.q))
 
     @cached_property
     def H_cho(self) -> tuple[np.ndarray, bool]:

@@ -42,12 +42,26 @@ def sym(A):
     return 0.5 * (A + A.T)
 
 
+#: Below this many multiply–adds a product is a plain loop (BLAS's call overhead dominates).
+_SMALL_PRODUCT = 20000
+
+
 @njit(**_JIT)
 def mm(A, B):
     """A @ B for any 2-D operands, empty ones included."""
-    if A.shape[0] == 0 or B.shape[1] == 0 or A.shape[1] == 0:
-        return np.zeros((A.shape[0], B.shape[1]))
-    return np.ascontiguousarray(A) @ np.ascontiguousarray(B)
+    p, q = A.shape
+    s = B.shape[1]
+    if p == 0 or s == 0 or q == 0:
+        return np.zeros((p, s))
+    if p * q * s > _SMALL_PRODUCT:
+        return np.ascontiguousarray(A) @ np.ascontiguousarray(B)
+    out = np.zeros((p, s))
+    for i in range(p):
+        for k in range(q):
+            a = A[i, k]
+            for j in range(s):
+                out[i, j] += a * B[k, j]
+    return out
 
 
 @njit(**_JIT)
@@ -175,6 +189,71 @@ def upper_inverse(R):
 
 
 @njit(**_JIT)
+def _householder(X):
+    """Householder QR of X (a, b), a ≥ b, in LAPACK's convention (dgeqr2/dlarfg):
+    the reflectors below the diagonal of the returned copy, and their τ (b,)."""
+    a, b = X.shape
+    A = np.ascontiguousarray(X).copy()
+    tau = np.zeros(b)
+    for j in range(b):
+        alpha = A[j, j]
+        xnorm = 0.0
+        for i in range(j + 1, a):
+            xnorm += A[i, j] * A[i, j]
+        if xnorm == 0.0:
+            continue
+        beta = -np.copysign(np.sqrt(alpha * alpha + xnorm), alpha)
+        tau[j] = (beta - alpha) / beta
+        scale = 1.0 / (alpha - beta)
+        for i in range(j + 1, a):
+            A[i, j] *= scale
+        A[j, j] = beta
+        for c in range(j + 1, b):
+            s = A[j, c]
+            for i in range(j + 1, a):
+                s += A[i, j] * A[i, c]
+            s *= tau[j]
+            A[j, c] -= s
+            for i in range(j + 1, a):
+                A[i, c] -= s * A[i, j]
+    return A, tau
+
+
+@njit(**_JIT)
+def _apply_reflectors(A, tau, Q):
+    """Q ← H₀ H₁ ⋯ H_{b−1} Q in place, with the reflectors of :func:`_householder`."""
+    a = A.shape[0]
+    for j in range(tau.shape[0] - 1, -1, -1):
+        t = tau[j]
+        if t == 0.0:
+            continue
+        for c in range(Q.shape[1]):
+            s = Q[j, c]
+            for i in range(j + 1, a):
+                s += A[i, j] * Q[i, c]
+            s *= t
+            Q[j, c] -= s
+            for i in range(j + 1, a):
+                Q[i, c] -= s * A[i, j]
+
+
+@njit(**_JIT)
+def qr_thin(X):
+    """Thin QR of X (a, b), a ≥ b: Q (a, b) orthonormal, R (b, b) upper triangular."""
+    a, b = X.shape
+    A, tau = _householder(X)
+    R = np.zeros((b, b))
+    for i in range(b):
+        for j in range(i, b):
+            R[i, j] = A[i, j]
+    Q = np.zeros((a, b))
+    for i in range(b):
+        Q[i, i] = 1.0
+    _apply_reflectors(A, tau, Q)
+    return Q, R
+
+
+@njit(**_JIT)
 def qr_factor(X):
     """X = Q R (thin), RᵀR = XᵀX, and R⁻¹: ``(Q (a, b), R (b, b), R_inv (b, b), ok)``."""
     a, b = X.shape
@@ -182,7 +261,7 @@ def qr_factor(X):
         return np.zeros((a, 0)), np.zeros((0, 0)), np.zeros((0, 0)), True
     if a < b:
         return np.zeros((a, b)), np.zeros((b, b)), np.zeros((b, b)), False
-    Q, R = np.linalg.qr(np.ascontiguousarray(X))
+    Q, R = qr_thin(X)
     R_inv, ok = upper_inverse(R)
     return Q, R, R_inv, ok
 
@@ -240,12 +319,16 @@ def extended_task_space(J, L, W, ident, H, V, E, N, lam, consistent):
     J_E, J_E_inv, Lam_P, Lam_F, Lam_N, R, R_inv, R_F_inv, R_N_inv, R_V_inv)``.
     """
     At, A_pinv, R, R_inv, ok = task_factor(J, L, ident, lam)
-    return extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv, R, R_inv, ok)
+    return extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv, R, R_inv, ok, True)
 
 
 @njit(**_JIT)
-def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv, R, R_inv, ok):
-    """:func:`extended_task_space` from the factorisation of :func:`task_factor`."""
+def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv, R, R_inv, ok, full):
+    """:func:`extended_task_space` from the factorisation of :func:`task_factor`.
+
+    With ``full`` False, M, J_E and J_E_inv (not needed by the control law) come back
+    empty (0×0).
+    """
     m, n = J.shape
     k = E.shape[0]
     r = V.shape[1]
@@ -262,7 +345,7 @@ def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv
         for i in range(m):
             M_inv[i, i] += lam * lam
     M_inv = sym(M_inv)
-    M = sym(mm(R_inv, R_inv.T))
+    M = sym(mm(R_inv, R_inv.T)) if full else np.zeros((0, 0))
 
     # force coordinates: E_F^# = Rᵀ Q_F R_F⁻ᵀ with R E_Fᵀ = Q_F R_F
     Q_F, R_F, R_F_inv, ok = qr_factor(mm(R, E.T))
@@ -288,16 +371,22 @@ def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv
 
     J_P = mm(E_P, J)
     J_F = mm(E, J)
-    JpN = mm(J_pinv, N)
-    JpF = mm(J_pinv, E_F_sharp)
-    J_E = np.empty((n, n))
-    J_E[: m - k] = J_P
-    J_E[m - k: m] = J_F
-    J_E[m:] = J_N
-    J_E_inv = np.empty((n, n))
-    J_E_inv[:, : m - k] = JpN
-    J_E_inv[:, m - k: m] = JpF
-    J_E_inv[:, m:] = V
+    if full or not consistent:
+        JpN = mm(J_pinv, N)
+        JpF = mm(J_pinv, E_F_sharp)
+    else:
+        JpN = JpF = np.zeros((0, 0))
+    if full:
+        J_E = np.empty((n, n))
+        J_E[: m - k] = J_P
+        J_E[m - k: m] = J_F
+        J_E[m:] = J_N
+        J_E_inv = np.empty((n, n))
+        J_E_inv[:, : m - k] = JpN
+        J_E_inv[:, m - k: m] = JpF
+        J_E_inv[:, m:] = V
+    else:
+        J_E = J_E_inv = np.zeros((0, 0))
     if consistent:
         RiN = mm(R_inv.T, N)
         Lam_P = sym(mm(RiN.T, RiN))
@@ -390,25 +479,62 @@ def drifts(J, Jd, v, W, ident, Wd, has_Wd, Ed, has_Ed, extra, has_extra,
 
 @njit(**_JIT)
 def polar(S):
-    """Orthogonal polar factor U Wᵀ of a square S (0×0 allowed)."""
-    if S.shape[0] == 0:
+    """Orthogonal polar factor U Wᵀ of a square S (0×0 allowed; 1×1: the sign)."""
+    r = S.shape[0]
+    if r == 0:
         return np.zeros((0, 0))
+    if r == 1:
+        out = np.ones((1, 1))
+        if S[0, 0] < 0.0:
+            out[0, 0] = -1.0
+        return out
     U, _, Wt = np.linalg.svd(np.ascontiguousarray(S))
     return U @ Wt
 
 
+#: Relative size of the smallest diagonal entry of the QR factor of Aᵀ below which
+#: the null basis is taken from the SVD instead (A numerically rank deficient: its
+#: least-amplified directions, as ``nullspace._any_null_basis``).
+RANK_TOL = 1e-8
+
+
 @njit(**_JIT)
-def null_basis_aligned(A, previous):
-    """The null-space basis of A (p, n) closest to ``previous`` (n, n − p) (Procrustes)."""
+def null_basis(A):
+    """An orthonormal basis (n, n − p) of the null space of A (p, n), p ≤ n.
+
+    The complement of Aᵀ's column space from a full Householder QR of Aᵀ (backward
+    stable); for a numerically rank-deficient A the n − p least significant right
+    singular vectors (the SVD), as :func:`nullspace._any_null_basis`.
+    """
     p, n = A.shape
     r = n - p
     if r == 0:
         return np.zeros((n, 0))
     if p == 0:
-        Q = np.eye(n)
-    else:
+        return np.eye(n)
+    F, tau = _householder(np.ascontiguousarray(A.T))
+    dmax = 0.0
+    dmin = np.inf
+    for i in range(p):
+        d = abs(F[i, i])
+        dmax = max(dmax, d)
+        dmin = min(dmin, d)
+    if not dmin > RANK_TOL * dmax:
         Vt = np.linalg.svd(np.ascontiguousarray(A))[2]
-        Q = np.ascontiguousarray(Vt[p:].T)
+        return np.ascontiguousarray(Vt[p:].T)
+    Q = np.zeros((n, r))
+    for i in range(r):
+        Q[p + i, i] = 1.0
+    _apply_reflectors(F, tau, Q)
+    return Q
+
+
+@njit(**_JIT)
+def null_basis_aligned(A, previous):
+    """The null-space basis of A (p, n) closest to ``previous`` (n, n − p) (orthogonal Procrustes)."""
+    Q = null_basis(A)
+    if Q.shape[1] == 0:
+        return Q
     return mm(Q, polar(mm(Q.T, previous)))
 
 

@@ -1,0 +1,234 @@
+"""The compiled kernels (subspaces/_kernels.py, controllers/_exhic_kernel.py) against
+independent references: LAPACK/NumPy factorisations, ``pinocchio.log3``, and the ExHIC
+law composed from the library's pure-Python building blocks
+(``compute_extended_task_space``, ``compute_drifts``; docs/theory.md §1–§4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import hybrid_impedance as hi
+from hybrid_impedance.controllers._exhic_kernel import log3, task_error
+from hybrid_impedance.scenarios.seed001 import seed001_arm
+from hybrid_impedance.subspaces import Metric, compute_drifts, compute_extended_task_space
+from hybrid_impedance.subspaces import _kernels as K
+from hybrid_impedance.trajectories import Circle
+
+PANDA = hi.load_robot("panda")
+PLANAR = seed001_arm()
+PANDA_Q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785])
+PLANAR_Q0 = np.array([0.3, -1.2, -0.9])
+
+
+# -- factorisations -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("shape", [(7, 6), (13, 6), (6, 6), (5, 1), (9, 4)])
+def test_householder_qr_matches_lapack(rng, shape):
+    X = rng.normal(size=shape)
+    Q, R, R_inv, ok = K.qr_factor(X)
+    Q_ref, R_ref = np.linalg.qr(X)  # LAPACK dgeqrf/dorgqr: same sign convention
+    assert ok
+    np.testing.assert_allclose(R, R_ref, atol=1e-12 * np.abs(R_ref).max())
+    np.testing.assert_allclose(Q, Q_ref, atol=1e-12)
+    np.testing.assert_allclose(R @ R_inv, np.eye(shape[1]), atol=1e-12)
+    assert np.all(np.tril(R, -1) == 0.0)
+
+
+def test_qr_factor_flags_rank_deficiency(rng):
+    X = rng.normal(size=(7, 3))
+    X[:, 2] = X[:, 0] - 2 * X[:, 1]
+    assert not K.qr_factor(X)[3]
+    assert not K.qr_factor(np.full((4, 2), np.nan))[3]
+    assert K.qr_factor(np.zeros((4, 0)))[3]  # no columns: trivially full rank
+
+
+def test_cholesky_and_solves(rng):
+    A = rng.normal(size=(6, 6))
+    S = A @ A.T + 0.1 * np.eye(6)
+    L, ok = K.cholesky_lower(S)
+    assert ok
+    np.testing.assert_allclose(L, np.linalg.cholesky(S), atol=1e-12)
+    b = rng.normal(size=6)
+    np.testing.assert_allclose(K.spd_solve(S, b), np.linalg.solve(S, b), rtol=1e-10)
+    assert not K.cholesky_lower(-S)[1]
+    B = rng.normal(size=(6, 3))
+    np.testing.assert_allclose(K.solve_lower(L, B), np.linalg.solve(L, B), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(K.solve_lower_t(L, B), np.linalg.solve(L.T, B), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("p, n", [(6, 7), (1, 6), (3, 7), (2, 3), (0, 4), (4, 4)])
+def test_null_basis(rng, p, n):
+    A = rng.normal(size=(p, n))
+    V = K.null_basis(A)
+    assert V.shape == (n, n - p)
+    np.testing.assert_allclose(A @ V, 0.0, atol=1e-12)
+    np.testing.assert_allclose(V.T @ V, np.eye(n - p), atol=1e-12)
+
+
+def test_null_basis_of_a_rank_deficient_matrix_is_the_least_amplified_directions(rng):
+    A = rng.normal(size=(3, 6))
+    A[2] = A[0] + A[1]  # rank 2: the SVD's three least significant directions
+    V = K.null_basis(A)
+    Vt = np.linalg.svd(A)[2]
+    P_ref = Vt[3:].T @ Vt[3:]
+    np.testing.assert_allclose(V @ V.T, P_ref, atol=1e-10)
+
+
+def test_aligned_null_basis_is_the_procrustes_transport(rng):
+    J = rng.normal(size=(6, 7))
+    prev = hi.subspaces.canonical_null_space_basis(J)
+    J2 = J + 1e-3 * rng.normal(size=J.shape)
+    V = K.null_basis_aligned(J2, prev)
+    np.testing.assert_allclose(V, hi.subspaces.compute_null_space_basis(J2, prev), atol=1e-12)
+    J3 = rng.normal(size=(4, 7))  # r = 3: polar factor by SVD
+    prev3 = hi.subspaces.canonical_null_space_basis(J3)
+    J4 = J3 + 1e-3 * rng.normal(size=J3.shape)
+    np.testing.assert_allclose(K.null_basis_aligned(J4, prev3),
+                               hi.subspaces.compute_null_space_basis(J4, prev3), atol=1e-12)
+
+
+def test_extended_task_space_kernel_equals_the_python_decomposition(rng):
+    st = PANDA.state(PANDA_Q0, rng.normal(size=7) * 0.3)
+    J, H = st.tip_jacobian, st.H
+    Hm = Metric.from_cholesky(st.H_cho)
+    V = hi.subspaces.canonical_null_space_basis(J)
+    E = np.zeros((1, 6))
+    E[0, :3] = [0.0, 0.6, 0.8]
+    N = hi.subspaces.canonical_null_space_basis(E)
+    for lam in (0.0, 0.05):
+        ref = compute_extended_task_space(J, Hm, Hm, V, E, N, damping=lam)
+        out = K.extended_task_space(J, Hm.L, Hm.W, False, H, V, E, N, lam, True)
+        names = ("status J_pinv M M_inv W_inv_Jt J_N WV E_P E_F_sharp J_P J_F J_E J_E_inv "
+                 "Lam_P Lam_F Lam_N R R_inv R_F_inv R_N_inv R_V_inv").split()
+        assert out[0] == K.OK
+        for name, value in zip(names, out, strict=True):
+            if name in ("status", "R", "R_inv"):
+                continue
+            expected = getattr(ref, name)
+            np.testing.assert_allclose(value, expected, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(expected).max()),
+                                       err_msg=name)
+
+
+# -- SO(3) log and task errors --------------------------------------------------
+
+
+def test_log3_matches_pinocchio(rng):
+    angles = np.concatenate([rng.uniform(0, np.pi, 200), [0.0, 1e-9, 1e-5, 1e-3, np.pi - 1e-4, np.pi - 1e-7]])
+    for theta in angles:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R = pin.exp3(theta * axis)
+        w_ref = pin.log3(R)
+        w = log3(np.ascontiguousarray(R))
+        if theta > np.pi - 1e-3:  # ±axis·π are the same rotation: compare the rotations
+            np.testing.assert_allclose(pin.exp3(w), R, atol=1e-6)
+            assert abs(np.linalg.norm(w) - np.linalg.norm(w_ref)) < 1e-6
+        else:
+            np.testing.assert_allclose(w, w_ref, atol=1e-10)
+
+
+def test_task_error_kinds():
+    R = pin.exp3(np.array([0.0, 0.0, 0.3]))
+    x, p_d = np.array([0.1, 0.2, 0.3]), np.array([0.15, 0.1, 0.2])
+    R_d = pin.exp3(np.array([0.1, -0.2, 0.4]))
+    np.testing.assert_allclose(task_error(0, x, R, p_d, R_d, 0.0), (p_d - x)[:2])
+    e1 = task_error(1, x, R, p_d, R_d, 0.3 + 2 * np.pi - 0.1)  # wrapped angle
+    np.testing.assert_allclose(e1, [*(p_d - x)[:2], -0.1], atol=1e-12)
+    np.testing.assert_allclose(task_error(2, x, R, p_d, R_d, 0.0), p_d - x)
+    np.testing.assert_allclose(task_error(3, x, R, p_d, R_d, 0.0)[3:], pin.log3(R_d @ R.T), atol=1e-12)
+
+
+# -- the compiled ExHIC step against the law composed in Python ---------------------
+
+
+def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
+    """ExHIC's τ (docs/theory.md §4.2) from the public pure-Python blocks, with the bases the
+    controller used at that step."""
+    st = ctrl.robot.state(q, v)
+    rows = list(ctrl.task.rows)
+    J, Jdot = st.tip_jacobian[rows], st.tip_jacobian_dot[rows]
+    x = st.tip_position
+    k = 1 if ctrl.in_contact else 0
+    surf = ctrl.surface
+    E_F, E_Fdot = np.zeros((0, ctrl.m)), None
+    if k:
+        n_hat, n_dot = ctrl._normal(x, st, t)
+        E_F = ctrl._task_vector(n_hat)[None, :]
+        if isinstance(surf, hi.Sphere):
+            E_Fdot = ctrl._task_vector(n_dot)[None, :]
+    H = Metric.from_cholesky(st.H_cho)
+    W = H if ctrl.metric == "H" else Metric.identity(ctrl.robot.nv)
+    V, N = ctrl.null_space_basis, ctrl._N.basis
+    lam = ctrl.last.extras["damping"]
+    ets = compute_extended_task_space(J, W, H, V, E_F, N, damping=lam)
+    p_d, pd_dot, pd_ddot = ctrl._traj(t)
+    if k:
+        p_d = ctrl._project(p_d, t)
+    xd_dot, xd_ddot = ctrl._task_vector(pd_dot), ctrl._task_vector(pd_ddot)
+    if k:
+        xd_dot, xd_ddot = N @ N.T @ xd_dot, N @ N.T @ xd_ddot
+    dr = compute_drifts(ets, Jdot, v, Wdot=st.H_dot if ctrl.metric == "H" else None, E_Fdot=E_Fdot, extra=xd_dot)
+    dp = p_d - x
+    xe = {"xy": lambda: dp[:2], "position": lambda: dp,
+          "xytheta": lambda: np.array([*dp[:2], np.angle(np.exp(1j * (ctrl._theta_d - st.tip_angle)))]),
+          "pose": lambda: np.concatenate([dp, pin.log3(ctrl._R_d @ st.tip_rotation.T)])}[ctrl.task.kind]()
+    x_dot = J @ v
+
+    def solve(block, Lam, wrench, proj=None):
+        if wrench.size == 0:
+            return wrench
+        M = ctrl._M[block]
+        M = Lam if M is None else (proj.T @ M @ proj if proj is not None else M)
+        return np.linalg.solve(M, wrench)
+
+    e_P, e_P_dot = N.T @ xe, ets.E_P @ (xd_dot - x_dot)
+    a_P = ets.E_P @ xd_ddot + dr.E_P_dot_extra + solve(
+        "P", ets.Lam_P, (N.T @ ctrl._B_P @ N) @ e_P_dot + (N.T @ ctrl._K_P @ N) @ e_P, N)
+    lam_F = ets.E_F_sharp.T @ ctrl._task_vector(F)
+    e_F = -ctrl._force_desired(t) * np.ones(k) - lam_F
+    a_F = solve("F", ets.Lam_F, ctrl._K_F[:k, :k] @ e_F - ctrl._B_F[:k, :k] @ (ets.E_F @ x_dot))
+    r = ctrl.robot.nv - ctrl.m
+    x_Nd = np.zeros(r)
+    if r and ctrl.null_objective is not None:
+        x_Nd = ctrl.kappa * np.linalg.solve(ets.Lam_N, V.T @ ctrl._objective_gradient(st, t))
+    a_N = solve("N", ets.Lam_N, ctrl._B_N @ (x_Nd - ets.J_N @ v))
+    return (ets.J_P.T @ (ets.Lam_P @ (a_P - dr.h_P)) + ets.J_F.T @ (ets.Lam_F @ (a_F - dr.h_F))
+            + ets.J_N.T @ (ets.Lam_N @ (a_N - dr.h_N)) + st.nle + st.tip_jacobian[:3].T @ F)
+
+
+def _cases():
+    plane = hi.Plane(point=(0, 0, 0.0), normal=(0, 0.6, 0.8))
+    ball = hi.Sphere(center=(0.3, 0.0, 0.2), radius=0.25, velocity=(0.0, 0.05, 0.0))
+    gains = hi.ExHICGains(M_P=[2, 2, 2, 0.2, 0.2, 0.2], K_P=[400, 400, 400, 40, 40, 40], B_P=20.0)
+    yield "panda pose plane", PANDA, PANDA_Q0, dict(task="pose", gains=gains, surface=plane, force=10.0,
+                                                    null_objective="posture")
+    yield "panda pose sphere", PANDA, PANDA_Q0, dict(task="pose", gains=gains, surface=ball, force=5.0,
+                                                     null_objective="manipulability")
+    yield "panda position free, W=I", PANDA, PANDA_Q0, dict(task="position", metric="I", null_objective="posture",
+                                                            gains=hi.ExHICGains(M_P=2.0, K_P=400.0, M_N=0.5))
+    yield "panda damped", PANDA, PANDA_Q0, dict(task="pose", gains=gains, damping=(10.0, 0.2))
+    yield "planar xy plane", PLANAR, PLANAR_Q0, dict(surface=hi.Plane(point=(0.5, 0, 0), normal=(-1, 0, 0)),
+                                                     force=20.0)
+    yield "planar xytheta", PLANAR, PLANAR_Q0, dict(task="xytheta", gains=hi.ExHICGains(M_F=2.0))
+
+
+@pytest.mark.parametrize("name, robot, q0, kw", list(_cases()), ids=[c[0] for c in _cases()])
+def test_compiled_step_equals_the_python_composition(rng, name, robot, q0, kw):
+    ctrl = hi.ExHIC(robot, contact=hi.ContactSwitch(mode="force" if "surface" in kw else "motion"), **kw)
+    st0 = robot.state(q0)
+    ctrl.trajectory = Circle(st0.tip_position, 0.02, 0.5) \
+        if not robot.planar else None
+    ctrl.reset()
+    worst = 0.0
+    for i in range(5):
+        q = q0 + 0.05 * rng.normal(size=robot.nq)
+        v = 0.3 * rng.normal(size=robot.nv)
+        F = rng.normal(size=3) * 5.0
+        t = 0.1 * i
+        tau = ctrl.compute(t, q, v, F).copy()
+        ref = reference_torque(ctrl, t, q, v, F)
+        worst = max(worst, float(np.abs(tau - ref).max() / max(1.0, np.abs(ref).max())))
+    assert worst < 1e-9, worst
