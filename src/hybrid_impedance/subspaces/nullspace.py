@@ -31,6 +31,22 @@ is the discrete form of parallel transport,
 it. A Procrustes sequence sampled at step Δt follows the continuous transport to
 O(Δt²).
 
+**Rank drops.** Where A loses rank (a task singularity: J's smallest singular
+value σ_p → 0) its null space grows: the p-th right singular direction, the lost
+task direction, joins it. Close to that point the exact null space of A is
+ill-conditioned: a change δA of A turns it, inside the span of the null space and
+the lost direction, by an angle of order ‖δA‖/σ_p, so that at an exact rank drop
+one control step can swap V with the lost direction (an O(1) jump that the
+drifts turn into a torque burst). Therefore the d right singular directions with
+σ_i ≤ ``rank_tol`` · σ_1 (default :data:`RANK_TOL` = 10⁻³) are added to Q before
+the Procrustes step, Q = [v_{p−d+1} … v_n] (n × (r + d)), and V is the
+orthonormalised projection of V_prev onto that larger span, the basis in it
+closest to V_prev. V then changes by O(Δt) through the rank drop instead of
+jumping, at the price of ‖A V‖ ≤ ``rank_tol`` · σ_1 while the rank is lost (inside
+the region where the task is damped anyway, docs/theory.md §1.3). With d = 0
+(A of full rank to that tolerance, the normal case) the step is the plain
+Procrustes step above, and A V = 0 exactly.
+
 The first basis (and the one after :meth:`NullSpaceBasis.reset`) is canonical,
 independent of the SVD's arbitrary choices: a column-pivoted QR of Qᵀ picks the
 r coordinate axes e_{p_1}, …, e_{p_r} that the null space contains best, and V is
@@ -44,11 +60,16 @@ gives N = [e_x e_z]).
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import qr
+from scipy.linalg import lapack, qr
 
 from .._validation import as_matrix, positive
 from ..errors import DimensionError, InvalidParameter
 from ._linalg import SingularMatrix, damped_right_inverse, polar, right_singular_vectors
+
+#: Relative rank tolerance of the transport: right singular directions of A with
+#: σ_i ≤ RANK_TOL · σ_1 count as lost rows, so that the basis keeps to its previous
+#: value inside them (module docstring, "Rank drops").
+RANK_TOL = 1e-3
 
 __all__ = [
     "NullSpaceBasis",
@@ -75,6 +96,19 @@ def _any_null_basis(A: np.ndarray) -> np.ndarray:
     return right_singular_vectors(A)[p:].T
 
 
+def _near_null_basis(A: np.ndarray, rank_tol: float) -> np.ndarray:
+    """Orthonormal (n, n − p + d): the null basis of A plus its d right singular directions
+    with σ_i ≤ rank_tol · σ_1 (none while A has full row rank to that tolerance)."""
+    p, n = A.shape
+    if p == 0 or n == p:
+        return _any_null_basis(A)
+    _, s, Vt, info = lapack.dgesdd(A, compute_uv=1, full_matrices=1)
+    if info != 0:  # pragma: no cover - LAPACK convergence failure
+        _, s, Vt = np.linalg.svd(A)
+    d = int(np.count_nonzero(s <= rank_tol * s[0])) if s[0] > 0.0 else p
+    return Vt[p - d:].T
+
+
 def _canonical(Q: np.ndarray) -> np.ndarray:
     """The basis of span(Q) closest to the coordinate axes it contains best (see module doc)."""
     n, r = Q.shape
@@ -88,8 +122,16 @@ def _canonical(Q: np.ndarray) -> np.ndarray:
 
 
 def _align(Q: np.ndarray, previous: np.ndarray) -> np.ndarray:
-    """Orthogonal Procrustes: Q R with R orthogonal minimising ‖Q R − previous‖_F."""
-    return Q @ polar(Q.T @ previous)
+    """Orthogonal Procrustes: Q R with R orthogonal minimising ‖Q R − previous‖_F.
+
+    Q (n, r + d) may span more than r = previous.shape[1] directions (a rank drop,
+    :class:`NullSpaceBasis`): then R is (r + d, r) with orthonormal columns and Q R
+    is the orthonormalised projection of ``previous`` onto span(Q).
+    """
+    if Q.shape[1] == previous.shape[1]:
+        return Q @ polar(Q.T @ previous)
+    U, _, Wt = np.linalg.svd(Q.T @ previous, full_matrices=False)
+    return Q @ (U @ Wt)
 
 
 def _check_wide(name: str, A: object) -> np.ndarray:
@@ -123,7 +165,7 @@ def canonical_null_space_basis(A: object) -> np.ndarray:
     return _canonical(_any_null_basis(Am))
 
 
-def compute_null_space_basis(A: object, previous: object = None) -> np.ndarray:
+def compute_null_space_basis(A: object, previous: object = None, *, rank_tol: float = RANK_TOL) -> np.ndarray:
     r"""Orthonormal null-space basis of A, aligned with ``previous`` by Procrustes.
 
     .. math::
@@ -135,9 +177,14 @@ def compute_null_space_basis(A: object, previous: object = None) -> np.ndarray:
     Args:
         A: (p, n), p ≤ n, full row rank (a Jacobian J, or E_F for the motion basis).
         previous: (n, n − p) the basis of the previous control step, or ``None``.
+        rank_tol: relative rank tolerance ≥ 0 of the aligned step (module docstring,
+            "Rank drops"): singular directions of A with σ_i ≤ rank_tol · σ_1 are
+            searched too; 0 gives the plain Procrustes step.
 
     Returns:
         (n, n − p) V with VᵀV = I and A V = 0; (n, 0) when p = n, I_n when p = 0.
+        After a rank drop (σ_p ≤ rank_tol · σ_1, with ``previous``)
+        ‖A V‖ ≤ rank_tol · σ_1 instead.
 
     Raises:
         DimensionError: A has more rows than columns, or ``previous`` has the
@@ -146,8 +193,10 @@ def compute_null_space_basis(A: object, previous: object = None) -> np.ndarray:
     Am = _check_wide("A", A)
     p, n = Am.shape
     prev = _check_previous(previous, n, n - p)
-    Q = _any_null_basis(Am)
-    return _canonical(Q) if prev is None else _align(Q, prev)
+    tol = positive("rank_tol", rank_tol, allow_zero=True)
+    if prev is None:
+        return _canonical(_any_null_basis(Am))
+    return _align(_near_null_basis(Am, tol), prev)
 
 
 def compute_motion_basis(E_F: object, previous: object = None) -> np.ndarray:
@@ -185,10 +234,15 @@ class NullSpaceBasis:
 
     When the shape of the null space changes (a contact is made or lost, so k
     changes) there is nothing to align with: the canonical basis is taken again,
-    as after :meth:`reset`.
+    as after :meth:`reset`. When A loses rank (a singularity of the task) the
+    basis is searched in the null space plus the lost directions, σ_i ≤
+    ``rank_tol`` · σ_1, so that it stays continuous through the rank drop instead
+    of swapping with the lost direction (module docstring, "Rank drops").
 
     Args:
         name: name of the matrix in error messages (``"J"`` or ``"E_F"``).
+        rank_tol: relative rank tolerance ≥ 0 [-]; 0 gives the plain Procrustes
+            transport (exact null space at every step).
 
     Example:
         >>> basis = NullSpaceBasis()
@@ -196,8 +250,9 @@ class NullSpaceBasis:
         >>> basis.reset()               # after a discontinuity (new trajectory)
     """
 
-    def __init__(self, name: str = "J"):
+    def __init__(self, name: str = "J", *, rank_tol: float = RANK_TOL):
         self.name = str(name)
+        self.rank_tol = positive("rank_tol", rank_tol, allow_zero=True)
         self._V: np.ndarray | None = None
 
     @property
@@ -213,10 +268,11 @@ class NullSpaceBasis:
         r"""The null-space basis at this step, continuous with the previous one.
 
         Args:
-            A: (p, n), p ≤ n, full row rank: J (m, n) or E_F (k, m).
+            A: (p, n), p ≤ n: J (m, n) or E_F (k, m).
 
         Returns:
-            (n, n − p) orthonormal V, A V = 0. The returned array is owned by the
+            (n, n − p) orthonormal V, A V = 0 (‖A V‖ ≤ rank_tol · σ₁(A) after a
+            rank drop, see the class docstring). The returned array is owned by the
             caller (the object keeps its own reference; do not modify it in place).
 
         Raises:
@@ -224,12 +280,11 @@ class NullSpaceBasis:
         """
         Am = _check_wide(self.name, A)
         p, n = Am.shape
-        Q = _any_null_basis(Am)
         prev = self._V
         if prev is None or prev.shape != (n, n - p):
-            V = _canonical(Q)
+            V = _canonical(_any_null_basis(Am))
         else:
-            V = _align(Q, prev)
+            V = _align(_near_null_basis(Am, self.rank_tol), prev)
         self._V = V
         return V
 
