@@ -113,7 +113,7 @@ def check_singular(res: hi.scenarios.ScenarioResult) -> None:
     check(res, "non_finite_samples", "==", 0.0)
     check(res, "recovered_position_error", "<=", 2.0)  # mm
     check(res, "recovered_orientation_error", "<=", 1.0)  # deg
-    check(res, "sigma_min_ratio", "<=", 0.35)  # the singular region is reached
+    check(res, "sigma_min_ratio", "<=", 0.03)  # the singularity is reached: σ_min down to < 3 % of its start
     check(res, "joint_limit_margin_min", ">=", 0.0)  # no branch flip past a limit
     log = res.log
     assert np.isfinite(log.q).all() and np.isfinite(log.v).all() and np.isfinite(log.tau).all()
@@ -125,6 +125,55 @@ def test_singular_criteria(controller):
     res = run("panda_singular", controller)
     check_singular(res)
     assert res.passed, res.summary()
+    p = res.scenario.params
+    # the reference really ends at the singularity: the far point is 0.1 mm short of the edge, where
+    # J (6 × 7) has lost rank (σ_min < 0.1 % of its start value) and σ_min is down to ~2 %
+    assert p["overshoot"] == pytest.approx(-1e-4)
+    assert p["sigma_min_edge"] < 1e-3 * p["sigma_min_start"]
+    assert p["sigma_min_far"] < 0.03 * p["sigma_min_start"]
+    # ... and the arm goes there: the stretched elbow (the singular region) is reached after the way out
+    sig = spatial_series(res.log, res.scenario)["sigma_min"]
+    t_low = res.log.t[int(np.argmin(sig))]
+    assert abs(t_low - (0.5 + 2.0)) < 0.1
+
+
+def test_singular_reference_is_a_seventh_order_out_and_back():
+    """Flat to fourth order at both ends (so bounded joint accelerations into a boundary singularity)."""
+    from hybrid_impedance.scenarios.spatial import _OutAndBack, _septic
+
+    taus = np.linspace(0.0, 1.0, 201)
+    s = np.array([_septic(t) for t in taus])
+    np.testing.assert_allclose(s[[0, -1], 0], [0.0, 1.0])
+    np.testing.assert_allclose(s[[0, -1], 1:], 0.0, atol=1e-12)
+    assert np.all(np.diff(s[:, 0]) > 0)  # monotone
+    np.testing.assert_allclose(np.gradient(s[:, 0], taus)[5:-5], s[5:-5, 1], rtol=2e-3, atol=1e-4)
+    np.testing.assert_allclose(np.gradient(s[:, 1], taus)[5:-5], s[5:-5, 2], rtol=0.0, atol=1e-2)  # |s''| ≤ 7.5
+    for tau in (1e-2, 2e-2):  # 1 − s ∝ (1 − τ)⁴ near the end: the quartic ratio of two distances
+        assert (1 - _septic(1 - tau)[0]) / tau**4 == pytest.approx(35.0, rel=0.1)
+    a, b = np.zeros(3), np.array([0.3, 0.0, 0.0])
+    line = _OutAndBack(a, b, 2.0, start=0.5)
+    np.testing.assert_allclose(line(0.0)[0], a)
+    np.testing.assert_allclose(line(2.5)[0], b)
+    np.testing.assert_allclose(line(1.5)[0], 0.5 * b)
+    np.testing.assert_allclose(line(3.5)[0], 0.5 * b)
+    np.testing.assert_allclose(line(4.5)[0], a)
+    assert line(1.5)[1][0] > 0 > line(3.5)[1][0]
+    assert line.duration == 4.5
+    with pytest.raises(hi.InvalidParameter, match="travel"):
+        _OutAndBack(a, b, 0.0)
+
+
+@pytest.mark.slow
+def test_exhic_torques_stay_bounded_through_the_exact_rank_drop():
+    """The far point on the edge itself: J loses rank during the run. With the rank-drop handling of
+    NullSpaceBasis the transported basis stays continuous and ExHIC's velocities and torques stay
+    within limits (before it, the basis swapped with the lost direction and the run diverged at
+    t ≈ 2.55 s). The other criteria are not asserted: on the edge the return branch is undetermined."""
+    res = run("panda_singular", "exhic", overshoot=0.0, sigma0=0.005, lambda_max=0.002)
+    check(res, "non_finite_samples", "==", 0.0)
+    check(res, "velocity_peak_ratio", "<=", 1.0)
+    check(res, "torque_peak_ratio", "<=", 1.0)
+    check(res, "sigma_min_ratio", "<=", 1e-3)  # the rank drop is reached
 
 
 # -- placement and errors ---------------------------------------------------

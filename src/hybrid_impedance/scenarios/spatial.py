@@ -41,9 +41,10 @@ from .. import controllers as _controllers
 from ..controllers import ContactSwitch, ExHIC, ExHICGains, Limits
 from ..errors import InvalidParameter
 from ..model import IKError, RobotModel, load_robot, solve_ik
+from ..qp import AutoDamping
 from ..sim import Log, Plane, Sphere
 from ..tasks import HybridTask, ObstacleTask, PostureTask, chain_segments
-from ..trajectories import Circle, Polyline, Trajectory
+from ..trajectories import Circle, Trajectory
 from .core import Criterion, Scenario, ScenarioResult, register, steady, steady_max, steady_rms
 
 __all__ = [
@@ -359,18 +360,19 @@ def available_controllers(scenario: str) -> list[str]:
 
 def _controller_factories(robot: RobotModel, *, exhic: Callable[[], ExHIC] | None,
                           main: Callable[[], HybridTask], levels: Callable[[], list[list[Any]]],
-                          limits: Limits | None) -> dict[str, Callable[[], Any]]:
+                          limits: Limits | None, damping: Any = "auto") -> dict[str, Callable[[], Any]]:
     """Name → factory of every controller a spatial scenario offers.
 
     The AHIC family shares the main task, the additional levels, the inequality
-    limits (joint position/velocity bounds and torque rows) and ``damping="auto"``.
+    limits (joint position/velocity bounds and torque rows) and ``damping`` (ε of
+    every level: ``"auto"`` unless the scenario says otherwise).
     """
     out: dict[str, Callable[[], Any]] = {}
     if exhic is not None:
         out["exhic"] = exhic
 
     def factory(cls: type, kwargs: dict[str, Any]) -> Callable[[], Any]:
-        return lambda: cls(robot, main(), levels(), damping="auto", limits=limits, **kwargs)
+        return lambda: cls(robot, main(), levels(), damping=damping, limits=limits, **kwargs)
 
     for key, (cls, kwargs) in _ahic_family().items():
         out[key] = factory(cls, kwargs)
@@ -704,10 +706,14 @@ def panda_obstacle(robot=None, q0=None, controller=None, *, duration: float = 6.
 
 # -- the singular path ------------------------------------------------------
 
+#: panda_singular: the lowest σ_min over the run must fall below this fraction of its value at q₀.
+SIGMA_RATIO_MAX = 0.03
 
-def _stretch_line(robot: RobotModel, pl: Placement, *, step: float, tol: float, scenario: str) -> tuple[float, float]:
+
+def _stretch_line(robot: RobotModel, pl: Placement, *, step: float, tol: float,
+                  scenario: str) -> tuple[float, np.ndarray]:
     """Distance [m] along u (away from the base, orientation held) to the edge of the reachable
-    workspace within the joint limits, and σ_min (scaled, per metre) there.
+    workspace within the joint limits, and the posture (nq,) there (the last IK solution).
 
     Continues the IK from q₀ in steps of ``step`` [m] until it fails, then bisects the last
     step down to ``tol`` [m]: the edge is where the elbow is stretched (or stopped by a limit).
@@ -740,53 +746,119 @@ def _stretch_line(robot: RobotModel, pl: Placement, *, step: float, tol: float, 
             hi = mid
         else:
             q, lo = nxt, mid
-    return lo, _sigma_min(robot, q, pl.reach)
+    return lo, q
+
+
+def _septic(tau: float) -> tuple[float, float, float]:
+    r"""Seventh-order time law on τ ∈ [0, 1]: (s, ds/dτ, d²s/dτ²), clamped outside.
+
+    .. math:: s(\tau) = 35\tau^4 - 84\tau^5 + 70\tau^6 - 20\tau^7
+
+    Velocity, acceleration and jerk vanish at both ends, so 1 − s ∝ (1 − τ)⁴ at the end.
+    """
+    if tau <= 0.0:
+        return 0.0, 0.0, 0.0
+    if tau >= 1.0:
+        return 1.0, 0.0, 0.0
+    t3 = tau**3
+    return (t3 * tau * (35.0 - 84.0 * tau + 70.0 * tau**2 - 20.0 * t3),
+            t3 * (140.0 - 420.0 * tau + 420.0 * tau**2 - 140.0 * t3),
+            tau**2 * (420.0 - 1680.0 * tau + 2100.0 * tau**2 - 840.0 * t3))
+
+
+class _OutAndBack(Trajectory):
+    r"""From ``a`` to ``b`` and back along the straight line, each leg in ``travel`` [s] with :func:`_septic`.
+
+    p(t) = a + s(τ)(b − a) with τ = (t − start)/travel on the way out and
+    p(t) = b − s(τ)(b − a), τ = (t − start − travel)/travel, on the way back; ``a`` is
+    held before ``start`` and after ``start + 2 travel`` [m, m/s, m/s²].
+
+    Args:
+        a, b: (3,) end points [m]. travel: duration of one leg [s], > 0. start: [s].
+    """
+
+    def __init__(self, a: object, b: object, travel: float, *, start: float = 0.0):
+        self.a = np.asarray(a, dtype=float).reshape(3)
+        self.b = np.asarray(b, dtype=float).reshape(3)
+        self.travel = float(travel)
+        if not self.travel > 0.0:
+            raise InvalidParameter("travel", travel, "> 0 s")
+        self.start = float(start)
+        self.duration = self.start + 2.0 * self.travel
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        d = self.b - self.a
+        T = self.travel
+        tau = (t - self.start) / T
+        if tau <= 1.0:
+            s, ds, dds = _septic(tau)
+        else:
+            s, ds, dds = _septic(tau - 1.0)
+            s, ds, dds = 1.0 - s, -ds, -dds
+        return self.a + s * d, (ds / T) * d, (dds / T**2) * d
 
 
 @register("panda_singular", family="spatial (Panda)",
-          description="free-motion line out to the stretched-elbow singularity and back; damped inverses")
-def panda_singular(robot=None, q0=None, controller=None, *, duration: float = 6.0, overshoot: float = -0.002,
-                   hold: float = 0.5, travel: float = 2.0, sigma0: float = 0.15, lambda_max: float = 0.1,
-                   edge_tol: float = 5e-4) -> Scenario:
-    """A reference into the stretched-elbow singularity and back (SCENARIOS.md, Panda; numbers ours).
+          description="free-motion line into the stretched-elbow singularity (sigma_min -> 2 %) and back")
+def panda_singular(robot=None, q0=None, controller=None, *, duration: float = 6.0, overshoot: float = -1e-4,
+                   hold: float = 0.5, travel: float = 2.0, sigma0: float = 0.03, lambda_max: float = 0.01,
+                   stack_damping: tuple[float, float] = (0.05, 1e-4), edge_tol: float = 1e-7) -> Scenario:
+    r"""A reference into the stretched-elbow singularity and back (SCENARIOS.md, Panda; numbers ours).
 
     From q₀ (after 0.5 s at rest) the tip moves horizontally away from the base,
-    orientation held, with a fifth-order law over 2 s to the edge of the
-    workspace plus ``overshoot`` (default −2 mm: just inside it), and back over
-    2 s; free motion (no table). The edge is found by continuing the IK from q₀
-    in 1 cm steps until it fails, then bisecting to 0.5 mm: there the elbow is
-    stretched (for the Panda q₄ ≈ −0.47 rad, inside its limits; σ_min of the
-    scaled tip Jacobian drops to 3 % of its value at q₀, and to about 10 % at the
-    default far point). No redundancy resolution can avoid a workspace-boundary
-    singularity, so every controller meets it: ExHIC with
-    ``damping=(σ₀, λ_max) = (0.15, 0.1)`` on the H-weighted σ_min (0.30 at q₀),
-    the AHIC family with ``damping="auto"`` and joint/velocity/torque limits as
-    inequalities.
+    orientation held, over 2 s to the edge of the workspace plus ``overshoot``
+    (default −0.1 mm: just short of it), and back over 2 s; free motion (no table).
+    The edge is found by continuing the IK from q₀ in 1 cm steps until it fails,
+    then bisecting to ``edge_tol`` = 0.1 µm: there the elbow is stretched (for the
+    Panda q₄ = −0.467 rad, inside its limits) and J loses rank; σ_min of the scaled
+    tip Jacobian is 0.06 % of its value at q₀ at the edge and about 2 % at the far
+    point. The arm is driven onto the singularity itself: this is a boundary
+    singularity (the whole self-motion manifold of the far pose is stretched), so
+    no redundancy resolution can avoid it.
 
-    ``overshoot > 0`` puts the far point out of reach, so the arm is pulled onto
-    the singularity itself (σ_min → 0). Findings (not criteria): with 2 cm, ExHIC
-    passes through the stretched configuration and returns elbow-flipped past
-    joint 4's limit (it has no joint limits; its null-space basis also swaps
-    with the singular direction at the rank drop, bursting joints 1/3/5), and
-    the AHIC family passes with 3 s legs but, with 2 s legs, locks in the
-    over-stretched branch at the singularity.
+    Time law: :func:`_septic` (:class:`_OutAndBack`). Near a boundary singularity the
+    joints' distance to the stretched posture goes as the square root of the
+    tip's distance to the edge, so a law with 1 − s ∝ (T − t)^k at the far point
+    needs joint velocities ∝ (T − t)^{k/2−1} and accelerations ∝ (T − t)^{k/2−2}
+    on the way into the edge: the fifth-order law (k = 3) demands unbounded joint
+    accelerations there, the seventh-order one (k = 4) bounded ones.
+
+    Damping: ExHIC ``damping=(σ₀, λ_max) = (0.03, 0.01)`` on the H-weighted σ_min
+    (0.30 at q₀); the AHIC family ``AutoDamping(*stack_damping)`` = (σ₀ = 0.05,
+    ε_max = 10⁻⁴) with joint/velocity/torque limits as inequalities. Findings (not
+    criteria): with heavier damping (ExHIC (0.15, 0.1) or (0.1, 0.03), the stack's
+    default ε_max = 10⁻²) the damped inverse stops decelerating the joints along
+    the lost direction, the tip overshoots the last 0.1 mm and the arm coasts
+    through the stretched posture into the other elbow branch (ExHIC returns 81°
+    past joint 4's limit, AHIC is stopped at it, 244 mm off); the same happens
+    with the far point *on* the edge (``overshoot=0``) or beyond it, where the
+    branch taken back is decided by numerical noise. Before the rank-drop
+    handling of :class:`~hybrid_impedance.subspaces.NullSpaceBasis`, ExHIC's
+    transported null-space basis swapped with the lost direction at the rank
+    drop and the run diverged.
 
     Criteria: peak |q̇_i| / v_max,i ≤ 1 and peak |τ_i| / τ_max,i ≤ 1 (peaks
     reported), no NaN; from 1 s after the return (t ≥ 5.5 s) position error
     ≤ 2 mm and orientation error ≤ 1° (recovery); no joint limit crossed (no
-    branch flip); σ_min at its lowest ≤ 0.35 × its value at q₀ (the run does
-    reach the singular region).
+    branch flip); σ_min at its lowest ≤ 0.03 × its value at q₀ (the run does
+    reach the singularity).
     """
     robot = _spatial_robot(robot, "panda_singular")
     pl = place(robot, q0, scenario="panda_singular")
-    s_edge, sig_edge = _stretch_line(robot, pl, step=0.01, tol=edge_tol, scenario="panda_singular")
+    s_edge, q_edge = _stretch_line(robot, pl, step=0.01, tol=edge_tol, scenario="panda_singular")
+    sig_edge = _sigma_min(robot, q_edge, pl.reach)
     u = pl.axes[0]
     far = pl.tip + (s_edge + overshoot) * u
-    line = Polyline([pl.tip, far, pl.tip], [travel, travel], start=hold)
+    line = _OutAndBack(pl.tip, far, travel, start=hold)
     t_back = hold + 2 * travel
     recover = t_back + 1.0
     if duration < recover + 0.25:
         raise InvalidParameter("duration", duration, f">= {recover + 0.25:g} s (the recovery window)")
+    try:
+        q_far = solve_ik(robot, far, q_edge, rotation=pl.rotation, tol=_IK_TOL)
+        sig_far = _sigma_min(robot, q_far, pl.reach)
+    except IKError:  # overshoot > 0: the far point is out of reach
+        sig_far = float("nan")
     M = np.array([M_LIN, M_LIN, M_LIN, M_ROT, M_ROT, M_ROT])
     K, B = OMEGA**2 * M, 2.0 * OMEGA * M
 
@@ -801,13 +873,13 @@ def panda_singular(robot=None, q0=None, controller=None, *, duration: float = 6.
 
     options = _controller_factories(robot, exhic=exhic, main=main,
                                     levels=lambda: [[PostureTask(pl.q0, gain=20.0, damping=10.0)]],
-                                    limits=Limits(joints=True, torques=True))
+                                    limits=Limits(joints=True, torques=True), damping=AutoDamping(*stack_damping))
     ctrl = _choose(controller, options, "ahic", "panda_singular")
     sig0 = _sigma_min(robot, pl.q0, pl.reach)
     params = {"q0": pl.q0, "controller": _name(controller, "ahic"), "edge_distance": s_edge,
               "overshoot": overshoot, "sigma_min_start": sig0, "sigma_min_edge": sig_edge,
-              "damping": (sigma0, lambda_max), "recover_after": recover,
-              "_trajectory": line, "_placement": pl, "_singular": True}
+              "sigma_min_far": sig_far, "damping": (sigma0, lambda_max), "stack_damping": tuple(stack_damping),
+              "recover_after": recover, "_trajectory": line, "_placement": pl, "_singular": True}
 
     def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
         finite = np.isfinite(log.q).all(axis=1) & np.isfinite(log.v).all(axis=1) & np.isfinite(log.tau).all(axis=1)
@@ -829,8 +901,8 @@ def panda_singular(robot=None, q0=None, controller=None, *, duration: float = 6.
                       description=f"tip position error from t = {recover:g} s"),
             Criterion("recovered_orientation_error", float(np.rad2deg(steady_max(series["orientation_error"][late]))),
                       1.0, unit="deg", description=f"orientation error from t = {recover:g} s"),
-            Criterion("sigma_min_ratio", float(series["sigma_min"].min() / sig0), 0.35,
-                      description="lowest sigma_min over the run / at q0 (the singular region is reached)"),
+            Criterion("sigma_min_ratio", float(series["sigma_min"].min() / sig0), SIGMA_RATIO_MAX,
+                      description="lowest sigma_min over the run / at q0 (the singularity is reached)"),
             Criterion("position_error_peak", 1e3 * float(series["path_error"].max()), float("inf"), unit="mm",
                       description="largest tip error (in the singular region; reported)"),
             *_limit_criteria(series)[:1],
@@ -838,7 +910,7 @@ def panda_singular(robot=None, q0=None, controller=None, *, duration: float = 6.
 
     return Scenario(name="panda_singular", robot=robot, controller=ctrl, q0=pl.q0, duration=duration,
                     dt=1e-3, control_rate=500.0,
-                    description="free motion out to the stretched-elbow singularity and back",
+                    description="free motion into the stretched-elbow singularity and back",
                     params=params, evaluate=evaluate, plot=_plot)
 
 
