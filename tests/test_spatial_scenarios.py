@@ -168,7 +168,7 @@ def test_exhic_torques_stay_bounded_through_the_exact_rank_drop():
     """The far point on the edge itself: J loses rank during the run. With the rank-drop handling of
     NullSpaceBasis the transported basis stays continuous and ExHIC's velocities and torques stay
     within limits (before it, the basis swapped with the lost direction and the run diverged at
-    t ≈ 2.55 s). The other criteria are not asserted: on the edge the return branch is undetermined."""
+    t ≈ 2.57 s). The other criteria are not asserted: on the edge the return branch is undetermined."""
     res = run("panda_singular", "exhic", overshoot=0.0, sigma0=0.005, lambda_max=0.002)
     check(res, "non_finite_samples", "==", 0.0)
     check(res, "velocity_peak_ratio", "<=", 1.0)

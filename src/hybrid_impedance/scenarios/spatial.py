@@ -826,16 +826,17 @@ def panda_singular(robot=None, q0=None, controller=None, *, duration: float = 6.
     Damping: ExHIC ``damping=(σ₀, λ_max) = (0.03, 0.01)`` on the H-weighted σ_min
     (0.30 at q₀); the AHIC family ``AutoDamping(*stack_damping)`` = (σ₀ = 0.05,
     ε_max = 10⁻⁴) with joint/velocity/torque limits as inequalities. Findings (not
-    criteria): with heavier damping (ExHIC (0.15, 0.1) or (0.1, 0.03), the stack's
-    default ε_max = 10⁻²) the damped inverse stops decelerating the joints along
-    the lost direction, the tip overshoots the last 0.1 mm and the arm coasts
-    through the stretched posture into the other elbow branch (ExHIC returns 81°
-    past joint 4's limit, AHIC is stopped at it, 244 mm off); the same happens
-    with the far point *on* the edge (``overshoot=0``) or beyond it, where the
-    branch taken back is decided by numerical noise. Before the rank-drop
-    handling of :class:`~hybrid_impedance.subspaces.NullSpaceBasis`, ExHIC's
-    transported null-space basis swapped with the lost direction at the rank
-    drop and the run diverged.
+    criteria, measured): with heavier damping (ExHIC (0.1, 0.03) or (0.15, 0.1);
+    the stack's ε_max = 10⁻³ or its default 10⁻²) the damped inverse stops
+    decelerating the joints along the lost direction, the tip overshoots the last
+    0.1 mm and the arm coasts through the stretched posture into the other elbow
+    branch (ExHIC returns 81° past joint 4's limit, AHIC is stopped at it, 244 mm
+    off). With the far point on the edge itself (``overshoot=0``) the branch taken
+    back is decided by numerical noise (ExHIC with damping (0.001, 0.0005) passes
+    with 2 s legs and flips with 3 s legs), and 10 µm beyond it AHIC (ε = 0) flips.
+    Before the rank-drop handling of :class:`~hybrid_impedance.subspaces.NullSpaceBasis`,
+    ExHIC's transported null-space basis swapped with the lost direction at the
+    exact rank drop (``overshoot=0``, damping (0.005, 0.002)) and the run diverged.
 
     Criteria: peak |q̇_i| / v_max,i ≤ 1 and peak |τ_i| / τ_max,i ≤ 1 (peaks
     reported), no NaN; from 1 s after the return (t ≥ 5.5 s) position error
