@@ -81,12 +81,12 @@ def test_aligned_null_basis_is_the_procrustes_transport(rng):
     J = rng.normal(size=(6, 7))
     prev = hi.subspaces.canonical_null_space_basis(J)
     J2 = J + 1e-3 * rng.normal(size=J.shape)
-    V = K.null_basis_aligned(J2, prev)
+    V = K.null_basis_aligned(J2, prev, 0.0)
     np.testing.assert_allclose(V, hi.subspaces.compute_null_space_basis(J2, prev), atol=1e-12)
     J3 = rng.normal(size=(4, 7))  # r = 3: polar factor by SVD
     prev3 = hi.subspaces.canonical_null_space_basis(J3)
     J4 = J3 + 1e-3 * rng.normal(size=J3.shape)
-    np.testing.assert_allclose(K.null_basis_aligned(J4, prev3),
+    np.testing.assert_allclose(K.null_basis_aligned(J4, prev3, 0.0),
                                hi.subspaces.compute_null_space_basis(J4, prev3), atol=1e-12)
 
 
@@ -232,3 +232,26 @@ def test_compiled_step_equals_the_python_composition(rng, name, robot, q0, kw):
         ref = reference_torque(ctrl, t, q, v, F)
         worst = max(worst, float(np.abs(tau - ref).max() / max(1.0, np.abs(ref).max())))
     assert worst < 1e-9, worst
+
+
+def test_aligned_null_basis_through_a_rank_drop_matches_nullspace():
+    """The kernel's rank-drop handling (σ_i ≤ rank_tol σ₁ searched too) equals NullSpaceBasis's."""
+    from hybrid_impedance.subspaces.nullspace import RANK_TOL
+
+    eps = 1e-9
+    basis, V = hi.subspaces.NullSpaceBasis(), None
+    for t in np.linspace(-0.01, 0.01, 401):
+        A = np.array([[1.0, 0.0, 0.0], [0.0, t, eps]])
+        ref = basis.compute(A)
+        if V is not None:
+            V = K.null_basis_aligned(A, V, RANK_TOL)
+            np.testing.assert_allclose(V, ref, atol=1e-10)
+        else:
+            V = ref.copy()
+    rng = np.random.default_rng(4)
+    J = rng.standard_normal((4, 7))
+    U, s, Vt = np.linalg.svd(J)
+    J_lost = (U * np.array([*s[:3], 0.0])) @ Vt[:4]
+    prev = hi.subspaces.compute_null_space_basis(J)
+    np.testing.assert_allclose(K.null_basis_aligned(J_lost, prev, RANK_TOL),
+                               hi.subspaces.compute_null_space_basis(J_lost, prev), atol=1e-12)

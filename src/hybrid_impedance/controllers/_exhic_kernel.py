@@ -106,7 +106,7 @@ def out_size(n: int, m: int, k: int) -> int:
 #: Layout of the integer constants ``idx`` of :func:`exhic_step` (then the index lists).
 I_M, I_NPOS, I_NMANIP, I_KIND, I_METRIC_H, I_HAS_MP, I_HAS_MF, I_HAS_MN = range(8)
 #: Layout of the float constants ``par`` of :func:`exhic_step`.
-P_SIGMA0, P_LAMBDA_MAX, P_KAPPA, P_THETA_D, P_K_F, P_B_F, P_M_F = range(7)
+P_SIGMA0, P_LAMBDA_MAX, P_KAPPA, P_THETA_D, P_K_F, P_B_F, P_M_F, P_RANK_TOL = range(8)
 
 
 def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
@@ -129,7 +129,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     (already projected on the surface in contact); R_d (3, 3) the orientation
     target; f_d the desired push [N]. Constants: ``idx`` (:func:`pack_constants`:
     task rows, task rows ← linear rows, manipulability rows, task kind
-    ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀, λ_max, κ, θ_d, K_F, B_F, M_F),
+    ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀, λ_max, κ, θ_d, K_F, B_F, M_F, rank tolerance of the basis),
     GP (3, m, m) = K_P, B_P, M_P and GN (2, r, r) = B_N, M_N in task space.
 
     Writes ``out`` (:func:`out_size`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
@@ -186,11 +186,11 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
             if lam > 0.0:
                 A_pinv, R_, R_inv, ok = K.damped_right_inverse(np.ascontiguousarray(At.T), lam)
 
-    V = K.null_basis_aligned(J, V_prev)
+    V = K.null_basis_aligned(J, V_prev, par[P_RANK_TOL])
     if E.shape == E_prev.shape and np.all(E == E_prev):
         N = N_prev.copy()  # same force directions: the aligned basis is N_prev itself
     else:
-        N = K.null_basis_aligned(E, N_prev)
+        N = K.null_basis_aligned(E, N_prev, par[P_RANK_TOL])
     (status, J_pinv, M, M_inv, W_inv_Jt, J_N, WV, E_P, E_Fs, J_P, J_F, J_E, J_E_inv,
      Lam_P, Lam_F, Lam_N, R_, R_inv, R_F_inv, R_N_inv, R_V_inv) = K.extended_from_factor(
         J, L, W, ident, H, V, E, N, lam, metric_H, At, A_pinv, R_, R_inv, ok, False)

@@ -232,6 +232,7 @@ class ExHIC(ControllerBase):
         self._no_force.flags.writeable = False
         self._zero_gain = {"P": np.zeros((m, m)), "F": np.zeros((1, 1)), "N": np.zeros((r, r))}
         self._zeros_3 = np.zeros(3)
+        self._auto = self.contact.mode == "auto"
         self._sphere = isinstance(surface, Sphere)
         self._kind = KIND_CODES[kind]
         self._metric_H = metric == "H"
@@ -244,7 +245,7 @@ class ExHIC(ControllerBase):
         self._GP = np.ascontiguousarray(np.stack([self._K_P, self._B_P, self._gain_or_zero("P")]))
         self._GN = np.ascontiguousarray(np.stack([self._B_N, self._gain_or_zero("N")]))
         self._par = np.array([self.damping[0], self.damping[1], self.kappa, 0.0, self._K_F[0, 0], self._B_F[0, 0],
-                              self._gain_or_zero("F")[0, 0]])
+                              self._gain_or_zero("F")[0, 0], getattr(self._V, "rank_tol", 0.0)])
         self.reset()
 
     # -- state ------------------------------------------------------------
@@ -377,7 +378,7 @@ class ExHIC(ControllerBase):
         n_hat = n_dot = self._zeros_3
         if self.surface is not None:
             n_hat, n_dot = self._normal(x, st, t)
-            if self._update_mode(t, -float(n_hat @ F)):
+            if self._auto and self._update_mode(t, -float(n_hat @ F)):
                 events = (f"contact {'on' if self._in_contact else 'off'} at t = {t:.4f} s",)
         k = 1 if (self._in_contact and self.surface is not None) else 0
         if k != self._mode_k:

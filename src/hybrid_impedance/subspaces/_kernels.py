@@ -492,10 +492,14 @@ def polar(S):
     return U @ Wt
 
 
-#: Relative size of the smallest diagonal entry of the QR factor of Aᵀ below which
-#: the null basis is taken from the SVD instead (A numerically rank deficient: its
-#: least-amplified directions, as ``nullspace._any_null_basis``).
-RANK_TOL = 1e-8
+@njit(**_JIT)
+def _complement(F, tau, p, n):
+    """Columns p… of the full Q of a Householder QR (:func:`_householder` of Aᵀ): null(A)."""
+    Q = np.zeros((n, n - p))
+    for i in range(n - p):
+        Q[p + i, i] = 1.0
+    _apply_reflectors(F, tau, Q)
+    return Q
 
 
 @njit(**_JIT)
@@ -503,39 +507,57 @@ def null_basis(A):
     """An orthonormal basis (n, n − p) of the null space of A (p, n), p ≤ n.
 
     The complement of Aᵀ's column space from a full Householder QR of Aᵀ (backward
-    stable); for a numerically rank-deficient A the n − p least significant right
-    singular vectors (the SVD), as :func:`nullspace._any_null_basis`.
+    stable) while A has full row rank; for a numerically rank-deficient A the n − p
+    least significant right singular vectors (SVD), as ``nullspace._any_null_basis``.
+    """
+    p, n = A.shape
+    if n == p:
+        return np.zeros((n, 0))
+    if p == 0:
+        return np.eye(n)
+    F, tau = _householder(np.ascontiguousarray(A.T))
+    _, ok = upper_inverse(np.triu(F[:p]))
+    if ok:
+        return _complement(F, tau, p, n)
+    Vt = np.linalg.svd(np.ascontiguousarray(A))[2]
+    return np.ascontiguousarray(Vt[p:].T)
+
+
+@njit(**_JIT)
+def null_basis_aligned(A, previous, rank_tol):
+    r"""The null-space basis of A (p, n) closest to ``previous`` (n, n − p): orthogonal Procrustes,
+    continuous through a rank drop (``nullspace.NullSpaceBasis``, docs/theory.md §1.5).
+
+    The right singular directions of A with σ_i ≤ ``rank_tol`` · σ₁ join the search
+    space; the QR of Aᵀ proves there are none when
+    :math:`1/\lVert R^{-1}\rVert_F > \text{rank\_tol}\,\lVert R\rVert_F` (these bound
+    σ_p from below and σ₁ from above), and only otherwise is the SVD computed.
     """
     p, n = A.shape
     r = n - p
     if r == 0:
         return np.zeros((n, 0))
     if p == 0:
-        return np.eye(n)
+        Q = np.eye(n)
+        return mm(Q, polar(mm(Q.T, previous)))
     F, tau = _householder(np.ascontiguousarray(A.T))
-    dmax = 0.0
-    dmin = np.inf
-    for i in range(p):
-        d = abs(F[i, i])
-        dmax = max(dmax, d)
-        dmin = min(dmin, d)
-    if not dmin > RANK_TOL * dmax:
-        Vt = np.linalg.svd(np.ascontiguousarray(A))[2]
-        return np.ascontiguousarray(Vt[p:].T)
-    Q = np.zeros((n, r))
-    for i in range(r):
-        Q[p + i, i] = 1.0
-    _apply_reflectors(F, tau, Q)
-    return Q
-
-
-@njit(**_JIT)
-def null_basis_aligned(A, previous):
-    """The null-space basis of A (p, n) closest to ``previous`` (n, n − p) (orthogonal Procrustes)."""
-    Q = null_basis(A)
-    if Q.shape[1] == 0:
-        return Q
-    return mm(Q, polar(mm(Q.T, previous)))
+    R = np.triu(F[:p])
+    R_inv, ok = upper_inverse(R)
+    if ok and 1.0 / fro(R_inv) > rank_tol * fro(R):
+        Q = _complement(F, tau, p, n)
+        return mm(Q, polar(mm(Q.T, previous)))
+    _, s, Vt = np.linalg.svd(np.ascontiguousarray(A))
+    d = p
+    if s[0] > 0.0:
+        d = 0
+        for i in range(p):
+            if s[i] <= rank_tol * s[0]:
+                d += 1
+    Q = np.ascontiguousarray(Vt[p - d:].T)
+    if d == 0:
+        return mm(Q, polar(mm(Q.T, previous)))
+    U, _, Wt = np.linalg.svd(mm(Q.T, previous), full_matrices=False)
+    return mm(Q, mm(U, Wt))
 
 
 @njit(**_JIT)
