@@ -136,8 +136,10 @@ class ExHIC(ControllerBase):
         damping: (σ₀, λ_max) of the singularity-robust inverse: λ is raised
             smoothly when the smallest weighted singular value of J falls below σ₀
             (docs/theory.md §1.3); (0, 0) turns it off.
-        diagnostics: also compute the full Λ_E and its off-diagonal coupling each
-            step (``last.extras["coupling"]``); costs an n×n inertia per step.
+        diagnostics: also compute the full decomposition (``last.extras["ets"]``, as
+            :meth:`decomposition` gives it on request) and the off-diagonal coupling of
+            Λ_E (``last.extras["coupling"]``) each step; costs a pure-Python
+            decomposition per step.
 
     Drift terms (how each is computed): h_P = Ė_P ẋ + E_P J̇q̇, h_F = Ė_F ẋ + E_F J̇q̇
     and h_N = J̇_N q̇ are analytic (docs/theory.md §4.3): J̇ is Pinocchio's
