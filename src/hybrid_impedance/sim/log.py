@@ -20,6 +20,9 @@ __all__ = ["LOG_FORMAT_VERSION", "Log", "LogRecorder"]
 #: Version of the ``.npz`` layout; loading refuses other versions.
 LOG_FORMAT_VERSION = 1
 
+#: Types of the ``extras`` values the simulator logs (others, e.g. solver objects, are skipped).
+_NUMERIC = (int, float, np.ndarray, np.generic)
+
 _ARRAYS = ("t", "q", "v", "tau", "tip_position", "tip_rotation", "force", "force_true", "force_desired", "step_time")
 
 
@@ -135,7 +138,13 @@ def _jsonable(obj: object) -> object:
 
 class LogRecorder:
     """Accumulates rows during a run into preallocated arrays and builds the :class:`Log`
-    (complete or partial). Memory: 8 bytes per logged number, allocated once per series."""
+    (complete or partial). Memory: 8 bytes per logged number, allocated once per series.
+
+    :meth:`record` writes one row straight into the arrays (nothing is copied on the way:
+    the caller may reuse its buffers afterwards); :meth:`append` is the keyword form.
+    A named series (``errors``/``extras``) appears at its first sample (earlier rows NaN),
+    keeps NaN where a row lacks it, and must keep its shape.
+    """
 
     def __init__(self, nq: int, nv: int, k: int, meta: Mapping[str, Any], capacity: int = 1024):
         self.nq, self.nv, self.k = nq, nv, k
@@ -144,9 +153,14 @@ class LogRecorder:
         self.n = 0
         self._shapes = {"t": (), "q": (nq,), "v": (nv,), "tau": (nv,), "tip_position": (3,), "tip_rotation": (3, 3),
                         "force": (k, 3), "force_true": (k, 3), "force_desired": (k, 3), "step_time": ()}
-        self._core = {name: np.full((self.capacity, *shape), np.nan) for name, shape in self._shapes.items()}
         self._errors: dict[str, np.ndarray] = {}
         self._extras: dict[str, np.ndarray] = {}
+        self._alloc({name: np.full((self.capacity, *shape), np.nan) for name, shape in self._shapes.items()})
+
+    def _alloc(self, core: dict[str, np.ndarray]) -> None:
+        self._core = core
+        (self._t, self._q, self._v, self._tau, self._tip_position, self._tip_rotation, self._force,
+         self._force_true, self._force_desired, self._step_time) = (core[name] for name in _ARRAYS)
 
     def _grow(self) -> None:
         self.capacity *= 2
@@ -155,25 +169,66 @@ class LogRecorder:
                 bigger = np.full((self.capacity, *arr.shape[1:]), np.nan)
                 bigger[: arr.shape[0]] = arr
                 store[key] = bigger
+        self._alloc(self._core)
 
     def append(self, **values: Any) -> None:
+        """Add a row given by keyword (the names of :class:`Log`'s arrays, ``errors``, ``extras``)."""
+        errors = values.pop("errors", None) or {}
+        extras = values.pop("extras", None) or {}
+        self.record(*(values[name] for name in _ARRAYS), errors, extras)
+
+    def record(self, t: float, q: Any, v: Any, tau: Any, tip_position: Any, tip_rotation: Any, force: Any,
+               force_true: Any, force_desired: Any, step_time: float,
+               errors: Mapping[str, Any] | None = None, extras: Mapping[str, Any] | None = None, *,
+               numeric_extras: bool = False) -> None:
+        """Add a row (positional :meth:`append`); the values are written into the arrays directly.
+        ``numeric_extras``: skip ``extras`` that are not numbers or arrays (solver objects etc.)."""
         if self.n == self.capacity:
             self._grow()
         i = self.n
-        errors = values.pop("errors", None) or {}
-        extras = values.pop("extras", None) or {}
-        for name in _ARRAYS:
-            self._core[name][i] = values[name]
-        for store, new in ((self._errors, errors), (self._extras, extras)):
-            for key, val in new.items():
-                arr = np.asarray(val, dtype=float)
-                series = store.get(key)
-                if series is None:
-                    series = store[key] = np.full((self.capacity, *arr.shape), np.nan)  # earlier rows: NaN
-                if series.shape[1:] != arr.shape:
-                    raise ValueError(f"series {key!r} changed shape from {series.shape[1:]} to {arr.shape}")
-                series[i] = arr
+        self._t[i] = t
+        self._q[i] = q
+        self._v[i] = v
+        self._tau[i] = tau
+        self._tip_position[i] = tip_position
+        self._tip_rotation[i] = tip_rotation
+        self._force[i] = force
+        self._force_true[i] = force_true
+        self._force_desired[i] = force_desired
+        self._step_time[i] = step_time
+        if errors:
+            self.put(self._errors, errors, i)
+        if extras:
+            self.put(self._extras, extras, i, numeric_extras)
         self.n += 1
+
+    def put(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
+            numeric_only: bool = False) -> None:
+        """Write the named series ``values`` into row ``i`` of ``store`` (``self._errors`` or
+        ``self._extras``). ``numeric_only``: skip values that are not numbers or arrays (as
+        :class:`~hybrid_impedance.sim.Simulator` does for ``extras``)."""
+        for key, val in values.items():
+            tv = type(val)
+            # fast paths: a Python number or a float array of the series' shape
+            if tv is float or tv is int or tv is bool:
+                series = store.get(key)
+                if series is not None and series.ndim == 1:
+                    series[i] = val
+                    continue
+            elif tv is np.ndarray:
+                series = store.get(key)
+                if series is not None and series.shape[1:] == val.shape:
+                    series[i] = val
+                    continue
+            elif numeric_only and not isinstance(val, _NUMERIC):
+                continue
+            arr = np.asarray(val, dtype=float)
+            series = store.get(key)
+            if series is None:
+                series = store[key] = np.full((self.capacity, *arr.shape), np.nan)  # earlier rows: NaN
+            if series.shape[1:] != arr.shape:
+                raise ValueError(f"series {key!r} changed shape from {series.shape[1:]} to {arr.shape}")
+            series[i] = arr
 
     def build(self, status: str = "complete") -> Log:
         T = self.n
