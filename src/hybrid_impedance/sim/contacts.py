@@ -31,6 +31,22 @@ def _vec3(name: str, value: object) -> np.ndarray:
     return as_vector(name, arr, 3)
 
 
+def force_law(stiffness: float, damping: float, friction: float, delta: float, n: np.ndarray,
+              rel: np.ndarray) -> tuple[float, np.ndarray]:
+    r"""Normal force f_n ≥ 0 and force (3,) on the surface at penetration δ > 0 along the
+    outward normal n (3,), relative velocity ``rel`` (3,) of the point w.r.t. the surface.
+
+    The one place of the force law: :meth:`Surface.contact` and the simulator's hot path use it.
+    """
+    ndr = n @ rel
+    fn = max(0.0, stiffness * delta + damping * -float(ndr))
+    F = -fn * n
+    if friction > 0.0 and fn > 0.0:
+        vt = rel - ndr * n
+        F = F + friction * fn * vt / np.sqrt(vt @ vt + FRICTION_VELOCITY**2)
+    return fn, F
+
+
 @dataclass(frozen=True)
 class ContactResult:
     """Contact of one point with one surface at one instant.
@@ -81,14 +97,8 @@ class Surface:
         dist, n, u = self.geometry(x, t)
         if dist >= 0.0:
             return ContactResult(0.0, n, 0.0, np.zeros(3))
-        rel = xdot - u
-        delta, delta_dot = -dist, -float(n @ rel)
-        fn = max(0.0, self.stiffness * delta + self.damping * delta_dot)
-        F = -fn * n
-        if self.friction > 0.0 and fn > 0.0:
-            vt = rel - (n @ rel) * n
-            F = F + self.friction * fn * vt / np.sqrt(vt @ vt + FRICTION_VELOCITY**2)
-        return ContactResult(delta, n, fn, F)
+        fn, F = force_law(self.stiffness, self.damping, self.friction, -dist, n, xdot - u)
+        return ContactResult(-dist, n, fn, F)
 
     def distance(self, x: object, t: float = 0.0) -> float:
         """Signed distance [m] of point x to the surface at time t (> 0: free side)."""

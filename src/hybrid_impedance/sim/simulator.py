@@ -28,7 +28,7 @@ from .._validation import as_vector, positive
 from .._version import __version__
 from ..errors import HybridImpedanceError, InvalidParameter, NonFiniteError, UnstableStepError
 from ..model import RobotModel, skew
-from .contacts import ContactPoint, Surface
+from .contacts import ContactPoint, Plane, Surface, force_law
 from .log import Log, LogRecorder
 from .sensor import ForceSensor
 
@@ -125,6 +125,9 @@ class Simulator:
         self.substeps = substeps
         self.data = robot.create_data()
         self.last_log: Log | None = None
+        self._plan_for: list[Surface] | None = None  # the surfaces ``_plan`` was made for
+        self._plan: list = []
+        self._model, self._k, self._nv = robot.model, len(self.contact_points), robot.nv
 
     # -- stability --------------------------------------------------------
 
@@ -181,37 +184,78 @@ class Simulator:
         r = data.oMf[fid].rotation @ off
         return J[:3] - skew(r) @ J[3:]
 
-    def _point_position(self, i: int) -> np.ndarray:
-        fid = self._point_frames[i]
-        pose = self.data.oMf[fid]
-        return pose.translation + pose.rotation @ self._point_offsets[i]
+    def _contact_plan(self) -> list[tuple[int, int, np.ndarray | None, list[tuple]]]:
+        """Per contact point that some surface acts on: (index, frame id, offset or ``None`` if
+        zero, surfaces) with each surface as (kind, surface, normal, point, K, D, μ), kind 0: a
+        :class:`Plane` (distance inlined; normal and point are the plane's), 1: another surface
+        with the standard force law (one ``geometry`` call), 2: a surface with its own ``contact``."""
+        plan = []
+        for i, (fid, off) in enumerate(zip(self._point_frames, self._point_offsets, strict=True)):
+            surfaces = []
+            for s in self.contacts:
+                if s.points is not None and i not in s.points:
+                    continue
+                cls = type(s)
+                if cls.contact is not Surface.contact:
+                    kind = 2
+                elif cls.geometry is Plane.geometry:
+                    kind = 0
+                else:
+                    kind = 1
+                n, p = (s.normal, s.point) if kind == 0 else (None, None)
+                surfaces.append((kind, s, n, p, s.stiffness, s.damping, s.friction))
+            if surfaces:
+                plan.append((i, fid, off if off.any() else None, surfaces))
+        return plan
 
     def contact_forces(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """True contact forces (k, 3) [N] (robot on environment, world) and their joint torque −Σ J_pᵀ F_p.
 
-        Precondition: none (computes the kinematics it needs in ``self.data``).
+        Precondition: none. Afterwards ``self.data`` holds the joint placements and Jacobians
+        at q, and the placements of the contact points' frames (not of all frames).
         """
-        model, data = self.robot.model, self.data
+        if self._plan_for != self.contacts:
+            self._plan = self._contact_plan()
+            self._plan_for = list(self.contacts)
+        model, data = self._model, self.data
         pin.computeJointJacobians(model, data, q)
-        pin.updateFramePlacements(model, data)
-        k = len(self.contact_points)
-        F = np.zeros((k, 3))
-        tau_ext = np.zeros(self.robot.nv)
-        for i in range(k):
-            x = self._point_position(i)
-            Jp = None
-            for s in self.contacts:
-                if s.points is not None and i not in s.points:
-                    continue
-                if s.geometry(x, t)[0] >= 0.0:
-                    continue
+        F = np.zeros((self._k, 3))
+        tau_ext = None
+        for i, fid, off, surfaces in self._plan:
+            pose = pin.updateFramePlacement(model, data, fid)
+            if off is None:
+                x = pose.translation
+            else:
+                r = pose.rotation @ off
+                x = pose.translation + r
+            Jp = xdot = Fi = None
+            pushes = False
+            for kind, s, n, p, K, D, mu in surfaces:
+                if kind == 0:  # Plane.geometry, inlined; a plane does not move
+                    dist = float(n @ (x - p))
+                    if dist >= 0.0:
+                        continue
+                    u = None
+                else:
+                    dist, n, u = s.geometry(x, t)
+                    if dist >= 0.0:
+                        continue
                 if Jp is None:
-                    Jp = self._point_jacobian(i)
-                res = s.contact(x, Jp @ v, t)
-                F[i] += res.force
-            if Jp is not None and F[i].any():
-                tau_ext -= Jp.T @ F[i]
-        return F, tau_ext
+                    J = pin.getFrameJacobian(model, data, fid, _LWA)
+                    Jp = J[:3] if off is None else J[:3] - skew(r) @ J[3:]
+                    xdot = Jp @ v
+                if kind == 2:
+                    f = s.contact(x, xdot, t).force
+                    pushes = pushes or bool(f.any())
+                else:
+                    fn, f = force_law(K, D, mu, -dist, n, xdot if u is None else xdot - u)
+                    pushes = pushes or fn > 0.0
+                Fi = f if Fi is None else Fi + f
+            if Fi is not None:
+                F[i] = Fi
+                if pushes:
+                    tau_ext = -(Jp.T @ Fi) if tau_ext is None else tau_ext - Jp.T @ Fi
+        return F, (np.zeros(self._nv) if tau_ext is None else tau_ext)
 
     # -- run --------------------------------------------------------------
 
@@ -276,40 +320,49 @@ class Simulator:
         status = "complete"
         t = 0.0
         tau = np.zeros(robot.nv)
+        # hot-path locals (the loop body runs 1e3-1e4 times per simulated second)
+        data, contact_forces, perf_counter = self.data, self.contact_forces, time.perf_counter
+        aba, integrate, asarray = pin.aba, pin.integrate, np.asarray
+        sensor = self.sensor
+        ideal = type(sensor).sample is ForceSensor.sample and sensor.ideal  # sample() would copy F
+        damping = self.joint_damping if self.joint_damping.any() else None  # D q̇ = 0 exactly
+        zq, zv = np.zeros(robot.nq), np.zeros(robot.nv)
+        nv_shape = (robot.nv,)
+        record = self._recorder(rec, controller)
         blas = single_threaded_blas()
         blas.__enter__()
         try:
             if progress:
                 bar = _make_bar(n_control)
-            F, tau_ext = self.contact_forces(q, v, t)
+            F, tau_ext = contact_forces(q, v, t)
             for step in range(n_control):
                 t = step * period
-                f_meas = self.sensor.sample(F, period)
-                c0 = time.perf_counter()
-                tau = np.asarray(controller.compute(t, q.copy(), v.copy(), f_meas), dtype=float)
-                c1 = time.perf_counter()
-                if tau.shape != (robot.nv,):
+                f_meas = F.copy() if ideal else sensor.sample(F, period)
+                c0 = perf_counter()
+                tau = asarray(controller.compute(t, q.copy(), v.copy(), f_meas), dtype=float)
+                c1 = perf_counter()
+                if tau.shape != nv_shape:
                     from ..errors import DimensionError
 
-                    raise DimensionError("controller torque", (robot.nv,), tau.shape)
-                if not np.all(np.isfinite(tau)):
+                    raise DimensionError("controller torque", nv_shape, tau.shape)
+                if not _all_finite(tau, zv):
                     raise NonFiniteError("controller torque", f"at t = {t:.4f} s: {tau}")
-                self._record(rec, controller, t, q, v, tau, f_meas, F, c1 - c0)
+                record(t, q, v, tau, f_meas, F, c1 - c0)
                 if callback is not None:
                     callback(t, q, v)
                 for _ in range(nsub):
-                    tau_total = tau + tau_ext - self.joint_damping * v
-                    a = pin.aba(model, self.data, q, v, tau_total)
+                    tau_total = tau + tau_ext if damping is None else tau + tau_ext - damping * v
+                    a = aba(model, data, q, v, tau_total)
                     v = v + dt * a
-                    q = pin.integrate(model, q, dt * v)
+                    q = integrate(model, q, dt * v)
                     t_phys = t + dt
-                    F, tau_ext = self.contact_forces(q, v, t_phys)
+                    F, tau_ext = contact_forces(q, v, t_phys)
                     t = t_phys
-                if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+                if not (_all_finite(q, zq) and _all_finite(v, zv)):
                     raise HybridImpedanceError(f"simulation diverged at t = {t:.4f} s (non-finite state)")
                 if bar is not None:
                     bar.update(1)
-                elif progress is None and time.perf_counter() - wall0 > PROGRESS_AFTER:
+                elif progress is None and perf_counter() - wall0 > PROGRESS_AFTER:
                     bar = _make_bar(n_control, initial=step + 1)
         except BaseException as err:
             status = f"stopped at t = {t:.4f} s by {type(err).__name__}: {err}"
@@ -330,32 +383,52 @@ class Simulator:
             log.save(log_path)
         return log
 
-    def _record(self, rec: LogRecorder, controller: Any, t: float, q: np.ndarray, v: np.ndarray,
-                tau: np.ndarray, f_meas: np.ndarray, F: np.ndarray, step_time: float) -> None:
-        pose = self.data.oMf[self.robot.tip_id]  # placements are current (contact_forces)
-        last = getattr(controller, "last", None)
+    def _recorder(self, rec: LogRecorder, controller: Any) -> Callable[..., None]:
+        """``record(t, q, v, tau, f_meas, F, step_time)``: one log row at a control instant, written
+        straight into ``rec``'s arrays, with the controller's ``last`` diagnostics."""
+        model, data, tip_id = self._model, self.data, self.robot.tip_id
+        update_placement = pin.updateFramePlacement  # the joint placements are current (contact_forces)
         k = len(self.contact_points)
-        fd = np.full((k, 3), np.nan)
-        errors: dict[str, np.ndarray] = {}
-        extras: dict[str, Any] = {}
-        if last is not None:
-            if getattr(last, "force_desired", None) is not None:
-                given = np.asarray(last.force_desired, dtype=float).reshape(-1, 3)
-                fd[: min(k, given.shape[0])] = given[:k]
-            errors = dict(getattr(last, "errors", {}) or {})
-            for event in getattr(last, "events", ()) or ():
-                rec.meta.setdefault("events", []).append(event)
-            extras = {key: val for key, val in (getattr(last, "extras", {}) or {}).items()
-                      if isinstance(val, (int, float, np.ndarray, np.generic))}
-        for j, ob in enumerate(self.obstacles):
-            if hasattr(ob, "center_at"):
-                extras[f"obstacle{j}_center"] = ob.center_at(t)
-        rec.append(
-            t=t, q=q.copy(), v=v.copy(), tau=tau.copy(),
-            tip_position=pose.translation.copy(), tip_rotation=pose.rotation.copy(),
-            force=f_meas.copy(), force_true=F.copy(), force_desired=fd, step_time=step_time,
-            errors=errors, extras=extras,
-        )
+        nan_fd = np.full((k, 3), np.nan)
+        fd = nan_fd.copy()
+        centers = [(f"obstacle{j}_center", ob) for j, ob in enumerate(self.obstacles) if hasattr(ob, "center_at")]
+        events = None
+
+        def record(t: float, q: np.ndarray, v: np.ndarray, tau: np.ndarray, f_meas: np.ndarray, F: np.ndarray,
+                   step_time: float) -> None:
+            nonlocal events
+            pose = update_placement(model, data, tip_id)
+            last = getattr(controller, "last", None)
+            force_desired = nan_fd
+            errors = extras = None
+            if last is not None:
+                given = getattr(last, "force_desired", None)
+                if given is not None:
+                    given = np.asarray(given, dtype=float).reshape(-1, 3)
+                    fd.fill(np.nan)
+                    fd[: min(k, given.shape[0])] = given[:k]
+                    force_desired = fd
+                errors = getattr(last, "errors", None)
+                if errors and not isinstance(errors, dict):
+                    errors = dict(errors)
+                for event in getattr(last, "events", ()) or ():
+                    if events is None:
+                        events = rec.meta.setdefault("events", [])
+                    events.append(event)
+                extras = getattr(last, "extras", None)
+            if centers:
+                extras = dict(extras or {})
+                for key, ob in centers:
+                    extras[key] = ob.center_at(t)
+            rec.record(t, q, v, tau, pose.translation, pose.rotation, f_meas, F, force_desired, step_time,
+                       errors, extras, numeric_extras=True)
+
+        return record
+
+
+def _all_finite(x: np.ndarray, zeros: np.ndarray) -> bool:
+    """``np.isfinite(x).all()`` for a float vector, faster: x·0 is NaN iff some entry is ±inf or NaN."""
+    return math.isfinite(x.dot(zeros))
 
 
 def _make_bar(total: int, initial: int = 0):
