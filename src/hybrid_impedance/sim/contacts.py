@@ -38,12 +38,12 @@ def force_law(stiffness: float, damping: float, friction: float, delta: float, n
 
     The one place of the force law: :meth:`Surface.contact` and the simulator's hot path use it.
     """
-    ndr = n @ rel
+    ndr = n.dot(rel)
     fn = max(0.0, stiffness * delta + damping * -float(ndr))
     F = -fn * n
     if friction > 0.0 and fn > 0.0:
         vt = rel - ndr * n
-        F = F + friction * fn * vt / np.sqrt(vt @ vt + FRICTION_VELOCITY**2)
+        F = F + friction * fn * vt / np.sqrt(vt.dot(vt) + FRICTION_VELOCITY**2)
     return fn, F
 
 

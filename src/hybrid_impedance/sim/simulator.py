@@ -214,13 +214,18 @@ class Simulator:
         Precondition: none. Afterwards ``self.data`` holds the joint placements and Jacobians
         at q, and the placements of the contact points' frames (not of all frames).
         """
+        F, JtF = self._contact(q, v, t)
+        return F, (np.zeros(self._nv) if JtF is None else -JtF)
+
+    def _contact(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`contact_forces` as (F, Σ J_pᵀ F_p), the sum ``None`` when no point pushes (the
+        hot path: ``tau - JtF`` is bit for bit ``tau + (−JtF)``, one negation less per step)."""
         if self._plan_for != self.contacts:
             self._plan = self._contact_plan()
             self._plan_for = list(self.contacts)
         model, data = self._model, self.data
         pin.computeJointJacobians(model, data, q)
-        F = np.zeros((self._k, 3))
-        tau_ext = None
+        F = JtF = None
         for i, fid, off, surfaces in self._plan:
             pose = pin.updateFramePlacement(model, data, fid)
             if off is None:
@@ -229,10 +234,10 @@ class Simulator:
                 r = pose.rotation @ off
                 x = pose.translation + r
             Jp = xdot = Fi = None
-            pushes = False
+            pushes, own = False, False
             for kind, s, n, p, K, D, mu in surfaces:
                 if kind == 0:  # Plane.geometry, inlined; a plane does not move
-                    dist = float(n @ (x - p))
+                    dist = float(n.dot(x - p))
                     if dist >= 0.0:
                         continue
                     u = None
@@ -243,19 +248,27 @@ class Simulator:
                 if Jp is None:
                     J = pin.getFrameJacobian(model, data, fid, _LWA)
                     Jp = J[:3] if off is None else J[:3] - skew(r) @ J[3:]
-                    xdot = Jp @ v
+                    xdot = Jp.dot(v)  # = Jp @ v (same BLAS call, less dispatch)
                 if kind == 2:
-                    f = s.contact(x, xdot, t).force
-                    pushes = pushes or bool(f.any())
+                    f = np.asarray(s.contact(x, xdot, t).force, dtype=float)
+                    pushes, own = pushes or bool(f.any()), True
                 else:
                     fn, f = force_law(K, D, mu, -dist, n, xdot if u is None else xdot - u)
                     pushes = pushes or fn > 0.0
                 Fi = f if Fi is None else Fi + f
-            if Fi is not None:
+            if Fi is None:
+                continue
+            if self._k == 1 and not own:
+                F = Fi.reshape(1, 3)  # a fresh array of force_law's
+            else:
+                if F is None:
+                    F = np.zeros((self._k, 3))
                 F[i] = Fi
-                if pushes:
-                    tau_ext = -(Jp.T @ Fi) if tau_ext is None else tau_ext - Jp.T @ Fi
-        return F, (np.zeros(self._nv) if tau_ext is None else tau_ext)
+                Fi = F[i]
+            if pushes:
+                y = Fi.dot(Jp)  # = Jp.T @ Fi
+                JtF = y if JtF is None else JtF + y
+        return (np.zeros((self._k, 3)) if F is None else F), JtF
 
     # -- run --------------------------------------------------------------
 
@@ -321,7 +334,7 @@ class Simulator:
         t = 0.0
         tau = np.zeros(robot.nv)
         # hot-path locals (the loop body runs 1e3-1e4 times per simulated second)
-        data, contact_forces, perf_counter = self.data, self.contact_forces, time.perf_counter
+        data, contact, perf_counter = self.data, self._contact, time.perf_counter
         aba, integrate, asarray = pin.aba, pin.integrate, np.asarray
         sensor = self.sensor
         ideal = type(sensor).sample is ForceSensor.sample and sensor.ideal  # sample() would copy F
@@ -334,7 +347,7 @@ class Simulator:
         try:
             if progress:
                 bar = _make_bar(n_control)
-            F, tau_ext = contact_forces(q, v, t)
+            F, JtF = contact(q, v, t)  # the contact torque is −JtF
             for step in range(n_control):
                 t = step * period
                 f_meas = F.copy() if ideal else sensor.sample(F, period)
@@ -351,12 +364,14 @@ class Simulator:
                 if callback is not None:
                     callback(t, q, v)
                 for _ in range(nsub):
-                    tau_total = tau + tau_ext if damping is None else tau + tau_ext - damping * v
+                    tau_total = tau if JtF is None else tau - JtF
+                    if damping is not None:
+                        tau_total = tau_total - damping * v
                     a = aba(model, data, q, v, tau_total)
                     v = v + dt * a
                     q = integrate(model, q, dt * v)
                     t_phys = t + dt
-                    F, tau_ext = contact_forces(q, v, t_phys)
+                    F, JtF = contact(q, v, t_phys)
                     t = t_phys
                 if not (_all_finite(q, zq) and _all_finite(v, zv)):
                     raise HybridImpedanceError(f"simulation diverged at t = {t:.4f} s (non-finite state)")
@@ -391,6 +406,7 @@ class Simulator:
         k = len(self.contact_points)
         nan_fd = np.full((k, 3), np.nan)
         fd = nan_fd.copy()
+        fd_shape = fd.shape
         centers = [(f"obstacle{j}_center", ob) for j, ob in enumerate(self.obstacles) if hasattr(ob, "center_at")]
         events = None
 
@@ -404,10 +420,13 @@ class Simulator:
             if last is not None:
                 given = getattr(last, "force_desired", None)
                 if given is not None:
-                    given = np.asarray(given, dtype=float).reshape(-1, 3)
-                    fd.fill(np.nan)
-                    fd[: min(k, given.shape[0])] = given[:k]
-                    force_desired = fd
+                    if type(given) is np.ndarray and given.shape == fd_shape:
+                        force_desired = given  # copied into the log row as it is
+                    else:
+                        given = np.asarray(given, dtype=float).reshape(-1, 3)
+                        fd.fill(np.nan)
+                        fd[: min(k, given.shape[0])] = given[:k]
+                        force_desired = fd
                 errors = getattr(last, "errors", None)
                 if errors and not isinstance(errors, dict):
                     errors = dict(errors)
