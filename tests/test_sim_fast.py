@@ -100,3 +100,129 @@ def test_no_surfaces_gives_zero_force(planar):
     sim = hi.Simulator(planar)
     F, tau = sim.contact_forces(np.zeros(3), np.ones(3), 0.0)
     assert F.shape == (1, 3) and not F.any() and tau.shape == (3,) and not tau.any()
+
+
+class ReferenceRecorder(LogRecorder):
+    """``LogRecorder.append`` as first written (a dict of named series, converted value by value)."""
+
+    def append(self, **values):
+        if self.n == self.capacity:
+            self._grow()
+        i = self.n
+        errors = values.pop("errors", None) or {}
+        extras = values.pop("extras", None) or {}
+        for name in hi.sim.log._ARRAYS:
+            self._core[name][i] = values[name]
+        for store, new in ((self._errors, errors), (self._extras, extras)):
+            for key, val in new.items():
+                arr = np.asarray(val, dtype=float)
+                series = store.get(key)
+                if series is None:
+                    series = store[key] = np.full((self.capacity, *arr.shape), np.nan)
+                if series.shape[1:] != arr.shape:
+                    raise ValueError(f"series {key!r} changed shape from {series.shape[1:]} to {arr.shape}")
+                series[i] = arr
+        self.n += 1
+
+
+def random_rows(rng, n, k=2):
+    for j in range(n):
+        row = dict(t=j * 0.01, q=rng.normal(size=3), v=rng.normal(size=3), tau=rng.normal(size=3),
+                   tip_position=rng.normal(size=3), tip_rotation=rng.normal(size=(3, 3)),
+                   force=rng.normal(size=(k, 3)), force_true=rng.normal(size=(k, 3)),
+                   force_desired=rng.normal(size=(k, 3)), step_time=float(rng.uniform()))
+        errors = {"main": rng.normal(size=6), "scalar": float(rng.normal()), "listed": [1.0, 2.0],
+                  "int": int(rng.integers(5)), "gen": np.float64(rng.normal()), "flag": bool(j % 2)}
+        extras = {"qp_ok": 1.0, "qdd": rng.normal(size=3), "level": np.int64(j), "int_array": np.arange(3)}
+        if j >= 3:  # appears late: earlier rows NaN
+            errors["late"] = rng.normal(size=(2, 2))
+        if j % 3 == 0:  # missing now and then: NaN there
+            del errors["scalar"], extras["qdd"]
+        yield row, errors, extras
+
+
+def assert_same_logs(a, b):
+    for name in hi.sim.log._ARRAYS:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    for group in ("errors", "extras"):
+        ga, gb = getattr(a, group), getattr(b, group)
+        assert list(ga) == list(gb)
+        for key in ga:
+            assert ga[key].dtype == gb[key].dtype == float
+            np.testing.assert_array_equal(ga[key], gb[key])
+
+
+@pytest.mark.parametrize("capacity", [1, 4, 64])
+def test_recorder_matches_reference(rng, capacity):
+    ref, new, pos = (cls(3, 3, 2, {"x": 1}, capacity=capacity) for cls in (ReferenceRecorder, LogRecorder, LogRecorder))
+    for row, errors, extras in random_rows(rng, 20):
+        ref.append(**dict(row), errors=dict(errors), extras=dict(extras))
+        new.append(**dict(row), errors=dict(errors), extras=dict(extras))
+        pos.record(*row.values(), errors, extras)
+    for partial in (False, True):
+        assert_same_logs(ref.build("x" if partial else "complete"), new.build("x" if partial else "complete"))
+        assert_same_logs(ref.build(), pos.build())
+
+
+def test_recorder_copies_and_checks_shapes():
+    rec = LogRecorder(2, 2, 1, {})
+    q = np.array([1.0, 2.0])
+    rec.record(0.0, q, q, q, np.zeros(3), np.eye(3), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 0.0,
+               {"e": np.ones(2)}, {"solver": object(), "ok": 1.0}, numeric_extras=True)
+    q[:] = 7.0  # the caller reuses its buffer: the row keeps what was recorded
+    log = rec.build()
+    np.testing.assert_array_equal(log.q, [[1.0, 2.0]])
+    assert list(log.extras) == ["ok"]
+    args = (0.0, q, q, q, np.zeros(3), np.eye(3), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 0.0)
+    for bad in (np.ones(3), 1.0, np.ones((2, 1))):
+        with pytest.raises(ValueError, match="'e' changed shape"):
+            rec.record(*args, {"e": bad})
+    with pytest.raises(ValueError, match="'ok' changed shape"):
+        rec.record(*args, None, {"ok": np.ones(2)}, numeric_extras=True)
+
+
+class Mutating(hi.GravityCompensation):
+    """Mutates what it is given: the simulator hands it copies."""
+
+    def compute(self, t, q, v, f_meas=None):
+        tau = super().compute(t, q, v, f_meas)
+        q += 1.0
+        v += 1.0
+        if f_meas is not None:
+            np.asarray(f_meas)[...] = 99.0
+        return tau
+
+
+def test_run_matches_reference_loop(planar):
+    """A whole run (contacts, damping, obstacles, moving surface) equals the straightforward loop."""
+    q0 = np.deg2rad([60, -90, -30.0])
+    tip = planar.state(q0).tip_position
+    wall = hi.Plane(point=tip + [0, 0.002, 0], normal=(0, 1, 0), stiffness=5e4, damping=40.0, friction=0.3)
+    ball = hi.Sphere(center=tip + [0.03, 0.0, 0], radius=0.031, stiffness=1e4, velocity=(-0.01, 0, 0))
+    obstacle = hi.Sphere(center=(0.5, 0.5, 0), radius=0.1, velocity=(0.1, 0, 0))
+    sim = hi.Simulator(planar, [wall, ball], joint_damping=0.5, obstacles=[obstacle])
+    ctrl = Mutating(planar, force=(0, -5, 0), damping=2.0)
+    log = sim.run(ctrl, q0, duration=0.3, progress=False)
+    # the reference: contact_forces as first written, plain Euler loop
+    q, v = q0.copy(), np.zeros(3)
+    F, tau_ext = reference_contact_forces(sim, q, v, 0.0)
+    ctrl.reset()
+    qs, Fs, taus = [], [], []
+    for step in range(len(log)):
+        t = step * 2e-3
+        qs.append(q.copy())
+        Fs.append(F.copy())
+        tau = ctrl.compute(t, q.copy(), v.copy(), F.copy())
+        taus.append(tau)
+        for _ in range(2):
+            a = pin.aba(planar.model, sim.data, q, v, tau + tau_ext - sim.joint_damping * v)
+            v = v + 1e-3 * a
+            q = pin.integrate(planar.model, q, 1e-3 * v)
+            t += 1e-3
+            F, tau_ext = reference_contact_forces(sim, q, v, t)
+    np.testing.assert_array_equal(log.q, qs)
+    np.testing.assert_array_equal(log.force_true, Fs)
+    np.testing.assert_array_equal(log.tau, taus)
+    assert np.abs(log.force_true).max() > 1.0  # it touched
+    np.testing.assert_array_equal(log.force, np.full_like(log.force, 99.0))  # what the controller left there
+    np.testing.assert_allclose(log.extras["obstacle0_center"][-1], obstacle.center_at(log.t[-1]))

@@ -51,7 +51,7 @@ class ForceSensor:
     @property
     def ideal(self) -> bool:
         """True when the sensor returns the true force unchanged."""
-        return self.noise_std == 0 and not self.bias.any() and self.cutoff_hz is None and self.dropout == 0
+        return self.noise_std == 0 and self.cutoff_hz is None and self.dropout == 0 and not self.bias.any()
 
     def reset(self) -> None:
         """Restart the random generator and the filter."""

@@ -339,7 +339,7 @@ class Simulator:
         sensor = self.sensor
         ideal = type(sensor).sample is ForceSensor.sample and sensor.ideal  # sample() would copy F
         damping = self.joint_damping if self.joint_damping.any() else None  # D q̇ = 0 exactly
-        zq, zv = np.zeros(robot.nq), np.zeros(robot.nv)
+        isfinite = np.isfinite
         nv_shape = (robot.nv,)
         record = self._recorder(rec, controller)
         blas = single_threaded_blas()
@@ -358,7 +358,7 @@ class Simulator:
                     from ..errors import DimensionError
 
                     raise DimensionError("controller torque", nv_shape, tau.shape)
-                if not _all_finite(tau, zv):
+                if not isfinite(tau).all():
                     raise NonFiniteError("controller torque", f"at t = {t:.4f} s: {tau}")
                 record(t, q, v, tau, f_meas, F, c1 - c0)
                 if callback is not None:
@@ -373,7 +373,7 @@ class Simulator:
                     t_phys = t + dt
                     F, JtF = contact(q, v, t_phys)
                     t = t_phys
-                if not (_all_finite(q, zq) and _all_finite(v, zv)):
+                if not (isfinite(q).all() and isfinite(v).all()):
                     raise HybridImpedanceError(f"simulation diverged at t = {t:.4f} s (non-finite state)")
                 if bar is not None:
                     bar.update(1)
@@ -443,11 +443,6 @@ class Simulator:
                        errors, extras, numeric_extras=True)
 
         return record
-
-
-def _all_finite(x: np.ndarray, zeros: np.ndarray) -> bool:
-    """``np.isfinite(x).all()`` for a float vector, faster: x·0 is NaN iff some entry is ±inf or NaN."""
-    return math.isfinite(x.dot(zeros))
 
 
 def _make_bar(total: int, initial: int = 0):
