@@ -9,6 +9,7 @@ regularised Coulomb friction. The force the robot exerts on the surface is
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -157,7 +158,7 @@ class Sphere(Surface):
 
     def geometry(self, x: np.ndarray, t: float) -> tuple[float, np.ndarray, np.ndarray]:
         d = x - self.center_at(t)
-        r = float(np.linalg.norm(d))
+        r = math.sqrt(d.dot(d))  # = np.linalg.norm(d), bit for bit
         n = d / r if r > 1e-12 else np.array([1.0, 0.0, 0.0])
         return r - self.radius, n, self.velocity
 
