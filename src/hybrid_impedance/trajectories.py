@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import math
+
 import numpy as np
 
 from ._validation import as_vector, positive
@@ -104,6 +106,7 @@ class Circle(Trajectory):
         self.w = w / np.linalg.norm(w)
         self.phase = float(phase)
         self.ramp = positive("ramp", ramp, allow_zero=True)
+        self._center_t, self._u_t, self._w_t = (tuple(map(float, x)) for x in (self.center, self.u, self.w))
 
     def _angle(self, t: float) -> tuple[float, float, float]:
         om = 2 * np.pi * self.frequency
@@ -118,10 +121,14 @@ class Circle(Trajectory):
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         phi, dphi, ddphi = self._angle(t)
-        c, s = np.cos(phi), np.sin(phi)
-        radial = c * self.u + s * self.w
-        tangent = -s * self.u + c * self.w
-        p = self.center + self.radius * radial
-        v = self.radius * dphi * tangent
-        a = self.radius * (ddphi * tangent - dphi**2 * radial)
-        return p, v, a
+        c, s = math.cos(phi), math.sin(phi)
+        rho, rho_dphi, dphi2 = self.radius, self.radius * dphi, dphi * dphi
+        p, v, a = [], [], []
+        # per coordinate, in Python floats (three 3-vectors: cheaper than a dozen NumPy calls)
+        for ci, ui, wi in zip(self._center_t, self._u_t, self._w_t, strict=True):
+            radial = c * ui + s * wi
+            tangent = c * wi - s * ui
+            p.append(ci + rho * radial)
+            v.append(rho_dphi * tangent)
+            a.append(rho * (ddphi * tangent - dphi2 * radial))
+        return np.array(p), np.array(v), np.array(a)
