@@ -100,7 +100,34 @@ N_SCALARS = 4  # damping λ, manipulability, tangential error, orientation error
 
 def out_size(n: int, m: int, k: int) -> int:
     """Length of the ``out`` buffer of :func:`exhic_step` for n joints, m task rows, k force rows."""
-    return 3 * n + 2 * m + k + 2 * (n - m) + N_SCALARS
+    return 3 * n + 2 * m + k + 2 * (n - m) + 3 + N_SCALARS
+
+
+#: Surface codes of ``surf[0]``.
+SURF_NONE, SURF_PLANE, SURF_SPHERE = 0.0, 1.0, 2.0
+
+
+@njit(**_JIT)
+def project(surf, p):
+    """The point of the surface ``surf`` closest to p (3,): plane (point, normal) or sphere (centre, radius)."""
+    if surf[0] == SURF_PLANE:
+        d = 0.0
+        for i in range(3):
+            d += surf[4 + i] * (p[i] - surf[1 + i])
+        out = np.empty(3)
+        for i in range(3):
+            out[i] = p[i] - d * surf[4 + i]
+        return out
+    if surf[0] == SURF_SPHERE:
+        dist = 0.0
+        for i in range(3):
+            dist += (p[i] - surf[1 + i]) ** 2
+        dist = np.sqrt(dist)
+        out = np.empty(3)
+        for i in range(3):
+            out[i] = surf[1 + i] + surf[4] * (p[i] - surf[1 + i]) / dist
+        return out
+    return p.copy()
 
 
 #: Layout of the integer constants ``idx`` of :func:`exhic_step` (then the index lists).
@@ -117,7 +144,7 @@ def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
 
 @njit(**_JIT)
 def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_hat, n_dot,
-               x, R, p_d, pd_dot, pd_ddot, R_d, grad, has_grad, f_d, idx, par, GP, GN, out):
+               x, R, p_d, pd_dot, pd_ddot, R_d, grad, has_grad, f_d, surf, idx, par, GP, GN, out):
     r"""One ExHIC torque (docs/theory.md §4.2) and what the controller reports.
 
     Shapes: n joints, m task rows, k ∈ {0, 1} force rows, r = n − m.
@@ -126,15 +153,17 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     the previous bases, E_prev the force directions N_prev belongs to; n_hat, n_dot
     (3,) the surface normal and its rate (read when k = 1; Ė_F ≠ 0 if ``has_Ed``);
     x (3,), R (3, 3) the tip pose; p_d, pd_dot, pd_ddot (3,) the desired point
-    (already projected on the surface in contact); R_d (3, 3) the orientation
-    target; f_d the desired push [N]. Constants: ``idx`` (:func:`pack_constants`:
+    (projected here on the surface in contact); R_d (3, 3) the orientation
+    target; f_d the desired push [N]; surf (8,) the surface model: ``SURF_*`` code,
+    then a point of the plane and its normal, or the sphere's centre now and its
+    radius. Constants: ``idx`` (:func:`pack_constants`:
     task rows, task rows ← linear rows, manipulability rows, task kind
     ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀, λ_max, κ, θ_d, K_F, B_F, M_F, rank tolerance of the basis),
     GP (3, m, m) = K_P, B_P, M_P and GN (2, r, r) = B_N, M_N in task space.
 
     Writes ``out`` (:func:`out_size`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
-    λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), then λ, manipulability, tangential and
-    orientation error norms. Returns ``(status, V, N, E_F)``; status is a
+    λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
+    motion), then λ, manipulability, tangential and orientation error norms. Returns ``(status, V, N, E_F)``; status is a
     ``_kernels`` code (``OK`` = 0).
     """
     n = H.shape[0]
@@ -167,6 +196,8 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         if has_Ed:
             Ed[0] = _embed(n_dot, pos_index, pos_src, m)
     F_task = _embed(F, pos_index, pos_src, m)
+    if k > 0:
+        p_d = project(surf, p_d)
     xe = task_error(kind, x, R, p_d, R_d, theta_d)
     xd_dot = _embed(pd_dot, pos_index, pos_src, m)
     xd_ddot = _embed(pd_ddot, pos_index, pos_src, m)
@@ -254,8 +285,11 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     if kind == 3:
         orientation = np.sqrt(xe[3] ** 2 + xe[4] ** 2 + xe[5] ** 2)
 
+    f_des = np.full(3, np.nan)
+    if k > 0:
+        f_des = -f_d * n_hat
     i = 0
-    for block in (tau, a_P, a_F, a_N, h_P, h_F, h_N, e_P, e_F, lam_F, e_N_dot, x_N_dot, xe):
+    for block in (tau, a_P, a_F, a_N, h_P, h_F, h_N, e_P, e_F, lam_F, e_N_dot, x_N_dot, xe, f_des):
         out[i: i + block.shape[0]] = block
         i += block.shape[0]
     out[i] = lam

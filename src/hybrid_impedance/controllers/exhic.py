@@ -32,7 +32,16 @@ from ..sim.contacts import Plane, Sphere, Surface
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
 from ..subspaces import _kernels as _K
 from ..trajectories import Constant, Trajectory
-from ._exhic_kernel import ERR_INERTIA, KIND_CODES, P_THETA_D, exhic_step, out_size, pack_constants
+from ._exhic_kernel import (
+    ERR_INERTIA,
+    KIND_CODES,
+    P_THETA_D,
+    SURF_PLANE,
+    SURF_SPHERE,
+    exhic_step,
+    out_size,
+    pack_constants,
+)
 from .base import ControllerBase, ControlStep, Safety
 
 __all__ = ["ContactSwitch", "ExHIC", "ExHICGains", "TaskSpace"]
@@ -230,16 +239,19 @@ class ExHIC(ControllerBase):
         self._zeros_0m = np.zeros((0, m))
         self._zeros_km = np.zeros((1, m))
         self._zeros_n = np.zeros(n)
-        self._no_force = np.full((1, 3), np.nan)
-        self._no_force.flags.writeable = False
         self._zero_gain = {"P": np.zeros((m, m)), "F": np.zeros((1, 1)), "N": np.zeros((r, r))}
         self._zeros_3 = np.zeros(3)
         self._auto = self.contact.mode == "auto"
         self._sphere = isinstance(surface, Sphere)
+        self._surf = np.zeros(8)  # the kernel's surface model (SURF_* code, point/normal or centre/radius)
+        if isinstance(surface, Plane):
+            self._surf[0], self._surf[1:4], self._surf[4:7] = SURF_PLANE, surface.point, surface.normal
+        elif isinstance(surface, Sphere):
+            self._surf[0], self._surf[1:4], self._surf[4] = SURF_SPHERE, surface.center, surface.radius
         self._kind = KIND_CODES[kind]
         self._metric_H = metric == "H"
         self._out_size = (out_size(n, m, 0), out_size(n, m, 1))
-        # out of exhic_step per k: τ, a_E, h_E, e_P, e_F, λ_F, ė_N, ẋ_N, x_d − x
+        # out of exhic_step per k: τ, a_E, h_E, e_P, e_F, λ_F, ė_N, ẋ_N, x_d − x, desired force
         self._slices = tuple(_out_slices(n, m, k) for k in (0, 1))
         has_M = tuple(self._M[b] is not None for b in "PFN")
         self._idx = pack_constants(self.task.rows, self._pos_index, self._pos_src, self._manip_index, self._kind,
@@ -303,6 +315,15 @@ class ExHIC(ControllerBase):
         n = d / r
         rel = st.tip_velocity[:3] - s.velocity
         return n, (rel - n * (n @ rel)) / r
+
+    def _surface_now(self, t: float) -> np.ndarray:
+        """The kernel's (8,) surface model at t (``_exhic_kernel.project``)."""
+        s = self.surface
+        if isinstance(s, Sphere):
+            out = self._surf.copy()
+            out[1:4] = s.center_at(t)
+            return out
+        return self._surf
 
     def _project(self, x: np.ndarray, t: float) -> np.ndarray:
         """Closest point of the surface to x (3,)."""
@@ -394,8 +415,6 @@ class ExHIC(ControllerBase):
             self._E_prev = self._zeros_0m[:, :0]  # align the new basis once
 
         p_d, pd_dot, pd_ddot = self._traj(t)
-        if k:
-            p_d = self._project(p_d, t)
         has_grad = self._r > 0 and self.null_objective is not None
         grad = self._objective_gradient(st, t) if has_grad else self._zeros_n
         f_d = self._force_desired(t)
@@ -403,7 +422,7 @@ class ExHIC(ControllerBase):
         status, V, N, E_F = exhic_step(
             st.H, st.C, st.g, st.v, tip_J, st.tip_jacobian_dot, F, self._V.basis, self._N.basis, self._E_prev,
             k, self._sphere, n_hat, n_dot, x, st.tip_rotation, _f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr,
-            grad, has_grad, f_d, self._idx, self._par, self._GP, self._GN, out)
+            grad, has_grad, f_d, self._surface_now(t), self._idx, self._par, self._GP, self._GN, out)
         lam = float(out[-4])
         if status != _K.OK:
             raise _kernel_error(status, lam)
@@ -432,8 +451,8 @@ class ExHIC(ControllerBase):
         }
         if self._kind == 3:
             errors["orientation"] = np.array(float(out[-1]))
-        fd = (-f_d * n_hat)[None, :] if k else self._no_force
-        self._last = ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
+        self._last = ControlStep(t=t, tau=tau, errors=errors, force_desired=out[sl[9]].reshape(1, 3), extras=extras,
+                                 events=events)
         return tau
 
     def _gain_or_zero(self, block: str) -> np.ndarray:
@@ -480,8 +499,8 @@ class ExHIC(ControllerBase):
 
 
 def _out_slices(n: int, m: int, k: int) -> tuple[slice, ...]:
-    """Slices of ``exhic_step``'s ``out``: τ, a_E, h_E, e_P, e_F, λ_F, ė_N, ẋ_N, x_d − x."""
-    sizes = (n, n, n, m - k, k, k, n - m, n - m, m)
+    """Slices of ``exhic_step``'s ``out``: τ, a_E, h_E, e_P, e_F, λ_F, ė_N, ẋ_N, x_d − x, desired force."""
+    sizes = (n, n, n, m - k, k, k, n - m, n - m, m, 3)
     ends = np.cumsum(sizes).tolist()
     return tuple(slice(e - s, e) for s, e in zip(sizes, ends, strict=True))
 
