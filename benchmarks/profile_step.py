@@ -7,7 +7,7 @@ Usage::
 Runs the benchmark body (:mod:`benchmarks.cases`) ``--steps`` times under cProfile
 inside :func:`hybrid_impedance.single_threaded_blas` and prints
 
-* the share of the step per category: Pinocchio calls, ProxSuite (the QP solves
+* the share of the step per category: Pinocchio calls, the compiled (numba) kernels, ProxSuite (the QP solves
   themselves), the QP stack's Python, subspace factorisations, state (RobotState),
   tasks, controller law, diagnostics (``ControlStep``/extras), input validation,
   and other; time spent inside NumPy/SciPy/functools helpers is charged to the
@@ -43,6 +43,7 @@ __all__ = ["CATEGORIES", "PIN_FUNCTIONS", "ProfileSummary", "categorise", "main"
 #: Report order of the categories.
 CATEGORIES = (
     "pinocchio",
+    "compiled kernels (numba)",
     "proxsuite (QP solve)",
     "QP stack (Python)",
     "subspaces",
@@ -62,7 +63,8 @@ _DIAGNOSTIC_NAMES = {"_diagnostics", "_step", "_finish"}
 Func = tuple[str, int, str]
 
 #: Pinocchio algorithms the library calls per step (shimmed while profiling).
-PIN_FUNCTIONS = ("computeJointJacobiansTimeVariation", "updateFramePlacements", "getFrameJacobian",
+PIN_FUNCTIONS = ("computeJointJacobiansTimeVariation", "updateFramePlacements", "updateFramePlacement",
+                 "getFrameJacobian",
                  "getFrameJacobianTimeVariation", "crba", "computeCoriolisMatrix", "computeGeneralizedGravity",
                  "computeJointTorqueRegressor", "computeJointJacobians", "aba", "integrate", "log3",
                  "computeAllTerms", "framesForwardKinematics", "forwardKinematics")
@@ -95,6 +97,8 @@ def _library_category(func: Func) -> str | None:
     path = path.replace("\\", "/")
     if "/hybrid_impedance/" not in path:
         return "benchmark harness" if "/benchmarks/" in path else None
+    if path.endswith(("_kernels.py", "_kernel.py")):  # numba dispatchers: the compiled code's own time
+        return "compiled kernels (numba)"
     if name in _VALIDATION_NAMES or path.endswith("/_validation.py"):
         return "validation"
     if (name in _DIAGNOSTIC_NAMES and "/controllers/" in path) or (name == "_finish" and "/qp/" in path):

@@ -20,7 +20,6 @@ if str(ROOT) not in sys.path:  # benchmarks/ is a package beside tests/, not ins
 C = importlib.import_module("benchmarks.cases")
 report = importlib.import_module("benchmarks.report")
 profile_step = importlib.import_module("benchmarks.profile_step")
-hotpath = importlib.import_module("benchmarks.hotpath")
 qp_stress = importlib.import_module("benchmarks.qp_stress")
 
 ROBOT_BODIES = {"floor": C.make_floor, "state": C.make_state, "sim_step": C.make_sim_step, **C.STEP_CASES}
@@ -80,12 +79,11 @@ def test_wipe_run_body_runs_briefly():
     assert len(log) == 5 and np.all(np.isfinite(log.tau))
 
 
-def test_profile_and_hotpath_tools_run():
+def test_profile_and_stress_tools_run():
     summary = profile_step.profile_case("exhic_step", "planar_3r", steps=2)
     assert summary.categories.get("pinocchio", 0.0) > 0.0  # the Pinocchio shims were seen
+    assert summary.categories.get("compiled kernels (numba)", 0.0) > 0.0  # the ExHIC kernel was seen
     assert "share by category" in summary.format()
-    for _, now, cand, same in hotpath.measure("planar_3r", reps=2):
-        assert now > 0 and cand > 0 and same
     out = qp_stress.run(steps=2, max_iter_in=50)
     assert out["steps"] == 2 and out["worst"] > 0.0
 
