@@ -292,6 +292,23 @@ class PriorityQP:
         self.margin = float(margin)
         self.closed_form = bool(closed_form)
         self._cache = QPCache(eps_abs=float(eps_abs), max_iter=int(max_iter))
+        # The compiled closed-form cascade (``_kernels``); False runs the Python reference stack only.
+        self._use_kernel = True
+        K = len(specs)
+        self._dkind = np.zeros(K, dtype=np.int64)
+        self._dthr = np.zeros(K)
+        self._dmax = np.zeros(K)
+        for k, spec in enumerate(specs):
+            d = spec.damping
+            if isinstance(d, AutoDamping):
+                self._dkind[k], self._dthr[k], self._dmax[k] = 1, d.threshold, d.damping_max
+            else:
+                self._dthr[k] = float(d)
+        self._names = tuple(names)
+        self._no_rows = np.zeros((0, self._n))
+        self._no_vec = np.zeros(0)
+        self._no_box = np.zeros(self._n)
+        self._no_L = np.zeros((1, 1), order="F")
 
     @property
     def n(self) -> int:
@@ -410,6 +427,75 @@ class PriorityQP:
         data = self._rows(levels)
         L, Wm = self._metric(W)
         cons = self._constraints(lb, ub, G, l, u)
+        if self.closed_form and self._use_kernel:
+            A = np.vstack([d[0] for d in data])
+            b = np.concatenate([d[1] for d in data])
+            w = np.concatenate([np.ones(d[0].shape[0]) if d[2] is None else d[2] * d[2] for d in data])
+            offs = np.zeros(len(data) + 1, dtype=np.int64)
+            np.cumsum([d[0].shape[0] for d in data], out=offs[1:])
+            c = np.ascontiguousarray
+            box = cons.box
+            sol = self._kernel(A, b, w, offs, L, c(cons.lb) if box else None, c(cons.ub) if box else None,
+                               None if cons.G is None else c(cons.G), c(cons.l), c(cons.u))
+            if sol is not None:
+                return sol
+        return self._solve_checked(data, L, Wm, cons)
+
+    # ------------------------------------------------------------ fast path
+
+    def _kernel(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution | None:
+        """The compiled closed-form cascade on trusted inputs; ``None`` when some level
+        (or the final stage) needs ProxQP or the bounds are crossed.
+
+        A (m, n), b (m,), w (m,) are every level's rows stacked, ``offs`` (K+1,) int64
+        their row offsets; L the metric's lower Cholesky factor (``None``: W = I);
+        lb/ub (n,) or ``None``; G (p, n), l, u (p,) or ``None``.
+        """
+        from . import _kernels as kern  # numba is imported on the first solve only
+
+        t0 = time.perf_counter()
+        has_box = lb is not None
+        if not has_box:
+            lb = ub = self._no_box
+        if G is None:
+            G, l, u = self._no_rows, self._no_vec, self._no_vec
+        status, x, eps, res = kern.closed_form_stack(
+            A, b, w, offs, self._no_L if L is None else L, L is not None, self._dkind, self._dthr, self._dmax,
+            has_box, lb, ub, G, l, u, self.rank_tol, self.margin, FEAS_TOL,
+        )
+        if status != kern.OK:
+            return None
+        share = (time.perf_counter() - t0) / len(self._levels)
+        x.flags.writeable = False
+        results = tuple(
+            LevelResult(name, "solved", float(res[k]), share, 0, float(eps[k]), False, True)
+            for k, name in enumerate(self._names)
+        )
+        return StackSolution(x=x, levels=results, feasible=True, best_effort=False)
+
+    def _solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:
+        """:meth:`solve` on trusted inputs (the controllers' hot path): stacked rows as for
+        :meth:`_kernel`, L the metric's lower Cholesky factor (Fortran order; ``None``: W = I).
+        The compiled closed form first; the reference stack when it does not apply."""
+        if self.closed_form and self._use_kernel:
+            sol = self._kernel(A, b, w, offs, L, lb, ub, G, l, u)
+            if sol is not None:
+                return sol
+        data = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], np.sqrt(w[offs[k] : offs[k + 1]]))
+                for k in range(len(self._levels))]
+        if L is None:
+            Wm = eye(self._n)
+        else:
+            Wm = L @ L.T
+            Wm = 0.5 * (Wm + Wm.T)
+        if lb is not None and ub is None:
+            ub = np.full(self._n, np.inf)
+        if ub is not None and lb is None:
+            lb = np.full(self._n, -np.inf)
+        return self._solve_checked(data, L, Wm, _Constraints(lb, ub, G, l, u))
+
+    def _solve_checked(self, data, L, Wm, cons: _Constraints) -> StackSolution:
+        """The reference solve on validated inputs (ProxQP where the closed form fails)."""
         names = [s.name for s in self._levels]
 
         bad = cons.inconsistency()

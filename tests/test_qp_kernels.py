@@ -1,0 +1,117 @@
+"""The compiled hot path of the QP stack equals the reference Python computation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hybrid_impedance.qp import AutoDamping, LevelSpec, PriorityQP, joint_acceleration_bounds
+from hybrid_impedance.qp import _kernels as kern
+from hybrid_impedance.subspaces import factor_metric
+
+
+def _random_stack(rng, n, sizes):
+    levels = []
+    for m in sizes:
+        A = rng.standard_normal((m, n))
+        if m > 1 and rng.random() < 0.3:
+            A[-1] = A[0] * 2.0  # a dependent row
+        levels.append((A, rng.standard_normal(m), rng.uniform(0.5, 2.0, m)))
+    return levels
+
+
+def _pair(n, K, damping):
+    specs = [LevelSpec(f"l{k}", damping=damping) for k in range(K)]
+    fast, ref = PriorityQP(n, specs), PriorityQP(n, specs)
+    ref._use_kernel = False
+    return fast, ref
+
+
+@pytest.mark.parametrize("damping", [0.0, 1e-3, "auto", AutoDamping(threshold=5.0, damping_max=0.1)])
+@pytest.mark.parametrize("metric", ["I", "W"])
+def test_kernel_equals_reference_stack(damping, metric):
+    rng = np.random.default_rng(7)
+    used = 0
+    for trial in range(60):
+        n = int(rng.integers(2, 9))
+        K = int(rng.integers(1, 4))
+        sizes = [int(rng.integers(0, n + 1)) for _ in range(K)]
+        levels = _random_stack(rng, n, sizes)
+        W = None
+        if metric == "W":
+            B = rng.standard_normal((n, n))
+            W = B @ B.T + n * np.eye(n)
+        kw = {}
+        if trial % 3:
+            width = rng.uniform(0.5, 50.0)
+            kw = dict(lb=-width * np.ones(n), ub=width * np.ones(n))
+        if trial % 2:
+            G = rng.standard_normal((n, n))
+            kw.update(G=G, l=-rng.uniform(1, 50, n), u=rng.uniform(1, 50, n))
+        fast, ref = _pair(n, K, damping)
+        a, b = fast.solve(levels, W=W, **kw), ref.solve(levels, W=W, **kw)
+        np.testing.assert_allclose(a.x, b.x, rtol=1e-9, atol=1e-9)
+        assert a.feasible == b.feasible and a.best_effort == b.best_effort
+        for la, lb_ in zip(a.levels, b.levels, strict=True):
+            assert (la.name, la.status, la.used_qp, la.feasible) == (lb_.name, lb_.status, lb_.used_qp, lb_.feasible)
+            assert la.damping == pytest.approx(lb_.damping, rel=1e-9, abs=1e-12)
+            assert la.residual == pytest.approx(lb_.residual, rel=1e-9, abs=1e-9)
+        used += not any(lev.used_qp for lev in b.levels)
+    assert used > 20  # most trials stay in closed form, so the kernel is exercised
+
+
+def test_kernel_reports_fallback_and_inconsistency():
+    n = 3
+    A, b, w = np.eye(n), np.array([10.0, 0.0, 0.0]), np.ones(n)
+    offs = np.array([0, n], dtype=np.int64)
+    args = (np.zeros((1, 1)), False, np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
+    tail = (np.zeros((0, n)), np.zeros(0), np.zeros(0), 1e-9, 1e-8, 1e-8)
+    st, x, _, _ = kern.closed_form_stack(A, b, w, offs, *args, True, -np.ones(n), np.ones(n), *tail)
+    assert st == kern.FALLBACK  # x = 10 leaves the box: ProxQP's job
+    st, *_ = kern.closed_form_stack(A, b, w, offs, *args, True, np.ones(n), -np.ones(n), *tail)
+    assert st == kern.INCONSISTENT
+    st, x, _, res = kern.closed_form_stack(A, b, w, offs, *args, True, -20 * np.ones(n), 20 * np.ones(n), *tail)
+    assert st == kern.OK and np.allclose(x, b) and res[0] < 1e-12
+
+
+def test_trusted_entry_equals_public_solve():
+    rng = np.random.default_rng(3)
+    n = 7
+    levels = _random_stack(rng, n, [6, 7])
+    B = rng.standard_normal((n, n))
+    W = B @ B.T + n * np.eye(n)
+    M = factor_metric(W)
+    lb, ub = -100 * np.ones(n), 100 * np.ones(n)
+    G, l, u = W, -80 * np.ones(n), 80 * np.ones(n)
+    for use_kernel in (True, False):
+        s1, s2 = PriorityQP(n, ["a", "b"]), PriorityQP(n, ["a", "b"])
+        s1._use_kernel = s2._use_kernel = use_kernel
+        ref = s1.solve(levels, W=M, lb=lb, ub=ub, G=G, l=l, u=u)
+        A = np.vstack([lev[0] for lev in levels])
+        bb = np.concatenate([lev[1] for lev in levels])
+        w = np.concatenate([lev[2] for lev in levels])
+        offs = np.array([0, 6, 13], dtype=np.int64)
+        got = s2._solve_trusted(A, bb, w, offs, np.asfortranarray(M.L), lb, ub, G, l, u)
+        np.testing.assert_allclose(got.x, ref.x, rtol=1e-10, atol=1e-10)
+        assert [lev.used_qp for lev in got.levels] == [lev.used_qp for lev in ref.levels]
+
+
+def test_joint_bounds_kernel_equals_reference():
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        n = 5
+        lo = rng.uniform(-3, -0.5, n)
+        hi = rng.uniform(0.5, 3, n)
+        if rng.random() < 0.2:
+            lo[0], hi[1] = -np.inf, np.inf
+        q = rng.uniform(-3.5, 3.5, n)
+        v = rng.uniform(-5, 5, n) * (rng.random(n) < 0.9)
+        vm = rng.uniform(0.0, 4.0, n)
+        if rng.random() < 0.2:
+            vm[2] = np.inf
+        T = float(rng.uniform(0.002, 0.2))
+        Tv = float(rng.uniform(0.002, 0.2))
+        ref = joint_acceleration_bounds(q, v, lo, hi, vm, T, velocity_horizon=Tv)
+        lb, ub = kern.joint_bounds(q, v, lo, hi, vm, T, Tv)
+        np.testing.assert_array_equal(lb, ref.lb)
+        np.testing.assert_array_equal(ub, ref.ub)
