@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import lapack
 
 from .._validation import positive
 from ..errors import InvalidParameter
@@ -95,6 +96,8 @@ class TaskStack:
         specs = [LevelSpec(f"level{k}:" + "+".join(t.name for t in g), damping=d)
                  for k, (g, d) in enumerate(zip(groups, damp, strict=True))]
         self.solver = PriorityQP(robot.nv, specs, on_infeasible=on_infeasible)  # type: ignore[arg-type]
+        self._bounds_key: tuple | None = None
+        self._bounds_args: tuple = ()
 
     @property
     def tasks(self) -> list[Task]:
@@ -139,6 +142,92 @@ class TaskStack:
         return self.solver.solve(levels, W=W, **kw)  # type: ignore[arg-type]
 
 
+    # -- the controllers' hot path (trusted inputs) ---------------------------
+
+    def _rows_fast(self, ctx: TaskContext, L: np.ndarray) -> list[list[tuple[Task, TaskRows | None, object]]]:
+        """:meth:`rows` given the lower Cholesky factor L of H (the gradient tasks' rows are Lᵀ)."""
+        st, t = ctx.state, ctx.t
+        out = []
+        for g in self.levels:
+            level = []
+            for task in g:
+                kin = task._kinematics_chol(st, t, L)
+                level.append((task, task._rows_fast(kin, ctx), kin))
+            out.append(level)
+        return out
+
+    def _stacked(self, levels) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every level's (A, b, weights) stacked, with the (K+1,) row offsets.
+
+        ``levels``: per level a list of (A, b, weights) of its active tasks."""
+        As, bs, ws = [], [], []
+        offs = [0]
+        m = 0
+        for level in levels:
+            for A, b, w in level:
+                As.append(A)
+                bs.append(b)
+                ws.append(w)
+                m += A.shape[0]
+            offs.append(m)
+        if not As:
+            z = np.zeros(0)
+            return np.zeros((0, self.robot.nv)), z, z, np.array(offs, dtype=np.int64)
+        return np.vstack(As), np.concatenate(bs), np.concatenate(ws), np.array(offs, dtype=np.int64)
+
+    def _joint_bounds(self, st: RobotState, horizon: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lb, ub) of :func:`joint_acceleration_bounds` for the robot's limits: validated by the
+        public function the first time (and whenever the limits change), then the compiled kernel."""
+        R = self.robot
+        key = (R.q_min, R.q_max, R.v_max, horizon)
+        old = self._bounds_key
+        if old is None or old[3] != horizon or any(a is not b for a, b in zip(key[:3], old[:3], strict=True)):
+            b = joint_acceleration_bounds(st.q, st.v, R.q_min, R.q_max, R.v_max, horizon=horizon)
+            c = np.ascontiguousarray
+            self._bounds_key = key
+            self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float))
+            return b.lb, b.ub
+        from ..qp import _kernels
+
+        T = float(horizon)
+        return _kernels.joint_bounds(np.ascontiguousarray(st.q), np.ascontiguousarray(st.v), *self._bounds_args, T, T)
+
+    def _solve_fast(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:
+        """:meth:`solve` on the hot path: the rows of :meth:`_rows_fast`, the factor L of H."""
+        levels = [[(r.A, r.b, r.weights) for _, r, _ in level if r is not None] for level in rows]
+        return self._solve_levels(st, L, levels, st.H, st.nle + extra_torque)
+
+    def _solve_levels(self, st: RobotState, L: np.ndarray, levels, G: np.ndarray, c: np.ndarray,
+                      solver: PriorityQP | None = None) -> StackSolution:
+        """Solve stacked levels under the limits with torque rows τ = G q̈ + c (trusted inputs)."""
+        A, b, w, offs = self._stacked(levels)
+        lb = ub = Gm = l = u = None
+        lim = self.limits
+        if lim is not None and lim.joints:
+            lb, ub = self._joint_bounds(st, lim.horizon)
+        if lim is not None and lim.torques:
+            hi = lim.tau_scale * self.robot.tau_max
+            Gm, l, u = G, -hi - c, hi - c  # torque_limit_rows(G, c, hi)
+        solver = self.solver if solver is None else solver
+        return solver._solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u)
+
+
+_POTRF = lapack.dpotrf
+
+
+def cholesky_lower(H: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor L of H = L Lᵀ (Fortran order, zero upper triangle), as
+    ``np.tril(scipy.linalg.cho_factor(H, lower=True)[0])`` (the same LAPACK potrf).
+
+    Raises:
+        numpy.linalg.LinAlgError: H is not positive definite.
+    """
+    L, info = _POTRF(H, lower=1, clean=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"{info}-th leading minor of H not positive definite")
+    return L
+
+
 class AHIC(ControllerBase):
     r"""Computed-torque AHIC on a prioritised task stack (docs/theory.md §5).
 
@@ -167,6 +256,7 @@ class AHIC(ControllerBase):
                                formulation=formulation, on_infeasible=on_infeasible)
         if limits is not None:
             positive("limits.horizon", limits.horizon)
+        self._level_keys: list[tuple[str, str, str, str]] = []
 
     def reset(self) -> None:
         super().reset()
@@ -174,64 +264,82 @@ class AHIC(ControllerBase):
 
     def _feedforward(self, rows) -> np.ndarray:
         """Σ Jᵀ F over the tasks that measure a contact force (J_eᵀ F_e + J_cᵀ F_ze)."""
-        tau = np.zeros(self.robot.nv)
+        tau = None
         seen_tip = False
+        forces = self._forces
         for level in rows:
-            for task, _, kin in level:
-                F = task.force(kin, self._forces)
-                if F is None or kin.force_jacobian is None or not np.all(np.isfinite(F)):
+            for task, r, kin in level:
+                if kin.force_jacobian is None:
+                    continue
+                F = r.force if r is not None else task.force(kin, forces)  # r.force = task.force(kin, forces)
+                if F is None or not np.isfinite(F).all():
                     continue
                 if isinstance(task, HybridTask):
                     if seen_tip:
                         continue
                     seen_tip = True
-                tau += kin.force_jacobian.T @ F
-        return tau
+                term = kin.force_jacobian.T @ F
+                tau = term if tau is None else tau + term
+        return np.zeros(self.robot.nv) if tau is None else tau
 
     def _compute(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray) -> np.ndarray:
         """Torque (nv,) [Nm] from q, v and the force readings (k, 3) [N] (docs/theory.md §5.4)."""
         t0 = time.perf_counter()
         st = self._state(q, v)
+        L = cholesky_lower(st.H)
         self._forces = forces
-        ctx = TaskContext(t, st, self._forces)
-        rows = self.stack.rows(ctx)
+        ctx = TaskContext(t, st, forces)
+        rows = self.stack._rows_fast(ctx, L)
         ff = self._feedforward(rows)
-        sol = self.stack.solve(ctx, rows, extra_torque=ff)
-        qdd = sol.x
-        tau = st.H @ qdd + st.nle + ff
+        sol = self.stack._solve_fast(st, L, rows, ff)
+        tau = st.H @ sol.x + st.nle + ff
         self._last = self._diagnostics(t, st, rows, sol, tau, time.perf_counter() - t0)
         return tau
 
     def _diagnostics(self, t: float, st: RobotState, rows, sol: StackSolution, tau: np.ndarray,
                      elapsed: float) -> ControlStep:
         main = self.main
-        err = main.error(st, t)
-        S = np.diag(main.S)
-        F_e = main.measured_force(self._forces)
-        force_err = np.where(S == 0, main.desired_force(t) - F_e, np.nan)
-        errors: dict[str, np.ndarray] = {"main": err.copy(), "main_force": force_err}
+        forces = self._forces
+        err = None
+        errors: dict[str, np.ndarray] = {}
+        fd_rows = []
         for level in rows:
             for task, r, kin in level:
                 if task is main:
+                    if err is None:
+                        err = -kin.z  # kin.z = −main.error(st, t)
                     continue
-                errors[f"task:{task.name}"] = np.atleast_1d(np.asarray(kin.z, dtype=float)).copy()
+                errors[f"task:{task.name}"] = np.array(kin.z, dtype=float, ndmin=1)
                 errors[f"active:{task.name}"] = np.array(1.0 if r is not None else 0.0)
+                idx = getattr(task, "sensor_index", None)
+                if idx is not None:
+                    fd_rows.append((idx, task))
+        if err is None:  # pragma: no cover - the main task is always in the stack
+            err = main.error(st, t)
+        if main.S is not main._S_src or main.M is not main._M_src:
+            main._derive()
+        free = main._sel == 0
+        F_e = main.measured_force(forces)
+        force_err = np.where(free, main.desired_force(t) - F_e, np.nan)
+        errors = {"main": err, "main_force": force_err, **errors}
         extras: dict[str, object] = {
             "qp_feasible": float(sol.feasible), "qp_best_effort": float(sol.best_effort), "solve_time": elapsed,
             "qdd": sol.x.copy(), "solution": sol,
         }
-        for k, lev in enumerate(sol.levels):
-            extras[f"level{k}_residual"] = lev.residual
-            extras[f"level{k}_time"] = lev.solve_time
-            extras[f"level{k}_qp"] = float(lev.used_qp)
-            extras[f"level{k}_solved"] = float(lev.status == "solved")
-        fd = np.full((max(self._forces.shape[0], 1), 3), np.nan)
-        if (S == 0).any():
+        keys = self._level_keys
+        if len(keys) != len(sol.levels):
+            keys = self._level_keys = [(f"level{k}_residual", f"level{k}_time", f"level{k}_qp", f"level{k}_solved")
+                                       for k in range(len(sol.levels))]
+        for (k_res, k_time, k_qp, k_ok), lev in zip(keys, sol.levels, strict=True):
+            extras[k_res] = lev.residual
+            extras[k_time] = lev.solve_time
+            extras[k_qp] = float(lev.used_qp)
+            extras[k_ok] = float(lev.status == "solved")
+        fd = np.full((max(forces.shape[0], 1), 3), np.nan)
+        if free.any():
             fd[0] = main.desired_force_world(t)
-        for level in rows:
-            for task, _, _ in level:
-                idx = getattr(task, "sensor_index", None)
-                if idx is not None and idx < fd.shape[0]:
-                    fd[idx] = -task.f_d * task.surface.normal
+        for idx, task in fd_rows:
+            if idx < fd.shape[0]:
+                fd[idx] = -task.f_d * task.surface.normal
         events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
-        return ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
+        return ControlStep(t, tau, errors, fd, extras, events)

@@ -20,6 +20,9 @@ from .additional import (
 from .base import Task, TaskContext, TaskKinematics, TaskRows
 from .hybrid import TASK_ROWS, HybridTask
 
+# the library's tasks whose kinematics and targets have the right shapes by construction
+Task._trusted_types = frozenset({HybridTask, JointLimitTask, PostureTask})
+
 __all__ = [
     "TASK_ROWS",
     "CompatibilityTask",

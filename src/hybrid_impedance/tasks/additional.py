@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
+from scipy.linalg import lapack
 
 from .._validation import as_vector, positive
 from ..errors import FrameNotFound, TaskDefinitionError
@@ -275,6 +276,19 @@ class GradientTask(Task):
 
     def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
         return kin.J @ kin.extras["qdd0"]
+
+    def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
+        """:meth:`kinematics` with the given lower Cholesky factor L of H (Fortran order, clean
+        upper triangle): the same rows Lᵀ and q̈₀, without ``state.H_cho``."""
+        n = state.robot.nv
+        x, info = _POTRS(L, self.gradient(state), lower=1)
+        if info != 0:  # pragma: no cover - L comes from a successful potrf
+            raise np.linalg.LinAlgError(f"potrs failed (info {info})")
+        qdd0 = self.gain * x - self.damping * state.v
+        return TaskKinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})
+
+
+_POTRS = lapack.dpotrs
 
 
 def _cho_solve(state: RobotState, b: np.ndarray) -> np.ndarray:

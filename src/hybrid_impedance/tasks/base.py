@@ -135,5 +135,31 @@ class Task:
             target=zdd, force=self.force(kin, ctx.forces),
         )
 
+    # -- the controllers' hot path ------------------------------------------
+
+    #: Set by the library's own tasks whose kinematics and targets have the right shapes by
+    #: construction (exact class, not subclasses): their rows skip the shape checks.
+    _trusted_types: frozenset[type] = frozenset()
+
+    def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
+        """:meth:`kinematics` given the lower Cholesky factor L of H (Fortran order); the
+        gradient tasks use it instead of ``state.H_cho``, the others ignore it."""
+        return self.kinematics(state, t)
+
+    def _rows_fast(self, kin: TaskKinematics, ctx: TaskContext) -> TaskRows | None:
+        """:meth:`rows_from` for the controllers: without the shape checks for trusted tasks."""
+        if type(self) not in Task._trusted_types:
+            return self.rows_from(kin, ctx)
+        if not self.active(kin, ctx.t):
+            return None
+        zdd = self.target(kin, ctx.t, ctx.forces)
+        m = zdd.shape[0]
+        w = self.__dict__.get("_weight_row")
+        if w is None or w.shape[0] != m or (m and w[0] != self.weight):
+            w = np.full(m, self.weight)  # shared between steps: read-only
+            w.flags.writeable = False
+            self.__dict__["_weight_row"] = w
+        return TaskRows(self.name, kin.J, zdd - kin.drift, w, kin, zdd, self.force(kin, ctx.forces))
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r})"

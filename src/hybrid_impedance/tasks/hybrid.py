@@ -90,7 +90,25 @@ class HybridTask(Task):
         self.K = as_gain("stiffness", stiffness, m, definite=False)
         self.trajectory = trajectory
         self._orientation_arg = orientation
+        # constant pieces of the hot path: X = E p embeds a world 3-vector in the task rows
+        pos = [(i, r) for i, r in enumerate(self.task_rows) if r < 3]
+        P = np.zeros((m, 3))
+        for i, r in pos:
+            P[i, r] = 1.0
+        self._E = self._T @ P
+        self._T_eye = bool(np.array_equal(self._T, np.eye(m)))
+        self._all_rows = self.task_rows == (0, 1, 2, 3, 4, 5)
+        self._row_list = list(self.task_rows)
+        self._derive()
         self.reset()
+
+    def _derive(self) -> None:
+        """Cache the selection vector and whether M is diagonal (recomputed if S or M is replaced)."""
+        self._S_src, self._M_src = self.S, self.M
+        self._sel = np.diag(self.S).copy()
+        self._free = 1.0 - self._sel
+        M = self.M
+        self._Mdiag = np.diag(M).copy() if np.count_nonzero(M - np.diag(np.diag(M))) == 0 else None
 
     def _row_transform(self, R: np.ndarray) -> np.ndarray:
         """(m, m) rotation of the task rows from world to constraint axes."""
@@ -121,13 +139,11 @@ class HybridTask(Task):
     def desired(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(m,) X_d, Ẋ_d, Ẍ_d in the constraint frame (orientation rows: zero velocity/acceleration)."""
         p, v, a = self._traj(t)  # type: ignore[misc]
-        return self._embed(p), self._embed(v), self._embed(a)
+        E = self._E
+        return E @ p, E @ v, E @ a
 
     def _embed(self, v3: np.ndarray) -> np.ndarray:
-        out = np.zeros(self.m)
-        pos = [i for i, r in enumerate(self.task_rows) if r < 3]
-        out[pos] = v3[[self.task_rows[i] for i in pos]]
-        return self._T @ out
+        return self._E @ v3
 
     def error(self, state: RobotState, t: float) -> np.ndarray:
         """(m,) X_d − X in the constraint frame (orientation: SO(3) log of R_d Rᵀ, or the angle)."""
@@ -143,21 +159,27 @@ class HybridTask(Task):
             e = dp
         else:
             e = np.concatenate([dp, pin.log3(self._R_d @ state.tip_rotation.T)])
-        return self._T @ e
+        return e if self._T_eye else self._T @ e
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
         self._init(state)
-        rows = list(self.task_rows)
-        J = self._T @ state.tip_jacobian[rows]
+        Jtip = state.tip_jacobian
+        if self._all_rows:
+            J, drift = Jtip, state.tip_drift
+        else:
+            rows = self._row_list
+            J, drift = Jtip[rows], state.tip_drift[rows]
+        if not self._T_eye:
+            J, drift = self._T @ J, self._T @ drift
+        zdot = state.tip_velocity if self._all_rows and self._T_eye else J @ state.v  # tip_velocity = J v
         return TaskKinematics(
-            z=-self.error(state, t),  # X − X_d: the task coordinate relative to its target
-            J=J, drift=self._T @ state.tip_drift[rows], zdot=J @ state.v,
-            force_jacobian=state.tip_jacobian[:3],
+            -self.error(state, t),  # X − X_d: the task coordinate relative to its target
+            J, drift, zdot, Jtip[:3],
         )
 
     def measured_force(self, forces: np.ndarray) -> np.ndarray:
         """(m,) measured tip force in the constraint frame (zeros on orientation rows)."""
-        return self._embed(forces[0]) if forces.size else np.zeros(self.m)
+        return self._E @ forces[0] if forces.size else np.zeros(self.m)
 
     def desired_force(self, t: float) -> np.ndarray:
         """(m,) F_d in the constraint frame."""
@@ -176,12 +198,16 @@ class HybridTask(Task):
 
     def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
         """CTA (docs/theory.md §5.2)."""
-        S, I = self.S, np.eye(self.m)
-        _, Xd_dot, Xd_ddot = self.desired(t)
-        e = -kin.z
-        F_e = self.measured_force(forces)
-        rhs = self.B @ (S @ Xd_dot - kin.zdot) + self.K @ (S @ e) + (I - S) @ (self.desired_force(t) - F_e)
-        return S @ Xd_ddot + np.linalg.solve(self.M, rhs)
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        sel = self._sel  # S = diag(sel): S x = sel * x exactly
+        _, v, a = self._traj(t)  # type: ignore[misc]
+        E = self._E
+        F_e = E @ forces[0] if forces.size else np.zeros(self.m)
+        rhs = (self.B @ (sel * (E @ v) - kin.zdot) + self.K @ (sel * -kin.z)
+               + self._free * (self.desired_force(t) - F_e))
+        acc = rhs / self._Mdiag if self._Mdiag is not None else np.linalg.solve(self.M, rhs)
+        return sel * (E @ a) + acc
 
     def force(self, kin: TaskKinematics, forces: np.ndarray) -> np.ndarray | None:
         return forces[0].copy() if forces.size else None
