@@ -66,12 +66,35 @@ def test_kernel_reports_fallback_and_inconsistency():
     offs = np.array([0, n], dtype=np.int64)
     args = (np.zeros((1, 1)), False, np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
     tail = (np.zeros((0, n)), np.zeros(0), np.zeros(0), 1e-9, 1e-8, 1e-8)
-    st, x, _, _ = kern.closed_form_stack(A, b, w, offs, *args, True, -np.ones(n), np.ones(n), *tail)
-    assert st == kern.FALLBACK  # x = 10 leaves the box: ProxQP's job
-    st, *_ = kern.closed_form_stack(A, b, w, offs, *args, True, np.ones(n), -np.ones(n), *tail)
-    assert st == kern.INCONSISTENT
-    st, x, _, res = kern.closed_form_stack(A, b, w, offs, *args, True, -20 * np.ones(n), 20 * np.ones(n), *tail)
+
+    def run(lb, ub):
+        x, eps, res = np.empty(n), np.empty(1), np.empty(1)
+        return kern.closed_form_stack(A, b, w, offs, *args, True, lb, ub, *tail, x, eps, res), x, res
+
+    assert run(-np.ones(n), np.ones(n))[0] == kern.FALLBACK  # x = 10 leaves the box: ProxQP's job
+    assert run(np.ones(n), -np.ones(n))[0] == kern.INCONSISTENT
+    st, x, res = run(-20 * np.ones(n), 20 * np.ones(n))
     assert st == kern.OK and np.allclose(x, b) and res[0] < 1e-12
+
+
+@pytest.mark.parametrize("shape", [(6, 7), (7, 1), (1, 7), (3, 3), (7, 7), (2, 5), (5, 2)])
+def test_jacobi_svd_matches_lapack(shape):
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        A = rng.standard_normal(shape)
+        if trial % 4 == 1 and min(shape) > 1:
+            A[-1] = 3.0 * A[0]  # rank deficient
+        if trial % 4 == 2:
+            A = A * np.logspace(0, -9, shape[1])  # graded columns
+        ok, U, s, V = kern._svd(A, 1e-11)
+        assert ok
+        s_ref = np.linalg.svd(A, compute_uv=False)
+        k = min(shape)
+        big = s_ref > 1e-10 * s_ref[0]  # numerically null directions are only resolved to ~1e-11 ‖A‖
+        np.testing.assert_allclose(s[:k][big], s_ref[big], rtol=1e-10)
+        assert np.all(s[:k][~big] <= 1e-10 * s_ref[0]) and np.all(s[k:] <= 1e-10 * s_ref[0])
+        np.testing.assert_allclose(V.T @ V, np.eye(shape[1]), atol=1e-13)
+        np.testing.assert_allclose(A @ V, U * s, atol=1e-12 * s_ref[0])
 
 
 def test_trusted_entry_equals_public_solve():
@@ -112,6 +135,7 @@ def test_joint_bounds_kernel_equals_reference():
         T = float(rng.uniform(0.002, 0.2))
         Tv = float(rng.uniform(0.002, 0.2))
         ref = joint_acceleration_bounds(q, v, lo, hi, vm, T, velocity_horizon=Tv)
-        lb, ub = kern.joint_bounds(q, v, lo, hi, vm, T, Tv)
+        lb, ub = np.empty(n), np.empty(n)
+        kern.joint_bounds(q, v, lo, hi, vm, T, Tv, lb, ub)
         np.testing.assert_array_equal(lb, ref.lb)
         np.testing.assert_array_equal(ub, ref.ub)

@@ -190,7 +190,10 @@ class TaskStack:
         from ..qp import _kernels
 
         T = float(horizon)
-        return _kernels.joint_bounds(np.ascontiguousarray(st.q), np.ascontiguousarray(st.v), *self._bounds_args, T, T)
+        n = self.robot.nv
+        lb, ub = np.empty(n), np.empty(n)
+        _kernels.joint_bounds(np.ascontiguousarray(st.q), np.ascontiguousarray(st.v), *self._bounds_args, T, T, lb, ub)
+        return lb, ub
 
     def _solve_fast(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:
         """:meth:`solve` on the hot path: the rows of :meth:`_rows_fast`, the factor L of H."""
@@ -342,4 +345,6 @@ class AHIC(ControllerBase):
             if idx < fd.shape[0]:
                 fd[idx] = -task.f_d * task.surface.normal
         events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
-        return ControlStep(t, tau, errors, fd, extras, events)
+        out = object.__new__(ControlStep)  # the frozen dataclass without its __init__ (trusted fields)
+        out.__dict__.update(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
+        return out

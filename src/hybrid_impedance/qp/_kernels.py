@@ -10,7 +10,8 @@ Two kernels, both ``njit(cache=True)`` and called with contiguous float64 arrays
   the feasibility check against the box and the inequality rows, and the final
   minimum-W-norm stage; then the unweighted residual of every level. It is the
   same computation as ``PriorityQP._stack`` takes when every level is solved in
-  closed form (same LAPACK SVD, same order of operations up to rounding). When
+  closed form (the same operations, with a Jacobi SVD in place of LAPACK's gesdd:
+  equal up to rounding, see :func:`_svd`). When
   a point fails the feasibility check (a level or the final stage needs ProxQP),
   or the bounds are crossed, it reports so and the caller runs the reference
   Python stack instead, which then does exactly what it always did.
@@ -36,6 +37,45 @@ _BIG = np.finfo(np.float64).max
 
 
 @njit(cache=True, nogil=True)
+def _mm(A, B):
+    """A B by plain loops (BLAS calls cost more than these products at this size)."""
+    m, p = A.shape
+    q = B.shape[1]
+    out = np.zeros((m, q))
+    for i in range(m):
+        for k in range(p):
+            a = A[i, k]
+            for j in range(q):
+                out[i, j] += a * B[k, j]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _mv(A, x):
+    """A x by plain loops."""
+    m, p = A.shape
+    out = np.zeros(m)
+    for i in range(m):
+        acc = 0.0
+        for k in range(p):
+            acc += A[i, k] * x[k]
+        out[i] = acc
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _mtv(A, x):
+    """Aᵀ x by plain loops."""
+    m, p = A.shape
+    out = np.zeros(p)
+    for k in range(m):
+        xk = x[k]
+        for i in range(p):
+            out[i] += A[k, i] * xk
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _violation(x, has_box, lb, ub, G, l, u):
     """Largest violation of lb <= x <= ub and l <= G x <= u (-inf without constraints)."""
     worst = -math.inf
@@ -51,7 +91,7 @@ def _violation(x, has_box, lb, ub, G, l, u):
                 worst = m
     p = G.shape[0]
     if p:
-        Gx = G @ x
+        Gx = _mv(G, x)
         for i in range(p):
             a = l[i] - Gx[i]
             b = Gx[i] - u[i]
@@ -91,8 +131,96 @@ def _lt_solve(L, y):
 
 
 @njit(cache=True, nogil=True)
+def _svd(A, tiny):
+    """Thin SVD of a small matrix by one-sided (Hestenes) Jacobi rotations.
+
+    Returns ``(ok, U, s, V)``: s (d,) the column norms of A V in descending order (the
+    singular values, padded with ~0 when m < d), V (d, d) orthogonal with A V = U diag(s),
+    and U (m, d) whose columns are normalised where s > 0 (zero columns elsewhere); ``ok``
+    is False if the sweeps did not converge (the caller then falls back).
+
+    A column whose norm falls below ``tiny`` · ‖A‖_F is numerically null: it is not
+    rotated further (it is rounding noise; rotating against it would never converge),
+    so its singular value is reported as at most about ``tiny`` · ‖A‖_F. The callers
+    pass ``tiny`` a hundred times below their rank tolerance, so such a direction is
+    always in the released null space. Otherwise a pair is rotated until its columns
+    are orthogonal to m·ε relative.
+
+    For the sizes of a task level (a few rows, ≤ a few dozen columns) this is several
+    times faster than LAPACK's gesdd, whose set-up dominates at this size, and it has
+    high relative accuracy (Demmel & Veselić); the singular values agree with gesdd's to
+    rounding, the singular vectors up to sign (and to a rotation inside a repeated
+    singular value), which the cascade's results do not depend on.
+    """
+    m, d = A.shape
+    W = A.copy()
+    V = np.eye(d)
+    total = 0.0
+    for k in range(m):
+        for i in range(d):
+            total += W[k, i] * W[k, i]
+    floor = tiny * tiny * total
+    tol = max(m, 1) * 2.220446049250313e-16
+    ok = False
+    for _sweep in range(60):
+        rotated = False
+        for i in range(d - 1):
+            for j in range(i + 1, d):
+                alpha = 0.0
+                beta = 0.0
+                gamma = 0.0
+                for k in range(m):
+                    wi = W[k, i]
+                    wj = W[k, j]
+                    alpha += wi * wi
+                    beta += wj * wj
+                    gamma += wi * wj
+                if alpha <= floor or beta <= floor or abs(gamma) <= tol * math.sqrt(alpha * beta):
+                    continue
+                rotated = True
+                zeta = (beta - alpha) / (2.0 * gamma)
+                t = 1.0 / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                if zeta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                sn = c * t
+                for k in range(m):
+                    wi = W[k, i]
+                    wj = W[k, j]
+                    W[k, i] = c * wi - sn * wj
+                    W[k, j] = sn * wi + c * wj
+                for k in range(d):
+                    vi = V[k, i]
+                    vj = V[k, j]
+                    V[k, i] = c * vi - sn * vj
+                    V[k, j] = sn * vi + c * vj
+        if not rotated:
+            ok = True
+            break
+    norms = np.empty(d)
+    for i in range(d):
+        acc = 0.0
+        for k in range(m):
+            acc += W[k, i] * W[k, i]
+        norms[i] = math.sqrt(acc)
+    order = np.argsort(-norms, kind="mergesort")
+    s = np.empty(d)
+    U = np.zeros((m, d))
+    Vs = np.empty((d, d))
+    for jj in range(d):
+        i = order[jj]
+        s[jj] = norms[i]
+        for k in range(d):
+            Vs[k, jj] = V[k, i]
+        if norms[i] > 0.0:
+            for k in range(m):
+                U[k, jj] = W[k, i] / norms[i]
+    return ok, U, s, Vs
+
+
+@njit(cache=True, nogil=True)
 def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, ub, G, l, u,
-                      rank_tol, margin, feas_tol):
+                      rank_tol, margin, feas_tol, x_out, eps_out, res):
     """The closed-form cascade (see the module docstring).
 
     Args:
@@ -104,22 +232,26 @@ def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, u
         has_box, lb, ub: the box; G (p, n), l, u (p,): the inequality rows (p may be 0).
         rank_tol, margin, feas_tol: as ``PriorityQP``.
 
+        x_out (n,), eps_out (K,), res (K,): filled with q̈, each level's ε and its
+            unweighted residual ‖A_k q̈ − b_k‖ (valid when the status is :data:`OK`).
+
     Returns:
-        ``(status, x (n,), eps (K,), residual (K,))`` with status :data:`OK`,
-        :data:`FALLBACK` (some point needs ProxQP) or :data:`INCONSISTENT` (crossed bounds).
+        status: :data:`OK`, :data:`FALLBACK` (some point needs ProxQP) or
+        :data:`INCONSISTENT` (crossed bounds).
     """
     n = A.shape[1]
     K = offs.shape[0] - 1
-    eps_out = np.zeros(K)
-    res = np.zeros(K)
+    eps_out[:] = 0.0
+    res[:] = 0.0
     x = np.zeros(n)
     if has_box:
         for i in range(n):
             if lb[i] > ub[i]:
-                return INCONSISTENT, x, eps_out, res
+                return INCONSISTENT
     for i in range(l.shape[0]):
         if l[i] > u[i]:
-            return INCONSISTENT, x, eps_out, res
+            return INCONSISTENT
+    tiny = min(1e-11, 1e-2 * rank_tol)
     y = np.zeros(n)
     Zp = np.zeros((n, 0))
     Z = np.eye(n)
@@ -136,15 +268,17 @@ def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, u
         Ah = _whiten(Ak, L) if has_L else Ak
         thresh = rank_tol * math.sqrt(np.sum(Ah * Ah))
         if whole:
-            U, s, Vt = np.linalg.svd(Ah)
+            ok, U, s, V = _svd(Ah, tiny)
             rk = bk
             y0 = y  # unused
         else:
-            y0 = Zp @ (Zp.T @ y)
-            U, s, Vt = np.linalg.svd(Ah @ Z)
-            rk = bk - Ah @ y0
+            y0 = _mv(Zp, _mtv(Zp, y))
+            ok, U, s, V = _svd(_mm(Ah, Z), tiny)
+            rk = bk - _mv(Ah, y0)
+        if not ok:
+            return FALLBACK
         rank = 0
-        for i in range(s.shape[0]):
+        for i in range(min(s.shape[0], Ah.shape[0])):
             if s[i] > thresh:
                 rank += 1
         if dkind[k] == 1:
@@ -160,22 +294,22 @@ def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, u
         if rank == 0:
             continue
         sr = s[:rank]
-        beta = np.ascontiguousarray(U[:, :rank].T) @ rk
-        VrT = np.ascontiguousarray(Vt[:rank].T)
-        ZV = VrT if whole else Z @ VrT
-        step = ZV @ (sr / (sr * sr + eps) * beta)
+        beta = _mtv(U[:, :rank], rk)
+        VrT = np.ascontiguousarray(V[:, :rank])
+        ZV = VrT if whole else _mm(Z, VrT)
+        step = _mv(ZV, sr / (sr * sr + eps) * beta)
         y_c = step if whole else y0 + step
         x_c = _lt_solve(L, y_c) if has_L else y_c
         if not _violation(x_c, has_box, lb, ub, G, l, u) < -margin:
-            return FALLBACK, x, eps_out, res
+            return FALLBACK
         y, x = y_c, x_c
         Zp = np.hstack((Zp, ZV))
-        rest = np.ascontiguousarray(Vt[rank:].T)
-        Z = rest if whole else Z @ rest
+        rest = np.ascontiguousarray(V[:, rank:])
+        Z = rest if whole else _mm(Z, rest)
         whole = False
     # the minimum-W-norm point among the optima
     d = Z.shape[1]
-    c = y if whole else Z.T @ y
+    c = y if whole else _mtv(Z, y)
     big = 0.0
     ymax = 0.0
     for i in range(c.shape[0]):
@@ -185,20 +319,21 @@ def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, u
         if abs(y[i]) > ymax:
             ymax = abs(y[i])
     if not x_ok or (d and big > 1e-12 * (1.0 + ymax)):
-        y_f = y - Z @ c if d else y
+        y_f = y - _mv(Z, c) if d else y
         x_f = _lt_solve(L, y_f) if has_L else y_f
         if not _violation(x_f, has_box, lb, ub, G, l, u) < -margin:
-            return FALLBACK, x, eps_out, res
+            return FALLBACK
         x = x_f
     for i in range(n):
         if not math.isfinite(x[i]):
-            return FALLBACK, x, eps_out, res
+            return FALLBACK
     for k in range(K):
         r0, r1 = offs[k], offs[k + 1]
         if r1 > r0:
-            r = A[r0:r1] @ x - b[r0:r1]
+            r = _mv(A[r0:r1], x) - b[r0:r1]
             res[k] = math.sqrt(np.sum(r * r))
-    return OK, x, eps_out, res
+    x_out[:] = x
+    return OK
 
 
 @njit(cache=True, nogil=True)
@@ -212,11 +347,10 @@ def _upper(d, v, T):
 
 
 @njit(cache=True, nogil=True)
-def joint_bounds(q, v, q_min, q_max, v_max, T, Tv):
-    """(lb, ub) of :func:`~hybrid_impedance.qp.joint_acceleration_bounds` (no ``a_max``), trusted inputs."""
+def joint_bounds(q, v, q_min, q_max, v_max, T, Tv, lb, ub):
+    """Fill lb, ub (n,) with :func:`~hybrid_impedance.qp.joint_acceleration_bounds` (no ``a_max``),
+    trusted inputs."""
     n = q.shape[0]
-    lb = np.empty(n)
-    ub = np.empty(n)
     for i in range(n):
         qi, vi, lo, hi = q[i], v[i], q_min[i], q_max[i]
         ub_p = _upper(hi - qi, vi, T)
@@ -238,4 +372,58 @@ def joint_bounds(q, v, q_min, q_max, v_max, T, Tv):
         else:
             lb[i] = lb_p if lb_p >= lb_v or lb_v != lb_v else lb_v
             ub[i] = ub_p if ub_p <= ub_v or ub_v != ub_v else ub_v
-    return lb, ub
+
+
+@njit(cache=True, nogil=True)
+def hybrid_target(B, K, sel, free, Mdiag, E, v, a, zdot, z, Fd, f, out):
+    r"""The CTA of :meth:`~hybrid_impedance.tasks.HybridTask.target` for a diagonal M, into out (m,).
+
+    :math:`\ddot X_t = S E a + M^{-1}[B(S E v - \dot z) + K S(-z) + (1 - S)(F_d - E f)]`
+    with S = diag(sel), free = 1 − sel, E (m, 3) the embedding of a world 3-vector in the
+    task rows, (v, a) the desired tip velocity and acceleration, f (3,) the measured tip
+    force (zeros when there is none), in the same order of operations as the NumPy form.
+    """
+    m = sel.shape[0]
+    t1 = np.empty(m)
+    t2 = np.empty(m)
+    fe = np.empty(m)
+    for i in range(m):
+        ev = 0.0
+        ea = 0.0
+        ef = 0.0
+        for k in range(3):
+            ev += E[i, k] * v[k]
+            ea += E[i, k] * a[k]
+            ef += E[i, k] * f[k]
+        t1[i] = sel[i] * ev - zdot[i]
+        t2[i] = sel[i] * -z[i]
+        fe[i] = ef
+        out[i] = sel[i] * ea
+    for i in range(m):
+        bt = 0.0
+        kt = 0.0
+        for j in range(m):
+            bt += B[i, j] * t1[j]
+            kt += K[i, j] * t2[j]
+        rhs = bt + kt + free[i] * (Fd[i] - fe[i])
+        out[i] = out[i] + rhs / Mdiag[i]
+
+
+@njit(cache=True, nogil=True)
+def posture_step(L, q, posture, v, gain, damping, qdd0):
+    r"""q̈₀ = κ H⁻¹(q_ref − q) − D₀ q̇ into qdd0 (H = L Lᵀ, two triangular solves); returns
+    the value w = −½‖q − q_ref‖² (:class:`~hybrid_impedance.tasks.PostureTask`)."""
+    n = q.shape[0]
+    y = np.empty(n)
+    for j in range(n):  # L y = q_ref − q
+        acc = posture[j] - q[j]
+        for k in range(j):
+            acc -= L[j, k] * y[k]
+        y[j] = acc / L[j, j]
+    x = _lt_solve(L, y)
+    val = 0.0
+    for i in range(n):
+        qdd0[i] = gain * x[i] - damping * v[i]
+        d = q[i] - posture[i]
+        val += d * d
+    return -0.5 * val

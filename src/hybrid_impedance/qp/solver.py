@@ -459,19 +459,26 @@ class PriorityQP:
             lb = ub = self._no_box
         if G is None:
             G, l, u = self._no_rows, self._no_vec, self._no_vec
-        status, x, eps, res = kern.closed_form_stack(
+        K = len(self._levels)
+        x, eps, res = np.empty(self._n), np.empty(K), np.empty(K)
+        status = kern.closed_form_stack(
             A, b, w, offs, self._no_L if L is None else L, L is not None, self._dkind, self._dthr, self._dmax,
-            has_box, lb, ub, G, l, u, self.rank_tol, self.margin, FEAS_TOL,
+            has_box, lb, ub, G, l, u, self.rank_tol, self.margin, FEAS_TOL, x, eps, res,
         )
         if status != kern.OK:
             return None
-        share = (time.perf_counter() - t0) / len(self._levels)
+        share = (time.perf_counter() - t0) / K
         x.flags.writeable = False
-        results = tuple(
-            LevelResult(name, "solved", float(res[k]), share, 0, float(eps[k]), False, True)
-            for k, name in enumerate(self._names)
-        )
-        return StackSolution(x=x, levels=results, feasible=True, best_effort=False)
+        new = object.__new__  # the frozen dataclasses without their __init__ (trusted fields)
+        results = []
+        for name, r, e in zip(self._names, res.tolist(), eps.tolist(), strict=True):
+            lev = new(LevelResult)
+            lev.__dict__.update(name=name, status="solved", residual=r, solve_time=share, iterations=0, damping=e,
+                                used_qp=False, feasible=True)
+            results.append(lev)
+        sol = new(StackSolution)
+        sol.__dict__.update(x=x, levels=tuple(results), feasible=True, best_effort=False)
+        return sol
 
     def _solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:
         """:meth:`solve` on trusted inputs (the controllers' hot path): stacked rows as for

@@ -27,7 +27,7 @@ from .._validation import as_vector, positive
 from ..errors import FrameNotFound, TaskDefinitionError
 from ..model import RobotModel, RobotState
 from ..sim.contacts import Plane, Sphere
-from .base import Task, TaskKinematics
+from .base import Task, TaskKinematics, _kinematics
 
 __all__ = [
     "CompatibilityTask",
@@ -285,7 +285,7 @@ class GradientTask(Task):
         if info != 0:  # pragma: no cover - L comes from a successful potrf
             raise np.linalg.LinAlgError(f"potrs failed (info {info})")
         qdd0 = self.gain * x - self.damping * state.v
-        return TaskKinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})
+        return _kinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})
 
 
 _POTRS = lapack.dpotrs
@@ -344,3 +344,16 @@ class PostureTask(GradientTask):
     def value(self, state: RobotState) -> float:
         d = state.q - self.posture
         return -0.5 * float(d @ d)
+
+    def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
+        cls = type(self)
+        if cls.gradient is not PostureTask.gradient or cls.value is not PostureTask.value:
+            return super()._kinematics_chol(state, t, L)
+        from ..qp import _kernels
+
+        n = state.robot.nv
+        qdd0 = np.empty(n)
+        c = np.ascontiguousarray
+        w = _kernels.posture_step(L, c(state.q), c(self.posture, dtype=float), c(state.v), self.gain, self.damping,
+                                  qdd0)
+        return _kinematics(np.array([w]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})

@@ -81,6 +81,25 @@ class TaskRows:
     force: np.ndarray | None = None
 
 
+_new = object.__new__
+
+
+def _kinematics(z, J, drift, zdot, force_jacobian=None, extras=None) -> TaskKinematics:
+    """A :class:`TaskKinematics` built without the frozen dataclass's ``__init__`` (the same
+    object, several times cheaper: the hot path builds a few per step); trusted fields."""
+    k = _new(TaskKinematics)
+    k.__dict__.update(z=z, J=J, drift=drift, zdot=zdot, force_jacobian=force_jacobian,
+                      extras={} if extras is None else extras)
+    return k
+
+
+def _task_rows(name, A, b, weights, kin, target, force) -> TaskRows:
+    """A :class:`TaskRows` built without the frozen dataclass's ``__init__`` (see :func:`_kinematics`)."""
+    r = _new(TaskRows)
+    r.__dict__.update(name=name, A=A, b=b, weights=weights, kin=kin, target=target, force=force)
+    return r
+
+
 class Task:
     """Base class of every task. Subclasses implement :meth:`kinematics` and :meth:`target`.
 
@@ -159,7 +178,7 @@ class Task:
             w = np.full(m, self.weight)  # shared between steps: read-only
             w.flags.writeable = False
             self.__dict__["_weight_row"] = w
-        return TaskRows(self.name, kin.J, zdd - kin.drift, w, kin, zdd, self.force(kin, ctx.forces))
+        return _task_rows(self.name, kin.J, zdd - kin.drift, w, kin, zdd, self.force(kin, ctx.forces))
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r})"

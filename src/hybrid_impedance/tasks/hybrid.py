@@ -21,9 +21,11 @@ from .._validation import as_gain, as_matrix, as_vector
 from ..errors import TaskDefinitionError
 from ..model import RobotModel, RobotState
 from ..trajectories import Constant, Trajectory
-from .base import Task, TaskKinematics
+from .base import Task, TaskKinematics, _kinematics
 
 __all__ = ["TASK_ROWS", "HybridTask"]
+
+_NO_FORCE = np.zeros(3)
 
 #: Task kinds → rows of the 6-row LOCAL_WORLD_ALIGNED tip quantities.
 TASK_ROWS = {"xy": (0, 1), "xytheta": (0, 1, 5), "position": (0, 1, 2), "pose": (0, 1, 2, 3, 4, 5)}
@@ -172,10 +174,8 @@ class HybridTask(Task):
         if not self._T_eye:
             J, drift = self._T @ J, self._T @ drift
         zdot = state.tip_velocity if self._all_rows and self._T_eye else J @ state.v  # tip_velocity = J v
-        return TaskKinematics(
-            -self.error(state, t),  # X − X_d: the task coordinate relative to its target
-            J, drift, zdot, Jtip[:3],
-        )
+        # z = X − X_d: the task coordinate relative to its target
+        return _kinematics(-self.error(state, t), J, drift, zdot, Jtip[:3])
 
     def measured_force(self, forces: np.ndarray) -> np.ndarray:
         """(m,) measured tip force in the constraint frame (zeros on orientation rows)."""
@@ -203,6 +203,15 @@ class HybridTask(Task):
         sel = self._sel  # S = diag(sel): S x = sel * x exactly
         _, v, a = self._traj(t)  # type: ignore[misc]
         E = self._E
+        if self._Mdiag is not None:
+            from ..qp import _kernels
+
+            c = np.ascontiguousarray
+            out = np.empty(self.m)
+            _kernels.hybrid_target(self.B, self.K, sel, self._free, self._Mdiag, E, c(v, dtype=float),
+                                   c(a, dtype=float), c(kin.zdot, dtype=float), c(kin.z, dtype=float),
+                                   c(self.desired_force(t)), c(forces[0]) if forces.size else _NO_FORCE, out)
+            return out
         F_e = E @ forces[0] if forces.size else np.zeros(self.m)
         rhs = (self.B @ (sel * (E @ v) - kin.zdot) + self.K @ (sel * -kin.z)
                + self._free * (self.desired_force(t) - F_e))
