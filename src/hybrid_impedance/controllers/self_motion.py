@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.linalg import lapack
 
 from .._validation import as_gain, positive
 from ..model import RobotModel, RobotState
@@ -31,15 +32,28 @@ from ..subspaces import (
     Metric,
     NullSpaceBasis,
     compute_drifts,
+    compute_null_space_basis,
     compute_extended_task_space,
     damping_from_sigma,
     weighted_sigma_min,
 )
 from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics
-from .ahic import AHIC, DEFAULT_LIMITS, Limits
+from ..tasks.base import _kinematics
+from .ahic import AHIC, DEFAULT_LIMITS, Limits, cholesky_lower
 from .base import ControlStep
 
 __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
+
+_NO_MATRIX = np.zeros((1, 1))
+_POTRS = lapack.dpotrs
+
+
+def _cho_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """H⁻¹ b from the lower Cholesky factor L of H (LAPACK potrs)."""
+    x, info = _POTRS(L, b, lower=1)
+    if info != 0:  # pragma: no cover - L comes from a successful potrf
+        raise np.linalg.LinAlgError(f"potrs failed (info {info})")
+    return x
 
 
 @dataclass
@@ -140,6 +154,7 @@ class AHICSelfMotion(AHIC):
         self._targets: dict[str, TargetState] = {}
         self._t_prev: float | None = None
         self._null.reset()
+        self._V_sm: np.ndarray | None = None  # the self-motion level's null-space basis V of J
 
     # -- augmented targets (ACT) ------------------------------------------
 
@@ -150,36 +165,42 @@ class AHICSelfMotion(AHIC):
             tgt = TargetState(np.atleast_1d(np.asarray(kin.z, float)).copy(), np.asarray(kin.zdot, float).copy())
             self._targets[task.name] = tgt
         elif dt > 0:
-            zdd_prev = np.asarray(task.target(replace(kin, z=tgt.z, zdot=tgt.zdot), t - dt, self._forces), float)
+            at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)  # kin at the target
+            zdd_prev = np.asarray(task.target(at, t - dt, self._forces), float)
             tgt.zdot = tgt.zdot + dt * zdd_prev  # semi-implicit Euler at the control rate
             tgt.z = tgt.z + dt * self._coordinate_rate(task, tgt.zdot, t)
-        zdd = np.asarray(task.target(replace(kin, z=tgt.z, zdot=tgt.zdot), t, self._forces), float)
+        at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)
+        zdd = np.asarray(task.target(at, t, self._forces), float)
         return tgt, zdd
 
     def _coordinate_rate(self, task: Task, zdot: np.ndarray, t: float) -> np.ndarray:
         """ż of the coordinate z (for the main task z = X − X_d, so ż = Ẋ − Ẋ_d)."""
         if isinstance(task, HybridTask):
-            return zdot - task.desired(t)[1]
+            return zdot - task._E @ task._traj(t)[1]  # Ẋ_d = desired(t)[1]
         return zdot
 
-    def _references(self, ctx: TaskContext, rows) -> References:
+    def _references(self, ctx: TaskContext, rows, L: np.ndarray | None = None) -> References:
+        """q̇_r and q̈_r of this step (docs/theory.md §6.3, §6.6); L: the lower Cholesky factor
+        of H (computed here when not given)."""
         st, t = ctx.state, ctx.t
+        if L is None:
+            L = cholesky_lower(st.H)
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         self._t_prev = t
         n = self.robot.nv
         lam = self.reference_gain
-        W = Metric.from_cholesky(st.H_cho) if self.stack.metric == "H" else None
         vel_levels, acc_levels = [], []
         active_names = set()
         for level in rows:
-            Av, bv, Aa, ba, wv = [], [], [], [], []
+            vel, acc = [], []
             for task, r, kin in level:
                 if r is None:
                     continue
                 active_names.add(task.name)
                 if isinstance(task, GradientTask):
-                    qd0 = task.gain * np.linalg.solve(st.H, task.gradient(st))
-                    Av.append(r.A), bv.append(r.A @ qd0), Aa.append(r.A), ba.append(np.zeros(n)), wv.append(r.weights)
+                    qd0 = task.gain * _cho_solve(L, task.gradient(st))  # gain · H⁻¹ ∇w
+                    vel.append((r.A, r.A @ qd0, r.weights))
+                    acc.append((r.A, np.zeros(n), r.weights))  # drift 0
                     continue
                 tgt, zdd_t = self._target_kin(task, kin, t, dt)
                 zdot = np.asarray(kin.zdot, float)
@@ -188,50 +209,71 @@ class AHICSelfMotion(AHIC):
                 zr_dot = tgt.zdot - lam * (np.asarray(kin.z, float) - tgt.z)
                 zr_ddot = zdd_t - lam * (zdot - tgt.zdot)
                 # rows act on q̇: A q̇ = ż − (explicit time rate, e.g. a moving obstacle's)
-                Av.append(r.A), bv.append(zr_dot - (zdot - r.A @ st.v))
-                Aa.append(r.A), ba.append(zr_ddot), wv.append(r.weights)
-            if Av:
-                vel_levels.append((np.vstack(Av), np.concatenate(bv), np.concatenate(wv)))
-                acc_levels.append([np.vstack(Aa), np.concatenate(ba), np.concatenate(wv)])
-            else:
-                vel_levels.append((np.zeros((0, n)), np.zeros(0)))
-                acc_levels.append([np.zeros((0, n)), np.zeros(0), np.ones(0)])
+                vel.append((r.A, zr_dot - (zdot - r.A @ st.v), r.weights))
+                acc.append((task, r, kin, zr_ddot))
+            vel_levels.append(vel)
+            acc_levels.append(acc)
         for name in list(self._targets):  # a task that deactivated restarts from the measured state
             if name not in active_names:
                 del self._targets[name]
         # joint velocity references never exceed the velocity limits (a nearly dependent task pair would
         # otherwise ask for hundreds of rad/s where the metric's damping threshold is not reached)
         vmax = self.robot.v_max
-        vsol = self._vel_solver.solve(vel_levels, W=W, lb=-vmax, ub=vmax)
+        Lm = L if self.stack.metric == "H" else None
+        A, b, w, offs = self.stack._stacked(vel_levels)
+        vsol = self._vel_solver._solve_trusted(A, b, w, offs, Lm, -vmax, vmax, None, None, None)
         qd_r = vsol.x
         # acceleration level: drifts at q̇_r for the main task, at q̇ for the others (docs/theory.md §6.6)
-        for k, level in enumerate(rows):
-            drift = []
-            for task, r, kin in level:
-                if r is None:
+        Jdot_qr = None
+        for k, level in enumerate(acc_levels):
+            out = []
+            for item in level:
+                if len(item) == 3:  # a gradient task's rows, drift 0
+                    out.append(item)
                     continue
+                task, r, kin, zr_ddot = item
                 if isinstance(task, HybridTask):
-                    rows_ = list(task.task_rows)
-                    drift.append(task._T @ (st.tip_jacobian_dot[rows_] @ qd_r))
-                elif isinstance(task, GradientTask):
-                    drift.append(np.zeros(n))
+                    if Jdot_qr is None:
+                        Jdot_qr = st.tip_jacobian_dot @ qd_r
+                    drift = Jdot_qr[task._row_list] if not task._all_rows else Jdot_qr
+                    if not task._T_eye:
+                        drift = task._T @ drift
                 else:
-                    drift.append(np.asarray(kin.drift, float))
-            if drift:
-                acc_levels[k][1] = acc_levels[k][1] - np.concatenate(drift)
-        acc_levels.append(list(self._self_motion_level(st, qd_r)))
-        kw: dict[str, object] = {}
-        lim = self.stack.limits
-        if lim is not None and lim.joints:
-            b = joint_acceleration_bounds(st.q, st.v, self.robot.q_min, self.robot.q_max, self.robot.v_max,
-                                          horizon=lim.horizon)
-            kw.update(lb=b.lb, ub=b.ub)
-        if lim is not None and lim.torques:
-            H_t, c = self._torque_affine(st, qd_r)
-            tr = torque_limit_rows(H_t, c, lim.tau_scale * self.robot.tau_max)
-            kw.update(G=tr.G, l=tr.l, u=tr.u)
-        asol = self._acc_solver.solve([tuple(lev) for lev in acc_levels], W=W, **kw)
+                    drift = np.asarray(kin.drift, float)
+                out.append((r.A, zr_ddot - drift, r.weights))
+            acc_levels[k] = out
+        J_N, b_N = self._self_motion_rows(st, qd_r, L)
+        acc_levels.append([(J_N, b_N, np.ones(J_N.shape[0]))] if J_N.shape[0] else [])
+        H_t, c = self._torque_affine(st, qd_r)
+        asol = self.stack._solve_levels(st, L, acc_levels, H_t, c, solver=self._acc_solver)
         return References(qd_r=qd_r, qdd_r=asol.x, velocity=vsol, acceleration=asol)
+
+    def _self_motion_rows(self, st: RobotState, qd_r: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r"""(J_N, −J̇_N q̇_r) of the lowest level by the compiled kernel (the reference computation,
+        :meth:`_self_motion_level`, on the first step, after a reset and if the kernel declines)."""
+        main = self.main
+        J = st.tip_jacobian if main._all_rows else st.tip_jacobian[main._row_list]
+        Jdot = st.tip_jacobian_dot if main._all_rows else st.tip_jacobian_dot[main._row_list]
+        if not main._T_eye:
+            J, Jdot = main._T @ J, main._T @ Jdot
+        n, m = self.robot.nv, J.shape[0]
+        prev = self._V_sm
+        if n == m or prev is None or prev.shape != (n, n - m):
+            lev = self._self_motion_level(st, qd_r)
+            return lev[0], lev[1]
+        from ..qp import _kernels
+
+        r = n - m
+        V, J_N, h_N = np.empty((n, r)), np.empty((r, n)), np.empty(r)
+        c = np.ascontiguousarray
+        H_metric = self.stack.metric == "H"
+        ok = _kernels.self_motion_level(c(J), c(Jdot), L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
+                                        c(qd_r), c(prev), 1e-3, 0.05, 1e-11, V, J_N, h_N)
+        if not ok:  # pragma: no cover - a non-converged Jacobi sweep
+            lev = self._self_motion_level(st, qd_r)
+            return lev[0], lev[1]
+        self._V_sm = V
+        return J_N, -h_N
 
     def _self_motion_level(self, st: RobotState, qd_r: np.ndarray):
         r"""Lowest level :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task (docs/theory.md §6.6)."""
@@ -244,7 +286,9 @@ class AHICSelfMotion(AHIC):
         Jdot = main._T @ st.tip_jacobian_dot[rows_]
         Hm = Metric.from_cholesky(st.H_cho)
         W = Hm if self.stack.metric == "H" else Metric.identity(n)
-        V = self._null.compute(J)
+        # the null-space basis, transported from the previous step's (canonical after a reset)
+        V = self._V_sm = compute_null_space_basis(J, self._V_sm if self._V_sm is not None
+                                                  and self._V_sm.shape == (n, n - m) else None)
         lam = damping_from_sigma(weighted_sigma_min(J, W), threshold=1e-3, lambda_max=0.05)
         ets = compute_extended_task_space(J, W, Hm, V, np.zeros((0, m)), np.eye(m), damping=lam)
         dr = compute_drifts(ets, Jdot, qd_r, Wdot=st.H_dot if self.stack.metric == "H" else None)
@@ -252,7 +296,9 @@ class AHICSelfMotion(AHIC):
 
     def _torque_affine(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(G, c) with τ = G q̈_r + c for the law's torque (the torque-limit rows, docs/theory.md §9.2)."""
-        c = st.C @ qd_r + st.g - self._damping(st, st.v - qd_r) + self._ff + self._friction(st.v)
+        c = st.C @ qd_r + st.g - self._damping(st, st.v - qd_r) + self._ff
+        if self.friction is not None:  # + f(q̇) (adding the zeros of no friction changes nothing)
+            c = c + self._friction(st.v)
         return st.H, c
 
     def _friction(self, v: np.ndarray) -> np.ndarray:
@@ -268,11 +314,12 @@ class AHICSelfMotion(AHIC):
         t0 = time.perf_counter()
         self._t_now = float(t)
         st = self._state(q, v)
+        L = cholesky_lower(st.H)
         self._forces = forces
-        ctx = TaskContext(t, st, self._forces)
-        rows = self.stack.rows(ctx)
+        ctx = TaskContext(t, st, forces)
+        rows = self.stack._rows_fast(ctx, L)
         self._ff = self._feedforward(rows)
-        ref = self.reference(t, st) if self.reference is not None else self._references(ctx, rows)
+        ref = self.reference(t, st) if self.reference is not None else self._references(ctx, rows, L)
         s = st.v - ref.qd_r
         tau = self._law(st, ref, s)
         self._last = self._step(t, st, rows, ref, s, tau, time.perf_counter() - t0)
@@ -283,18 +330,18 @@ class AHICSelfMotion(AHIC):
         return self._kd_inertia * (st.H @ s) if self.K_D is None else self.K_D @ s
 
     def _law(self, st: RobotState, ref: References, s: np.ndarray) -> np.ndarray:
-        return st.H @ ref.qdd_r + st.C @ ref.qd_r + st.g + self._friction(st.v) - self._damping(st, s) + self._ff
+        tau = st.H @ ref.qdd_r + st.C @ ref.qd_r + st.g
+        if self.friction is not None:  # + f(q̇) (adding the zeros of no friction changes nothing)
+            tau = tau + self._friction(st.v)
+        return tau - self._damping(st, s) + self._ff
 
     def _step(self, t, st, rows, ref: References, s, tau, elapsed) -> ControlStep:
         sol = ref.acceleration or ref.velocity
         if sol is None:  # joint-space reference: no stack
             return ControlStep(t=t, tau=tau, errors={"s": s.copy()},
                                extras={"qd_r": ref.qd_r.copy(), "qdd_r": ref.qdd_r.copy(), "solve_time": elapsed})
-        base = self._diagnostics(t, st, rows, sol, tau, elapsed)
-        extras = dict(base.extras)
-        extras.update(qd_r=ref.qd_r.copy(), qdd_r=ref.qdd_r.copy())
-        errors = dict(base.errors)
-        errors["s"] = s.copy()
-        return ControlStep(t=t, tau=tau, errors=errors, force_desired=base.force_desired, extras=extras,
-                           events=base.events)
+        base = self._diagnostics(t, st, rows, sol, tau, elapsed)  # a fresh step: extend its dicts in place
+        base.extras.update(qd_r=ref.qd_r.copy(), qdd_r=ref.qdd_r.copy())
+        base.errors["s"] = s.copy()
+        return base
 

@@ -427,3 +427,128 @@ def posture_step(L, q, posture, v, gain, damping, qdd0):
         d = q[i] - posture[i]
         val += d * d
     return -0.5 * val
+
+
+@njit(cache=True, nogil=True)
+def _chol_solve_small(D, B):
+    """D⁻¹ B for a small SPD D (r, r) and B (r, p), by Cholesky in loops; None-free (D must be SPD)."""
+    r = D.shape[0]
+    C = np.zeros((r, r))
+    for j in range(r):
+        acc = D[j, j]
+        for k in range(j):
+            acc -= C[j, k] * C[j, k]
+        C[j, j] = math.sqrt(acc)
+        for i in range(j + 1, r):
+            acc = D[i, j]
+            for k in range(j):
+                acc -= C[i, k] * C[j, k]
+            C[i, j] = acc / C[j, j]
+    p = B.shape[1]
+    X = np.empty((r, p))
+    for c in range(p):
+        y = np.empty(r)
+        for i in range(r):
+            acc = B[i, c]
+            for k in range(i):
+                acc -= C[i, k] * y[k]
+            y[i] = acc / C[i, i]
+        for i in range(r - 1, -1, -1):
+            acc = y[i]
+            for k in range(i + 1, r):
+                acc -= C[k, i] * X[k, c]
+            X[i, c] = acc / C[i, i]
+    return X
+
+
+@njit(cache=True, nogil=True)
+def self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, threshold, lambda_max, tiny,
+                      V_out, JN_out, hN_out):
+    r"""The self-motion level :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task (docs/theory.md §6.6).
+
+    The same quantities as ``NullSpaceBasis.compute`` (Procrustes-aligned to ``V_prev``),
+    ``weighted_sigma_min`` / ``damping_from_sigma`` (λ), ``compute_extended_task_space``
+    (J_N) and ``compute_drifts`` (h_N) for free motion (no force directions), without
+    the rest of the extended task space:
+
+    * V (n, r): the least significant right singular vectors of J, rotated by the
+      polar factor of Vᵀ V_prev;
+    * λ from the smallest singular value σ of J L⁻ᵀ: λ_max √(1 − (σ/σ₀)²) below σ₀;
+    * D = Vᵀ W V, J_N = D⁻¹ (W V)ᵀ;
+    * V̇ = −J⁺_λ J̇ V (damped Moore–Penrose), u = J_N q̇_r, w = q̇_r − V u,
+      h_N = D⁻¹[V̇ᵀ W w − (W V)ᵀ V̇ u + Vᵀ Ẇ w].
+
+    Args:
+        J, Jdot: (m, n), m < n; L (n, n) the metric's lower factor (``has_L``), Wdot (n, n)
+        Ẇ (``has_Wdot``); qd_r (n,); V_prev (n, r) the previous basis; threshold σ₀,
+        lambda_max; tiny as :func:`_svd`. Outputs: V_out (n, r), JN_out (r, n), hN_out (r,).
+
+    Returns:
+        True, or False if an SVD did not converge or the polar factor is degenerate
+        (the caller then uses the reference subspace functions).
+    """
+    m, n = J.shape
+    r = n - m
+    ok, Uj, sj, Vj = _svd(J, tiny)
+    if not ok:
+        return False
+    Q = np.ascontiguousarray(Vj[:, m:])
+    # Procrustes: V = Q polar(Qᵀ V_prev)
+    P = _mm(np.ascontiguousarray(Q.T), V_prev)
+    if r == 1:
+        V = Q * (1.0 if P[0, 0] >= 0.0 else -1.0)
+    else:
+        okp, Up, sp, Vp = _svd(P, tiny)
+        if not okp or sp[r - 1] <= 0.0:
+            return False
+        V = _mm(Q, _mm(Up, np.ascontiguousarray(Vp.T)))
+    # λ from the weighted σ_min
+    A = _whiten(J, L) if has_L else J
+    okw, Uw, sw, Vw = _svd(A, tiny)
+    if not okw:
+        return False
+    sigma = sw[m - 1]
+    lam = 0.0
+    if sigma < threshold:
+        lam = lambda_max * math.sqrt(1.0 - (sigma / threshold) ** 2)
+    lam2 = lam * lam
+    # W V, D, J_N
+    if has_L:
+        W = _mm(L, np.ascontiguousarray(L.T))
+        for i in range(n):
+            for j in range(i + 1, n):
+                a = 0.5 * (W[i, j] + W[j, i])
+                W[i, j] = a
+                W[j, i] = a
+        WV = _mm(W, V)
+    else:
+        W = np.eye(n)
+        WV = V.copy()
+    D = _mm(np.ascontiguousarray(V.T), WV)
+    JN = _chol_solve_small(D, np.ascontiguousarray(WV.T))
+    # V̇ = −J⁺_λ (J̇ V), J⁺_λ = V_j diag(s / (s² + λ²)) U_jᵀ
+    JdV = _mm(Jdot, V)
+    Vdot = np.zeros((n, r))
+    for i in range(m):
+        s = sj[i]
+        if s <= 0.0 or (lam2 == 0.0 and s <= tiny * sj[0]):
+            continue
+        g = s / (s * s + lam2)
+        for c in range(r):
+            acc = 0.0
+            for k in range(m):
+                acc += Uj[k, i] * JdV[k, c]
+            acc *= g
+            for j in range(n):
+                Vdot[j, c] -= Vj[j, i] * acc
+    u = _mv(JN, qd_r)
+    w = qd_r - _mv(V, u)
+    rhs = _mtv(Vdot, _mv(W, w)) - _mtv(WV, _mv(Vdot, u))
+    if has_Wdot:
+        rhs = rhs + _mtv(V, _mv(Wdot, w))
+    h = _chol_solve_small(D, rhs.reshape((r, 1)))
+    V_out[:, :] = V
+    JN_out[:, :] = JN
+    for i in range(r):
+        hN_out[i] = h[i, 0]
+    return True

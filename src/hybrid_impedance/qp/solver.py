@@ -488,18 +488,13 @@ class PriorityQP:
             sol = self._kernel(A, b, w, offs, L, lb, ub, G, l, u)
             if sol is not None:
                 return sol
-        data = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], np.sqrt(w[offs[k] : offs[k + 1]]))
-                for k in range(len(self._levels))]
-        if L is None:
-            Wm = eye(self._n)
-        else:
-            Wm = L @ L.T
-            Wm = 0.5 * (Wm + Wm.T)
-        if lb is not None and ub is None:
-            ub = np.full(self._n, np.inf)
-        if ub is not None and lb is None:
-            lb = np.full(self._n, -np.inf)
-        return self._solve_checked(data, L, Wm, _Constraints(lb, ub, G, l, u))
+        # ProxQP's turn (rare): the inputs go through the public checks, so that a non-finite
+        # value raises NonFiniteError exactly as from solve()
+        levels = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], w[offs[k] : offs[k + 1]])
+                  for k in range(len(self._levels))]
+        data = self._rows(levels)
+        Lf, Wm = self._metric(None if L is None else (L, True))
+        return self._solve_checked(data, Lf, Wm, self._constraints(lb, ub, G, l, u))
 
     def _solve_checked(self, data, L, Wm, cons: _Constraints) -> StackSolution:
         """The reference solve on validated inputs (ProxQP where the closed form fails)."""
