@@ -139,3 +139,74 @@ def test_joint_bounds_kernel_equals_reference():
         kern.joint_bounds(q, v, lo, hi, vm, T, Tv, lb, ub)
         np.testing.assert_array_equal(lb, ref.lb)
         np.testing.assert_array_equal(ub, ref.ub)
+
+
+# -- the controllers' compiled pieces against their reference computations ---------------------------
+
+def _panda_case():
+    import hybrid_impedance as hi
+    from hybrid_impedance import tasks as T
+
+    R = hi.load_robot("panda")
+    q0 = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
+    main = T.HybridTask(R, kind="pose", selection=(1, 1, 0, 1, 1, 1), force=(0, 0, -10, 0, 0, 0),
+                        mass=[2, 2, 2, 0.2, 0.2, 0.2], damping=[60, 60, 200, 6, 6, 6],
+                        stiffness=[400, 400, 0, 40, 40, 40])
+    return hi, R, q0, main, [[T.PostureTask(q0)]]
+
+
+@pytest.mark.parametrize("metric", ["H", "I"])
+def test_self_motion_level_kernel_equals_reference(metric):
+    hi, R, q0, main, extra = _panda_case()
+    from hybrid_impedance.controllers.ahic import cholesky_lower
+
+    ctrl = hi.AHICSelfMotion(R, main, extra, metric=metric)
+    rng = np.random.default_rng(2)
+    q = q0.copy()
+    ctrl.compute(0.0, q, np.zeros(7), np.array([0, 0, -10.0]))  # the first step: the reference, canonical V
+    for k in range(1, 30):
+        q = q + 0.01 * rng.standard_normal(7)
+        v = 0.3 * rng.standard_normal(7)
+        st = hi.RobotState(R, q, v)
+        qd_r = 0.2 * rng.standard_normal(7)
+        prev = ctrl._V_sm.copy()
+        J_N, b_N = ctrl._self_motion_rows(st, qd_r, cholesky_lower(st.H))
+        V_fast = ctrl._V_sm.copy()
+        ctrl._V_sm = prev
+        J_ref, b_ref, _ = ctrl._self_motion_level(st, qd_r)
+        np.testing.assert_allclose(ctrl._V_sm, V_fast, atol=1e-10)
+        np.testing.assert_allclose(J_N, J_ref, rtol=1e-9, atol=1e-9 * np.abs(J_ref).max())
+        np.testing.assert_allclose(b_N, b_ref, rtol=1e-8, atol=1e-9 * (1 + np.abs(b_ref).max()))
+
+
+@pytest.mark.parametrize("friction", [False, True])
+def test_adaptive_torque_affine_equals_regressor_form(friction):
+    hi, R, q0, main, extra = _panda_case()
+    wrong = R.with_scaled_inertia([1.3, 0.8, 1.1, 0.9, 1.2, 0.7, 1.05])
+    ctrl = hi.AdaptiveAHIC(wrong, main, extra, friction=friction)
+    rng = np.random.default_rng(4)
+    q, v = q0.copy(), np.zeros(7)
+    for k in range(20):
+        ctrl.compute(0.002 * k, q, v, np.array([0, 0, -10.0]))
+        q = q + 0.002 * v
+        v = v + 0.05 * rng.standard_normal(7)
+        st = hi.RobotState(wrong, q, v)
+        qd_r = 0.2 * rng.standard_normal(7)
+        G, c = ctrl._torque_affine(st, qd_r)
+        G_ref, c_ref = ctrl._torque_affine_reference(st, qd_r)
+        np.testing.assert_allclose(G, G_ref, rtol=1e-10, atol=1e-11)
+        np.testing.assert_allclose(c, c_ref, rtol=1e-10, atol=1e-10)
+    assert not np.array_equal(ctrl.estimates[:70], ctrl.a0)  # the estimates moved
+
+
+def test_pseudo_inertia_kernel_matches_pinocchio():
+    import pinocchio as pin
+
+    rng = np.random.default_rng(8)
+    pi = rng.standard_normal(10 * 200)
+    pi[::10] = np.abs(pi[::10]) + 0.1
+    ok = np.empty(200, dtype=np.bool_)
+    kern.pseudo_inertia_above(pi, 1e-8, ok)
+    for b in range(200):
+        Jm = pin.PseudoInertia.FromDynamicParameters(pi[10 * b : 10 * b + 10]).toMatrix()
+        assert ok[b] == (np.linalg.eigvalsh(Jm).min() > 1e-8)

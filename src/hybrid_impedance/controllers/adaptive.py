@@ -34,7 +34,12 @@ def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
     parameters rebuilt. Consistent parameters are returned unchanged.
     """
     out = np.array(pi, dtype=float)
-    for b in range(out.size // 10):
+    from ..qp import _kernels
+
+    nb = out.size // 10
+    ok = np.empty(nb, dtype=np.bool_)
+    _kernels.pseudo_inertia_above(out, float(eps), ok)  # the bodies clearly inside the set stay as they are
+    for b in np.flatnonzero(~ok).tolist():
         seg = out[10 * b : 10 * b + 10]
         Jm = pin.PseudoInertia.FromDynamicParameters(seg).toMatrix()
         w, U = np.linalg.eigh(0.5 * (Jm + Jm.T))
@@ -78,6 +83,11 @@ class AdaptiveAHIC(AHICSelfMotion):
         self.sigma = positive("sigma", sigma, allow_zero=True)
         self.dead_zone = positive("dead_zone", dead_zone, allow_zero=True)
         self._a0_full = a0
+        # a copy of the model holding the current estimates: H(â), g(â), C(â) by CRBA/RNEA
+        self._model_hat = pin.Model(robot.model)
+        self._data_hat = self._model_hat.createData()
+        self._hat_values: np.ndarray | None = None
+        self._zero = np.zeros(robot.nv)
         self.reset()
 
     def reset(self) -> None:
@@ -86,7 +96,39 @@ class AdaptiveAHIC(AHICSelfMotion):
             self.estimates = self._a0_full.copy()
         self._t_adapt: float | None = None
 
+    def _hat(self) -> tuple[pin.Model, pin.Data]:
+        """The model with the body estimates â as its inertias (updated when they change)."""
+        a = self.estimates[: self.a0.size]
+        if self._hat_values is None or not np.array_equal(a, self._hat_values):
+            model = self._model_hat
+            for i in range(1, model.njoints):
+                model.inertias[i] = pin.Inertia.FromDynamicParameters(a[10 * (i - 1) : 10 * i])
+            self._hat_values = a.copy()
+        return self._model_hat, self._data_hat
+
     def _torque_affine(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """τ = Y_SL(q̇_r, q̈_r) â − K_D s + Jᵀ F is affine in q̈_r with the *estimated* inertia:
+        G = H(â), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F, evaluated by CRBA and RNEA on the model
+        holding â (Y(q, v, a) â = RNEA(â; q, v, a), linear in the parameters): by polarisation
+        Y_SL(q̇_r, 0) â = g + ½[n(q̇ + q̇_r) − n(q̇) − n(q̇_r) + g] with n(w) = RNEA(â; q, w, 0),
+        plus the friction estimates at q̇. :meth:`_torque_affine_reference` is the regressor form."""
+        model, data = self._hat()
+        q, v, zero = st.q, st.v, self._zero
+        g = pin.rnea(model, data, q, zero, zero)
+        n_sum = pin.rnea(model, data, q, v + qd_r, zero)
+        n_v = pin.rnea(model, data, q, v, zero)
+        n_r = pin.rnea(model, data, q, qd_r, zero)
+        c = g + 0.5 * (n_sum - n_v - n_r + g)
+        if self.estimate_friction:
+            n, nb = self.robot.nv, self.a0.size
+            a = self.estimates
+            c = c + a[nb : nb + n] * v + a[nb + n :] * np.sign(v)
+        M = pin.crba(model, data, q)
+        H_hat = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+        c = c - self._damping(st, st.v - qd_r) + self._ff
+        return H_hat, c
+
+    def _torque_affine_reference(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """τ = Y_SL(q̇_r, q̈_r) â − K_D s + Jᵀ F is affine in q̈_r with the *estimated* inertia:
         G = H(â) (columns Y(q, 0, e_i) â − g(â)), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F."""
         n = self.robot.nv
@@ -131,9 +173,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         self.estimates = new
 
     def _step(self, t, st, rows, ref, s, tau, elapsed) -> ControlStep:
-        base = super()._step(t, st, rows, ref, s, tau, elapsed)
-        extras = dict(base.extras)
-        extras["a_hat"] = self.estimates.copy()
-        extras["masses"] = self.estimates[: self.a0.size : 10].copy()
-        return ControlStep(t=base.t, tau=base.tau, errors=base.errors, force_desired=base.force_desired,
-                           extras=extras, events=base.events)
+        base = super()._step(t, st, rows, ref, s, tau, elapsed)  # a fresh step: extend its extras in place
+        base.extras["a_hat"] = self.estimates.copy()
+        base.extras["masses"] = self.estimates[: self.a0.size : 10].copy()
+        return base

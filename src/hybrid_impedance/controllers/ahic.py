@@ -173,7 +173,7 @@ class TaskStack:
         if not As:
             z = np.zeros(0)
             return np.zeros((0, self.robot.nv)), z, z, np.array(offs, dtype=np.int64)
-        return np.vstack(As), np.concatenate(bs), np.concatenate(ws), np.array(offs, dtype=np.int64)
+        return np.concatenate(As), np.concatenate(bs), np.concatenate(ws), np.array(offs, dtype=np.int64)
 
     def _joint_bounds(self, st: RobotState, horizon: float) -> tuple[np.ndarray, np.ndarray]:
         """(lb, ub) of :func:`joint_acceleration_bounds` for the robot's limits: validated by the
@@ -192,7 +192,7 @@ class TaskStack:
         T = float(horizon)
         n = self.robot.nv
         lb, ub = np.empty(n), np.empty(n)
-        _kernels.joint_bounds(np.ascontiguousarray(st.q), np.ascontiguousarray(st.v), *self._bounds_args, T, T, lb, ub)
+        _kernels.joint_bounds(st.q, st.v, *self._bounds_args, T, T, lb, ub)
         return lb, ub
 
     def _solve_fast(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:
@@ -346,5 +346,11 @@ class AHIC(ControllerBase):
                 fd[idx] = -task.f_d * task.surface.normal
         events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
         out = object.__new__(ControlStep)  # the frozen dataclass without its __init__ (trusted fields)
-        out.__dict__.update(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
+        d = out.__dict__
+        d["t"] = t
+        d["tau"] = tau
+        d["errors"] = errors
+        d["force_desired"] = fd
+        d["extras"] = extras
+        d["events"] = events
         return out

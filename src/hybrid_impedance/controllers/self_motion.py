@@ -265,10 +265,9 @@ class AHICSelfMotion(AHIC):
 
         r = n - m
         V, J_N, h_N = np.empty((n, r)), np.empty((r, n)), np.empty(r)
-        c = np.ascontiguousarray
         H_metric = self.stack.metric == "H"
-        ok = _kernels.self_motion_level(c(J), c(Jdot), L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
-                                        c(qd_r), c(prev), 1e-3, 0.05, 1e-11, V, J_N, h_N)
+        ok = _kernels.self_motion_level(J, Jdot, L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
+                                        qd_r, prev, 1e-3, 0.05, 1e-11, V, J_N, h_N)
         if not ok:  # pragma: no cover - a non-converged Jacobi sweep
             lev = self._self_motion_level(st, qd_r)
             return lev[0], lev[1]

@@ -552,3 +552,42 @@ def self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, threshold
     for i in range(r):
         hN_out[i] = h[i, 0]
     return True
+
+
+@njit(cache=True, nogil=True)
+def pseudo_inertia_above(pi, eps, ok):
+    r"""ok[b] = whether body b's pseudo-inertia 𝒥 − eps·I is positive definite (Cholesky of the 4×4).
+
+    𝒥 = [[Σ, h], [hᵀ, m]], Σ = ½ tr(I) 𝟙 − I, from the 10 parameters
+    (m, h_x, h_y, h_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz) of each body
+    (``pinocchio.PseudoInertia.FromDynamicParameters``): the fast test of
+    :func:`~hybrid_impedance.controllers.project_consistent`, which projects only the
+    bodies that fail it.
+    """
+    nb = pi.shape[0] // 10
+    J = np.empty((4, 4))
+    C = np.empty((4, 4))
+    for b in range(nb):
+        o = 10 * b
+        m, hx, hy, hz = pi[o], pi[o + 1], pi[o + 2], pi[o + 3]
+        ixx, ixy, iyy, ixz, iyz, izz = pi[o + 4], pi[o + 5], pi[o + 6], pi[o + 7], pi[o + 8], pi[o + 9]
+        half = 0.5 * (ixx + iyy + izz)
+        J[0, 0], J[0, 1], J[0, 2], J[0, 3] = half - ixx, -ixy, -ixz, hx
+        J[1, 0], J[1, 1], J[1, 2], J[1, 3] = -ixy, half - iyy, -iyz, hy
+        J[2, 0], J[2, 1], J[2, 2], J[2, 3] = -ixz, -iyz, half - izz, hz
+        J[3, 0], J[3, 1], J[3, 2], J[3, 3] = hx, hy, hz, m
+        good = True
+        for j in range(4):
+            acc = J[j, j] - eps
+            for k in range(j):
+                acc -= C[j, k] * C[j, k]
+            if not acc > 0.0:
+                good = False
+                break
+            C[j, j] = math.sqrt(acc)
+            for i in range(j + 1, 4):
+                acc = J[i, j]
+                for k in range(j):
+                    acc -= C[i, k] * C[j, k]
+                C[i, j] = acc / C[j, j]
+        ok[b] = good

@@ -473,11 +473,22 @@ class PriorityQP:
         results = []
         for name, r, e in zip(self._names, res.tolist(), eps.tolist(), strict=True):
             lev = new(LevelResult)
-            lev.__dict__.update(name=name, status="solved", residual=r, solve_time=share, iterations=0, damping=e,
-                                used_qp=False, feasible=True)
+            d = lev.__dict__
+            d["name"] = name
+            d["status"] = "solved"
+            d["residual"] = r
+            d["solve_time"] = share
+            d["iterations"] = 0
+            d["damping"] = e
+            d["used_qp"] = False
+            d["feasible"] = True
             results.append(lev)
         sol = new(StackSolution)
-        sol.__dict__.update(x=x, levels=tuple(results), feasible=True, best_effort=False)
+        d = sol.__dict__
+        d["x"] = x
+        d["levels"] = tuple(results)
+        d["feasible"] = True
+        d["best_effort"] = False
         return sol
 
     def _solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:

@@ -347,13 +347,12 @@ class PostureTask(GradientTask):
 
     def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
         cls = type(self)
-        if cls.gradient is not PostureTask.gradient or cls.value is not PostureTask.value:
+        if (cls.gradient is not PostureTask.gradient or cls.value is not PostureTask.value
+                or self.posture.shape != state.q.shape or state.q.shape != state.v.shape):
             return super()._kinematics_chol(state, t, L)
         from ..qp import _kernels
 
         n = state.robot.nv
         qdd0 = np.empty(n)
-        c = np.ascontiguousarray
-        w = _kernels.posture_step(L, c(state.q), c(self.posture, dtype=float), c(state.v), self.gain, self.damping,
-                                  qdd0)
+        w = _kernels.posture_step(L, state.q, self.posture, state.v, self.gain, self.damping, qdd0)
         return _kinematics(np.array([w]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})

@@ -88,15 +88,27 @@ def _kinematics(z, J, drift, zdot, force_jacobian=None, extras=None) -> TaskKine
     """A :class:`TaskKinematics` built without the frozen dataclass's ``__init__`` (the same
     object, several times cheaper: the hot path builds a few per step); trusted fields."""
     k = _new(TaskKinematics)
-    k.__dict__.update(z=z, J=J, drift=drift, zdot=zdot, force_jacobian=force_jacobian,
-                      extras={} if extras is None else extras)
+    d = k.__dict__
+    d["z"] = z
+    d["J"] = J
+    d["drift"] = drift
+    d["zdot"] = zdot
+    d["force_jacobian"] = force_jacobian
+    d["extras"] = {} if extras is None else extras
     return k
 
 
 def _task_rows(name, A, b, weights, kin, target, force) -> TaskRows:
     """A :class:`TaskRows` built without the frozen dataclass's ``__init__`` (see :func:`_kinematics`)."""
     r = _new(TaskRows)
-    r.__dict__.update(name=name, A=A, b=b, weights=weights, kin=kin, target=target, force=force)
+    d = r.__dict__
+    d["name"] = name
+    d["A"] = A
+    d["b"] = b
+    d["weights"] = weights
+    d["kin"] = kin
+    d["target"] = target
+    d["force"] = force
     return r
 
 

@@ -206,11 +206,11 @@ class HybridTask(Task):
         if self._Mdiag is not None:
             from ..qp import _kernels
 
-            c = np.ascontiguousarray
+            c = np.asarray
             out = np.empty(self.m)
-            _kernels.hybrid_target(self.B, self.K, sel, self._free, self._Mdiag, E, c(v, dtype=float),
-                                   c(a, dtype=float), c(kin.zdot, dtype=float), c(kin.z, dtype=float),
-                                   c(self.desired_force(t)), c(forces[0]) if forces.size else _NO_FORCE, out)
+            _kernels.hybrid_target(self.B, self.K, sel, self._free, self._Mdiag, E, c(v, float), c(a, float),
+                                   c(kin.zdot, float), c(kin.z, float), self.desired_force(t),
+                                   forces[0] if forces.size else _NO_FORCE, out)
             return out
         F_e = E @ forces[0] if forces.size else np.zeros(self.m)
         rhs = (self.B @ (sel * (E @ v) - kin.zdot) + self.K @ (sel * -kin.z)
