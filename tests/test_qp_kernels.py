@@ -66,10 +66,11 @@ def test_kernel_reports_fallback_and_inconsistency():
     offs = np.array([0, n], dtype=np.int64)
     args = (np.zeros((1, 1)), False, np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
     tail = (np.zeros((0, n)), np.zeros(0), np.zeros(0), 1e-9, 1e-8, 1e-8)
+    from hybrid_impedance.qp.solver import svd_cache
 
     def run(lb, ub):
         x, eps, res = np.empty(n), np.empty(1), np.empty(1)
-        return kern.closed_form_stack(A, b, w, offs, *args, True, lb, ub, *tail, x, eps, res), x, res
+        return kern.closed_form_stack(A, b, w, offs, *args, True, lb, ub, *tail, x, eps, res, *svd_cache(n)), x, res
 
     assert run(-np.ones(n), np.ones(n))[0] == kern.FALLBACK  # x = 10 leaves the box: ProxQP's job
     assert run(np.ones(n), -np.ones(n))[0] == kern.INCONSISTENT
@@ -119,6 +120,27 @@ def test_trusted_entry_equals_public_solve():
         assert [lev.used_qp for lev in got.levels] == [lev.used_qp for lev in ref.levels]
 
 
+def test_svd_cache_returns_the_same_decomposition():
+    from hybrid_impedance.qp.solver import svd_cache
+
+    rng = np.random.default_rng(9)
+    cache = svd_cache(7)
+    A = rng.standard_normal((6, 7))
+    first = kern._svd_cached(A, 1e-11, *cache)
+    assert cache[4][0] == 1
+    again = kern._svd_cached(A.copy(), 1e-11, *cache)  # a hit: equal bits
+    for x, y in zip(first[1:], again[1:], strict=True):
+        np.testing.assert_array_equal(x, y)
+    B = A.copy()
+    B[2, 3] += 1e-15
+    other = kern._svd_cached(B, 1e-11, *cache)  # a miss: recomputed and stored
+    np.testing.assert_array_equal(other[2], kern._svd(B, 1e-11)[2])
+    np.testing.assert_array_equal(cache[0][:6], B)
+    big = rng.standard_normal((20, 7))  # larger than the buffers: computed, not stored
+    np.testing.assert_array_equal(kern._svd_cached(big, 1e-11, *cache)[2], kern._svd(big, 1e-11)[2])
+    np.testing.assert_array_equal(cache[0][:6], B)
+
+
 def test_joint_bounds_kernel_equals_reference():
     rng = np.random.default_rng(11)
     for _ in range(300):
@@ -164,7 +186,7 @@ def test_self_motion_level_kernel_equals_reference(metric):
     rng = np.random.default_rng(2)
     q = q0.copy()
     ctrl.compute(0.0, q, np.zeros(7), np.array([0, 0, -10.0]))  # the first step: the reference, canonical V
-    for k in range(1, 30):
+    for _ in range(1, 30):
         q = q + 0.01 * rng.standard_normal(7)
         v = 0.3 * rng.standard_normal(7)
         st = hi.RobotState(R, q, v)

@@ -13,11 +13,14 @@ the estimates projected after each update onto the physically consistent set
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
 from .._validation import as_gain, positive
 from ..model import RobotModel, RobotState
+from ..qp import _kernels
 from .base import ControlStep
 from .self_motion import AHICSelfMotion, References
 
@@ -34,8 +37,6 @@ def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
     parameters rebuilt. Consistent parameters are returned unchanged.
     """
     out = np.array(pi, dtype=float)
-    from ..qp import _kernels
-
     nb = out.size // 10
     ok = np.empty(nb, dtype=np.bool_)
     _kernels.pseudo_inertia_above(out, float(eps), ok)  # the bodies clearly inside the set stay as they are
@@ -159,7 +160,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         t = self._t_now
         dt = 0.0 if self._t_adapt is None else max(t - self._t_adapt, 0.0)
         self._t_adapt = t
-        if float(np.linalg.norm(s)) < self.dead_zone:
+        if math.sqrt(float(s @ s)) < self.dead_zone:
             rate = np.zeros_like(self.estimates)
         else:
             rate = -self.Gamma @ (Y.T @ s)

@@ -22,7 +22,7 @@ from scipy.linalg import lapack
 from .._validation import positive
 from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
-from ..qp import LevelSpec, PriorityQP, StackSolution, joint_acceleration_bounds, torque_limit_rows
+from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
 from ..subspaces import Metric
 from ..tasks import HybridTask, Task, TaskContext, TaskRows
 from .base import ControllerBase, ControlStep, Safety
@@ -179,16 +179,13 @@ class TaskStack:
         """(lb, ub) of :func:`joint_acceleration_bounds` for the robot's limits: validated by the
         public function the first time (and whenever the limits change), then the compiled kernel."""
         R = self.robot
-        key = (R.q_min, R.q_max, R.v_max, horizon)
         old = self._bounds_key
-        if old is None or old[3] != horizon or any(a is not b for a, b in zip(key[:3], old[:3], strict=True)):
+        if old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max or old[3] != horizon:
             b = joint_acceleration_bounds(st.q, st.v, R.q_min, R.q_max, R.v_max, horizon=horizon)
             c = np.ascontiguousarray
-            self._bounds_key = key
+            self._bounds_key = (R.q_min, R.q_max, R.v_max, horizon)
             self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float))
             return b.lb, b.ub
-        from ..qp import _kernels
-
         T = float(horizon)
         n = self.robot.nv
         lb, ub = np.empty(n), np.empty(n)
@@ -321,9 +318,9 @@ class AHIC(ControllerBase):
             err = main.error(st, t)
         if main.S is not main._S_src or main.M is not main._M_src:
             main._derive()
-        free = main._sel == 0
-        F_e = main.measured_force(forces)
-        force_err = np.where(free, main.desired_force(t) - F_e, np.nan)
+        free = main._force_axes
+        force_err = main.desired_force(t) - main.measured_force(forces)
+        force_err[~free] = np.nan  # np.where(S == 0, F_d − F_e, nan)
         errors = {"main": err, "main_force": force_err, **errors}
         extras: dict[str, object] = {
             "qp_feasible": float(sol.feasible), "qp_best_effort": float(sol.best_effort), "solve_time": elapsed,
@@ -339,7 +336,7 @@ class AHIC(ControllerBase):
             extras[k_qp] = float(lev.used_qp)
             extras[k_ok] = float(lev.status == "solved")
         fd = np.full((max(forces.shape[0], 1), 3), np.nan)
-        if free.any():
+        if main._any_force:
             fd[0] = main.desired_force_world(t)
         for idx, task in fd_rows:
             if idx < fd.shape[0]:

@@ -27,13 +27,13 @@ from scipy.linalg import lapack
 
 from .._validation import as_gain, positive
 from ..model import RobotModel, RobotState
-from ..qp import LevelSpec, PriorityQP, StackSolution, joint_acceleration_bounds, torque_limit_rows
+from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels
 from ..subspaces import (
     Metric,
     NullSpaceBasis,
     compute_drifts,
-    compute_null_space_basis,
     compute_extended_task_space,
+    compute_null_space_basis,
     damping_from_sigma,
     weighted_sigma_min,
 )
@@ -146,6 +146,9 @@ class AHICSelfMotion(AHIC):
         acc_specs = [*specs, LevelSpec("self_motion")]
         self._acc_solver = PriorityQP(robot.nv, acc_specs, on_infeasible=on_infeasible)  # type: ignore[arg-type]
         self._null = NullSpaceBasis("J_e")
+        # one SVD cache for both stacks and the self-motion level: they whiten the same main-task rows
+        self._svd_cache = self._vel_solver._svd_cache
+        self._acc_solver._svd_cache = self._svd_cache
         self._levels = levels
         self.reset()
 
@@ -261,13 +264,11 @@ class AHICSelfMotion(AHIC):
         if n == m or prev is None or prev.shape != (n, n - m):
             lev = self._self_motion_level(st, qd_r)
             return lev[0], lev[1]
-        from ..qp import _kernels
-
         r = n - m
         V, J_N, h_N = np.empty((n, r)), np.empty((r, n)), np.empty(r)
         H_metric = self.stack.metric == "H"
         ok = _kernels.self_motion_level(J, Jdot, L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
-                                        qd_r, prev, 1e-3, 0.05, 1e-11, V, J_N, h_N)
+                                        qd_r, prev, 1e-3, 0.05, 1e-11, V, J_N, h_N, *self._svd_cache)
         if not ok:  # pragma: no cover - a non-converged Jacobi sweep
             lev = self._self_motion_level(st, qd_r)
             return lev[0], lev[1]

@@ -162,20 +162,24 @@ def _svd(A, tiny):
     floor = tiny * tiny * total
     tol = max(m, 1) * 2.220446049250313e-16
     ok = False
+    sq = np.empty(d)  # squared column norms: exact at the start of a sweep, updated by each rotation
     for _sweep in range(60):
         rotated = False
+        for i in range(d):
+            acc = 0.0
+            for k in range(m):
+                acc += W[k, i] * W[k, i]
+            sq[i] = acc
         for i in range(d - 1):
             for j in range(i + 1, d):
-                alpha = 0.0
-                beta = 0.0
+                alpha = sq[i]
+                beta = sq[j]
+                if alpha <= floor or beta <= floor:
+                    continue
                 gamma = 0.0
                 for k in range(m):
-                    wi = W[k, i]
-                    wj = W[k, j]
-                    alpha += wi * wi
-                    beta += wj * wj
-                    gamma += wi * wj
-                if alpha <= floor or beta <= floor or abs(gamma) <= tol * math.sqrt(alpha * beta):
+                    gamma += W[k, i] * W[k, j]
+                if abs(gamma) <= tol * math.sqrt(alpha * beta):
                     continue
                 rotated = True
                 zeta = (beta - alpha) / (2.0 * gamma)
@@ -184,6 +188,8 @@ def _svd(A, tiny):
                     t = -t
                 c = 1.0 / math.sqrt(1.0 + t * t)
                 sn = c * t
+                sq[i] = alpha - t * gamma
+                sq[j] = beta + t * gamma
                 for k in range(m):
                     wi = W[k, i]
                     wj = W[k, j]
@@ -219,8 +225,39 @@ def _svd(A, tiny):
 
 
 @njit(cache=True, nogil=True)
+def _svd_cached(A, tiny, cA, cU, cs, cV, meta):
+    """:func:`_svd` of A, reusing the last result when A is bit for bit the matrix it was computed
+    for (the velocity and acceleration stacks and the self-motion level of one step whiten the
+    same task rows): the buffers cA (p, n), cU (p, n), cs (n,), cV (n, n) and meta
+    ``[valid, m, d]`` (int64) are owned by the caller. Matrices larger than the buffers are not
+    cached. The result is the same as without the cache (a deterministic function of A).
+    """
+    m, d = A.shape
+    fits = m <= cA.shape[0] and d <= cA.shape[1]
+    if fits and meta[0] == 1 and meta[1] == m and meta[2] == d:
+        same = True
+        for i in range(m):
+            for j in range(d):
+                if A[i, j] != cA[i, j]:
+                    same = False
+                    break
+            if not same:
+                break
+        if same:
+            return True, cU[:m, :d].copy(), cs[:d].copy(), cV[:d, :d].copy()
+    ok, U, s, V = _svd(A, tiny)
+    if fits and ok:
+        cA[:m, :d] = A
+        cU[:m, :d] = U
+        cs[:d] = s
+        cV[:d, :d] = V
+        meta[0], meta[1], meta[2] = 1, m, d
+    return ok, U, s, V
+
+
+@njit(cache=True, nogil=True)
 def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, ub, G, l, u,
-                      rank_tol, margin, feas_tol, x_out, eps_out, res):
+                      rank_tol, margin, feas_tol, x_out, eps_out, res, cA, cU, cs, cV, meta):
     """The closed-form cascade (see the module docstring).
 
     Args:
@@ -234,6 +271,7 @@ def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, u
 
         x_out (n,), eps_out (K,), res (K,): filled with q̈, each level's ε and its
             unweighted residual ‖A_k q̈ − b_k‖ (valid when the status is :data:`OK`).
+        cA, cU, cs, cV, meta: the SVD cache of :func:`_svd_cached` (first level).
 
     Returns:
         status: :data:`OK`, :data:`FALLBACK` (some point needs ProxQP) or
@@ -268,7 +306,7 @@ def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, u
         Ah = _whiten(Ak, L) if has_L else Ak
         thresh = rank_tol * math.sqrt(np.sum(Ah * Ah))
         if whole:
-            ok, U, s, V = _svd(Ah, tiny)
+            ok, U, s, V = _svd_cached(Ah, tiny, cA, cU, cs, cV, meta)
             rk = bk
             y0 = y  # unused
         else:
@@ -463,7 +501,7 @@ def _chol_solve_small(D, B):
 
 @njit(cache=True, nogil=True)
 def self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, threshold, lambda_max, tiny,
-                      V_out, JN_out, hN_out):
+                      V_out, JN_out, hN_out, cA, cU, cs, cV, meta):
     r"""The self-motion level :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task (docs/theory.md §6.6).
 
     The same quantities as ``NullSpaceBasis.compute`` (Procrustes-aligned to ``V_prev``),
@@ -482,6 +520,8 @@ def self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, threshold
         J, Jdot: (m, n), m < n; L (n, n) the metric's lower factor (``has_L``), Wdot (n, n)
         Ẇ (``has_Wdot``); qd_r (n,); V_prev (n, r) the previous basis; threshold σ₀,
         lambda_max; tiny as :func:`_svd`. Outputs: V_out (n, r), JN_out (r, n), hN_out (r,).
+        cA, cU, cs, cV, meta: the SVD cache of :func:`_svd_cached` (J L⁻ᵀ is the whitened
+        main-task level the stacks of the same step have just decomposed).
 
     Returns:
         True, or False if an SVD did not converge or the polar factor is degenerate
@@ -504,7 +544,7 @@ def self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, threshold
         V = _mm(Q, _mm(Up, np.ascontiguousarray(Vp.T)))
     # λ from the weighted σ_min
     A = _whiten(J, L) if has_L else J
-    okw, Uw, sw, Vw = _svd(A, tiny)
+    okw, _, sw, _ = _svd_cached(A, tiny, cA, cU, cs, cV, meta)
     if not okw:
         return False
     sigma = sw[m - 1]

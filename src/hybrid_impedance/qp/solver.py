@@ -109,6 +109,7 @@ from scipy.linalg import blas, lapack
 from ..errors import DimensionError, InfeasibleLevel, InvalidParameter, NonFiniteError
 from ..subspaces._linalg import eye
 from ..subspaces.weighted import Metric, factor_metric
+from . import _kernels as kern
 from ._backend import EPS_ABS, MAX_ITER, QPCache
 from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, StackSolution
 
@@ -309,6 +310,8 @@ class PriorityQP:
         self._no_vec = np.zeros(0)
         self._no_box = np.zeros(self._n)
         self._no_L = np.zeros((1, 1), order="F")
+        self._eps_buf, self._res_buf = np.empty(K), np.empty(K)  # read out by tolist() after each solve
+        self._svd_cache = svd_cache(self._n)
 
     @property
     def n(self) -> int:
@@ -451,8 +454,6 @@ class PriorityQP:
         their row offsets; L the metric's lower Cholesky factor (``None``: W = I);
         lb/ub (n,) or ``None``; G (p, n), l, u (p,) or ``None``.
         """
-        from . import _kernels as kern  # numba is imported on the first solve only
-
         t0 = time.perf_counter()
         has_box = lb is not None
         if not has_box:
@@ -460,10 +461,10 @@ class PriorityQP:
         if G is None:
             G, l, u = self._no_rows, self._no_vec, self._no_vec
         K = len(self._levels)
-        x, eps, res = np.empty(self._n), np.empty(K), np.empty(K)
+        x, eps, res = np.empty(self._n), self._eps_buf, self._res_buf
         status = kern.closed_form_stack(
             A, b, w, offs, self._no_L if L is None else L, L is not None, self._dkind, self._dthr, self._dmax,
-            has_box, lb, ub, G, l, u, self.rank_tol, self.margin, FEAS_TOL, x, eps, res,
+            has_box, lb, ub, G, l, u, self.rank_tol, self.margin, FEAS_TOL, x, eps, res, *self._svd_cache,
         )
         if status != kern.OK:
             return None
@@ -796,6 +797,13 @@ class PriorityQP:
                 )
             )
         return StackSolution(x=x, levels=tuple(results), feasible=feasible, best_effort=best_effort)
+
+
+def svd_cache(n: int, rows: int | None = None) -> tuple[np.ndarray, ...]:
+    """Buffers of the compiled SVD cache (``_kernels._svd_cached``) for levels of up to ``rows``
+    (default 2n) rows on n variables; solvers and kernels of one controller may share one."""
+    p = 2 * n if rows is None else int(rows)
+    return (np.zeros((p, n)), np.zeros((p, n)), np.zeros(n), np.zeros((n, n)), np.zeros(3, dtype=np.int64))
 
 
 def _near(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

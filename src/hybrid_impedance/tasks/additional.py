@@ -26,6 +26,7 @@ from scipy.linalg import lapack
 from .._validation import as_vector, positive
 from ..errors import FrameNotFound, TaskDefinitionError
 from ..model import RobotModel, RobotState
+from ..qp import _kernels
 from ..sim.contacts import Plane, Sphere
 from .base import Task, TaskKinematics, _kinematics
 
@@ -350,8 +351,6 @@ class PostureTask(GradientTask):
         if (cls.gradient is not PostureTask.gradient or cls.value is not PostureTask.value
                 or self.posture.shape != state.q.shape or state.q.shape != state.v.shape):
             return super()._kinematics_chol(state, t, L)
-        from ..qp import _kernels
-
         n = state.robot.nv
         qdd0 = np.empty(n)
         w = _kernels.posture_step(L, state.q, self.posture, state.v, self.gain, self.damping, qdd0)

@@ -20,6 +20,7 @@ import pinocchio as pin
 from .._validation import as_gain, as_matrix, as_vector
 from ..errors import TaskDefinitionError
 from ..model import RobotModel, RobotState
+from ..qp import _kernels
 from ..trajectories import Constant, Trajectory
 from .base import Task, TaskKinematics, _kinematics
 
@@ -109,6 +110,8 @@ class HybridTask(Task):
         self._S_src, self._M_src = self.S, self.M
         self._sel = np.diag(self.S).copy()
         self._free = 1.0 - self._sel
+        self._force_axes = self._sel == 0
+        self._any_force = bool(self._force_axes.any())
         M = self.M
         self._Mdiag = np.diag(M).copy() if np.count_nonzero(M - np.diag(np.diag(M))) == 0 else None
 
@@ -188,13 +191,10 @@ class HybridTask(Task):
 
     def desired_force_world(self, t: float) -> np.ndarray:
         """(3,) desired tip force in the world on the force-controlled axes (for logs)."""
-        fc = (np.eye(self.m) - self.S) @ self.desired_force(t)
-        world = self._T.T @ fc
-        out = np.zeros(3)
-        for i, r in enumerate(self.task_rows):
-            if r < 3:
-                out[r] = world[i]
-        return out
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        # (I − S) F_d rotated to the world, its position rows scattered into x, y, z: Eᵀ = Pᵀ Tᵀ
+        return self._E.T @ (self._free * self.desired_force(t))
 
     def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
         """CTA (docs/theory.md §5.2)."""
@@ -204,8 +204,6 @@ class HybridTask(Task):
         _, v, a = self._traj(t)  # type: ignore[misc]
         E = self._E
         if self._Mdiag is not None:
-            from ..qp import _kernels
-
             c = np.asarray
             out = np.empty(self.m)
             _kernels.hybrid_target(self.B, self.K, sel, self._free, self._Mdiag, E, c(v, float), c(a, float),
