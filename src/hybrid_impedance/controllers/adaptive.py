@@ -89,6 +89,8 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._data_hat = self._model_hat.createData()
         self._hat_values: np.ndarray | None = None
         self._zero = np.zeros(robot.nv)
+        self._lower = np.tril_indices(robot.nv, -1)
+        self._gamma_src: np.ndarray | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -124,8 +126,9 @@ class AdaptiveAHIC(AHICSelfMotion):
             n, nb = self.robot.nv, self.a0.size
             a = self.estimates
             c = c + a[nb : nb + n] * v + a[nb + n :] * np.sign(v)
-        M = pin.crba(model, data, q)
-        H_hat = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+        H_hat = np.array(pin.crba(model, data, q))
+        low = self._lower
+        H_hat[low] = H_hat.T[low]  # crba fills the upper triangle: mirror it
         c = c - self._damping(st, st.v - qd_r) + self._ff
         return H_hat, c
 
@@ -160,12 +163,21 @@ class AdaptiveAHIC(AHICSelfMotion):
         t = self._t_now
         dt = 0.0 if self._t_adapt is None else max(t - self._t_adapt, 0.0)
         self._t_adapt = t
+        if self.Gamma is not self._gamma_src:  # Γ diagonal: Γ x = diag(Γ) * x exactly
+            G = self.Gamma
+            self._gamma_src = G
+            self._gamma_diag = np.diag(G).copy() if np.count_nonzero(G - np.diag(np.diag(G))) == 0 else None
+        gd = self._gamma_diag
+
+        def gamma(x: np.ndarray) -> np.ndarray:
+            return gd * x if gd is not None else self.Gamma @ x
+
         if math.sqrt(float(s @ s)) < self.dead_zone:
             rate = np.zeros_like(self.estimates)
         else:
-            rate = -self.Gamma @ (Y.T @ s)
+            rate = -gamma(Y.T @ s)  # = (−Γ) Yᵀ s
         if self.sigma:
-            rate -= self.sigma * (self.Gamma @ (self.estimates - self._a0_full))
+            rate -= self.sigma * gamma(self.estimates - self._a0_full)
         nb = self.a0.size
         new = self.estimates + dt * rate
         if not np.all(np.isfinite(new)):  # never let one bad step poison the estimates

@@ -186,8 +186,10 @@ class HybridTask(Task):
 
     def desired_force(self, t: float) -> np.ndarray:
         """(m,) F_d in the constraint frame."""
-        f = self.force_desired(t) if callable(self.force_desired) else self.force_desired
-        return np.asarray(f, dtype=float)
+        f = self.force_desired
+        if callable(f):
+            return np.asarray(f(t), dtype=float)
+        return f if type(f) is np.ndarray and f.dtype == np.float64 else np.asarray(f, dtype=float)
 
     def desired_force_world(self, t: float) -> np.ndarray:
         """(3,) desired tip force in the world on the force-controlled axes (for logs)."""
