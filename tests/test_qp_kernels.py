@@ -232,3 +232,71 @@ def test_pseudo_inertia_kernel_matches_pinocchio():
     for b in range(200):
         Jm = pin.PseudoInertia.FromDynamicParameters(pi[10 * b : 10 * b + 10]).toMatrix()
         assert ok[b] == (np.linalg.eigvalsh(Jm).min() > 1e-8)
+
+
+@pytest.mark.parametrize("cls", ["AHIC", "AHICSelfMotion", "AdaptiveAHIC"])
+def test_controller_fast_path_equals_reference_solves(cls):
+    """The controllers with the compiled cascade give the torques of the Python reference stack.
+
+    AHIC also on steps where tight torque limits are active (ProxQP through the trusted entry).
+    The self-motion controllers are compared on a gentle cycle where every level is in closed
+    form: with tight limits their first level runs ProxQP to ``max_iter`` (as before this fast
+    path), whose unconverged output amplifies the last-bit differences of any two computations.
+    """
+    hi, R, q0, _, _ = _panda_case()
+    from hybrid_impedance import tasks as T
+
+    limits = hi.Limits(tau_scale=0.2) if cls == "AHIC" else hi.Limits()
+
+    def make(use_kernel):
+        m = T.HybridTask(R, kind="pose", selection=(1, 1, 0, 1, 1, 1), force=(0, 0, -10, 0, 0, 0),
+                         mass=[2, 2, 2, 0.2, 0.2, 0.2], damping=[60, 60, 200, 6, 6, 6],
+                         stiffness=[400, 400, 0, 40, 40, 40])
+        c = getattr(hi, cls)(R, m, [[T.PostureTask(q0)]], limits=limits)
+        solvers = [c.stack.solver] + [getattr(c, a) for a in ("_vel_solver", "_acc_solver") if hasattr(c, a)]
+        for s in solvers:
+            s._use_kernel = use_kernel
+        return c
+
+    fast, ref = make(True), make(False)
+    rng = np.random.default_rng(6)
+    q, v = q0.copy(), np.zeros(7)
+    omega = 2 * np.pi * (1 + np.arange(7) % 3) / 1.024
+    used_qp = 0
+    for k in range(40):
+        F = np.array([0.0, 0.0, -10.0]) * (1 + 0.05 * rng.standard_normal())
+        tau_f = fast.compute(0.002 * k, q, v, F)
+        tau_r = ref.compute(0.002 * k, q, v, F)
+        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-8, atol=1e-8)
+        used_qp += any(lev.used_qp for lev in fast.last.extras["solution"].levels)
+        if cls == "AHIC":
+            q = q + 0.002 * v
+            v = v + 0.2 * rng.standard_normal(7)
+        else:
+            phase = omega * 0.002 * (k + 1) + np.arange(7)
+            q, v = q0 + 2e-3 * np.sin(phase), 2e-3 * omega * np.cos(phase)
+    if cls == "AHIC":
+        assert used_qp > 0  # the ProxQP branch of the trusted entry ran too
+
+
+def test_fast_task_rows_equal_validated_rows():
+    hi, R, q0, main, extra = _panda_case()
+    from hybrid_impedance.controllers.ahic import cholesky_lower
+    from hybrid_impedance.tasks import TaskContext
+
+    ctrl = hi.AHIC(R, main, [[extra[0][0]], [hi.tasks.JointLimitTask(R, 3, upper=-2.1, margin=0.2)]])
+    rng = np.random.default_rng(1)
+    for k in range(10):
+        q = q0 + 0.01 * rng.standard_normal(7)
+        st = hi.RobotState(R, q, 0.1 * rng.standard_normal(7))
+        ctx = TaskContext(0.01 * k, st, np.array([[0.0, 0.0, -9.0]]))
+        slow, fast = ctrl.stack.rows(ctx), ctrl.stack._rows_fast(ctx, cholesky_lower(st.H))
+        for ls, lf in zip(slow, fast, strict=True):
+            for (ts, rs, ks), (tf, rf, kf) in zip(ls, lf, strict=True):
+                assert ts is tf and (rs is None) == (rf is None)
+                np.testing.assert_allclose(kf.z, ks.z, rtol=1e-12, atol=1e-14)
+                np.testing.assert_allclose(kf.J, ks.J, rtol=1e-12, atol=1e-14)
+                if rs is not None:
+                    np.testing.assert_allclose(rf.A, rs.A, rtol=1e-12, atol=1e-14)
+                    np.testing.assert_allclose(rf.b, rs.b, rtol=1e-11, atol=1e-12)
+                    np.testing.assert_array_equal(rf.weights, rs.weights)

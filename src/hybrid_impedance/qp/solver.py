@@ -47,6 +47,14 @@ objective in q̈ with the equality rows above and the box and rows as
 inequalities: Hessian :math:`B^TB + \varepsilon_kW`, :math:`B = S_rV_r^TZ^TL^T`,
 linear term :math:`-B^TU_r^T(\hat b_k - \hat A_ky_0)`.
 
+**Compiled hot path.** The all-closed-form case (the common one in a control loop) runs as one
+compiled routine (:mod:`hybrid_impedance.qp._kernels`, numba): the same cascade, with a
+one-sided Jacobi SVD instead of LAPACK's gesdd (equal to rounding; several times faster at
+these sizes, where gesdd's set-up dominates). As soon as some point fails the feasibility
+check, the whole stack is solved again by the Python reference path described here, so
+ProxQP levels, retries and best effort are unchanged. The controllers call it through
+``_solve_trusted`` with already validated, stacked rows; ``solve`` validates first.
+
 **Limits a level presses against.** After an undamped level solved by ProxQP,
 the limits active at its optimum with a non-zero multiplier join the kept
 directions (exact: every optimum of that level satisfies them with equality, see
