@@ -300,3 +300,25 @@ def test_fast_task_rows_equal_validated_rows():
                     np.testing.assert_allclose(rf.A, rs.A, rtol=1e-12, atol=1e-14)
                     np.testing.assert_allclose(rf.b, rs.b, rtol=1e-11, atol=1e-12)
                     np.testing.assert_array_equal(rf.weights, rs.weights)
+
+
+def test_compiled_target_step_equals_step_by_step():
+    from hybrid_impedance.controllers.self_motion import TargetState
+
+    hi, R, q0, main, extra = _panda_case()
+    ctrl = hi.AHICSelfMotion(R, main, extra)
+    ctrl.compute(0.0, q0, np.zeros(7), np.array([0, 0, -10.0]))
+    rng = np.random.default_rng(3)
+    kin = main.kinematics(hi.RobotState(R, q0 + 0.01, 0.1 * np.ones(7)), 0.01)
+    forces = np.array([[0.0, 0.0, -9.0]])
+    ctrl._forces = forces
+    for _ in range(10):
+        z, zd = rng.standard_normal(6) * 0.01, rng.standard_normal(6) * 0.1
+        a = TargetState(z.copy(), zd.copy())
+        b = TargetState(z.copy(), zd.copy())
+        ctrl._targets[main.name] = a
+        _, zdd_fast = ctrl._target_kin(main, kin, 0.01, 0.002)
+        _, zdd_ref = ctrl._target_kin_steps(main, kin, b, 0.01, 0.002)
+        np.testing.assert_allclose(a.z, b.z, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(a.zdot, b.zdot, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(zdd_fast, zdd_ref, rtol=1e-12, atol=1e-12)

@@ -167,11 +167,26 @@ class AHICSelfMotion(AHIC):
         if tgt is None:  # start from the measured state (docs/theory.md §6.2)
             tgt = TargetState(np.atleast_1d(np.asarray(kin.z, float)).copy(), np.asarray(kin.zdot, float).copy())
             self._targets[task.name] = tgt
+        elif dt > 0 and type(task) is HybridTask:
+            z, zdot = tgt.z.copy(), tgt.zdot.copy()  # new arrays, as the step-by-step update makes
+            zdd = task._advance_target(z, zdot, t, dt, self._forces)
+            if zdd is not None:
+                tgt.z, tgt.zdot = z, zdot
+                return tgt, zdd
+            return self._target_kin_steps(task, kin, tgt, t, dt)
         elif dt > 0:
-            at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)  # kin at the target
-            zdd_prev = np.asarray(task.target(at, t - dt, self._forces), float)
-            tgt.zdot = tgt.zdot + dt * zdd_prev  # semi-implicit Euler at the control rate
-            tgt.z = tgt.z + dt * self._coordinate_rate(task, tgt.zdot, t)
+            return self._target_kin_steps(task, kin, tgt, t, dt)
+        at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)
+        zdd = np.asarray(task.target(at, t, self._forces), float)
+        return tgt, zdd
+
+    def _target_kin_steps(self, task: Task, kin: TaskKinematics, tgt: TargetState, t: float,
+                          dt: float) -> tuple[TargetState, np.ndarray]:
+        """The target update of :meth:`_target_kin` by the task's own :meth:`~Task.target`."""
+        at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)  # kin at the target
+        zdd_prev = np.asarray(task.target(at, t - dt, self._forces), float)
+        tgt.zdot = tgt.zdot + dt * zdd_prev  # semi-implicit Euler at the control rate
+        tgt.z = tgt.z + dt * self._coordinate_rate(task, tgt.zdot, t)
         at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)
         zdd = np.asarray(task.target(at, t, self._forces), float)
         return tgt, zdd

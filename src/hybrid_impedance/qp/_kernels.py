@@ -631,3 +631,27 @@ def pseudo_inertia_above(pi, eps, ok):
                     acc -= C[i, k] * C[j, k]
                 C[i, j] = acc / C[j, j]
         ok[b] = good
+
+
+@njit(cache=True, nogil=True)
+def hybrid_target_step(B, K, sel, free, Mdiag, E, v_prev, a_prev, Fd_prev, v_now, a_now, Fd_now, f, dt,
+                       z_t, zdot_t, zdd_out):
+    r"""One control period of a :class:`~hybrid_impedance.tasks.HybridTask`'s integrated target
+    (AHICSelfMotion's ACT, docs/theory.md §6.2), in place on (z_t, ż_t), and its CTA z̈_t at t:
+
+    ż_t ← ż_t + dt · CTA(z_t, ż_t; t − dt), z_t ← z_t + dt (ż_t − E v(t)), z̈_t = CTA(z_t, ż_t; t),
+
+    with :func:`hybrid_target` for the CTA (diagonal M) and the desired tip velocity and
+    acceleration (v, a) and force F_d at t − dt and t.
+    """
+    m = sel.shape[0]
+    zdd_prev = np.empty(m)
+    hybrid_target(B, K, sel, free, Mdiag, E, v_prev, a_prev, zdot_t, z_t, Fd_prev, f, zdd_prev)
+    for i in range(m):
+        zdot_t[i] = zdot_t[i] + dt * zdd_prev[i]
+    for i in range(m):
+        ev = 0.0
+        for k in range(3):
+            ev += E[i, k] * v_now[k]
+        z_t[i] = z_t[i] + dt * (zdot_t[i] - ev)
+    hybrid_target(B, K, sel, free, Mdiag, E, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)

@@ -218,5 +218,24 @@ class HybridTask(Task):
         acc = rhs / self._Mdiag if self._Mdiag is not None else np.linalg.solve(self.M, rhs)
         return sel * (E @ a) + acc
 
+    def _advance_target(self, z_t: np.ndarray, zdot_t: np.ndarray, t: float, dt: float,
+                        forces: np.ndarray) -> np.ndarray | None:
+        """The integrated target of AHICSelfMotion over one period, compiled (diagonal M only):
+        (z_t, ż_t) advanced in place, returns z̈_t at t; ``None`` where it does not apply (the
+        caller then uses :meth:`target` step by step, the same computation)."""
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        if self._Mdiag is None or z_t.dtype != np.float64 or zdot_t.dtype != np.float64:
+            return None
+        c = np.asarray
+        _, v0, a0 = self._traj(t - dt)  # type: ignore[misc]
+        _, v1, a1 = self._traj(t)  # type: ignore[misc]
+        out = np.empty(self.m)
+        _kernels.hybrid_target_step(self.B, self.K, self._sel, self._free, self._Mdiag, self._E, c(v0, float),
+                                    c(a0, float), self.desired_force(t - dt), c(v1, float), c(a1, float),
+                                    self.desired_force(t), forces[0] if forces.size else _NO_FORCE, float(dt),
+                                    z_t, zdot_t, out)
+        return out
+
     def force(self, kin: TaskKinematics, forces: np.ndarray) -> np.ndarray | None:
         return forces[0].copy() if forces.size else None
