@@ -25,6 +25,7 @@ from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
 from ..subspaces import Metric
 from ..tasks import HybridTask, Task, TaskContext, TaskRows
+from ..tasks.base import _context
 from .base import ControllerBase, ControlStep, Safety
 
 __all__ = ["AHIC", "DEFAULT_LIMITS", "Limits", "TaskStack"]
@@ -288,7 +289,7 @@ class AHIC(ControllerBase):
         st = self._state(q, v)
         L = cholesky_lower(st.H)
         self._forces = forces
-        ctx = TaskContext(t, st, forces)
+        ctx = _context(t, st, forces)
         rows = self.stack._rows_fast(ctx, L)
         ff = self._feedforward(rows)
         sol = self.stack._solve_fast(st, L, rows, ff)

@@ -38,7 +38,7 @@ from ..subspaces import (
     weighted_sigma_min,
 )
 from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics
-from ..tasks.base import _kinematics
+from ..tasks.base import _context, _kinematics
 from .ahic import AHIC, DEFAULT_LIMITS, Limits, cholesky_lower
 from .base import ControlStep
 
@@ -158,6 +158,7 @@ class AHICSelfMotion(AHIC):
         self._t_prev: float | None = None
         self._null.reset()
         self._V_sm: np.ndarray | None = None  # the self-motion level's null-space basis V of J
+        self._vbox: tuple = (None, None)  # (v_max, −v_max) of the velocity stack's box
 
     # -- augmented targets (ACT) ------------------------------------------
 
@@ -237,9 +238,11 @@ class AHICSelfMotion(AHIC):
         # joint velocity references never exceed the velocity limits (a nearly dependent task pair would
         # otherwise ask for hundreds of rad/s where the metric's damping threshold is not reached)
         vmax = self.robot.v_max
+        if self._vbox[0] is not vmax:
+            self._vbox = (vmax, -vmax)
         Lm = L if self.stack.metric == "H" else None
         A, b, w, offs = self.stack._stacked(vel_levels)
-        vsol = self._vel_solver._solve_trusted(A, b, w, offs, Lm, -vmax, vmax, None, None, None)
+        vsol = self._vel_solver._solve_trusted(A, b, w, offs, Lm, self._vbox[1], vmax, None, None, None)
         qd_r = vsol.x
         # acceleration level: drifts at q̇_r for the main task, at q̇ for the others (docs/theory.md §6.6)
         Jdot_qr = None
@@ -331,7 +334,7 @@ class AHICSelfMotion(AHIC):
         st = self._state(q, v)
         L = cholesky_lower(st.H)
         self._forces = forces
-        ctx = TaskContext(t, st, forces)
+        ctx = _context(t, st, forces)
         rows = self.stack._rows_fast(ctx, L)
         self._ff = self._feedforward(rows)
         ref = self.reference(t, st) if self.reference is not None else self._references(ctx, rows, L)

@@ -98,6 +98,16 @@ def _kinematics(z, J, drift, zdot, force_jacobian=None, extras=None) -> TaskKine
     return k
 
 
+def _context(t, state, forces) -> TaskContext:
+    """A :class:`TaskContext` built without the frozen dataclass's ``__init__`` (see :func:`_kinematics`)."""
+    c = _new(TaskContext)
+    d = c.__dict__
+    d["t"] = t
+    d["state"] = state
+    d["forces"] = forces
+    return c
+
+
 def _task_rows(name, A, b, weights, kin, target, force) -> TaskRows:
     """A :class:`TaskRows` built without the frozen dataclass's ``__init__`` (see :func:`_kinematics`)."""
     r = _new(TaskRows)
