@@ -322,3 +322,21 @@ def test_compiled_target_step_equals_step_by_step():
         np.testing.assert_allclose(a.z, b.z, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(a.zdot, b.zdot, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(zdd_fast, zdd_ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("friction", [False, True])
+def test_adaptive_law_regressor_equals_slotine_li(friction):
+    hi, R, q0, main, extra = _panda_case()
+    from hybrid_impedance.controllers.self_motion import References
+
+    ctrl = hi.AdaptiveAHIC(R, main, extra, friction=friction)
+    rng = np.random.default_rng(12)
+    st = hi.RobotState(R, q0, 0.3 * rng.standard_normal(7))
+    ref = References(qd_r=0.2 * rng.standard_normal(7), qdd_r=rng.standard_normal(7))
+    ctrl._ff = np.zeros(7)
+    ctrl._t_now = 0.0
+    ctrl._torque_affine(st, ref.qd_r)  # remembers the polarisation bracket for the law
+    seen = {}
+    ctrl._adapt = lambda Y, s: seen.setdefault("Y", Y)
+    ctrl._law(st, ref, st.v - ref.qd_r)
+    np.testing.assert_array_equal(seen["Y"], ctrl.regressor(st, ref))

@@ -89,6 +89,8 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._data_hat = self._model_hat.createData()
         self._hat_values: np.ndarray | None = None
         self._zero = np.zeros(robot.nv)
+        self._data_reg = robot.model.createData()  # the regressors of the law
+        self._pol: tuple | None = None
         self._lower = np.tril_indices(robot.nv, -1)
         self._gamma_src: np.ndarray | None = None
         self.reset()
@@ -111,26 +113,35 @@ class AdaptiveAHIC(AHICSelfMotion):
 
     def _torque_affine(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """τ = Y_SL(q̇_r, q̈_r) â − K_D s + Jᵀ F is affine in q̈_r with the *estimated* inertia:
-        G = H(â), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F, evaluated by CRBA and RNEA on the model
-        holding â (Y(q, v, a) â = RNEA(â; q, v, a), linear in the parameters): by polarisation
-        Y_SL(q̇_r, 0) â = g + ½[n(q̇ + q̇_r) − n(q̇) − n(q̇_r) + g] with n(w) = RNEA(â; q, w, 0),
-        plus the friction estimates at q̇. :meth:`_torque_affine_reference` is the regressor form."""
+        G = H(â) by CRBA on the model holding â (Y(q, 0, a) â − g(â) = H(â) a, linear in the
+        parameters), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F. Y_SL(q̇_r, 0) = Y₀ + ½P with the
+        polarisation bracket P = Y(q̇ + q̇_r, 0) − Y(q̇, 0) − Y(q̇_r, 0) + Y₀ (Y₀ = Y(0, 0)), kept
+        for :meth:`_law`, where Y_SL(q̇_r, q̈_r) = Y(0, q̈_r) + ½P needs one more regressor
+        (``RobotState.slotine_li_regressor``'s expression). :meth:`_torque_affine_reference` is
+        the all-regressor form."""
         model, data = self._hat()
-        q, v, zero = st.q, st.v, self._zero
-        g = pin.rnea(model, data, q, zero, zero)
-        n_sum = pin.rnea(model, data, q, v + qd_r, zero)
-        n_v = pin.rnea(model, data, q, v, zero)
-        n_r = pin.rnea(model, data, q, qd_r, zero)
-        c = g + 0.5 * (n_sum - n_v - n_r + g)
+        Y0, P = self._polarisation(st, qd_r)
+        a = self.estimates
+        nb = self.a0.size
+        c = (Y0 + 0.5 * P) @ a[:nb]
         if self.estimate_friction:
-            n, nb = self.robot.nv, self.a0.size
-            a = self.estimates
-            c = c + a[nb : nb + n] * v + a[nb + n :] * np.sign(v)
-        H_hat = np.array(pin.crba(model, data, q))
+            n = self.robot.nv
+            c = c + a[nb : nb + n] * st.v + a[nb + n :] * np.sign(st.v)
+        H_hat = np.array(pin.crba(model, data, st.q))
         low = self._lower
         H_hat[low] = H_hat.T[low]  # crba fills the upper triangle: mirror it
         c = c - self._damping(st, st.v - qd_r) + self._ff
         return H_hat, c
+
+    def _polarisation(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Y₀, P) of :meth:`_torque_affine` at this state and q̇_r (remembered for :meth:`_law`)."""
+        model, data, q, v, zero = self.robot.model, self._data_reg, st.q, st.v, self._zero
+        reg = pin.computeJointTorqueRegressor
+        Y0 = reg(model, data, q, zero, zero).copy()
+        P = (reg(model, data, q, v + qd_r, zero).copy() - reg(model, data, q, v, zero).copy()
+             - reg(model, data, q, qd_r, zero).copy() + Y0)
+        self._pol = (st, qd_r, Y0, P)
+        return Y0, P
 
     def _torque_affine_reference(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """τ = Y_SL(q̇_r, q̈_r) â − K_D s + Jᵀ F is affine in q̈_r with the *estimated* inertia:
@@ -154,7 +165,18 @@ class AdaptiveAHIC(AHICSelfMotion):
         return Y
 
     def _law(self, st: RobotState, ref: References, s: np.ndarray) -> np.ndarray:
-        Y = self.regressor(st, ref)
+        pol = self._pol
+        if pol is not None and pol[0] is st and pol[1] is ref.qd_r:
+            # Y_SL(q̇_r, q̈_r) = Y(0, q̈_r) + ½P, as RobotState.slotine_li_regressor forms it
+            zero = self._zero
+            Ya = pin.computeJointTorqueRegressor(self.robot.model, self._data_reg, st.q, zero,
+                                                 np.asarray(ref.qdd_r, float)).copy()
+            Y = Ya + 0.5 * pol[3]
+            if self.estimate_friction:
+                Y = np.hstack([Y, np.diag(st.v), np.diag(np.sign(st.v))])
+        else:
+            Y = self.regressor(st, ref)
+        self._pol = None
         tau = Y @ self.estimates - self._damping(st, s) + self._ff
         self._adapt(Y, s)
         return tau
