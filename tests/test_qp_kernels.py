@@ -165,15 +165,22 @@ def test_joint_bounds_kernel_equals_reference():
 
 # -- the controllers' compiled pieces against their reference computations ---------------------------
 
+
 def _panda_case():
     import hybrid_impedance as hi
     from hybrid_impedance import tasks as T
 
     R = hi.load_robot("panda")
     q0 = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
-    main = T.HybridTask(R, kind="pose", selection=(1, 1, 0, 1, 1, 1), force=(0, 0, -10, 0, 0, 0),
-                        mass=[2, 2, 2, 0.2, 0.2, 0.2], damping=[60, 60, 200, 6, 6, 6],
-                        stiffness=[400, 400, 0, 40, 40, 40])
+    main = T.HybridTask(
+        R,
+        kind="pose",
+        selection=(1, 1, 0, 1, 1, 1),
+        force=(0, 0, -10, 0, 0, 0),
+        mass=[2, 2, 2, 0.2, 0.2, 0.2],
+        damping=[60, 60, 200, 6, 6, 6],
+        stiffness=[400, 400, 0, 40, 40, 40],
+    )
     return hi, R, q0, main, [[T.PostureTask(q0)]]
 
 
@@ -249,9 +256,15 @@ def test_controller_fast_path_equals_reference_solves(cls):
     limits = hi.Limits(tau_scale=0.2) if cls == "AHIC" else hi.Limits()
 
     def make(use_kernel):
-        m = T.HybridTask(R, kind="pose", selection=(1, 1, 0, 1, 1, 1), force=(0, 0, -10, 0, 0, 0),
-                         mass=[2, 2, 2, 0.2, 0.2, 0.2], damping=[60, 60, 200, 6, 6, 6],
-                         stiffness=[400, 400, 0, 40, 40, 40])
+        m = T.HybridTask(
+            R,
+            kind="pose",
+            selection=(1, 1, 0, 1, 1, 1),
+            force=(0, 0, -10, 0, 0, 0),
+            mass=[2, 2, 2, 0.2, 0.2, 0.2],
+            damping=[60, 60, 200, 6, 6, 6],
+            stiffness=[400, 400, 0, 40, 40, 40],
+        )
         c = getattr(hi, cls)(R, m, [[T.PostureTask(q0)]], limits=limits)
         solvers = [c.stack.solver] + [getattr(c, a) for a in ("_vel_solver", "_acc_solver") if hasattr(c, a)]
         for s in solvers:

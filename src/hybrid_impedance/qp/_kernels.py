@@ -256,8 +256,34 @@ def _svd_cached(A, tiny, cA, cU, cs, cV, meta):
 
 
 @njit(cache=True, nogil=True)
-def closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, ub, G, l, u,
-                      rank_tol, margin, feas_tol, x_out, eps_out, res, cA, cU, cs, cV, meta):
+def closed_form_stack(
+    A,
+    b,
+    w,
+    offs,
+    L,
+    has_L,
+    dkind,
+    dthr,
+    dmax,
+    has_box,
+    lb,
+    ub,
+    G,
+    l,
+    u,
+    rank_tol,
+    margin,
+    feas_tol,
+    x_out,
+    eps_out,
+    res,
+    cA,
+    cU,
+    cs,
+    cV,
+    meta,
+):
     """The closed-form cascade (see the module docstring).
 
     Args:
@@ -500,8 +526,27 @@ def _chol_solve_small(D, B):
 
 
 @njit(cache=True, nogil=True)
-def self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, threshold, lambda_max, tiny,
-                      V_out, JN_out, hN_out, cA, cU, cs, cV, meta):
+def self_motion_level(
+    J,
+    Jdot,
+    L,
+    has_L,
+    Wdot,
+    has_Wdot,
+    qd_r,
+    V_prev,
+    threshold,
+    lambda_max,
+    tiny,
+    V_out,
+    JN_out,
+    hN_out,
+    cA,
+    cU,
+    cs,
+    cV,
+    meta,
+):
     r"""The self-motion level :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task (docs/theory.md §6.6).
 
     The same quantities as ``NullSpaceBasis.compute`` (Procrustes-aligned to ``V_prev``),
@@ -634,8 +679,9 @@ def pseudo_inertia_above(pi, eps, ok):
 
 
 @njit(cache=True, nogil=True)
-def hybrid_target_step(B, K, sel, free, Mdiag, E, v_prev, a_prev, Fd_prev, v_now, a_now, Fd_now, f, dt,
-                       z_t, zdot_t, zdd_out):
+def hybrid_target_step(
+    B, K, sel, free, Mdiag, E, v_prev, a_prev, Fd_prev, v_now, a_now, Fd_now, f, dt, z_t, zdot_t, zdd_out
+):
     r"""One control period of a :class:`~hybrid_impedance.tasks.HybridTask`'s integrated target
     (AHICSelfMotion's ACT, docs/theory.md §6.2), in place on (z_t, ż_t), and its CTA z̈_t at t:
 

@@ -446,8 +446,18 @@ class PriorityQP:
             np.cumsum([d[0].shape[0] for d in data], out=offs[1:])
             c = np.ascontiguousarray
             box = cons.box
-            sol = self._kernel(A, b, w, offs, L, c(cons.lb) if box else None, c(cons.ub) if box else None,
-                               None if cons.G is None else c(cons.G), c(cons.l), c(cons.u))
+            sol = self._kernel(
+                A,
+                b,
+                w,
+                offs,
+                L,
+                c(cons.lb) if box else None,
+                c(cons.ub) if box else None,
+                None if cons.G is None else c(cons.G),
+                c(cons.l),
+                c(cons.u),
+            )
             if sol is not None:
                 return sol
         return self._solve_checked(data, L, Wm, cons)
@@ -471,8 +481,28 @@ class PriorityQP:
         K = len(self._levels)
         x, eps, res = np.empty(self._n), self._eps_buf, self._res_buf
         status = kern.closed_form_stack(
-            A, b, w, offs, self._no_L if L is None else L, L is not None, self._dkind, self._dthr, self._dmax,
-            has_box, lb, ub, G, l, u, self.rank_tol, self.margin, FEAS_TOL, x, eps, res, *self._svd_cache,
+            A,
+            b,
+            w,
+            offs,
+            self._no_L if L is None else L,
+            L is not None,
+            self._dkind,
+            self._dthr,
+            self._dmax,
+            has_box,
+            lb,
+            ub,
+            G,
+            l,
+            u,
+            self.rank_tol,
+            self.margin,
+            FEAS_TOL,
+            x,
+            eps,
+            res,
+            *self._svd_cache,
         )
         if status != kern.OK:
             return None
@@ -510,8 +540,10 @@ class PriorityQP:
                 return sol
         # ProxQP's turn (rare): the inputs go through the public checks, so that a non-finite
         # value raises NonFiniteError exactly as from solve()
-        levels = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], w[offs[k] : offs[k + 1]])
-                  for k in range(len(self._levels))]
+        levels = [
+            (A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], w[offs[k] : offs[k + 1]])
+            for k in range(len(self._levels))
+        ]
         data = self._rows(levels)
         Lf, Wm = self._metric(None if L is None else (L, True))
         return self._solve_checked(data, Lf, Wm, self._constraints(lb, ub, G, l, u))
