@@ -24,7 +24,7 @@ from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
 from ..subspaces import Metric
-from ..tasks import HybridTask, Task, TaskContext, TaskRows
+from ..tasks import HybridTask, Task, TaskContext, TaskKinematics, TaskRows
 from ..tasks.base import _context
 from .base import ControllerBase, ControlStep, Safety
 
@@ -145,7 +145,7 @@ class TaskStack:
 
     # -- the controllers' hot path (trusted inputs) ---------------------------
 
-    def _rows_fast(self, ctx: TaskContext, L: np.ndarray) -> list[list[tuple[Task, TaskRows | None, object]]]:
+    def _rows_fast(self, ctx: TaskContext, L: np.ndarray) -> list[list[tuple[Task, TaskRows | None, TaskKinematics]]]:
         """:meth:`rows` given the lower Cholesky factor L of H (the gradient tasks' rows are Lᵀ)."""
         st, t = ctx.state, ctx.t
         out = []
@@ -190,7 +190,7 @@ class TaskStack:
         T = float(horizon)
         n = self.robot.nv
         lb, ub = np.empty(n), np.empty(n)
-        _kernels.joint_bounds(st.q, st.v, *self._bounds_args, T, T, lb, ub)
+        _kernels.joint_bounds(st.q, st.v, *self._bounds_args, T, T, lb, ub)  # type: ignore[call-arg]
         return lb, ub
 
     def _solve_fast(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:

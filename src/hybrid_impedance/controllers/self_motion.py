@@ -211,7 +211,8 @@ class AHICSelfMotion(AHIC):
         vel_levels, acc_levels = [], []
         active_names = set()
         for level in rows:
-            vel, acc = [], []
+            vel: list = []
+            acc: list = []
             for task, r, kin in level:
                 if r is None:
                     continue
