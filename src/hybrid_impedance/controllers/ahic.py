@@ -99,6 +99,7 @@ class TaskStack:
         self.solver = PriorityQP(robot.nv, specs, on_infeasible=on_infeasible)  # type: ignore[arg-type]
         self._bounds_key: tuple | None = None
         self._bounds_args: tuple = ()
+        self._tau_box: tuple = (None, None, None, None)  # (tau_max, tau_scale, −hi, hi)
 
     @property
     def tasks(self) -> list[Task]:
@@ -207,8 +208,12 @@ class TaskStack:
         if lim is not None and lim.joints:
             lb, ub = self._joint_bounds(st, lim.horizon)
         if lim is not None and lim.torques:
-            hi = lim.tau_scale * self.robot.tau_max
-            Gm, l, u = G, -hi - c, hi - c  # torque_limit_rows(G, c, hi)
+            tau_max = self.robot.tau_max
+            box = self._tau_box
+            if box[0] is not tau_max or box[1] != lim.tau_scale:
+                hi = lim.tau_scale * tau_max
+                box = self._tau_box = (tau_max, lim.tau_scale, -hi, hi)
+            Gm, l, u = G, box[2] - c, box[3] - c  # torque_limit_rows(G, c, hi): l = −hi − c, u = hi − c
         solver = self.solver if solver is None else solver
         return solver._solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u)
 
@@ -319,9 +324,8 @@ class AHIC(ControllerBase):
             err = main.error(st, t)
         if main.S is not main._S_src or main.M is not main._M_src:
             main._derive()
-        free = main._force_axes
         force_err = main.desired_force(t) - main.measured_force(forces)
-        force_err[~free] = np.nan  # np.where(S == 0, F_d − F_e, nan)
+        force_err[main._motion_axes] = np.nan  # np.where(S == 0, F_d − F_e, nan)
         errors = {"main": err, "main_force": force_err, **errors}
         extras: dict[str, object] = {
             "qp_feasible": float(sol.feasible), "qp_best_effort": float(sol.best_effort), "solve_time": elapsed,

@@ -111,6 +111,7 @@ class HybridTask(Task):
         self._sel = np.diag(self.S).copy()
         self._free = 1.0 - self._sel
         self._force_axes = self._sel == 0
+        self._motion_axes = ~self._force_axes
         self._any_force = bool(self._force_axes.any())
         M = self.M
         self._Mdiag = np.diag(M).copy() if np.count_nonzero(M - np.diag(np.diag(M))) == 0 else None
