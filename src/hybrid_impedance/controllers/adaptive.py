@@ -13,11 +13,14 @@ the estimates projected after each update onto the physically consistent set
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
 from .._validation import as_gain, positive
 from ..model import RobotModel, RobotState
+from ..qp import _kernels
 from .base import ControlStep
 from .self_motion import AHICSelfMotion, References
 
@@ -34,7 +37,10 @@ def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
     parameters rebuilt. Consistent parameters are returned unchanged.
     """
     out = np.array(pi, dtype=float)
-    for b in range(out.size // 10):
+    nb = out.size // 10
+    ok = np.empty(nb, dtype=np.bool_)
+    _kernels.pseudo_inertia_above(out, float(eps), ok)  # the bodies clearly inside the set stay as they are
+    for b in np.flatnonzero(~ok).tolist():
         seg = out[10 * b : 10 * b + 10]
         Jm = pin.PseudoInertia.FromDynamicParameters(seg).toMatrix()
         w, U = np.linalg.eigh(0.5 * (Jm + Jm.T))
@@ -78,6 +84,15 @@ class AdaptiveAHIC(AHICSelfMotion):
         self.sigma = positive("sigma", sigma, allow_zero=True)
         self.dead_zone = positive("dead_zone", dead_zone, allow_zero=True)
         self._a0_full = a0
+        # a copy of the model holding the current estimates: H(â), g(â), C(â) by CRBA/RNEA
+        self._model_hat = pin.Model(robot.model)
+        self._data_hat = self._model_hat.createData()
+        self._hat_values: np.ndarray | None = None
+        self._zero = np.zeros(robot.nv)
+        self._data_reg = robot.model.createData()  # the regressors of the law
+        self._pol: tuple | None = None
+        self._lower = np.tril_indices(robot.nv, -1)
+        self._gamma_src: np.ndarray | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -86,7 +101,49 @@ class AdaptiveAHIC(AHICSelfMotion):
             self.estimates = self._a0_full.copy()
         self._t_adapt: float | None = None
 
+    def _hat(self) -> tuple[pin.Model, pin.Data]:
+        """The model with the body estimates â as its inertias (updated when they change)."""
+        a = self.estimates[: self.a0.size]
+        if self._hat_values is None or not np.array_equal(a, self._hat_values):
+            model = self._model_hat
+            for i in range(1, model.njoints):
+                model.inertias[i] = pin.Inertia.FromDynamicParameters(a[10 * (i - 1) : 10 * i])
+            self._hat_values = a.copy()
+        return self._model_hat, self._data_hat
+
     def _torque_affine(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """τ = Y_SL(q̇_r, q̈_r) â − K_D s + Jᵀ F is affine in q̈_r with the *estimated* inertia:
+        G = H(â) by CRBA on the model holding â (Y(q, 0, a) â − g(â) = H(â) a, linear in the
+        parameters), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F. Y_SL(q̇_r, 0) = Y₀ + ½P with the
+        polarisation bracket P = Y(q̇ + q̇_r, 0) − Y(q̇, 0) − Y(q̇_r, 0) + Y₀ (Y₀ = Y(0, 0)), kept
+        for :meth:`_law`, where Y_SL(q̇_r, q̈_r) = Y(0, q̈_r) + ½P needs one more regressor
+        (``RobotState.slotine_li_regressor``'s expression). :meth:`_torque_affine_reference` is
+        the all-regressor form."""
+        model, data = self._hat()
+        Y0, P = self._polarisation(st, qd_r)
+        a = self.estimates
+        nb = self.a0.size
+        c = (Y0 + 0.5 * P) @ a[:nb]
+        if self.estimate_friction:
+            n = self.robot.nv
+            c = c + a[nb : nb + n] * st.v + a[nb + n :] * np.sign(st.v)
+        H_hat = np.array(pin.crba(model, data, st.q))
+        low = self._lower
+        H_hat[low] = H_hat.T[low]  # crba fills the upper triangle: mirror it
+        c = c - self._damping(st, st.v - qd_r) + self._ff
+        return H_hat, c
+
+    def _polarisation(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Y₀, P) of :meth:`_torque_affine` at this state and q̇_r (remembered for :meth:`_law`)."""
+        model, data, q, v, zero = self.robot.model, self._data_reg, st.q, st.v, self._zero
+        reg = pin.computeJointTorqueRegressor
+        Y0 = reg(model, data, q, zero, zero).copy()
+        P = (reg(model, data, q, v + qd_r, zero).copy() - reg(model, data, q, v, zero).copy()
+             - reg(model, data, q, qd_r, zero).copy() + Y0)
+        self._pol = (st, qd_r, Y0, P)
+        return Y0, P
+
+    def _torque_affine_reference(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """τ = Y_SL(q̇_r, q̈_r) â − K_D s + Jᵀ F is affine in q̈_r with the *estimated* inertia:
         G = H(â) (columns Y(q, 0, e_i) â − g(â)), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F."""
         n = self.robot.nv
@@ -108,7 +165,18 @@ class AdaptiveAHIC(AHICSelfMotion):
         return Y
 
     def _law(self, st: RobotState, ref: References, s: np.ndarray) -> np.ndarray:
-        Y = self.regressor(st, ref)
+        pol = self._pol
+        if pol is not None and pol[0] is st and pol[1] is ref.qd_r:
+            # Y_SL(q̇_r, q̈_r) = Y(0, q̈_r) + ½P, as RobotState.slotine_li_regressor forms it
+            zero = self._zero
+            Ya = pin.computeJointTorqueRegressor(self.robot.model, self._data_reg, st.q, zero,
+                                                 np.asarray(ref.qdd_r, float)).copy()
+            Y = Ya + 0.5 * pol[3]
+            if self.estimate_friction:
+                Y = np.hstack([Y, np.diag(st.v), np.diag(np.sign(st.v))])
+        else:
+            Y = self.regressor(st, ref)
+        self._pol = None
         tau = Y @ self.estimates - self._damping(st, s) + self._ff
         self._adapt(Y, s)
         return tau
@@ -117,12 +185,21 @@ class AdaptiveAHIC(AHICSelfMotion):
         t = self._t_now
         dt = 0.0 if self._t_adapt is None else max(t - self._t_adapt, 0.0)
         self._t_adapt = t
-        if float(np.linalg.norm(s)) < self.dead_zone:
+        if self.Gamma is not self._gamma_src:  # Γ diagonal: Γ x = diag(Γ) * x exactly
+            G = self.Gamma
+            self._gamma_src = G
+            self._gamma_diag = np.diag(G).copy() if np.count_nonzero(G - np.diag(np.diag(G))) == 0 else None
+        gd = self._gamma_diag
+
+        def gamma(x: np.ndarray) -> np.ndarray:
+            return gd * x if gd is not None else self.Gamma @ x
+
+        if math.sqrt(float(s @ s)) < self.dead_zone:
             rate = np.zeros_like(self.estimates)
         else:
-            rate = -self.Gamma @ (Y.T @ s)
+            rate = -gamma(Y.T @ s)  # = (−Γ) Yᵀ s
         if self.sigma:
-            rate -= self.sigma * (self.Gamma @ (self.estimates - self._a0_full))
+            rate -= self.sigma * gamma(self.estimates - self._a0_full)
         nb = self.a0.size
         new = self.estimates + dt * rate
         if not np.all(np.isfinite(new)):  # never let one bad step poison the estimates
@@ -131,9 +208,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         self.estimates = new
 
     def _step(self, t, st, rows, ref, s, tau, elapsed) -> ControlStep:
-        base = super()._step(t, st, rows, ref, s, tau, elapsed)
-        extras = dict(base.extras)
-        extras["a_hat"] = self.estimates.copy()
-        extras["masses"] = self.estimates[: self.a0.size : 10].copy()
-        return ControlStep(t=base.t, tau=base.tau, errors=base.errors, force_desired=base.force_desired,
-                           extras=extras, events=base.events)
+        base = super()._step(t, st, rows, ref, s, tau, elapsed)  # a fresh step: extend its extras in place
+        base.extras["a_hat"] = self.estimates.copy()
+        base.extras["masses"] = self.estimates[: self.a0.size : 10].copy()
+        return base

@@ -47,6 +47,14 @@ objective in q̈ with the equality rows above and the box and rows as
 inequalities: Hessian :math:`B^TB + \varepsilon_kW`, :math:`B = S_rV_r^TZ^TL^T`,
 linear term :math:`-B^TU_r^T(\hat b_k - \hat A_ky_0)`.
 
+**Compiled hot path.** The all-closed-form case (the common one in a control loop) runs as one
+compiled routine (:mod:`hybrid_impedance.qp._kernels`, numba): the same cascade, with a
+one-sided Jacobi SVD instead of LAPACK's gesdd (equal to rounding; several times faster at
+these sizes, where gesdd's set-up dominates). As soon as some point fails the feasibility
+check, the whole stack is solved again by the Python reference path described here, so
+ProxQP levels, retries and best effort are unchanged. The controllers call it through
+``_solve_trusted`` with already validated, stacked rows; ``solve`` validates first.
+
 **Limits a level presses against.** After an undamped level solved by ProxQP,
 the limits active at its optimum with a non-zero multiplier join the kept
 directions (exact: every optimum of that level satisfies them with equality, see
@@ -109,6 +117,7 @@ from scipy.linalg import blas, lapack
 from ..errors import DimensionError, InfeasibleLevel, InvalidParameter, NonFiniteError
 from ..subspaces._linalg import eye
 from ..subspaces.weighted import Metric, factor_metric
+from . import _kernels as kern
 from ._backend import EPS_ABS, MAX_ITER, QPCache
 from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, StackSolution
 
@@ -292,6 +301,25 @@ class PriorityQP:
         self.margin = float(margin)
         self.closed_form = bool(closed_form)
         self._cache = QPCache(eps_abs=float(eps_abs), max_iter=int(max_iter))
+        # The compiled closed-form cascade (``_kernels``); False runs the Python reference stack only.
+        self._use_kernel = True
+        K = len(specs)
+        self._dkind = np.zeros(K, dtype=np.int64)
+        self._dthr = np.zeros(K)
+        self._dmax = np.zeros(K)
+        for k, spec in enumerate(specs):
+            d = spec.damping
+            if isinstance(d, AutoDamping):
+                self._dkind[k], self._dthr[k], self._dmax[k] = 1, d.threshold, d.damping_max
+            else:
+                self._dthr[k] = float(d)
+        self._names = tuple(names)
+        self._no_rows = np.zeros((0, self._n))
+        self._no_vec = np.zeros(0)
+        self._no_box = np.zeros(self._n)
+        self._no_L = np.zeros((1, 1), order="F")
+        self._eps_buf, self._res_buf = np.empty(K), np.empty(K)  # read out by tolist() after each solve
+        self._svd_cache = svd_cache(self._n)
 
     @property
     def n(self) -> int:
@@ -410,6 +438,118 @@ class PriorityQP:
         data = self._rows(levels)
         L, Wm = self._metric(W)
         cons = self._constraints(lb, ub, G, l, u)
+        if self.closed_form and self._use_kernel:
+            A = np.vstack([d[0] for d in data])
+            b = np.concatenate([d[1] for d in data])
+            w = np.concatenate([np.ones(d[0].shape[0]) if d[2] is None else d[2] * d[2] for d in data])
+            offs = np.zeros(len(data) + 1, dtype=np.int64)
+            np.cumsum([d[0].shape[0] for d in data], out=offs[1:])
+            c = np.ascontiguousarray
+            box = cons.box
+            sol = self._kernel(
+                A,
+                b,
+                w,
+                offs,
+                L,
+                c(cons.lb) if box else None,
+                c(cons.ub) if box else None,
+                None if cons.G is None else c(cons.G),
+                c(cons.l),
+                c(cons.u),
+            )
+            if sol is not None:
+                return sol
+        return self._solve_checked(data, L, Wm, cons)
+
+    # ------------------------------------------------------------ fast path
+
+    def _kernel(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution | None:
+        """The compiled closed-form cascade on trusted inputs; ``None`` when some level
+        (or the final stage) needs ProxQP or the bounds are crossed.
+
+        A (m, n), b (m,), w (m,) are every level's rows stacked, ``offs`` (K+1,) int64
+        their row offsets; L the metric's lower Cholesky factor (``None``: W = I);
+        lb/ub (n,) or ``None``; G (p, n), l, u (p,) or ``None``.
+        """
+        t0 = time.perf_counter()
+        has_box = lb is not None
+        if not has_box:
+            lb = ub = self._no_box
+        if G is None:
+            G, l, u = self._no_rows, self._no_vec, self._no_vec
+        K = len(self._levels)
+        x, eps, res = np.empty(self._n), self._eps_buf, self._res_buf
+        status = kern.closed_form_stack(
+            A,
+            b,
+            w,
+            offs,
+            self._no_L if L is None else L,
+            L is not None,
+            self._dkind,
+            self._dthr,
+            self._dmax,
+            has_box,
+            lb,
+            ub,
+            G,
+            l,
+            u,
+            self.rank_tol,
+            self.margin,
+            FEAS_TOL,
+            x,
+            eps,
+            res,
+            *self._svd_cache,
+        )
+        if status != kern.OK:
+            return None
+        share = (time.perf_counter() - t0) / K
+        x.flags.writeable = False
+        new = object.__new__  # the frozen dataclasses without their __init__ (trusted fields)
+        results = []
+        for name, r, e in zip(self._names, res.tolist(), eps.tolist(), strict=True):
+            lev = new(LevelResult)
+            d = lev.__dict__
+            d["name"] = name
+            d["status"] = "solved"
+            d["residual"] = r
+            d["solve_time"] = share
+            d["iterations"] = 0
+            d["damping"] = e
+            d["used_qp"] = False
+            d["feasible"] = True
+            results.append(lev)
+        sol = new(StackSolution)
+        d = sol.__dict__
+        d["x"] = x
+        d["levels"] = tuple(results)
+        d["feasible"] = True
+        d["best_effort"] = False
+        return sol
+
+    def _solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:
+        """:meth:`solve` on trusted inputs (the controllers' hot path): stacked rows as for
+        :meth:`_kernel`, L the metric's lower Cholesky factor (Fortran order; ``None``: W = I).
+        The compiled closed form first; the reference stack when it does not apply."""
+        if self.closed_form and self._use_kernel:
+            sol = self._kernel(A, b, w, offs, L, lb, ub, G, l, u)
+            if sol is not None:
+                return sol
+        # ProxQP's turn (rare): the inputs go through the public checks, so that a non-finite
+        # value raises NonFiniteError exactly as from solve()
+        levels = [
+            (A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], w[offs[k] : offs[k + 1]])
+            for k in range(len(self._levels))
+        ]
+        data = self._rows(levels)
+        Lf, Wm = self._metric(None if L is None else (L, True))
+        return self._solve_checked(data, Lf, Wm, self._constraints(lb, ub, G, l, u))
+
+    def _solve_checked(self, data, L, Wm, cons: _Constraints) -> StackSolution:
+        """The reference solve on validated inputs (ProxQP where the closed form fails)."""
         names = [s.name for s in self._levels]
 
         bad = cons.inconsistency()
@@ -697,6 +837,13 @@ class PriorityQP:
                 )
             )
         return StackSolution(x=x, levels=tuple(results), feasible=feasible, best_effort=best_effort)
+
+
+def svd_cache(n: int, rows: int | None = None) -> tuple[np.ndarray, ...]:
+    """Buffers of the compiled SVD cache (``_kernels._svd_cached``) for levels of up to ``rows``
+    (default 2n) rows on n variables; solvers and kernels of one controller may share one."""
+    p = 2 * n if rows is None else int(rows)
+    return (np.zeros((p, n)), np.zeros((p, n)), np.zeros(n), np.zeros((n, n)), np.zeros(3, dtype=np.int64))
 
 
 def _near(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -21,12 +21,14 @@ from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
+from scipy.linalg import lapack
 
 from .._validation import as_vector, positive
 from ..errors import FrameNotFound, TaskDefinitionError
 from ..model import RobotModel, RobotState
+from ..qp import _kernels
 from ..sim.contacts import Plane, Sphere
-from .base import Task, TaskKinematics
+from .base import Task, TaskKinematics, _kinematics
 
 __all__ = [
     "CompatibilityTask",
@@ -276,6 +278,19 @@ class GradientTask(Task):
     def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
         return kin.J @ kin.extras["qdd0"]
 
+    def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
+        """:meth:`kinematics` with the given lower Cholesky factor L of H (Fortran order, clean
+        upper triangle): the same rows Lᵀ and q̈₀, without ``state.H_cho``."""
+        n = state.robot.nv
+        x, info = _POTRS(L, self.gradient(state), lower=1)
+        if info != 0:  # pragma: no cover - L comes from a successful potrf
+            raise np.linalg.LinAlgError(f"potrs failed (info {info})")
+        qdd0 = self.gain * x - self.damping * state.v
+        return _kinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})
+
+
+_POTRS = lapack.dpotrs
+
 
 def _cho_solve(state: RobotState, b: np.ndarray) -> np.ndarray:
     from scipy.linalg import cho_solve
@@ -330,3 +345,13 @@ class PostureTask(GradientTask):
     def value(self, state: RobotState) -> float:
         d = state.q - self.posture
         return -0.5 * float(d @ d)
+
+    def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
+        cls = type(self)
+        if (cls.gradient is not PostureTask.gradient or cls.value is not PostureTask.value
+                or self.posture.shape != state.q.shape or state.q.shape != state.v.shape):
+            return super()._kinematics_chol(state, t, L)
+        n = state.robot.nv
+        qdd0 = np.empty(n)
+        w = _kernels.posture_step(L, state.q, self.posture, state.v, self.gain, self.damping, qdd0)
+        return _kinematics(np.array([w]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})

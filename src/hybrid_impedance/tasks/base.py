@@ -81,6 +81,47 @@ class TaskRows:
     force: np.ndarray | None = None
 
 
+_new = object.__new__
+
+
+def _kinematics(z, J, drift, zdot, force_jacobian=None, extras=None) -> TaskKinematics:
+    """A :class:`TaskKinematics` built without the frozen dataclass's ``__init__`` (the same
+    object, several times cheaper: the hot path builds a few per step); trusted fields."""
+    k = _new(TaskKinematics)
+    d = k.__dict__
+    d["z"] = z
+    d["J"] = J
+    d["drift"] = drift
+    d["zdot"] = zdot
+    d["force_jacobian"] = force_jacobian
+    d["extras"] = {} if extras is None else extras
+    return k
+
+
+def _context(t, state, forces) -> TaskContext:
+    """A :class:`TaskContext` built without the frozen dataclass's ``__init__`` (see :func:`_kinematics`)."""
+    c = _new(TaskContext)
+    d = c.__dict__
+    d["t"] = t
+    d["state"] = state
+    d["forces"] = forces
+    return c
+
+
+def _task_rows(name, A, b, weights, kin, target, force) -> TaskRows:
+    """A :class:`TaskRows` built without the frozen dataclass's ``__init__`` (see :func:`_kinematics`)."""
+    r = _new(TaskRows)
+    d = r.__dict__
+    d["name"] = name
+    d["A"] = A
+    d["b"] = b
+    d["weights"] = weights
+    d["kin"] = kin
+    d["target"] = target
+    d["force"] = force
+    return r
+
+
 class Task:
     """Base class of every task. Subclasses implement :meth:`kinematics` and :meth:`target`.
 
@@ -134,6 +175,32 @@ class Task:
             name=self.name, A=kin.J, b=zdd - kin.drift, weights=np.full(kin.J.shape[0], self.weight), kin=kin,
             target=zdd, force=self.force(kin, ctx.forces),
         )
+
+    # -- the controllers' hot path ------------------------------------------
+
+    #: Set by the library's own tasks whose kinematics and targets have the right shapes by
+    #: construction (exact class, not subclasses): their rows skip the shape checks.
+    _trusted_types: frozenset[type] = frozenset()
+
+    def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
+        """:meth:`kinematics` given the lower Cholesky factor L of H (Fortran order); the
+        gradient tasks use it instead of ``state.H_cho``, the others ignore it."""
+        return self.kinematics(state, t)
+
+    def _rows_fast(self, kin: TaskKinematics, ctx: TaskContext) -> TaskRows | None:
+        """:meth:`rows_from` for the controllers: without the shape checks for trusted tasks."""
+        if type(self) not in Task._trusted_types:
+            return self.rows_from(kin, ctx)
+        if not self.active(kin, ctx.t):
+            return None
+        zdd = self.target(kin, ctx.t, ctx.forces)
+        m = zdd.shape[0]
+        w = self.__dict__.get("_weight_row")
+        if w is None or w.shape[0] != m or (m and w[0] != self.weight):
+            w = np.full(m, self.weight)  # shared between steps: read-only
+            w.flags.writeable = False
+            self.__dict__["_weight_row"] = w
+        return _task_rows(self.name, kin.J, zdd - kin.drift, w, kin, zdd, self.force(kin, ctx.forces))
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r})"

@@ -20,10 +20,13 @@ import pinocchio as pin
 from .._validation import as_gain, as_matrix, as_vector
 from ..errors import TaskDefinitionError
 from ..model import RobotModel, RobotState
+from ..qp import _kernels
 from ..trajectories import Constant, Trajectory
-from .base import Task, TaskKinematics
+from .base import Task, TaskKinematics, _kinematics
 
 __all__ = ["TASK_ROWS", "HybridTask"]
+
+_NO_FORCE = np.zeros(3)
 
 #: Task kinds → rows of the 6-row LOCAL_WORLD_ALIGNED tip quantities.
 TASK_ROWS = {"xy": (0, 1), "xytheta": (0, 1, 5), "position": (0, 1, 2), "pose": (0, 1, 2, 3, 4, 5)}
@@ -90,7 +93,28 @@ class HybridTask(Task):
         self.K = as_gain("stiffness", stiffness, m, definite=False)
         self.trajectory = trajectory
         self._orientation_arg = orientation
+        # constant pieces of the hot path: X = E p embeds a world 3-vector in the task rows
+        pos = [(i, r) for i, r in enumerate(self.task_rows) if r < 3]
+        P = np.zeros((m, 3))
+        for i, r in pos:
+            P[i, r] = 1.0
+        self._E = self._T @ P
+        self._T_eye = bool(np.array_equal(self._T, np.eye(m)))
+        self._all_rows = self.task_rows == (0, 1, 2, 3, 4, 5)
+        self._row_list = list(self.task_rows)
+        self._derive()
         self.reset()
+
+    def _derive(self) -> None:
+        """Cache the selection vector and whether M is diagonal (recomputed if S or M is replaced)."""
+        self._S_src, self._M_src = self.S, self.M
+        self._sel = np.diag(self.S).copy()
+        self._free = 1.0 - self._sel
+        self._force_axes = self._sel == 0
+        self._motion_axes = ~self._force_axes
+        self._any_force = bool(self._force_axes.any())
+        M = self.M
+        self._Mdiag = np.diag(M).copy() if np.count_nonzero(M - np.diag(np.diag(M))) == 0 else None
 
     def _row_transform(self, R: np.ndarray) -> np.ndarray:
         """(m, m) rotation of the task rows from world to constraint axes."""
@@ -121,13 +145,11 @@ class HybridTask(Task):
     def desired(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(m,) X_d, Ẋ_d, Ẍ_d in the constraint frame (orientation rows: zero velocity/acceleration)."""
         p, v, a = self._traj(t)  # type: ignore[misc]
-        return self._embed(p), self._embed(v), self._embed(a)
+        E = self._E
+        return E @ p, E @ v, E @ a
 
     def _embed(self, v3: np.ndarray) -> np.ndarray:
-        out = np.zeros(self.m)
-        pos = [i for i, r in enumerate(self.task_rows) if r < 3]
-        out[pos] = v3[[self.task_rows[i] for i in pos]]
-        return self._T @ out
+        return self._E @ v3
 
     def error(self, state: RobotState, t: float) -> np.ndarray:
         """(m,) X_d − X in the constraint frame (orientation: SO(3) log of R_d Rᵀ, or the angle)."""
@@ -143,45 +165,78 @@ class HybridTask(Task):
             e = dp
         else:
             e = np.concatenate([dp, pin.log3(self._R_d @ state.tip_rotation.T)])
-        return self._T @ e
+        return e if self._T_eye else self._T @ e
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
         self._init(state)
-        rows = list(self.task_rows)
-        J = self._T @ state.tip_jacobian[rows]
-        return TaskKinematics(
-            z=-self.error(state, t),  # X − X_d: the task coordinate relative to its target
-            J=J, drift=self._T @ state.tip_drift[rows], zdot=J @ state.v,
-            force_jacobian=state.tip_jacobian[:3],
-        )
+        Jtip = state.tip_jacobian
+        if self._all_rows:
+            J, drift = Jtip, state.tip_drift
+        else:
+            rows = self._row_list
+            J, drift = Jtip[rows], state.tip_drift[rows]
+        if not self._T_eye:
+            J, drift = self._T @ J, self._T @ drift
+        zdot = state.tip_velocity if self._all_rows and self._T_eye else J @ state.v  # tip_velocity = J v
+        # z = X − X_d: the task coordinate relative to its target
+        return _kinematics(-self.error(state, t), J, drift, zdot, Jtip[:3])
 
     def measured_force(self, forces: np.ndarray) -> np.ndarray:
         """(m,) measured tip force in the constraint frame (zeros on orientation rows)."""
-        return self._embed(forces[0]) if forces.size else np.zeros(self.m)
+        return self._E @ forces[0] if forces.size else np.zeros(self.m)
 
     def desired_force(self, t: float) -> np.ndarray:
         """(m,) F_d in the constraint frame."""
-        f = self.force_desired(t) if callable(self.force_desired) else self.force_desired
-        return np.asarray(f, dtype=float)
+        f = self.force_desired
+        if callable(f):
+            return np.asarray(f(t), dtype=float)
+        return f if type(f) is np.ndarray and f.dtype == np.float64 else np.asarray(f, dtype=float)
 
     def desired_force_world(self, t: float) -> np.ndarray:
         """(3,) desired tip force in the world on the force-controlled axes (for logs)."""
-        fc = (np.eye(self.m) - self.S) @ self.desired_force(t)
-        world = self._T.T @ fc
-        out = np.zeros(3)
-        for i, r in enumerate(self.task_rows):
-            if r < 3:
-                out[r] = world[i]
-        return out
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        # (I − S) F_d rotated to the world, its position rows scattered into x, y, z: Eᵀ = Pᵀ Tᵀ
+        return self._E.T @ (self._free * self.desired_force(t))
 
     def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
         """CTA (docs/theory.md §5.2)."""
-        S, I = self.S, np.eye(self.m)
-        _, Xd_dot, Xd_ddot = self.desired(t)
-        e = -kin.z
-        F_e = self.measured_force(forces)
-        rhs = self.B @ (S @ Xd_dot - kin.zdot) + self.K @ (S @ e) + (I - S) @ (self.desired_force(t) - F_e)
-        return S @ Xd_ddot + np.linalg.solve(self.M, rhs)
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        sel = self._sel  # S = diag(sel): S x = sel * x exactly
+        _, v, a = self._traj(t)  # type: ignore[misc]
+        E = self._E
+        if self._Mdiag is not None:
+            c = np.asarray
+            out = np.empty(self.m)
+            _kernels.hybrid_target(self.B, self.K, sel, self._free, self._Mdiag, E, c(v, float), c(a, float),
+                                   c(kin.zdot, float), c(kin.z, float), self.desired_force(t),
+                                   forces[0] if forces.size else _NO_FORCE, out)
+            return out
+        F_e = E @ forces[0] if forces.size else np.zeros(self.m)
+        rhs = (self.B @ (sel * (E @ v) - kin.zdot) + self.K @ (sel * -kin.z)
+               + self._free * (self.desired_force(t) - F_e))
+        acc = rhs / self._Mdiag if self._Mdiag is not None else np.linalg.solve(self.M, rhs)
+        return sel * (E @ a) + acc
+
+    def _advance_target(self, z_t: np.ndarray, zdot_t: np.ndarray, t: float, dt: float,
+                        forces: np.ndarray) -> np.ndarray | None:
+        """The integrated target of AHICSelfMotion over one period, compiled (diagonal M only):
+        (z_t, ż_t) advanced in place, returns z̈_t at t; ``None`` where it does not apply (the
+        caller then uses :meth:`target` step by step, the same computation)."""
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        if self._Mdiag is None or z_t.dtype != np.float64 or zdot_t.dtype != np.float64:
+            return None
+        c = np.asarray
+        _, v0, a0 = self._traj(t - dt)  # type: ignore[misc]
+        _, v1, a1 = self._traj(t)  # type: ignore[misc]
+        out = np.empty(self.m)
+        _kernels.hybrid_target_step(self.B, self.K, self._sel, self._free, self._Mdiag, self._E, c(v0, float),
+                                    c(a0, float), self.desired_force(t - dt), c(v1, float), c(a1, float),
+                                    self.desired_force(t), forces[0] if forces.size else _NO_FORCE, float(dt),
+                                    z_t, zdot_t, out)
+        return out
 
     def force(self, kin: TaskKinematics, forces: np.ndarray) -> np.ndarray | None:
         return forces[0].copy() if forces.size else None

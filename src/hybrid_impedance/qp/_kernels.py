@@ -1,0 +1,703 @@
+r"""Compiled (numba) kernels of the QP stack's hot path (private).
+
+Two kernels, both ``njit(cache=True)`` and called with contiguous float64 arrays:
+
+* :func:`closed_form_stack` — the closed-form prioritised cascade of
+  :class:`~hybrid_impedance.qp.PriorityQP` (module docstring of
+  :mod:`hybrid_impedance.qp.solver`): whitening by the metric's Cholesky factor,
+  per level the SVD of the rows restricted to the remaining freedom, the
+  rank-revealing kept set, the (auto) damping, the damped least-squares step,
+  the feasibility check against the box and the inequality rows, and the final
+  minimum-W-norm stage; then the unweighted residual of every level. It is the
+  same computation as ``PriorityQP._stack`` takes when every level is solved in
+  closed form (the same operations, with a Jacobi SVD in place of LAPACK's gesdd:
+  equal up to rounding, see :func:`_svd`). When
+  a point fails the feasibility check (a level or the final stage needs ProxQP),
+  or the bounds are crossed, it reports so and the caller runs the reference
+  Python stack instead, which then does exactly what it always did.
+* :func:`joint_bounds` — :func:`~hybrid_impedance.qp.joint_acceleration_bounds`
+  without its validation and without ``a_max``, element by element.
+
+The inputs are trusted: the callers validate at the public boundary.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["FALLBACK", "INCONSISTENT", "OK", "closed_form_stack", "joint_bounds"]
+
+#: Status codes of :func:`closed_form_stack`.
+OK, FALLBACK, INCONSISTENT = 0, 1, 2
+
+_BIG = np.finfo(np.float64).max
+
+
+@njit(cache=True, nogil=True)
+def _mm(A, B):
+    """A B by plain loops (BLAS calls cost more than these products at this size)."""
+    m, p = A.shape
+    q = B.shape[1]
+    out = np.zeros((m, q))
+    for i in range(m):
+        for k in range(p):
+            a = A[i, k]
+            for j in range(q):
+                out[i, j] += a * B[k, j]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _mv(A, x):
+    """A x by plain loops."""
+    m, p = A.shape
+    out = np.zeros(m)
+    for i in range(m):
+        acc = 0.0
+        for k in range(p):
+            acc += A[i, k] * x[k]
+        out[i] = acc
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _mtv(A, x):
+    """Aᵀ x by plain loops."""
+    m, p = A.shape
+    out = np.zeros(p)
+    for k in range(m):
+        xk = x[k]
+        for i in range(p):
+            out[i] += A[k, i] * xk
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _violation(x, has_box, lb, ub, G, l, u):
+    """Largest violation of lb <= x <= ub and l <= G x <= u (-inf without constraints)."""
+    worst = -math.inf
+    n = x.shape[0]
+    if has_box:
+        for i in range(n):
+            a = lb[i] - x[i]
+            b = x[i] - ub[i]
+            if a != a or b != b:
+                return math.nan
+            m = a if a > b else b
+            if m > worst:
+                worst = m
+    p = G.shape[0]
+    if p:
+        Gx = _mv(G, x)
+        for i in range(p):
+            a = l[i] - Gx[i]
+            b = Gx[i] - u[i]
+            if a != a or b != b:
+                return math.nan
+            m = a if a > b else b
+            if m > worst:
+                worst = m
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def _whiten(A, L):
+    """A L⁻ᵀ (each row r ↦ L⁻¹ r by forward substitution)."""
+    m, n = A.shape
+    out = np.empty((m, n))
+    for i in range(m):
+        for j in range(n):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[j, k] * out[i, k]
+            out[i, j] = acc / L[j, j]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _lt_solve(L, y):
+    """L⁻ᵀ y by back substitution."""
+    n = y.shape[0]
+    x = np.empty(n)
+    for j in range(n - 1, -1, -1):
+        acc = y[j]
+        for k in range(j + 1, n):
+            acc -= L[k, j] * x[k]
+        x[j] = acc / L[j, j]
+    return x
+
+
+@njit(cache=True, nogil=True)
+def _svd(A, tiny):
+    """Thin SVD of a small matrix by one-sided (Hestenes) Jacobi rotations.
+
+    Returns ``(ok, U, s, V)``: s (d,) the column norms of A V in descending order (the
+    singular values, padded with ~0 when m < d), V (d, d) orthogonal with A V = U diag(s),
+    and U (m, d) whose columns are normalised where s > 0 (zero columns elsewhere); ``ok``
+    is False if the sweeps did not converge (the caller then falls back).
+
+    A column whose norm falls below ``tiny`` · ‖A‖_F is numerically null: it is not
+    rotated further (it is rounding noise; rotating against it would never converge),
+    so its singular value is reported as at most about ``tiny`` · ‖A‖_F. The callers
+    pass ``tiny`` a hundred times below their rank tolerance, so such a direction is
+    always in the released null space. Otherwise a pair is rotated until its columns
+    are orthogonal to m·ε relative.
+
+    For the sizes of a task level (a few rows, ≤ a few dozen columns) this is several
+    times faster than LAPACK's gesdd, whose set-up dominates at this size, and it has
+    high relative accuracy (Demmel & Veselić); the singular values agree with gesdd's to
+    rounding, the singular vectors up to sign (and to a rotation inside a repeated
+    singular value), which the cascade's results do not depend on.
+    """
+    m, d = A.shape
+    W = A.copy()
+    V = np.eye(d)
+    total = 0.0
+    for k in range(m):
+        for i in range(d):
+            total += W[k, i] * W[k, i]
+    floor = tiny * tiny * total
+    tol = max(m, 1) * 2.220446049250313e-16
+    ok = False
+    sq = np.empty(d)  # squared column norms: exact at the start of a sweep, updated by each rotation
+    for _sweep in range(60):
+        rotated = False
+        for i in range(d):
+            acc = 0.0
+            for k in range(m):
+                acc += W[k, i] * W[k, i]
+            sq[i] = acc
+        for i in range(d - 1):
+            for j in range(i + 1, d):
+                alpha = sq[i]
+                beta = sq[j]
+                if alpha <= floor or beta <= floor:
+                    continue
+                gamma = 0.0
+                for k in range(m):
+                    gamma += W[k, i] * W[k, j]
+                if abs(gamma) <= tol * math.sqrt(alpha * beta):
+                    continue
+                rotated = True
+                zeta = (beta - alpha) / (2.0 * gamma)
+                t = 1.0 / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                if zeta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(1.0 + t * t)
+                sn = c * t
+                sq[i] = alpha - t * gamma
+                sq[j] = beta + t * gamma
+                for k in range(m):
+                    wi = W[k, i]
+                    wj = W[k, j]
+                    W[k, i] = c * wi - sn * wj
+                    W[k, j] = sn * wi + c * wj
+                for k in range(d):
+                    vi = V[k, i]
+                    vj = V[k, j]
+                    V[k, i] = c * vi - sn * vj
+                    V[k, j] = sn * vi + c * vj
+        if not rotated:
+            ok = True
+            break
+    norms = np.empty(d)
+    for i in range(d):
+        acc = 0.0
+        for k in range(m):
+            acc += W[k, i] * W[k, i]
+        norms[i] = math.sqrt(acc)
+    order = np.argsort(-norms, kind="mergesort")
+    s = np.empty(d)
+    U = np.zeros((m, d))
+    Vs = np.empty((d, d))
+    for jj in range(d):
+        i = order[jj]
+        s[jj] = norms[i]
+        for k in range(d):
+            Vs[k, jj] = V[k, i]
+        if norms[i] > 0.0:
+            for k in range(m):
+                U[k, jj] = W[k, i] / norms[i]
+    return ok, U, s, Vs
+
+
+@njit(cache=True, nogil=True)
+def _svd_cached(A, tiny, cA, cU, cs, cV, meta):
+    """:func:`_svd` of A, reusing the last result when A is bit for bit the matrix it was computed
+    for (the velocity and acceleration stacks and the self-motion level of one step whiten the
+    same task rows): the buffers cA (p, n), cU (p, n), cs (n,), cV (n, n) and meta
+    ``[valid, m, d]`` (int64) are owned by the caller. Matrices larger than the buffers are not
+    cached. The result is the same as without the cache (a deterministic function of A).
+    """
+    m, d = A.shape
+    fits = m <= cA.shape[0] and d <= cA.shape[1]
+    if fits and meta[0] == 1 and meta[1] == m and meta[2] == d:
+        same = True
+        for i in range(m):
+            for j in range(d):
+                if A[i, j] != cA[i, j]:
+                    same = False
+                    break
+            if not same:
+                break
+        if same:
+            return True, cU[:m, :d].copy(), cs[:d].copy(), cV[:d, :d].copy()
+    ok, U, s, V = _svd(A, tiny)
+    if fits and ok:
+        cA[:m, :d] = A
+        cU[:m, :d] = U
+        cs[:d] = s
+        cV[:d, :d] = V
+        meta[0], meta[1], meta[2] = 1, m, d
+    return ok, U, s, V
+
+
+@njit(cache=True, nogil=True)
+def closed_form_stack(
+    A,
+    b,
+    w,
+    offs,
+    L,
+    has_L,
+    dkind,
+    dthr,
+    dmax,
+    has_box,
+    lb,
+    ub,
+    G,
+    l,
+    u,
+    rank_tol,
+    margin,
+    feas_tol,
+    x_out,
+    eps_out,
+    res,
+    cA,
+    cU,
+    cs,
+    cV,
+    meta,
+):
+    """The closed-form cascade (see the module docstring).
+
+    Args:
+        A: (m, n) every level's rows stacked (unweighted); b: (m,); w: (m,) row weights > 0.
+        offs: (K+1,) int64 row offsets of the levels.
+        L: (n, n) lower Cholesky factor of the metric (ignored unless ``has_L``).
+        dkind: (K,) int64, 0 fixed damping ``dthr[k]``, 1 auto (threshold ``dthr[k]``,
+            maximum ``dmax[k]``).
+        has_box, lb, ub: the box; G (p, n), l, u (p,): the inequality rows (p may be 0).
+        rank_tol, margin, feas_tol: as ``PriorityQP``.
+
+        x_out (n,), eps_out (K,), res (K,): filled with q̈, each level's ε and its
+            unweighted residual ‖A_k q̈ − b_k‖ (valid when the status is :data:`OK`).
+        cA, cU, cs, cV, meta: the SVD cache of :func:`_svd_cached` (first level).
+
+    Returns:
+        status: :data:`OK`, :data:`FALLBACK` (some point needs ProxQP) or
+        :data:`INCONSISTENT` (crossed bounds).
+    """
+    n = A.shape[1]
+    K = offs.shape[0] - 1
+    eps_out[:] = 0.0
+    res[:] = 0.0
+    x = np.zeros(n)
+    if has_box:
+        for i in range(n):
+            if lb[i] > ub[i]:
+                return INCONSISTENT
+    for i in range(l.shape[0]):
+        if l[i] > u[i]:
+            return INCONSISTENT
+    tiny = min(1e-11, 1e-2 * rank_tol)
+    y = np.zeros(n)
+    Zp = np.zeros((n, 0))
+    Z = np.eye(n)
+    whole = True
+    x_ok = _violation(x, has_box, lb, ub, G, l, u) <= feas_tol
+    for k in range(K):
+        r0, r1 = offs[k], offs[k + 1]
+        d = Z.shape[1]
+        if r1 == r0 or d == 0:
+            continue
+        sw = np.sqrt(w[r0:r1])
+        Ak = A[r0:r1] * sw.reshape((-1, 1))
+        bk = b[r0:r1] * sw
+        Ah = _whiten(Ak, L) if has_L else Ak
+        thresh = rank_tol * math.sqrt(np.sum(Ah * Ah))
+        if whole:
+            ok, U, s, V = _svd_cached(Ah, tiny, cA, cU, cs, cV, meta)
+            rk = bk
+            y0 = y  # unused
+        else:
+            y0 = _mv(Zp, _mtv(Zp, y))
+            ok, U, s, V = _svd(_mm(Ah, Z), tiny)
+            rk = bk - _mv(Ah, y0)
+        if not ok:
+            return FALLBACK
+        rank = 0
+        for i in range(min(s.shape[0], Ah.shape[0])):
+            if s[i] > thresh:
+                rank += 1
+        if dkind[k] == 1:
+            eps = 0.0
+            if rank:
+                sig = s[rank - 1]
+                if sig < dthr[k]:
+                    eps = dmax[k] * (1.0 - (sig / dthr[k]) ** 2)
+        else:
+            eps = dthr[k]
+        eps_out[k] = eps
+        x_ok = True
+        if rank == 0:
+            continue
+        sr = s[:rank]
+        beta = _mtv(U[:, :rank], rk)
+        VrT = np.ascontiguousarray(V[:, :rank])
+        ZV = VrT if whole else _mm(Z, VrT)
+        step = _mv(ZV, sr / (sr * sr + eps) * beta)
+        y_c = step if whole else y0 + step
+        x_c = _lt_solve(L, y_c) if has_L else y_c
+        if not _violation(x_c, has_box, lb, ub, G, l, u) < -margin:
+            return FALLBACK
+        y, x = y_c, x_c
+        Zp = np.hstack((Zp, ZV))
+        rest = np.ascontiguousarray(V[:, rank:])
+        Z = rest if whole else _mm(Z, rest)
+        whole = False
+    # the minimum-W-norm point among the optima
+    d = Z.shape[1]
+    c = y if whole else _mtv(Z, y)
+    big = 0.0
+    ymax = 0.0
+    for i in range(c.shape[0]):
+        if abs(c[i]) > big:
+            big = abs(c[i])
+    for i in range(n):
+        if abs(y[i]) > ymax:
+            ymax = abs(y[i])
+    if not x_ok or (d and big > 1e-12 * (1.0 + ymax)):
+        y_f = y - _mv(Z, c) if d else y
+        x_f = _lt_solve(L, y_f) if has_L else y_f
+        if not _violation(x_f, has_box, lb, ub, G, l, u) < -margin:
+            return FALLBACK
+        x = x_f
+    for i in range(n):
+        if not math.isfinite(x[i]):
+            return FALLBACK
+    for k in range(K):
+        r0, r1 = offs[k], offs[k + 1]
+        if r1 > r0:
+            r = _mv(A[r0:r1], x) - b[r0:r1]
+            res[k] = math.sqrt(np.sum(r * r))
+    x_out[:] = x
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def _upper(d, v, T):
+    """Upper position bound of one joint (``limits._upper_position_bound``)."""
+    end = 2.0 * (d - v * T) / (T * T)
+    if d > 0.0 and v > 0.0 and v * T > 2.0 * d:
+        brake = -(v * v) / (2.0 * d)
+        end = brake if brake > -_BIG else -_BIG
+    return end
+
+
+@njit(cache=True, nogil=True)
+def joint_bounds(q, v, q_min, q_max, v_max, T, Tv, lb, ub):
+    """Fill lb, ub (n,) with :func:`~hybrid_impedance.qp.joint_acceleration_bounds` (no ``a_max``),
+    trusted inputs."""
+    n = q.shape[0]
+    for i in range(n):
+        qi, vi, lo, hi = q[i], v[i], q_min[i], q_max[i]
+        ub_p = _upper(hi - qi, vi, T)
+        lb_p = -_upper(qi - lo, -vi, T)
+        if lb_p > ub_p:
+            up = vi > 0.0 if vi != 0.0 else (hi - qi) <= (qi - lo)
+            if up:
+                lb_p = ub_p
+            else:
+                ub_p = lb_p
+        ub_v = (v_max[i] - vi) / Tv
+        lb_v = (-v_max[i] - vi) / Tv
+        if lb_v > ub_p:
+            lb[i] = ub_p
+            ub[i] = ub_p
+        elif ub_v < lb_p:
+            lb[i] = lb_p
+            ub[i] = lb_p
+        else:
+            lb[i] = lb_p if lb_p >= lb_v or lb_v != lb_v else lb_v
+            ub[i] = ub_p if ub_p <= ub_v or ub_v != ub_v else ub_v
+
+
+@njit(cache=True, nogil=True)
+def hybrid_target(B, K, sel, free, Mdiag, E, v, a, zdot, z, Fd, f, out):
+    r"""The CTA of :meth:`~hybrid_impedance.tasks.HybridTask.target` for a diagonal M, into out (m,).
+
+    :math:`\ddot X_t = S E a + M^{-1}[B(S E v - \dot z) + K S(-z) + (1 - S)(F_d - E f)]`
+    with S = diag(sel), free = 1 − sel, E (m, 3) the embedding of a world 3-vector in the
+    task rows, (v, a) the desired tip velocity and acceleration, f (3,) the measured tip
+    force (zeros when there is none), in the same order of operations as the NumPy form.
+    """
+    m = sel.shape[0]
+    t1 = np.empty(m)
+    t2 = np.empty(m)
+    fe = np.empty(m)
+    for i in range(m):
+        ev = 0.0
+        ea = 0.0
+        ef = 0.0
+        for k in range(3):
+            ev += E[i, k] * v[k]
+            ea += E[i, k] * a[k]
+            ef += E[i, k] * f[k]
+        t1[i] = sel[i] * ev - zdot[i]
+        t2[i] = sel[i] * -z[i]
+        fe[i] = ef
+        out[i] = sel[i] * ea
+    for i in range(m):
+        bt = 0.0
+        kt = 0.0
+        for j in range(m):
+            bt += B[i, j] * t1[j]
+            kt += K[i, j] * t2[j]
+        rhs = bt + kt + free[i] * (Fd[i] - fe[i])
+        out[i] = out[i] + rhs / Mdiag[i]
+
+
+@njit(cache=True, nogil=True)
+def posture_step(L, q, posture, v, gain, damping, qdd0):
+    r"""q̈₀ = κ H⁻¹(q_ref − q) − D₀ q̇ into qdd0 (H = L Lᵀ, two triangular solves); returns
+    the value w = −½‖q − q_ref‖² (:class:`~hybrid_impedance.tasks.PostureTask`)."""
+    n = q.shape[0]
+    y = np.empty(n)
+    for j in range(n):  # L y = q_ref − q
+        acc = posture[j] - q[j]
+        for k in range(j):
+            acc -= L[j, k] * y[k]
+        y[j] = acc / L[j, j]
+    x = _lt_solve(L, y)
+    val = 0.0
+    for i in range(n):
+        qdd0[i] = gain * x[i] - damping * v[i]
+        d = q[i] - posture[i]
+        val += d * d
+    return -0.5 * val
+
+
+@njit(cache=True, nogil=True)
+def _chol_solve_small(D, B):
+    """D⁻¹ B for a small SPD D (r, r) and B (r, p), by Cholesky in loops; None-free (D must be SPD)."""
+    r = D.shape[0]
+    C = np.zeros((r, r))
+    for j in range(r):
+        acc = D[j, j]
+        for k in range(j):
+            acc -= C[j, k] * C[j, k]
+        C[j, j] = math.sqrt(acc)
+        for i in range(j + 1, r):
+            acc = D[i, j]
+            for k in range(j):
+                acc -= C[i, k] * C[j, k]
+            C[i, j] = acc / C[j, j]
+    p = B.shape[1]
+    X = np.empty((r, p))
+    for c in range(p):
+        y = np.empty(r)
+        for i in range(r):
+            acc = B[i, c]
+            for k in range(i):
+                acc -= C[i, k] * y[k]
+            y[i] = acc / C[i, i]
+        for i in range(r - 1, -1, -1):
+            acc = y[i]
+            for k in range(i + 1, r):
+                acc -= C[k, i] * X[k, c]
+            X[i, c] = acc / C[i, i]
+    return X
+
+
+@njit(cache=True, nogil=True)
+def self_motion_level(
+    J,
+    Jdot,
+    L,
+    has_L,
+    Wdot,
+    has_Wdot,
+    qd_r,
+    V_prev,
+    threshold,
+    lambda_max,
+    tiny,
+    V_out,
+    JN_out,
+    hN_out,
+    cA,
+    cU,
+    cs,
+    cV,
+    meta,
+):
+    r"""The self-motion level :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task (docs/theory.md §6.6).
+
+    The same quantities as ``NullSpaceBasis.compute`` (Procrustes-aligned to ``V_prev``),
+    ``weighted_sigma_min`` / ``damping_from_sigma`` (λ), ``compute_extended_task_space``
+    (J_N) and ``compute_drifts`` (h_N) for free motion (no force directions), without
+    the rest of the extended task space:
+
+    * V (n, r): the least significant right singular vectors of J, rotated by the
+      polar factor of Vᵀ V_prev;
+    * λ from the smallest singular value σ of J L⁻ᵀ: λ_max √(1 − (σ/σ₀)²) below σ₀;
+    * D = Vᵀ W V, J_N = D⁻¹ (W V)ᵀ;
+    * V̇ = −J⁺_λ J̇ V (damped Moore–Penrose), u = J_N q̇_r, w = q̇_r − V u,
+      h_N = D⁻¹[V̇ᵀ W w − (W V)ᵀ V̇ u + Vᵀ Ẇ w].
+
+    Args:
+        J, Jdot: (m, n), m < n; L (n, n) the metric's lower factor (``has_L``), Wdot (n, n)
+        Ẇ (``has_Wdot``); qd_r (n,); V_prev (n, r) the previous basis; threshold σ₀,
+        lambda_max; tiny as :func:`_svd`. Outputs: V_out (n, r), JN_out (r, n), hN_out (r,).
+        cA, cU, cs, cV, meta: the SVD cache of :func:`_svd_cached` (J L⁻ᵀ is the whitened
+        main-task level the stacks of the same step have just decomposed).
+
+    Returns:
+        True, or False if an SVD did not converge or the polar factor is degenerate
+        (the caller then uses the reference subspace functions).
+    """
+    m, n = J.shape
+    r = n - m
+    ok, Uj, sj, Vj = _svd(J, tiny)
+    if not ok:
+        return False
+    Q = np.ascontiguousarray(Vj[:, m:])
+    # Procrustes: V = Q polar(Qᵀ V_prev)
+    P = _mm(np.ascontiguousarray(Q.T), V_prev)
+    if r == 1:
+        V = Q * (1.0 if P[0, 0] >= 0.0 else -1.0)
+    else:
+        okp, Up, sp, Vp = _svd(P, tiny)
+        if not okp or sp[r - 1] <= 0.0:
+            return False
+        V = _mm(Q, _mm(Up, np.ascontiguousarray(Vp.T)))
+    # λ from the weighted σ_min
+    A = _whiten(J, L) if has_L else J
+    okw, _, sw, _ = _svd_cached(A, tiny, cA, cU, cs, cV, meta)
+    if not okw:
+        return False
+    sigma = sw[m - 1]
+    lam = 0.0
+    if sigma < threshold:
+        lam = lambda_max * math.sqrt(1.0 - (sigma / threshold) ** 2)
+    lam2 = lam * lam
+    # W V, D, J_N
+    if has_L:
+        W = _mm(L, np.ascontiguousarray(L.T))
+        for i in range(n):
+            for j in range(i + 1, n):
+                a = 0.5 * (W[i, j] + W[j, i])
+                W[i, j] = a
+                W[j, i] = a
+        WV = _mm(W, V)
+    else:
+        W = np.eye(n)
+        WV = V.copy()
+    D = _mm(np.ascontiguousarray(V.T), WV)
+    JN = _chol_solve_small(D, np.ascontiguousarray(WV.T))
+    # V̇ = −J⁺_λ (J̇ V), J⁺_λ = V_j diag(s / (s² + λ²)) U_jᵀ
+    JdV = _mm(Jdot, V)
+    Vdot = np.zeros((n, r))
+    for i in range(m):
+        s = sj[i]
+        if s <= 0.0 or (lam2 == 0.0 and s <= tiny * sj[0]):
+            continue
+        g = s / (s * s + lam2)
+        for c in range(r):
+            acc = 0.0
+            for k in range(m):
+                acc += Uj[k, i] * JdV[k, c]
+            acc *= g
+            for j in range(n):
+                Vdot[j, c] -= Vj[j, i] * acc
+    u = _mv(JN, qd_r)
+    w = qd_r - _mv(V, u)
+    rhs = _mtv(Vdot, _mv(W, w)) - _mtv(WV, _mv(Vdot, u))
+    if has_Wdot:
+        rhs = rhs + _mtv(V, _mv(Wdot, w))
+    h = _chol_solve_small(D, rhs.reshape((r, 1)))
+    V_out[:, :] = V
+    JN_out[:, :] = JN
+    for i in range(r):
+        hN_out[i] = h[i, 0]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def pseudo_inertia_above(pi, eps, ok):
+    r"""ok[b] = whether body b's pseudo-inertia 𝒥 − eps·I is positive definite (Cholesky of the 4×4).
+
+    𝒥 = [[Σ, h], [hᵀ, m]], Σ = ½ tr(I) 𝟙 − I, from the 10 parameters
+    (m, h_x, h_y, h_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz) of each body
+    (``pinocchio.PseudoInertia.FromDynamicParameters``): the fast test of
+    :func:`~hybrid_impedance.controllers.project_consistent`, which projects only the
+    bodies that fail it.
+    """
+    nb = pi.shape[0] // 10
+    J = np.empty((4, 4))
+    C = np.empty((4, 4))
+    for b in range(nb):
+        o = 10 * b
+        m, hx, hy, hz = pi[o], pi[o + 1], pi[o + 2], pi[o + 3]
+        ixx, ixy, iyy, ixz, iyz, izz = pi[o + 4], pi[o + 5], pi[o + 6], pi[o + 7], pi[o + 8], pi[o + 9]
+        half = 0.5 * (ixx + iyy + izz)
+        J[0, 0], J[0, 1], J[0, 2], J[0, 3] = half - ixx, -ixy, -ixz, hx
+        J[1, 0], J[1, 1], J[1, 2], J[1, 3] = -ixy, half - iyy, -iyz, hy
+        J[2, 0], J[2, 1], J[2, 2], J[2, 3] = -ixz, -iyz, half - izz, hz
+        J[3, 0], J[3, 1], J[3, 2], J[3, 3] = hx, hy, hz, m
+        good = True
+        for j in range(4):
+            acc = J[j, j] - eps
+            for k in range(j):
+                acc -= C[j, k] * C[j, k]
+            if not acc > 0.0:
+                good = False
+                break
+            C[j, j] = math.sqrt(acc)
+            for i in range(j + 1, 4):
+                acc = J[i, j]
+                for k in range(j):
+                    acc -= C[i, k] * C[j, k]
+                C[i, j] = acc / C[j, j]
+        ok[b] = good
+
+
+@njit(cache=True, nogil=True)
+def hybrid_target_step(
+    B, K, sel, free, Mdiag, E, v_prev, a_prev, Fd_prev, v_now, a_now, Fd_now, f, dt, z_t, zdot_t, zdd_out
+):
+    r"""One control period of a :class:`~hybrid_impedance.tasks.HybridTask`'s integrated target
+    (AHICSelfMotion's ACT, docs/theory.md §6.2), in place on (z_t, ż_t), and its CTA z̈_t at t:
+
+    ż_t ← ż_t + dt · CTA(z_t, ż_t; t − dt), z_t ← z_t + dt (ż_t − E v(t)), z̈_t = CTA(z_t, ż_t; t),
+
+    with :func:`hybrid_target` for the CTA (diagonal M) and the desired tip velocity and
+    acceleration (v, a) and force F_d at t − dt and t.
+    """
+    m = sel.shape[0]
+    zdd_prev = np.empty(m)
+    hybrid_target(B, K, sel, free, Mdiag, E, v_prev, a_prev, zdot_t, z_t, Fd_prev, f, zdd_prev)
+    for i in range(m):
+        zdot_t[i] = zdot_t[i] + dt * zdd_prev[i]
+    for i in range(m):
+        ev = 0.0
+        for k in range(3):
+            ev += E[i, k] * v_now[k]
+        z_t[i] = z_t[i] + dt * (zdot_t[i] - ev)
+    hybrid_target(B, K, sel, free, Mdiag, E, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)

@@ -1,0 +1,355 @@
+"""The compiled hot path of the QP stack equals the reference Python computation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hybrid_impedance.qp import AutoDamping, LevelSpec, PriorityQP, joint_acceleration_bounds
+from hybrid_impedance.qp import _kernels as kern
+from hybrid_impedance.subspaces import factor_metric
+
+
+def _random_stack(rng, n, sizes):
+    levels = []
+    for m in sizes:
+        A = rng.standard_normal((m, n))
+        if m > 1 and rng.random() < 0.3:
+            A[-1] = A[0] * 2.0  # a dependent row
+        levels.append((A, rng.standard_normal(m), rng.uniform(0.5, 2.0, m)))
+    return levels
+
+
+def _pair(n, K, damping):
+    specs = [LevelSpec(f"l{k}", damping=damping) for k in range(K)]
+    fast, ref = PriorityQP(n, specs), PriorityQP(n, specs)
+    ref._use_kernel = False
+    return fast, ref
+
+
+@pytest.mark.parametrize("damping", [0.0, 1e-3, "auto", AutoDamping(threshold=5.0, damping_max=0.1)])
+@pytest.mark.parametrize("metric", ["I", "W"])
+def test_kernel_equals_reference_stack(damping, metric):
+    rng = np.random.default_rng(7)
+    used = 0
+    for trial in range(60):
+        n = int(rng.integers(2, 9))
+        K = int(rng.integers(1, 4))
+        sizes = [int(rng.integers(0, n + 1)) for _ in range(K)]
+        levels = _random_stack(rng, n, sizes)
+        W = None
+        if metric == "W":
+            B = rng.standard_normal((n, n))
+            W = B @ B.T + n * np.eye(n)
+        kw = {}
+        if trial % 3:
+            width = rng.uniform(0.5, 50.0)
+            kw = dict(lb=-width * np.ones(n), ub=width * np.ones(n))
+        if trial % 2:
+            G = rng.standard_normal((n, n))
+            kw.update(G=G, l=-rng.uniform(1, 50, n), u=rng.uniform(1, 50, n))
+        fast, ref = _pair(n, K, damping)
+        a, b = fast.solve(levels, W=W, **kw), ref.solve(levels, W=W, **kw)
+        np.testing.assert_allclose(a.x, b.x, rtol=1e-9, atol=1e-9)
+        assert a.feasible == b.feasible and a.best_effort == b.best_effort
+        for la, lb_ in zip(a.levels, b.levels, strict=True):
+            assert (la.name, la.status, la.used_qp, la.feasible) == (lb_.name, lb_.status, lb_.used_qp, lb_.feasible)
+            assert la.damping == pytest.approx(lb_.damping, rel=1e-9, abs=1e-12)
+            assert la.residual == pytest.approx(lb_.residual, rel=1e-9, abs=1e-9)
+        used += not any(lev.used_qp for lev in b.levels)
+    assert used > 20  # most trials stay in closed form, so the kernel is exercised
+
+
+def test_kernel_reports_fallback_and_inconsistency():
+    n = 3
+    A, b, w = np.eye(n), np.array([10.0, 0.0, 0.0]), np.ones(n)
+    offs = np.array([0, n], dtype=np.int64)
+    args = (np.zeros((1, 1)), False, np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
+    tail = (np.zeros((0, n)), np.zeros(0), np.zeros(0), 1e-9, 1e-8, 1e-8)
+    from hybrid_impedance.qp.solver import svd_cache
+
+    def run(lb, ub):
+        x, eps, res = np.empty(n), np.empty(1), np.empty(1)
+        return kern.closed_form_stack(A, b, w, offs, *args, True, lb, ub, *tail, x, eps, res, *svd_cache(n)), x, res
+
+    assert run(-np.ones(n), np.ones(n))[0] == kern.FALLBACK  # x = 10 leaves the box: ProxQP's job
+    assert run(np.ones(n), -np.ones(n))[0] == kern.INCONSISTENT
+    st, x, res = run(-20 * np.ones(n), 20 * np.ones(n))
+    assert st == kern.OK and np.allclose(x, b) and res[0] < 1e-12
+
+
+@pytest.mark.parametrize("shape", [(6, 7), (7, 1), (1, 7), (3, 3), (7, 7), (2, 5), (5, 2)])
+def test_jacobi_svd_matches_lapack(shape):
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        A = rng.standard_normal(shape)
+        if trial % 4 == 1 and min(shape) > 1:
+            A[-1] = 3.0 * A[0]  # rank deficient
+        if trial % 4 == 2:
+            A = A * np.logspace(0, -9, shape[1])  # graded columns
+        ok, U, s, V = kern._svd(A, 1e-11)
+        assert ok
+        s_ref = np.linalg.svd(A, compute_uv=False)
+        k = min(shape)
+        big = s_ref > 1e-10 * s_ref[0]  # numerically null directions are only resolved to ~1e-11 ‖A‖
+        np.testing.assert_allclose(s[:k][big], s_ref[big], rtol=1e-10)
+        assert np.all(s[:k][~big] <= 1e-10 * s_ref[0]) and np.all(s[k:] <= 1e-10 * s_ref[0])
+        np.testing.assert_allclose(V.T @ V, np.eye(shape[1]), atol=1e-13)
+        np.testing.assert_allclose(A @ V, U * s, atol=1e-12 * s_ref[0])
+
+
+def test_trusted_entry_equals_public_solve():
+    rng = np.random.default_rng(3)
+    n = 7
+    levels = _random_stack(rng, n, [6, 7])
+    B = rng.standard_normal((n, n))
+    W = B @ B.T + n * np.eye(n)
+    M = factor_metric(W)
+    lb, ub = -100 * np.ones(n), 100 * np.ones(n)
+    G, l, u = W, -80 * np.ones(n), 80 * np.ones(n)
+    for use_kernel in (True, False):
+        s1, s2 = PriorityQP(n, ["a", "b"]), PriorityQP(n, ["a", "b"])
+        s1._use_kernel = s2._use_kernel = use_kernel
+        ref = s1.solve(levels, W=M, lb=lb, ub=ub, G=G, l=l, u=u)
+        A = np.vstack([lev[0] for lev in levels])
+        bb = np.concatenate([lev[1] for lev in levels])
+        w = np.concatenate([lev[2] for lev in levels])
+        offs = np.array([0, 6, 13], dtype=np.int64)
+        got = s2._solve_trusted(A, bb, w, offs, np.asfortranarray(M.L), lb, ub, G, l, u)
+        np.testing.assert_allclose(got.x, ref.x, rtol=1e-10, atol=1e-10)
+        assert [lev.used_qp for lev in got.levels] == [lev.used_qp for lev in ref.levels]
+
+
+def test_svd_cache_returns_the_same_decomposition():
+    from hybrid_impedance.qp.solver import svd_cache
+
+    rng = np.random.default_rng(9)
+    cache = svd_cache(7)
+    A = rng.standard_normal((6, 7))
+    first = kern._svd_cached(A, 1e-11, *cache)
+    assert cache[4][0] == 1
+    again = kern._svd_cached(A.copy(), 1e-11, *cache)  # a hit: equal bits
+    for x, y in zip(first[1:], again[1:], strict=True):
+        np.testing.assert_array_equal(x, y)
+    B = A.copy()
+    B[2, 3] += 1e-15
+    other = kern._svd_cached(B, 1e-11, *cache)  # a miss: recomputed and stored
+    np.testing.assert_array_equal(other[2], kern._svd(B, 1e-11)[2])
+    np.testing.assert_array_equal(cache[0][:6], B)
+    big = rng.standard_normal((20, 7))  # larger than the buffers: computed, not stored
+    np.testing.assert_array_equal(kern._svd_cached(big, 1e-11, *cache)[2], kern._svd(big, 1e-11)[2])
+    np.testing.assert_array_equal(cache[0][:6], B)
+
+
+def test_joint_bounds_kernel_equals_reference():
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        n = 5
+        lo = rng.uniform(-3, -0.5, n)
+        hi = rng.uniform(0.5, 3, n)
+        if rng.random() < 0.2:
+            lo[0], hi[1] = -np.inf, np.inf
+        q = rng.uniform(-3.5, 3.5, n)
+        v = rng.uniform(-5, 5, n) * (rng.random(n) < 0.9)
+        vm = rng.uniform(0.0, 4.0, n)
+        if rng.random() < 0.2:
+            vm[2] = np.inf
+        T = float(rng.uniform(0.002, 0.2))
+        Tv = float(rng.uniform(0.002, 0.2))
+        ref = joint_acceleration_bounds(q, v, lo, hi, vm, T, velocity_horizon=Tv)
+        lb, ub = np.empty(n), np.empty(n)
+        kern.joint_bounds(q, v, lo, hi, vm, T, Tv, lb, ub)
+        np.testing.assert_array_equal(lb, ref.lb)
+        np.testing.assert_array_equal(ub, ref.ub)
+
+
+# -- the controllers' compiled pieces against their reference computations ---------------------------
+
+
+def _panda_case():
+    import hybrid_impedance as hi
+    from hybrid_impedance import tasks as T
+
+    R = hi.load_robot("panda")
+    q0 = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
+    main = T.HybridTask(
+        R,
+        kind="pose",
+        selection=(1, 1, 0, 1, 1, 1),
+        force=(0, 0, -10, 0, 0, 0),
+        mass=[2, 2, 2, 0.2, 0.2, 0.2],
+        damping=[60, 60, 200, 6, 6, 6],
+        stiffness=[400, 400, 0, 40, 40, 40],
+    )
+    return hi, R, q0, main, [[T.PostureTask(q0)]]
+
+
+@pytest.mark.parametrize("metric", ["H", "I"])
+def test_self_motion_level_kernel_equals_reference(metric):
+    hi, R, q0, main, extra = _panda_case()
+    from hybrid_impedance.controllers.ahic import cholesky_lower
+
+    ctrl = hi.AHICSelfMotion(R, main, extra, metric=metric)
+    rng = np.random.default_rng(2)
+    q = q0.copy()
+    ctrl.compute(0.0, q, np.zeros(7), np.array([0, 0, -10.0]))  # the first step: the reference, canonical V
+    for _ in range(1, 30):
+        q = q + 0.01 * rng.standard_normal(7)
+        v = 0.3 * rng.standard_normal(7)
+        st = hi.RobotState(R, q, v)
+        qd_r = 0.2 * rng.standard_normal(7)
+        prev = ctrl._V_sm.copy()
+        J_N, b_N = ctrl._self_motion_rows(st, qd_r, cholesky_lower(st.H))
+        V_fast = ctrl._V_sm.copy()
+        ctrl._V_sm = prev
+        J_ref, b_ref, _ = ctrl._self_motion_level(st, qd_r)
+        np.testing.assert_allclose(ctrl._V_sm, V_fast, atol=1e-10)
+        np.testing.assert_allclose(J_N, J_ref, rtol=1e-9, atol=1e-9 * np.abs(J_ref).max())
+        np.testing.assert_allclose(b_N, b_ref, rtol=1e-8, atol=1e-9 * (1 + np.abs(b_ref).max()))
+
+
+@pytest.mark.parametrize("friction", [False, True])
+def test_adaptive_torque_affine_equals_regressor_form(friction):
+    hi, R, q0, main, extra = _panda_case()
+    wrong = R.with_scaled_inertia([1.3, 0.8, 1.1, 0.9, 1.2, 0.7, 1.05])
+    ctrl = hi.AdaptiveAHIC(wrong, main, extra, friction=friction)
+    rng = np.random.default_rng(4)
+    q, v = q0.copy(), np.zeros(7)
+    for k in range(20):
+        ctrl.compute(0.002 * k, q, v, np.array([0, 0, -10.0]))
+        q = q + 0.002 * v
+        v = v + 0.05 * rng.standard_normal(7)
+        st = hi.RobotState(wrong, q, v)
+        qd_r = 0.2 * rng.standard_normal(7)
+        G, c = ctrl._torque_affine(st, qd_r)
+        G_ref, c_ref = ctrl._torque_affine_reference(st, qd_r)
+        np.testing.assert_allclose(G, G_ref, rtol=1e-10, atol=1e-11)
+        np.testing.assert_allclose(c, c_ref, rtol=1e-10, atol=1e-10)
+    assert not np.array_equal(ctrl.estimates[:70], ctrl.a0)  # the estimates moved
+
+
+def test_pseudo_inertia_kernel_matches_pinocchio():
+    import pinocchio as pin
+
+    rng = np.random.default_rng(8)
+    pi = rng.standard_normal(10 * 200)
+    pi[::10] = np.abs(pi[::10]) + 0.1
+    ok = np.empty(200, dtype=np.bool_)
+    kern.pseudo_inertia_above(pi, 1e-8, ok)
+    for b in range(200):
+        Jm = pin.PseudoInertia.FromDynamicParameters(pi[10 * b : 10 * b + 10]).toMatrix()
+        assert ok[b] == (np.linalg.eigvalsh(Jm).min() > 1e-8)
+
+
+@pytest.mark.parametrize("cls", ["AHIC", "AHICSelfMotion", "AdaptiveAHIC"])
+def test_controller_fast_path_equals_reference_solves(cls):
+    """The controllers with the compiled cascade give the torques of the Python reference stack.
+
+    AHIC also on steps where tight torque limits are active (ProxQP through the trusted entry).
+    The self-motion controllers are compared on a gentle cycle where every level is in closed
+    form: with tight limits their first level runs ProxQP to ``max_iter`` (as before this fast
+    path), whose unconverged output amplifies the last-bit differences of any two computations.
+    """
+    hi, R, q0, _, _ = _panda_case()
+    from hybrid_impedance import tasks as T
+
+    limits = hi.Limits(tau_scale=0.2) if cls == "AHIC" else hi.Limits()
+
+    def make(use_kernel):
+        m = T.HybridTask(
+            R,
+            kind="pose",
+            selection=(1, 1, 0, 1, 1, 1),
+            force=(0, 0, -10, 0, 0, 0),
+            mass=[2, 2, 2, 0.2, 0.2, 0.2],
+            damping=[60, 60, 200, 6, 6, 6],
+            stiffness=[400, 400, 0, 40, 40, 40],
+        )
+        c = getattr(hi, cls)(R, m, [[T.PostureTask(q0)]], limits=limits)
+        solvers = [c.stack.solver] + [getattr(c, a) for a in ("_vel_solver", "_acc_solver") if hasattr(c, a)]
+        for s in solvers:
+            s._use_kernel = use_kernel
+        return c
+
+    fast, ref = make(True), make(False)
+    rng = np.random.default_rng(6)
+    q, v = q0.copy(), np.zeros(7)
+    omega = 2 * np.pi * (1 + np.arange(7) % 3) / 1.024
+    used_qp = 0
+    for k in range(40):
+        F = np.array([0.0, 0.0, -10.0]) * (1 + 0.05 * rng.standard_normal())
+        tau_f = fast.compute(0.002 * k, q, v, F)
+        tau_r = ref.compute(0.002 * k, q, v, F)
+        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-8, atol=1e-8)
+        used_qp += any(lev.used_qp for lev in fast.last.extras["solution"].levels)
+        if cls == "AHIC":
+            q = q + 0.002 * v
+            v = v + 0.2 * rng.standard_normal(7)
+        else:
+            phase = omega * 0.002 * (k + 1) + np.arange(7)
+            q, v = q0 + 2e-3 * np.sin(phase), 2e-3 * omega * np.cos(phase)
+    if cls == "AHIC":
+        assert used_qp > 0  # the ProxQP branch of the trusted entry ran too
+
+
+def test_fast_task_rows_equal_validated_rows():
+    hi, R, q0, main, extra = _panda_case()
+    from hybrid_impedance.controllers.ahic import cholesky_lower
+    from hybrid_impedance.tasks import TaskContext
+
+    ctrl = hi.AHIC(R, main, [[extra[0][0]], [hi.tasks.JointLimitTask(R, 3, upper=-2.1, margin=0.2)]])
+    rng = np.random.default_rng(1)
+    for k in range(10):
+        q = q0 + 0.01 * rng.standard_normal(7)
+        st = hi.RobotState(R, q, 0.1 * rng.standard_normal(7))
+        ctx = TaskContext(0.01 * k, st, np.array([[0.0, 0.0, -9.0]]))
+        slow, fast = ctrl.stack.rows(ctx), ctrl.stack._rows_fast(ctx, cholesky_lower(st.H))
+        for ls, lf in zip(slow, fast, strict=True):
+            for (ts, rs, ks), (tf, rf, kf) in zip(ls, lf, strict=True):
+                assert ts is tf and (rs is None) == (rf is None)
+                np.testing.assert_allclose(kf.z, ks.z, rtol=1e-12, atol=1e-14)
+                np.testing.assert_allclose(kf.J, ks.J, rtol=1e-12, atol=1e-14)
+                if rs is not None:
+                    np.testing.assert_allclose(rf.A, rs.A, rtol=1e-12, atol=1e-14)
+                    np.testing.assert_allclose(rf.b, rs.b, rtol=1e-11, atol=1e-12)
+                    np.testing.assert_array_equal(rf.weights, rs.weights)
+
+
+def test_compiled_target_step_equals_step_by_step():
+    from hybrid_impedance.controllers.self_motion import TargetState
+
+    hi, R, q0, main, extra = _panda_case()
+    ctrl = hi.AHICSelfMotion(R, main, extra)
+    ctrl.compute(0.0, q0, np.zeros(7), np.array([0, 0, -10.0]))
+    rng = np.random.default_rng(3)
+    kin = main.kinematics(hi.RobotState(R, q0 + 0.01, 0.1 * np.ones(7)), 0.01)
+    forces = np.array([[0.0, 0.0, -9.0]])
+    ctrl._forces = forces
+    for _ in range(10):
+        z, zd = rng.standard_normal(6) * 0.01, rng.standard_normal(6) * 0.1
+        a = TargetState(z.copy(), zd.copy())
+        b = TargetState(z.copy(), zd.copy())
+        ctrl._targets[main.name] = a
+        _, zdd_fast = ctrl._target_kin(main, kin, 0.01, 0.002)
+        _, zdd_ref = ctrl._target_kin_steps(main, kin, b, 0.01, 0.002)
+        np.testing.assert_allclose(a.z, b.z, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(a.zdot, b.zdot, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(zdd_fast, zdd_ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("friction", [False, True])
+def test_adaptive_law_regressor_equals_slotine_li(friction):
+    hi, R, q0, main, extra = _panda_case()
+    from hybrid_impedance.controllers.self_motion import References
+
+    ctrl = hi.AdaptiveAHIC(R, main, extra, friction=friction)
+    rng = np.random.default_rng(12)
+    st = hi.RobotState(R, q0, 0.3 * rng.standard_normal(7))
+    ref = References(qd_r=0.2 * rng.standard_normal(7), qdd_r=rng.standard_normal(7))
+    ctrl._ff = np.zeros(7)
+    ctrl._t_now = 0.0
+    ctrl._torque_affine(st, ref.qd_r)  # remembers the polarisation bracket for the law
+    seen = {}
+    ctrl._adapt = lambda Y, s: seen.setdefault("Y", Y)
+    ctrl._law(st, ref, st.v - ref.qd_r)
+    np.testing.assert_array_equal(seen["Y"], ctrl.regressor(st, ref))
