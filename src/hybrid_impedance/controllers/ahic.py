@@ -347,12 +347,4 @@ class AHIC(ControllerBase):
             if idx < fd.shape[0]:
                 fd[idx] = -task.f_d * task.surface.normal
         events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
-        out = object.__new__(ControlStep)  # the frozen dataclass without its __init__ (trusted fields)
-        d = out.__dict__
-        d["t"] = t
-        d["tau"] = tau
-        d["errors"] = errors
-        d["force_desired"] = fd
-        d["extras"] = extras
-        d["events"] = events
-        return out
+        return ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
