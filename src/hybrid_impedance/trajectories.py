@@ -8,9 +8,8 @@ with zero velocity and acceleration.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import math
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -163,8 +163,8 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
 
     Writes ``out`` (:func:`out_size`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
     λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
-    motion), then λ, manipulability, tangential and orientation error norms. Returns ``(status, V, N, E_F)``; status is a
-    ``_kernels`` code (``OK`` = 0).
+    motion), then λ, manipulability, tangential and orientation error norms. Returns
+    ``(status, V, N, E_F)``; status is a ``_kernels`` code (``OK`` = 0).
     """
     n = H.shape[0]
     m = idx[I_M]
@@ -222,7 +222,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         N = N_prev.copy()  # same force directions: the aligned basis is N_prev itself
     else:
         N = K.null_basis_aligned(E, N_prev, par[P_RANK_TOL])
-    (status, J_pinv, M, M_inv, W_inv_Jt, J_N, WV, E_P, E_Fs, J_P, J_F, J_E, J_E_inv,
+    (status, _J_pinv, _M, M_inv, W_inv_Jt, J_N, WV, E_P, E_Fs, J_P, J_F, _J_E, _J_E_inv,
      Lam_P, Lam_F, Lam_N, R_, R_inv, R_F_inv, R_N_inv, R_V_inv) = K.extended_from_factor(
         J, L, W, ident, H, V, E, N, lam, metric_H, At, A_pinv, R_, R_inv, ok, False)
     if not okH:
@@ -234,7 +234,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         xd_dot = K.mv(P, xd_dot)
         xd_ddot = K.mv(P, xd_ddot)
     Wd = C + C.T
-    (st2, h_P, h_F, h_N, Jdot_v, V_dot, N_dot, S_dot, E_P_dot_xd) = K.drifts(
+    (st2, h_P, h_F, h_N, _Jdot_v, _V_dot, _N_dot, _S_dot, E_P_dot_xd) = K.drifts(
         J, Jd, v, W, ident, Wd, metric_H, Ed, has_Ed, xd_dot, True,
         N, V, E_P, W_inv_Jt, M_inv, E, E_Fs, R_F_inv, R_N_inv, R_V_inv, J_N, WV, lam)
     if status == K.OK:

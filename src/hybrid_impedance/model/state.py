@@ -17,14 +17,14 @@ import pinocchio as pin
 from scipy.linalg import cho_factor
 
 from .._validation import as_vector
-from ..subspaces._kernels import symmetrize_upper
 from ..errors import HybridImpedanceError
+from ..subspaces._kernels import symmetrize_upper
 from .robot import RobotModel
 
 __all__ = ["PointKinematics", "RobotState", "Workspace", "skew"]
 
 
-class cached_property:  # noqa: N801 - same role and name as functools.cached_property
+class cached_property:
     """A lazily computed attribute: the first access stores the value in the instance.
 
     ``functools.cached_property`` takes a lock on every first access (Python 3.11),

@@ -331,7 +331,6 @@ def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv
     """
     m, n = J.shape
     k = E.shape[0]
-    r = V.shape[1]
     status = OK if ok else ERR_DAMPING
     both = np.empty((n, 2 * m))
     both[:, :m] = A_pinv
@@ -348,13 +347,13 @@ def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv
     M = sym(mm(R_inv, R_inv.T)) if full else np.zeros((0, 0))
 
     # force coordinates: E_F^# = Rᵀ Q_F R_F⁻ᵀ with R E_Fᵀ = Q_F R_F
-    Q_F, R_F, R_F_inv, ok = qr_factor(mm(R, E.T))
+    Q_F, _R_F, R_F_inv, ok = qr_factor(mm(R, E.T))
     if status == OK and not ok:
         status = ERR_FORCE
     E_F_sharp = mm(R.T, mm(Q_F, R_F_inv.T))
 
     # motion coordinates: E_P = N⁺ (I − E_F^# E_F)
-    Q_N, R_N, R_N_inv, ok = qr_factor(N)
+    Q_N, _R_N, R_N_inv, ok = qr_factor(N)
     if status == OK and not ok:
         status = ERR_MOTION
     N_pinv = mm(R_N_inv, Q_N.T)
