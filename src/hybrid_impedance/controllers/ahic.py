@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack
 
-from .._validation import positive
+from .._validation import all_finite, positive
 from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
@@ -27,6 +27,10 @@ from ..subspaces import Metric
 from ..tasks import HybridTask, Task, TaskContext, TaskKinematics, TaskRows
 from ..tasks.base import _context
 from .base import ControllerBase, ControlStep, Safety
+
+#: Logged "active:<task>" flags (shared, read-only 0-d arrays).
+_ONE, _ZERO = np.array(1.0), np.array(0.0)
+_ONE.flags.writeable = _ZERO.flags.writeable = False
 
 __all__ = ["AHIC", "DEFAULT_LIMITS", "Limits", "TaskStack"]
 
@@ -263,6 +267,8 @@ class AHIC(ControllerBase):
         if limits is not None:
             positive("limits.horizon", limits.horizon)
         self._level_keys: list[tuple[str, str, str, str]] = []
+        self._task_keys: dict[str, tuple[str, str]] = {}
+        self._fd_cache: tuple | None = None
 
     def reset(self) -> None:
         super().reset()
@@ -278,7 +284,7 @@ class AHIC(ControllerBase):
                 if kin.force_jacobian is None:
                     continue
                 F = r.force if r is not None else task.force(kin, forces)  # r.force = task.force(kin, forces)
-                if F is None or not np.isfinite(F).all():
+                if F is None or not all_finite(F):
                     continue
                 if isinstance(task, HybridTask):
                     if seen_tip:
@@ -302,6 +308,26 @@ class AHIC(ControllerBase):
         self._last = self._diagnostics(t, st, rows, sol, tau, time.perf_counter() - t0)
         return tau
 
+    def _force_desired_rows(self, t: float, k: int, fd_rows) -> np.ndarray:
+        """(max(k, 1), 3) desired forces in the world for the log (NaN where none); a constant
+        F_d gives the same read-only array every step."""
+        main = self.main
+        constant = not callable(main.force_desired) and not fd_rows
+        key = (k, main._E, main._sel, main.force_desired)
+        cache = self._fd_cache
+        if constant and cache is not None and cache[0] == k and all(a is b for a, b in zip(cache[1:4], key[1:])):
+            return cache[4]
+        fd = np.full((max(k, 1), 3), np.nan)
+        if main._any_force:
+            fd[0] = main.desired_force_world(t)
+        for idx, task in fd_rows:
+            if idx < fd.shape[0]:
+                fd[idx] = -task.f_d * task.surface.normal
+        if constant:
+            fd.flags.writeable = False
+            self._fd_cache = (*key, fd)
+        return fd
+
     def _diagnostics(self, t: float, st: RobotState, rows, sol: StackSolution, tau: np.ndarray,
                      elapsed: float) -> ControlStep:
         main = self.main
@@ -315,8 +341,11 @@ class AHIC(ControllerBase):
                     if err is None:
                         err = -kin.z  # kin.z = −main.error(st, t)
                     continue
-                errors[f"task:{task.name}"] = np.array(kin.z, dtype=float, ndmin=1)
-                errors[f"active:{task.name}"] = np.array(1.0 if r is not None else 0.0)
+                keys = self._task_keys.get(task.name)
+                if keys is None:
+                    keys = self._task_keys[task.name] = (f"task:{task.name}", f"active:{task.name}")
+                errors[keys[0]] = np.array(kin.z, dtype=float, ndmin=1)
+                errors[keys[1]] = _ONE if r is not None else _ZERO
                 idx = getattr(task, "sensor_index", None)
                 if idx is not None:
                     fd_rows.append((idx, task))
@@ -340,11 +369,6 @@ class AHIC(ControllerBase):
             extras[k_time] = lev.solve_time
             extras[k_qp] = float(lev.used_qp)
             extras[k_ok] = float(lev.status == "solved")
-        fd = np.full((max(forces.shape[0], 1), 3), np.nan)
-        if main._any_force:
-            fd[0] = main.desired_force_world(t)
-        for idx, task in fd_rows:
-            if idx < fd.shape[0]:
-                fd[idx] = -task.f_d * task.surface.normal
+        fd = self._force_desired_rows(t, forces.shape[0], fd_rows)
         events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
         return ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
