@@ -315,7 +315,8 @@ class AHIC(ControllerBase):
         constant = not callable(main.force_desired) and not fd_rows
         key = (k, main._E, main._sel, main.force_desired)
         cache = self._fd_cache
-        if constant and cache is not None and cache[0] == k and all(a is b for a, b in zip(cache[1:4], key[1:], strict=True)):
+        same = cache is not None and cache[0] == k and all(a is b for a, b in zip(cache[1:4], key[1:], strict=True))
+        if constant and same:
             return cache[4]
         fd = np.full((max(k, 1), 3), np.nan)
         if main._any_force:
