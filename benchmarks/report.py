@@ -93,9 +93,13 @@ class _Agg:
         return f"{min(v) * 1e6:.0f}–{max(v) * 1e6:.0f}"
 
     def ratio(self, fn: str, params: tuple, floor_fn: str, floor_params: tuple, key: str = "median") -> float:
-        """Median over the runs of (this benchmark's ``key`` / the floor's ``key``) within each run."""
+        """Median over the runs of (this benchmark's ``key`` / the floor's ``key``) within each run.
+
+        A run whose floor ``key`` is not positive is left out (a CPU-time clock can return the
+        same reading around a ~10 µs call, so a min over rounds may be 0)."""
         rs = [r.stats[(fn, params)][key] / r.stats[(floor_fn, floor_params)][key]
-              for r in self.runs if (fn, params) in r.stats and (floor_fn, floor_params) in r.stats]
+              for r in self.runs if (fn, params) in r.stats and (floor_fn, floor_params) in r.stats
+              and r.stats[(floor_fn, floor_params)][key] > 0]
         return _med(rs)
 
     def extra(self, fn: str, params: tuple, key: str) -> list:
