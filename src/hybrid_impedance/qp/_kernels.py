@@ -28,51 +28,18 @@ import math
 import numpy as np
 from numba import njit
 
+# small products and triangular solves shared with the subspace kernels
+from ..subspaces._kernels import mm as _mm
+from ..subspaces._kernels import mtv as _mtv
+from ..subspaces._kernels import mv as _mv
+from ..subspaces._kernels import solve_lower_t_vec as _lt_solve
+
 __all__ = ["FALLBACK", "INCONSISTENT", "OK", "closed_form_stack", "joint_bounds"]
 
 #: Status codes of :func:`closed_form_stack`.
 OK, FALLBACK, INCONSISTENT = 0, 1, 2
 
 _BIG = np.finfo(np.float64).max
-
-
-@njit(cache=True, nogil=True)
-def _mm(A, B):
-    """A B by plain loops (BLAS calls cost more than these products at this size)."""
-    m, p = A.shape
-    q = B.shape[1]
-    out = np.zeros((m, q))
-    for i in range(m):
-        for k in range(p):
-            a = A[i, k]
-            for j in range(q):
-                out[i, j] += a * B[k, j]
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _mv(A, x):
-    """A x by plain loops."""
-    m, p = A.shape
-    out = np.zeros(m)
-    for i in range(m):
-        acc = 0.0
-        for k in range(p):
-            acc += A[i, k] * x[k]
-        out[i] = acc
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _mtv(A, x):
-    """Aᵀ x by plain loops."""
-    m, p = A.shape
-    out = np.zeros(p)
-    for k in range(m):
-        xk = x[k]
-        for i in range(p):
-            out[i] += A[k, i] * xk
-    return out
 
 
 @njit(cache=True, nogil=True)
@@ -115,19 +82,6 @@ def _whiten(A, L):
                 acc -= L[j, k] * out[i, k]
             out[i, j] = acc / L[j, j]
     return out
-
-
-@njit(cache=True, nogil=True)
-def _lt_solve(L, y):
-    """L⁻ᵀ y by back substitution."""
-    n = y.shape[0]
-    x = np.empty(n)
-    for j in range(n - 1, -1, -1):
-        acc = y[j]
-        for k in range(j + 1, n):
-            acc -= L[k, j] * x[k]
-        x[j] = acc / L[j, j]
-    return x
 
 
 @njit(cache=True, nogil=True)
