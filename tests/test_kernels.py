@@ -165,8 +165,12 @@ def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
     lam = ctrl.last.extras["damping"]
     ets = compute_extended_task_space(J, W, H, V, E_F, N, damping=lam)
     p_d, pd_dot, pd_ddot = ctrl._traj(t)
-    if k:
-        p_d = ctrl._project(p_d, t)
+    if k:  # the closest point of the controller's surface model
+        if isinstance(surf, hi.Plane):
+            p_d = p_d - float(surf.normal @ (p_d - surf.point)) * surf.normal
+        else:
+            c = surf.center_at(t)
+            p_d = c + surf.radius * (p_d - c) / np.linalg.norm(p_d - c)
     xd_dot, xd_ddot = ctrl._task_vector(pd_dot), ctrl._task_vector(pd_ddot)
     if k:
         xd_dot, xd_ddot = N @ N.T @ xd_dot, N @ N.T @ xd_ddot

@@ -23,7 +23,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
 
 from .._validation import as_gain, as_vector, positive
 from ..errors import InvalidParameter
@@ -230,14 +229,12 @@ class ExHIC(ControllerBase):
         n = robot.nv
         self._r = r
         self._rows = np.array(self.task.rows)
-        self._all_rows = self.task.rows == (0, 1, 2, 3, 4, 5)
         self._pos_index = np.array(self.task.pos_rows, dtype=np.intp)
         self._pos_src = np.array([self.task.rows[i] for i in self.task.pos_rows], dtype=np.intp)
         self._n_pos = len(self.task.pos_rows)
         self._manip_index = np.array([i for i, row in enumerate(self.task.rows) if not robot.planar or row < 3],
                                      dtype=np.intp)
         self._zeros_0m = np.zeros((0, m))
-        self._zeros_km = np.zeros((1, m))
         self._zeros_n = np.zeros(n)
         self._zero_gain = {"P": np.zeros((m, m)), "F": np.zeros((1, 1)), "N": np.zeros((r, r))}
         self._zeros_3 = np.zeros(3)
@@ -325,17 +322,6 @@ class ExHIC(ControllerBase):
             return out
         return self._surf
 
-    def _project(self, x: np.ndarray, t: float) -> np.ndarray:
-        """Closest point of the surface to x (3,)."""
-        s = self.surface
-        if isinstance(s, Plane):
-            n = s.normal
-            return x - float(n @ (x - s.point)) * n
-        assert isinstance(s, Sphere)
-        c = s.center_at(t)
-        d = x - c
-        return c + s.radius * d / np.linalg.norm(d)
-
     def _update_mode(self, t: float, f_normal: float) -> bool:
         """Apply the hysteresis; True when the mode changed."""
         if self.surface is None or self.contact.mode == "motion":
@@ -361,19 +347,6 @@ class ExHIC(ControllerBase):
 
     def _force_desired(self, t: float) -> float:
         return float(self.force(t)) if callable(self.force) else float(self.force)
-
-    def _task_error(self, st: RobotState, p_d: np.ndarray) -> np.ndarray:
-        """(m,) task error x_d − x: position rows, then orientation (SO(3) log or angle)."""
-        kind = self.task.kind
-        dp = p_d - st.tip_position
-        if kind == "xy":
-            return dp[:2]
-        if kind == "xytheta":
-            ang = float(np.arctan2(np.sin(self._theta_d - st.tip_angle), np.cos(self._theta_d - st.tip_angle)))
-            return np.array([dp[0], dp[1], ang])
-        if kind == "position":
-            return dp
-        return np.concatenate([dp, pin.log3(self._R_d @ st.tip_rotation.T)])
 
     def _task_vector(self, v3: np.ndarray) -> np.ndarray:
         """Embed a (3,) linear quantity into the m task rows (zeros on orientation rows)."""
@@ -458,19 +431,6 @@ class ExHIC(ControllerBase):
     def _gain_or_zero(self, block: str) -> np.ndarray:
         M = self._M[block]
         return M if M is not None else self._zero_gain[block]
-
-    def _target_solve(self, block: str, Lam: np.ndarray, wrench: np.ndarray,
-                      N: np.ndarray | None = None) -> np.ndarray:
-        """M⁻¹ wrench with the target inertia M of ``block`` (default M = Λ of that block;
-        a task-space M_P is projected on the motion directions, Nᵀ M_P N)."""
-        if wrench.size == 0:
-            return wrench
-        M = self._M[block]
-        if M is None:
-            M = Lam
-        elif N is not None:
-            M = N.T @ M @ N
-        return np.linalg.solve(M, wrench)
 
     def _manip_rows(self) -> tuple[int, ...]:
         return tuple(r for r in self.task.rows) if not self.robot.planar else tuple(r for r in self.task.rows if r < 3)
