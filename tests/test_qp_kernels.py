@@ -353,3 +353,75 @@ def test_adaptive_law_regressor_equals_slotine_li(friction):
     ctrl._adapt = lambda Y, s: seen.setdefault("Y", Y)
     ctrl._law(st, ref, st.v - ref.qd_r)
     np.testing.assert_array_equal(seen["Y"], ctrl.regressor(st, ref))
+
+
+def _planar_square_case():
+    """planar_3r with an xytheta main task: m = n = 3, no self-motion (r = 0)."""
+    import hybrid_impedance as hi
+    from hybrid_impedance import tasks as T
+
+    R = hi.load_robot("planar_3r")
+    q0 = np.array([0.3, -1.2, -0.9])
+    main = T.HybridTask(R, kind="xytheta", selection=(1, 0, 1), force=(0, -20, 0), mass=5,
+                        damping=(224, 1414, 20), stiffness=(2500, 0, 100))
+    return hi, R, q0, main, [[T.PostureTask(q0)]]
+
+
+_COMPILED_VARIANTS = {
+    "default": ("panda", "AHICSelfMotion", {}),
+    "K_D=H": ("panda", "AHICSelfMotion", {"K_D": ("H", 5.0)}),
+    "friction": ("panda", "AHICSelfMotion", {"friction": (0.2, 0.05)}),
+    "metric=I": ("panda", "AHICSelfMotion", {"metric": "I"}),
+    "no limits": ("panda", "AHICSelfMotion", {"limits": None}),
+    "adaptive": ("panda", "AdaptiveAHIC", {"friction": True}),
+    "r=0": ("planar", "AHICSelfMotion", {}),
+}
+
+
+@pytest.mark.parametrize("variant", sorted(_COMPILED_VARIANTS))
+def test_compiled_self_motion_step_equals_reference_path(variant):
+    """The compiled stages (whole step, or both stacks around AdaptiveAHIC's torque model) give
+    the torques, references and level results of the reference path, step after step."""
+    robot, cls, kw = _COMPILED_VARIANTS[variant]
+    hi, R, q0, main, extra = _panda_case() if robot == "panda" else _planar_square_case()
+    import copy
+
+    fast = getattr(hi, cls)(R, main, extra, **kw)
+    ref = getattr(hi, cls)(R, copy.deepcopy(main), copy.deepcopy(extra), **kw)
+    assert fast._compiled == ("stages" if cls == "AdaptiveAHIC" else "step")
+    ref._compiled = None  # every step by the reference path
+    calls, needs_qp = [], []
+    original = fast._references_reference
+    fast._references_reference = lambda *a: calls.append(1) or original(*a)
+    ref_original = ref._references_reference
+
+    def ref_path(*a):
+        out = ref_original(*a)
+        needs_qp.append(any(lev.used_qp for sol in (out.velocity, out.acceleration) for lev in sol.levels))
+        return out
+
+    ref._references_reference = ref_path
+    rng = np.random.default_rng(11)
+    n = R.nv
+    q, v = q0.copy(), np.zeros(n)
+    F = np.array([0.0, 0.0, -10.0]) if robot == "panda" else np.array([0.0, -20.0, 0.0])
+    for k in range(40):
+        t = 0.002 * k
+        tau_f = fast.compute(t, q, v, F)
+        tau_r = ref.compute(t, q, v, F)
+        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-8, atol=1e-8 * (1 + np.abs(tau_r).max()))
+        ef, er = fast.last.extras, ref.last.extras
+        for key in ("qd_r", "qdd_r"):
+            np.testing.assert_allclose(ef[key], er[key], rtol=1e-8, atol=1e-8 * (1 + np.abs(er[key]).max()))
+        lf, lr = ef["solution"].levels, er["solution"].levels
+        assert [(a.name, a.status, a.used_qp) for a in lf] == [(b.name, b.status, b.used_qp) for b in lr]
+        for a, b in zip(lf, lr, strict=True):
+            assert a.residual == pytest.approx(b.residual, rel=1e-6, abs=1e-8)
+            assert a.damping == pytest.approx(b.damping, rel=1e-8, abs=1e-12)
+        q = q + 0.002 * v
+        v = 0.9 * v + 0.05 * rng.standard_normal(n)
+    # the reference path ran where ProxQP was needed and, with self-motion (r > 0), at the first step
+    # (no previous basis to align to)
+    first = int(n > main.m)
+    assert len(calls) == first + sum(needs_qp[first:])
+    assert sum(needs_qp) < 20  # most steps by the compiled stages

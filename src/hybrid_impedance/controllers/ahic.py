@@ -207,7 +207,12 @@ class TaskStack:
                       solver: PriorityQP | None = None) -> StackSolution:
         """Solve stacked levels under the limits with torque rows τ = G q̈ + c (trusted inputs)."""
         A, b, w, offs = self._stacked(levels)
-        lb = ub = Gm = l = u = None
+        return self._solve_stacked(st, L, A, b, w, offs, G, c, solver)
+
+    def _limit_args(self, st: RobotState) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """(lb, ub, τ_hi) of this step's limits: the joint acceleration box (``None`` without joint
+        limits) and the torque bound τ_hi = tau_scale · τ_max (``None`` without torque limits)."""
+        lb = ub = hi = None
         lim = self.limits
         if lim is not None and lim.joints:
             lb, ub = self._joint_bounds(st, lim.horizon)
@@ -217,7 +222,17 @@ class TaskStack:
             if box[0] is not tau_max or box[1] != lim.tau_scale:
                 hi = lim.tau_scale * tau_max
                 box = self._tau_box = (tau_max, lim.tau_scale, -hi, hi)
-            Gm, l, u = G, box[2] - c, box[3] - c  # torque_limit_rows(G, c, hi): l = −hi − c, u = hi − c
+            hi = box[3]
+        return lb, ub, hi
+
+    def _solve_stacked(self, st: RobotState, L: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray,
+                       offs: np.ndarray, G: np.ndarray, c: np.ndarray, solver: PriorityQP | None = None
+                       ) -> StackSolution:
+        """:meth:`_solve_levels` on rows already stacked (A, b, w and the (K+1,) offsets)."""
+        lb, ub, hi = self._limit_args(st)
+        Gm = l = u = None
+        if hi is not None:
+            Gm, l, u = G, self._tau_box[2] - c, hi - c  # torque_limit_rows(G, c, hi): l = −hi − c, u = hi − c
         solver = self.solver if solver is None else solver
         return solver._solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u)
 

@@ -45,6 +45,8 @@ from .base import ControlStep
 __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
 
 _NO_MATRIX = np.zeros((1, 1))
+#: The self-motion level's damping (σ₀, λ_max of ``damping_from_sigma``) and its SVDs' tolerance.
+_SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY = 1e-3, 0.05, 1e-11
 _POTRS = lapack.dpotrs
 
 
@@ -73,6 +75,8 @@ class References:
     velocity: StackSolution | None = None
     acceleration: StackSolution | None = None
     extras: dict = field(default_factory=dict)
+    #: the law's torque (nv,) [Nm] when the compiled step computed it (``None``: the law computes it)
+    tau: np.ndarray | None = None
 
 
 class JointReference:
@@ -150,6 +154,19 @@ class AHICSelfMotion(AHIC):
         self._svd_cache = self._vel_solver._svd_cache
         self._acc_solver._svd_cache = self._svd_cache
         self._levels = levels
+        # the compiled stages: the whole step ("step") unless a subclass changes the torque model, the
+        # law or the damping; both stacks around its Python torque model ("stages") if only that changes
+        cls = type(self)
+        same = [getattr(cls, k) is getattr(AHICSelfMotion, k) for k in ("_law", "_damping", "_friction")]
+        if cls._self_motion_rows is not AHICSelfMotion._self_motion_rows:
+            self._compiled: str | None = None
+        elif cls._torque_affine is AHICSelfMotion._torque_affine and all(same):
+            self._compiled = "step"
+        else:
+            self._compiled = "stages"
+        self._sm_params = np.array([_SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY])
+        self._no_vec, self._no_rows = np.zeros(0), np.zeros((0, robot.nv))
+        self._no_gain, self._no_basis = np.zeros((robot.nv, robot.nv)), np.zeros((robot.nv, 0))
         self.reset()
 
     def reset(self) -> None:
@@ -200,7 +217,15 @@ class AHICSelfMotion(AHIC):
 
     def _references(self, ctx: TaskContext, rows, L: np.ndarray | None = None) -> References:
         """q̇_r and q̈_r of this step (docs/theory.md §6.3, §6.6); L: the lower Cholesky factor
-        of H (computed here when not given)."""
+        of H (computed here when not given).
+
+        Every active task contributes the same rows A to both stacks: at the velocity level
+        A q̇ = Ż_r − (ż − A q̇) (the explicit time rate, e.g. a moving obstacle's, stays out),
+        at the acceleration level A q̈ = Z̈_r − drift, the drift of the hybrid tasks taken at
+        q̇_r (J̇ q̇_r), of the others at q̇. The compiled stages (``_kernels.self_motion_step``,
+        or ``closed_form_stack`` and ``acceleration_stage`` around an overridden
+        :meth:`_torque_affine`) solve both; :meth:`_references_reference` when they decline.
+        """
         st, t = ctx.state, ctx.t
         if L is None:
             L = cholesky_lower(st.H)
@@ -208,76 +233,152 @@ class AHICSelfMotion(AHIC):
         self._t_prev = t
         n = self.robot.nv
         lam = self.reference_gain
-        vel_levels, acc_levels = [], []
+        v = st.v
+        As, bvs, bas, ws, hybrid = [], [], [], [], []
+        offs = [0]
+        m = 0
         active_names = set()
         for level in rows:
-            vel: list = []
-            acc: list = []
             for task, r, kin in level:
                 if r is None:
                     continue
                 active_names.add(task.name)
+                A = r.A
                 if isinstance(task, GradientTask):
-                    qd0 = task.gain * _cho_solve(L, task.gradient(st))  # gain · H⁻¹ ∇w
-                    vel.append((r.A, r.A @ qd0, r.weights))
-                    acc.append((r.A, np.zeros(n), r.weights))  # drift 0
-                    continue
-                tgt, zdd_t = self._target_kin(task, kin, t, dt)
-                zdot = np.asarray(kin.zdot, float)
-                # Ż_r = Ż_t − Λ(Z − Z_t), Z̈_r = Z̈_t − Λ(Ż − Ż_t) (docs/theory.md §6.3); for the main task
-                # z = X − X_d and the target state holds X_t − X_d, so z − z_t = X − X_t
-                zr_dot = tgt.zdot - lam * (np.asarray(kin.z, float) - tgt.z)
-                zr_ddot = zdd_t - lam * (zdot - tgt.zdot)
-                # rows act on q̇: A q̇ = ż − (explicit time rate, e.g. a moving obstacle's)
-                vel.append((r.A, zr_dot - (zdot - r.A @ st.v), r.weights))
-                acc.append((task, r, kin, zr_ddot))
-            vel_levels.append(vel)
-            acc_levels.append(acc)
+                    bv = A @ (task.gain * _cho_solve(L, task.gradient(st)))  # q̇₀ = gain · H⁻¹ ∇w
+                    ba = np.zeros(A.shape[0])  # drift 0
+                else:
+                    tgt, zdd_t = self._target_kin(task, kin, t, dt)
+                    zdot = np.asarray(kin.zdot, float)
+                    # Ż_r = Ż_t − Λ(Z − Z_t), Z̈_r = Z̈_t − Λ(Ż − Ż_t) (docs/theory.md §6.3); for the main task
+                    # z = X − X_d and the target state holds X_t − X_d, so z − z_t = X − X_t
+                    bv = tgt.zdot - lam * (np.asarray(kin.z, float) - tgt.z) - (zdot - A @ v)
+                    ba = zdd_t - lam * (zdot - tgt.zdot)
+                    if isinstance(task, HybridTask):
+                        hybrid.append((m, task))
+                    else:
+                        ba = ba - np.asarray(kin.drift, float)
+                As.append(A)
+                bvs.append(bv)
+                bas.append(ba)
+                ws.append(r.weights)
+                m += A.shape[0]
+            offs.append(m)
         for name in list(self._targets):  # a task that deactivated restarts from the measured state
             if name not in active_names:
                 del self._targets[name]
-        # joint velocity references never exceed the velocity limits (a nearly dependent task pair would
-        # otherwise ask for hundreds of rad/s where the metric's damping threshold is not reached)
+        offs_a = np.array(offs, dtype=np.int64)
+        if As:
+            A, bv, ba, w = np.concatenate(As), np.concatenate(bvs), np.concatenate(bas), np.concatenate(ws)
+        else:
+            A, bv, ba, w = np.zeros((0, n)), np.zeros(0), np.zeros(0), np.zeros(0)
+        J, Jdot = self._main_rows(st)
+        Dh = np.zeros((m, n))  # the hybrid tasks' J̇ rows: their drift J̇ q̇_r once q̇_r is known
+        for row, task in hybrid:
+            Dh[row: row + J.shape[0]] = Jdot if task is self.main else self._main_rows(st, task)[1]
+        ref = self._references_compiled(st, L, A, bv, ba, Dh, w, offs_a, J, Jdot)
+        if ref is None:
+            ref = self._references_reference(st, L, A, bv, ba, Dh, w, offs_a)
+        return ref
+
+    def _main_rows(self, st: RobotState, task: HybridTask | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(J, J̇) (m, n) of a hybrid task's rows (the main task's by default): T J_tip[rows], T J̇_tip[rows]."""
+        main = self.main if task is None else task
+        J = st.tip_jacobian if main._all_rows else st.tip_jacobian[main._row_list]
+        Jdot = st.tip_jacobian_dot if main._all_rows else st.tip_jacobian_dot[main._row_list]
+        if not main._T_eye:
+            J, Jdot = main._T @ J, main._T @ Jdot
+        return J, Jdot
+
+    def _references_compiled(self, st, L, A, bv, ba, Dh, w, offs, J, Jdot) -> References | None:
+        """Both stacks by the compiled stages; ``None`` when they do not apply or decline (the
+        caller then runs :meth:`_references_reference`, which does what these skipped)."""
+        vs, acs = self._vel_solver, self._acc_solver
+        n, me = self.robot.nv, J.shape[0]
+        prev = self._V_sm if n > me else self._no_basis
+        if (self._compiled is None or not (vs.closed_form and vs._use_kernel and acs.closed_form and acs._use_kernel)
+                or prev is None or prev.shape != (n, n - me)):
+            return None
+        t0 = time.perf_counter()
+        H_metric = self.stack.metric == "H"
+        Lm = L if H_metric else _NO_MATRIX
+        Wdot = st.H_dot if H_metric else _NO_MATRIX
+        lb, ub, hi = self.stack._limit_args(st)
+        has_box, has_tau = lb is not None, hi is not None
+        if not has_box:
+            lb = ub = self._no_vec
+        if not has_tau:
+            hi = self._no_vec
+        qd_r, qdd_r, V = np.empty(n), np.empty(n), np.empty((n, n - me))
+        cache = self._svd_cache
+        qp = acs._qp_params()
+        if self._compiled == "step":
+            tau = np.empty(n)
+            K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
+            fv, fc = self.friction if self.friction is not None else (self._no_vec, self._no_vec)
+            status = _kernels.self_motion_step(
+                A, bv, ba, Dh, w, offs, self._vmax(), vs._dkind, vs._dthr, vs._dmax, J, Jdot, Lm, H_metric,
+                Wdot, H_metric, prev, self._sm_params, acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub,
+                st.H, st.C, st.g, st.v, K_D, kd, self._ff, fv, fc, self.friction is not None, hi, has_tau, qp,
+                qd_r, qdd_r, tau, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V, *cache)
+            if status != _kernels.OK:
+                return None
+            share = (time.perf_counter() - t0) / (2 * len(vs._names) + 1)
+        else:  # an overridden torque model (AdaptiveAHIC): G, c from Python between the stages
+            vmax = self._vmax()
+            status = _kernels.closed_form_stack(
+                A, bv, w, offs, Lm, H_metric, vs._dkind, vs._dthr, vs._dmax, True, self._vbox[1], vmax,
+                self._no_rows, self._no_vec, self._no_vec, qp[0], qp[1], qp[2], qd_r, vs._eps_buf, vs._res_buf,
+                *cache)
+            if status != _kernels.OK:
+                return None
+            G, c = self._torque_affine(st, qd_r)
+            status = _kernels.acceleration_stage(
+                qd_r, A, ba, Dh, w, offs, J, Jdot, Lm, H_metric, Wdot, H_metric, prev, self._sm_params,
+                acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub, G, c, hi, has_tau, qp, qdd_r, acs._eps_buf,
+                acs._res_buf, V, *cache)
+            if status != _kernels.OK:
+                return None
+            tau = None
+            share = (time.perf_counter() - t0) / (2 * len(vs._names) + 1)
+        if n > me:
+            self._V_sm = V
+        vsol = vs._closed_form_solution(qd_r, share)
+        asol = acs._closed_form_solution(qdd_r, share)
+        return References(qd_r=qd_r, qdd_r=qdd_r, velocity=vsol, acceleration=asol, tau=tau)
+
+    def _vmax(self) -> np.ndarray:
+        """v_max (n,) [rad/s]: the velocity stack's box is −v_max ≤ q̇_r ≤ v_max."""
         vmax = self.robot.v_max
         if self._vbox[0] is not vmax:
             self._vbox = (vmax, -vmax)
+        return vmax
+
+    def _references_reference(self, st, L, A, bv, ba, Dh, w, offs) -> References:
+        """Both stacks through :class:`PriorityQP` (ProxQP where the closed form declines) and the
+        reference self-motion level (docs/theory.md §6.3, §6.6); arguments as stacked by :meth:`_references`."""
+        # joint velocity references never exceed the velocity limits (a nearly dependent task pair would
+        # otherwise ask for hundreds of rad/s where the metric's damping threshold is not reached)
+        vmax = self._vmax()
         Lm = L if self.stack.metric == "H" else None
-        A, b, w, offs = self.stack._stacked(vel_levels)
-        vsol = self._vel_solver._solve_trusted(A, b, w, offs, Lm, self._vbox[1], vmax, None, None, None)
+        vsol = self._vel_solver._solve_trusted(A, bv, w, offs, Lm, self._vbox[1], vmax, None, None, None)
         qd_r = vsol.x
-        # acceleration level: drifts at q̇_r for the main task, at q̇ for the others (docs/theory.md §6.6)
-        Jdot_qr = None
-        for k, level in enumerate(acc_levels):
-            out = []
-            for item in level:
-                if len(item) == 3:  # a gradient task's rows, drift 0
-                    out.append(item)
-                    continue
-                task, r, kin, zr_ddot = item
-                if isinstance(task, HybridTask):
-                    if Jdot_qr is None:
-                        Jdot_qr = st.tip_jacobian_dot @ qd_r
-                    drift = Jdot_qr[task._row_list] if not task._all_rows else Jdot_qr
-                    if not task._T_eye:
-                        drift = task._T @ drift
-                else:
-                    drift = np.asarray(kin.drift, float)
-                out.append((r.A, zr_ddot - drift, r.weights))
-            acc_levels[k] = out
+        # acceleration level: drifts at q̇_r for the hybrid tasks, at q̇ for the others (docs/theory.md §6.6)
+        b = ba - Dh @ qd_r if Dh.shape[0] else ba
         J_N, b_N = self._self_motion_rows(st, qd_r, L)
-        acc_levels.append([(J_N, b_N, np.ones(J_N.shape[0]))] if J_N.shape[0] else [])
+        if J_N.shape[0]:
+            A = np.vstack([A, J_N])
+            b = np.concatenate([b, b_N])
+            w = np.concatenate([w, np.ones(J_N.shape[0])])
+        offs = np.append(offs, A.shape[0]).astype(np.int64)
         H_t, c = self._torque_affine(st, qd_r)
-        asol = self.stack._solve_levels(st, L, acc_levels, H_t, c, solver=self._acc_solver)
+        asol = self.stack._solve_stacked(st, L, A, b, w, offs, H_t, c, solver=self._acc_solver)
         return References(qd_r=qd_r, qdd_r=asol.x, velocity=vsol, acceleration=asol)
 
     def _self_motion_rows(self, st: RobotState, qd_r: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         r"""(J_N, −J̇_N q̇_r) of the lowest level by the compiled kernel (the reference computation,
         :meth:`_self_motion_level`, on the first step, after a reset and if the kernel declines)."""
-        main = self.main
-        J = st.tip_jacobian if main._all_rows else st.tip_jacobian[main._row_list]
-        Jdot = st.tip_jacobian_dot if main._all_rows else st.tip_jacobian_dot[main._row_list]
-        if not main._T_eye:
-            J, Jdot = main._T @ J, main._T @ Jdot
+        J, Jdot = self._main_rows(st)
         n, m = self.robot.nv, J.shape[0]
         prev = self._V_sm
         if n == m or prev is None or prev.shape != (n, n - m):
@@ -287,7 +388,8 @@ class AHICSelfMotion(AHIC):
         V, J_N, h_N = np.empty((n, r)), np.empty((r, n)), np.empty(r)
         H_metric = self.stack.metric == "H"
         ok = _kernels.self_motion_level(J, Jdot, L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
-                                        qd_r, prev, 1e-3, 0.05, 1e-11, V, J_N, h_N, *self._svd_cache)
+                                        qd_r, prev, _SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY, V, J_N, h_N,
+                                        *self._svd_cache)
         if not ok:  # pragma: no cover - a non-converged Jacobi sweep
             lev = self._self_motion_level(st, qd_r)
             return lev[0], lev[1]
@@ -308,7 +410,7 @@ class AHICSelfMotion(AHIC):
         # the null-space basis, transported from the previous step's (canonical after a reset)
         V = self._V_sm = compute_null_space_basis(J, self._V_sm if self._V_sm is not None
                                                   and self._V_sm.shape == (n, n - m) else None)
-        lam = damping_from_sigma(weighted_sigma_min(J, W), threshold=1e-3, lambda_max=0.05)
+        lam = damping_from_sigma(weighted_sigma_min(J, W), threshold=_SM_SIGMA0, lambda_max=_SM_LAMBDA_MAX)
         ets = compute_extended_task_space(J, W, Hm, V, np.zeros((0, m)), np.eye(m), damping=lam)
         dr = compute_drifts(ets, Jdot, qd_r, Wdot=st.H_dot if self.stack.metric == "H" else None)
         return (ets.J_N, -dr.h_N, np.ones(n - m))
@@ -340,7 +442,7 @@ class AHICSelfMotion(AHIC):
         self._ff = self._feedforward(rows)
         ref = self.reference(t, st) if self.reference is not None else self._references(ctx, rows, L)
         s = st.v - ref.qd_r
-        tau = self._law(st, ref, s)
+        tau = ref.tau if ref.tau is not None else self._law(st, ref, s)
         self._last = self._step(t, st, rows, ref, s, tau, time.perf_counter() - t0)
         return tau
 

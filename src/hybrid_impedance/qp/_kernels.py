@@ -655,3 +655,124 @@ def hybrid_target_step(
             ev += E[i, k] * v_now[k]
         z_t[i] = z_t[i] + dt * (zdot_t[i] - ev)
     hybrid_target(B, K, sel, free, Mdiag, E, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)
+
+
+#: Status of :func:`acceleration_stage` / :func:`self_motion_step` when the self-motion
+#: level's SVD or polar factor failed (the caller then runs the reference path).
+SELF_MOTION_FAILED = 3
+
+
+@njit(cache=True, nogil=True)
+def acceleration_stage(
+    qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, Wdot, has_Wdot, V_prev, sm, dkind, dthr, dmax,
+    has_box, lb, ub, G, c, tau_hi, has_tau, qp, x_out, eps_out, res_out, V_out, cA, cU, cs, cV, meta,
+):
+    r"""The acceleration stack of :class:`~hybrid_impedance.controllers.AHICSelfMotion` (docs/theory.md §6.6)
+    given q̇_r: the levels' rows with b = b₀ − D_h q̇_r (D_h: the hybrid tasks' J̇ rows, zero
+    elsewhere, so their drift is taken at q̇_r), the self-motion level
+    :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task appended as the last level
+    (:func:`self_motion_level`), the box lb ≤ q̈ ≤ ub and the torque rows
+    −τ_hi − c ≤ G q̈ ≤ τ_hi − c, solved by :func:`closed_form_stack`.
+
+    Args:
+        qd_r (n,); A (m, n), b0 (m,), Dh (m, n), w (m,), offs (K+1,) int64: the stacked rows
+        of the task levels; J, Jdot (m_e, n): the main task's rows and their derivative;
+        L, has_L, Wdot, has_Wdot: the metric's lower factor and Ẇ; V_prev (n, r): the
+        previous self-motion basis (r = n − m_e, may be 0); sm (3,): σ₀, λ_max and the SVD
+        tolerance of the self-motion level; dkind, dthr, dmax (K+1,): the damping of the
+        acceleration solver's levels; G (n, n), c (n,), tau_hi (n,): the torque rows
+        (``has_tau``); qp (3,): rank_tol, margin, feas_tol of the solver.
+        Outputs: x_out (n,) q̈_r, eps_out, res_out (K+1,), V_out (n, r) the new basis.
+        cA, cU, cs, cV, meta: the SVD cache.
+
+    Returns:
+        :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT` or :data:`SELF_MOTION_FAILED`.
+    """
+    m, n = A.shape
+    r = V_prev.shape[1]
+    JN = np.empty((r, n))
+    hN = np.empty(r)
+    if r > 0:
+        if not self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, sm[0], sm[1], sm[2],
+                                 V_out, JN, hN, cA, cU, cs, cV, meta):
+            return SELF_MOTION_FAILED
+    Af = np.empty((m + r, n))
+    bf = np.empty(m + r)
+    wf = np.empty(m + r)
+    Af[:m] = A
+    Af[m:] = JN
+    drift = _mv(Dh, qd_r)
+    for i in range(m):
+        bf[i] = b0[i] - drift[i]
+        wf[i] = w[i]
+    for i in range(r):
+        bf[m + i] = -hN[i]
+        wf[m + i] = 1.0
+    K = offs.shape[0]
+    of = np.empty(K + 1, dtype=np.int64)
+    of[:K] = offs
+    of[K] = m + r
+    if has_tau:
+        lo = np.empty(n)
+        up = np.empty(n)
+        for i in range(n):
+            lo[i] = -tau_hi[i] - c[i]
+            up[i] = tau_hi[i] - c[i]
+        Gm = G
+    else:
+        lo = up = np.zeros(0)
+        Gm = np.zeros((0, n))
+    return closed_form_stack(Af, bf, wf, of, L, has_L, dkind, dthr, dmax, has_box, lb, ub, Gm, lo, up,
+                             qp[0], qp[1], qp[2], x_out, eps_out, res_out, cA, cU, cs, cV, meta)
+
+
+@njit(cache=True, nogil=True)
+def self_motion_step(
+    A, bv, b0, Dh, w, offs, vmax, dkv, dtv, dmv, J, Jdot, L, has_L, Wdot, has_Wdot, V_prev, sm,
+    dka, dta, dma, has_box, lb, ub, H, C, g, v, KD, kd, ff, fv, fc, has_friction, tau_hi, has_tau, qp,
+    qd_out, qdd_out, tau_out, eps_v, res_v, eps_a, res_a, V_out, cA, cU, cs, cV, meta,
+):
+    r"""One :class:`~hybrid_impedance.controllers.AHICSelfMotion` step after its task rows (docs/theory.md §6):
+    the velocity stack (rows A with b = bv under |q̇_r| ≤ v_max), then with
+    c = C q̇_r + g − K_D (q̇ − q̇_r) + J_eᵀF_e [+ f(q̇)] the acceleration stack of
+    :func:`acceleration_stage` with G = H, and the law τ = H q̈_r + C q̇_r + g [+ f(q̇)] − K_D s + J_eᵀF_e.
+
+    K_D s is ``kd`` · H s when kd > 0, else KD s (KD (n, n)); f(q̇) = fv q̇ + fc sign(q̇).
+    Velocity-stage solver: dkv, dtv, dmv (K,), outputs eps_v, res_v; acceleration stage:
+    dka, dta, dma, eps_a, res_a (K+1,). Other arguments as :func:`acceleration_stage`.
+    Outputs qd_out, qdd_out, tau_out (n,).
+
+    Returns:
+        0 when both stacks took the closed form, 1 when the velocity stage declined
+        (nothing valid), 2 when the acceleration stage declined (q̇_r valid).
+    """
+    n = v.shape[0]
+    no_rows = np.zeros((0, n))
+    no_vec = np.zeros(0)
+    lo = np.empty(n)
+    for i in range(n):
+        lo[i] = -vmax[i]
+    st = closed_form_stack(A, bv, w, offs, L, has_L, dkv, dtv, dmv, True, lo, vmax, no_rows, no_vec, no_vec,
+                           qp[0], qp[1], qp[2], qd_out, eps_v, res_v, cA, cU, cs, cV, meta)
+    if st != OK:
+        return 1
+    s = v - qd_out
+    damp = kd * _mv(H, s) if kd > 0.0 else _mv(KD, s)
+    Cq = _mv(C, qd_out)
+    fric = np.zeros(n)
+    if has_friction:
+        for i in range(n):
+            fric[i] = fv[i] * v[i] + fc[i] * np.sign(v[i])
+    c = Cq + g - damp + ff
+    if has_friction:
+        c = c + fric
+    st = acceleration_stage(qd_out, A, b0, Dh, w, offs, J, Jdot, L, has_L, Wdot, has_Wdot, V_prev, sm, dka,
+                            dta, dma, has_box, lb, ub, H, c, tau_hi, has_tau, qp, qdd_out, eps_a, res_a, V_out,
+                            cA, cU, cs, cV, meta)
+    if st != OK:
+        return 2
+    tau = _mv(H, qdd_out) + Cq + g
+    if has_friction:
+        tau = tau + fric
+    tau_out[:] = tau - damp + ff
+    return OK

@@ -320,6 +320,8 @@ class PriorityQP:
         self._no_L = np.zeros((1, 1), order="F")
         self._eps_buf, self._res_buf = np.empty(K), np.empty(K)  # read out by tolist() after each solve
         self._svd_cache = svd_cache(self._n)
+        self._qp_key: tuple | None = None
+        self._qp_arr = np.zeros(3)
 
     @property
     def n(self) -> int:
@@ -506,7 +508,20 @@ class PriorityQP:
         )
         if status != kern.OK:
             return None
-        share = (time.perf_counter() - t0) / K
+        return self._closed_form_solution(x, (time.perf_counter() - t0) / K)
+
+    def _qp_params(self) -> np.ndarray:
+        """(3,) rank_tol, margin and the feasibility tolerance, as the compiled stages take them."""
+        key = (self.rank_tol, self.margin)
+        if self._qp_key != key:
+            self._qp_key = key
+            self._qp_arr = np.array([self.rank_tol, self.margin, FEAS_TOL])
+        return self._qp_arr
+
+    def _closed_form_solution(self, x: np.ndarray, share: float) -> StackSolution:
+        """The :class:`StackSolution` of a closed-form cascade: q̈ = x (n,) (made read-only), each
+        level's ε and residual from the solver's buffers, ``share`` [s] as each level's time."""
+        eps, res = self._eps_buf, self._res_buf
         x.flags.writeable = False
         new = object.__new__  # the frozen dataclasses without their __init__ (trusted fields)
         results = []
