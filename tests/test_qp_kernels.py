@@ -352,7 +352,8 @@ def test_adaptive_law_regressor_equals_slotine_li(friction):
     seen = {}
     ctrl._adapt = lambda Y, s: seen.setdefault("Y", Y)
     ctrl._law(st, ref, st.v - ref.qd_r)
-    np.testing.assert_array_equal(seen["Y"], ctrl.regressor(st, ref))
+    Y = ctrl.regressor(st, ref)
+    np.testing.assert_allclose(seen["Y"], Y, rtol=1e-12, atol=1e-12 * np.abs(Y).max())
 
 
 def _planar_square_case():
@@ -425,3 +426,33 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
     first = int(n > main.m)
     assert len(calls) == first + sum(needs_qp[first:])
     assert sum(needs_qp) < 20  # most steps by the compiled stages
+
+
+@pytest.mark.parametrize("sigma, dead_zone", [(0.0, 0.0), (0.5, 0.0), (0.0, 10.0), (0.3, 0.05)])
+def test_adapt_kernel_equals_python_update(sigma, dead_zone):
+    """The compiled estimate update (diagonal Γ) equals the NumPy update and its projection."""
+    hi, R, q0, main, extra = _panda_case()
+    from hybrid_impedance.controllers.adaptive import project_consistent
+
+    ctrl = hi.AdaptiveAHIC(R, main, extra, sigma=sigma, dead_zone=dead_zone, gamma=50.0)
+    rng = np.random.default_rng(21)
+    p, nb = ctrl.estimates.size, ctrl.a0.size
+    for trial in range(20):
+        est = ctrl._a0_full + 0.01 * rng.standard_normal(p)
+        Y = rng.standard_normal((7, p))
+        s = 0.2 * rng.standard_normal(7)
+        dt = 2e-3 * (1 + 40 * (trial % 4 == 3))  # some steps push bodies out of the consistent set
+        gd = np.diag(ctrl.Gamma)
+        rate = np.zeros(p) if np.sqrt(s @ s) < dead_zone else -(gd * (Y.T @ s))
+        if sigma:
+            rate -= sigma * (gd * (est - ctrl._a0_full))
+        want = est + dt * rate
+        want[:nb] = project_consistent(want[:nb])
+        ctrl.estimates, ctrl._t_adapt, ctrl._t_now = est.copy(), 0.0, dt
+        ctrl._adapt(Y, s)
+        np.testing.assert_allclose(ctrl.estimates, want, rtol=1e-12, atol=1e-12)
+    bad = ctrl.estimates.copy()
+    ctrl.dead_zone = 0.0
+    ctrl._t_adapt, ctrl._t_now = 0.0, 1e300
+    ctrl._adapt(np.full((7, p), 1e300), np.ones(7))  # a non-finite update is refused
+    np.testing.assert_array_equal(ctrl.estimates, bad)

@@ -40,6 +40,12 @@ def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
     nb = out.size // 10
     ok = np.empty(nb, dtype=np.bool_)
     _kernels.pseudo_inertia_above(out, float(eps), ok)  # the bodies clearly inside the set stay as they are
+    _project_bodies(out, ok, eps)
+    return out
+
+
+def _project_bodies(out: np.ndarray, ok: np.ndarray, eps: float) -> None:
+    """Project, in place, the bodies of ``out`` whose ``ok`` flag is False (:func:`project_consistent`)."""
     for b in np.flatnonzero(~ok).tolist():
         seg = out[10 * b : 10 * b + 10]
         Jm = pin.PseudoInertia.FromDynamicParameters(seg).toMatrix()
@@ -48,7 +54,10 @@ def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
             continue
         Jc = (U * np.maximum(w, eps)) @ U.T
         out[10 * b : 10 * b + 10] = pin.PseudoInertia.FromMatrix(Jc).toDynamicParameters()
-    return out
+
+
+#: The pseudo-inertia floor of the projection [kg·m²] (``project_consistent``'s default).
+_EPS_CONSISTENT = 1e-8
 
 
 class AdaptiveAHIC(AHICSelfMotion):
@@ -89,8 +98,14 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._data_hat = self._model_hat.createData()
         self._hat_values: np.ndarray | None = None
         self._zero = np.zeros(robot.nv)
-        self._data_reg = robot.model.createData()  # the regressors of the law
+        # the regressors of the law, on copies of the kinematics with gravity 0 and 2g: Y_SL(q̇_r, 0) =
+        # ½[Y_2g(q̇ + q̇_r, 0) − Y_0(q̇, 0) − Y_0(q̇_r, 0)] (polarisation, docs/theory.md §7.2) in 3 calls
+        self._model_g0, self._model_g2 = pin.Model(robot.model), pin.Model(robot.model)
+        self._model_g0.gravity.linear[:] = 0.0
+        self._model_g2.gravity.linear[:] = 2.0 * robot.model.gravity.linear
+        self._data_g0, self._data_g2 = self._model_g0.createData(), self._model_g2.createData()
         self._pol: tuple | None = None
+        self._ok_buf = np.empty(self.a0.size // 10, dtype=np.bool_)
         self._lower = np.tril_indices(robot.nv, -1)
         self._gamma_src: np.ndarray | None = None
         self.reset()
@@ -114,16 +129,15 @@ class AdaptiveAHIC(AHICSelfMotion):
     def _torque_affine(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """τ = Y_SL(q̇_r, q̈_r) â − K_D s + Jᵀ F is affine in q̈_r with the *estimated* inertia:
         G = H(â) by CRBA on the model holding â (Y(q, 0, a) â − g(â) = H(â) a, linear in the
-        parameters), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F. Y_SL(q̇_r, 0) = Y₀ + ½P with the
-        polarisation bracket P = Y(q̇ + q̇_r, 0) − Y(q̇, 0) − Y(q̇_r, 0) + Y₀ (Y₀ = Y(0, 0)), kept
-        for :meth:`_law`, where Y_SL(q̇_r, q̈_r) = Y(0, q̈_r) + ½P needs one more regressor
-        (``RobotState.slotine_li_regressor``'s expression). :meth:`_torque_affine_reference` is
-        the all-regressor form."""
+        parameters), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F. Y_SL(q̇_r, 0) comes from
+        :meth:`_polarisation` and is kept for :meth:`_law`, where Y_SL(q̇_r, q̈_r) =
+        Y_SL(q̇_r, 0) + Y_0(0, q̈_r) needs one more regressor. :meth:`_torque_affine_reference`
+        is the all-regressor form."""
         model, data = self._hat()
-        Y0, P = self._polarisation(st, qd_r)
+        S = self._polarisation(st, qd_r)
         a = self.estimates
         nb = self.a0.size
-        c = (Y0 + 0.5 * P) @ a[:nb]
+        c = S @ a[:nb]
         if self.estimate_friction:
             n = self.robot.nv
             c = c + a[nb : nb + n] * st.v + a[nb + n :] * np.sign(st.v)
@@ -133,15 +147,19 @@ class AdaptiveAHIC(AHICSelfMotion):
         c = c - self._damping(st, st.v - qd_r) + self._ff
         return H_hat, c
 
-    def _polarisation(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Y₀, P) of :meth:`_torque_affine` at this state and q̇_r (remembered for :meth:`_law`)."""
-        model, data, q, v, zero = self.robot.model, self._data_reg, st.q, st.v, self._zero
+    def _polarisation(self, st: RobotState, qd_r: np.ndarray) -> np.ndarray:
+        r"""Y_SL(q̇_r, 0) (nv, 10·nb) = Y(0, 0) + ½[N(q̇ + q̇_r) − N(q̇) − N(q̇_r)] (N: the velocity part of
+        the regressor) as ½[Y_2g(q̇ + q̇_r, 0) − Y_0(q̇, 0) − Y_0(q̇_r, 0)]: gravity enters the regressor
+        linearly, so a model with gravity 2g carries the 2 Y(0, 0) the bracket needs (remembered for :meth:`_law`)."""
+        q, v, zero = st.q, st.v, self._zero
         reg = pin.computeJointTorqueRegressor
-        Y0 = reg(model, data, q, zero, zero).copy()
-        P = (reg(model, data, q, v + qd_r, zero).copy() - reg(model, data, q, v, zero).copy()
-             - reg(model, data, q, qd_r, zero).copy() + Y0)
-        self._pol = (st, qd_r, Y0, P)
-        return Y0, P
+        m0, d0 = self._model_g0, self._data_g0
+        S = reg(self._model_g2, self._data_g2, q, v + qd_r, zero).copy()
+        S -= reg(m0, d0, q, v, zero)
+        S -= reg(m0, d0, q, qd_r, zero)
+        S *= 0.5
+        self._pol = (st, qd_r, S)
+        return S
 
     def _torque_affine_reference(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """τ = Y_SL(q̇_r, q̈_r) â − K_D s + Jᵀ F is affine in q̈_r with the *estimated* inertia:
@@ -168,10 +186,8 @@ class AdaptiveAHIC(AHICSelfMotion):
         pol = self._pol
         if pol is not None and pol[0] is st and pol[1] is ref.qd_r:
             # Y_SL(q̇_r, q̈_r) = Y(0, q̈_r) + ½P, as RobotState.slotine_li_regressor forms it
-            zero = self._zero
-            Ya = pin.computeJointTorqueRegressor(self.robot.model, self._data_reg, st.q, zero,
-                                                 np.asarray(ref.qdd_r, float)).copy()
-            Y = Ya + 0.5 * pol[3]
+            Y = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, st.q, self._zero,
+                                                np.asarray(ref.qdd_r, float)) + pol[2]
             if self.estimate_friction:
                 Y = np.hstack([Y, np.diag(st.v), np.diag(np.sign(st.v))])
         else:
@@ -190,6 +206,15 @@ class AdaptiveAHIC(AHICSelfMotion):
             self._gamma_src = G
             self._gamma_diag = np.diag(G).copy() if np.count_nonzero(G - np.diag(np.diag(G))) == 0 else None
         gd = self._gamma_diag
+        nb = self.a0.size
+        if gd is not None and Y.flags.c_contiguous:
+            new = np.empty(self._a0_full.size)
+            if not _kernels.adapt_estimates(self.estimates, Y, s, gd, float(self.sigma), self._a0_full, float(dt),
+                                            float(self.dead_zone), nb // 10, _EPS_CONSISTENT, new, self._ok_buf):
+                return  # never let one bad step poison the estimates
+            _project_bodies(new, self._ok_buf, _EPS_CONSISTENT)
+            self.estimates = new
+            return
 
         def gamma(x: np.ndarray) -> np.ndarray:
             return gd * x if gd is not None else self.Gamma @ x
@@ -200,7 +225,6 @@ class AdaptiveAHIC(AHICSelfMotion):
             rate = -gamma(Y.T @ s)  # = (−Γ) Yᵀ s
         if self.sigma:
             rate -= self.sigma * gamma(self.estimates - self._a0_full)
-        nb = self.a0.size
         new = self.estimates + dt * rate
         if not np.all(np.isfinite(new)):  # never let one bad step poison the estimates
             return

@@ -776,3 +776,35 @@ def self_motion_step(
         tau = tau + fric
     tau_out[:] = tau - damp + ff
     return OK
+
+
+@njit(cache=True, nogil=True)
+def adapt_estimates(est, Y, s, gamma, sigma, a0, dt, dead_zone, nb, eps, out, ok):
+    r"""One explicit-Euler step of AdaptiveAHIC's law (docs/theory.md §7.3) with a diagonal Γ = diag(gamma):
+    :math:`\hat a \leftarrow \hat a + dt\,(-\Gamma Y^T s - \sigma\Gamma(\hat a - a_0))`, the first term
+    zero while ‖s‖ < dead_zone, into ``out`` (p,); then ``ok`` (nb,) says which of the first nb
+    bodies are inside the consistent set (:func:`pseudo_inertia_above` at ``eps``).
+
+    Y (n, p), s (n,), est, gamma, a0 (p,). Returns False (``out`` not to be used) when the new
+    estimates are not finite, else True.
+    """
+    n, p = Y.shape
+    norm = 0.0
+    for i in range(n):
+        norm += s[i] * s[i]
+    move = math.sqrt(norm) >= dead_zone
+    for j in range(p):
+        rate = 0.0
+        if move:
+            acc = 0.0
+            for i in range(n):
+                acc += Y[i, j] * s[i]
+            rate = -(gamma[j] * acc)
+        if sigma != 0.0:
+            rate -= sigma * (gamma[j] * (est[j] - a0[j]))
+        x = est[j] + dt * rate
+        if not math.isfinite(x):
+            return False
+        out[j] = x
+    pseudo_inertia_above(out[: 10 * nb], eps, ok)
+    return True
