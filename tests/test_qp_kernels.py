@@ -431,7 +431,7 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
 @pytest.mark.parametrize("sigma, dead_zone", [(0.0, 0.0), (0.5, 0.0), (0.0, 10.0), (0.3, 0.05)])
 def test_adapt_kernel_equals_python_update(sigma, dead_zone):
     """The compiled estimate update (diagonal Γ) equals the NumPy update and its projection."""
-    hi, R, q0, main, extra = _panda_case()
+    hi, R, _q0, main, extra = _panda_case()
     from hybrid_impedance.controllers.adaptive import project_consistent
 
     ctrl = hi.AdaptiveAHIC(R, main, extra, sigma=sigma, dead_zone=dead_zone, gamma=50.0)
