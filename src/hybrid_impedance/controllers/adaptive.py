@@ -98,12 +98,12 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._data_hat = self._model_hat.createData()
         self._hat_values: np.ndarray | None = None
         self._zero = np.zeros(robot.nv)
-        # the regressors of the law, on copies of the kinematics with gravity 0 and 2g: Y_SL(q̇_r, 0) =
-        # ½[Y_2g(q̇ + q̇_r, 0) − Y_0(q̇, 0) − Y_0(q̇_r, 0)] (polarisation, docs/theory.md §7.2) in 3 calls
-        self._model_g0, self._model_g2 = pin.Model(robot.model), pin.Model(robot.model)
+        # the regressors of the law, on copies of the kinematics with gravity 0 and 4g: Y_SL(q̇_r, 0) =
+        # ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)] (polarisation, docs/theory.md §7.2) in 2 calls
+        self._model_g0, self._model_g4 = pin.Model(robot.model), pin.Model(robot.model)
         self._model_g0.gravity.linear[:] = 0.0
-        self._model_g2.gravity.linear[:] = 2.0 * robot.model.gravity.linear
-        self._data_g0, self._data_g2 = self._model_g0.createData(), self._model_g2.createData()
+        self._model_g4.gravity.linear[:] = 4.0 * robot.model.gravity.linear
+        self._data_g0, self._data_g4 = self._model_g0.createData(), self._model_g4.createData()
         self._pol: tuple | None = None
         self._ok_buf = np.empty(self.a0.size // 10, dtype=np.bool_)
         self._lower = np.tril_indices(robot.nv, -1)
@@ -131,7 +131,8 @@ class AdaptiveAHIC(AHICSelfMotion):
         G = H(â) by CRBA on the model holding â (Y(q, 0, a) â − g(â) = H(â) a, linear in the
         parameters), c = Y_SL(q̇_r, 0) â − K_D s + Jᵀ F. Y_SL(q̇_r, 0) comes from
         :meth:`_polarisation` and is kept for :meth:`_law`, where Y_SL(q̇_r, q̈_r) =
-        Y_SL(q̇_r, 0) + Y_0(0, q̈_r) needs one more regressor. :meth:`_torque_affine_reference`
+        Y_SL(q̇_r, 0) + Y_0(0, q̈_r) needs one more regressor (3 in all, where the plain
+        polarisation of ``RobotState.slotine_li_regressor`` takes 5). :meth:`_torque_affine_reference`
         is the all-regressor form."""
         model, data = self._hat()
         S = self._polarisation(st, qd_r)
@@ -148,16 +149,14 @@ class AdaptiveAHIC(AHICSelfMotion):
         return H_hat, c
 
     def _polarisation(self, st: RobotState, qd_r: np.ndarray) -> np.ndarray:
-        r"""Y_SL(q̇_r, 0) (nv, 10·nb) = Y(0, 0) + ½[N(q̇ + q̇_r) − N(q̇) − N(q̇_r)] (N: the velocity part of
-        the regressor) as ½[Y_2g(q̇ + q̇_r, 0) − Y_0(q̇, 0) − Y_0(q̇_r, 0)]: gravity enters the regressor
-        linearly, so a model with gravity 2g carries the 2 Y(0, 0) the bracket needs (remembered for :meth:`_law`)."""
+        r"""Y_SL(q̇_r, 0) (nv, 10·nb) = Y(0, 0) + ¼[N(q̇ + q̇_r) − N(q̇ − q̇_r)] (N: the velocity part of the
+        regressor, docs/theory.md §7.2) as ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)]: gravity enters the
+        regressor linearly, so a model with gravity 4g carries the 4 Y(0, 0) (remembered for :meth:`_law`)."""
         q, v, zero = st.q, st.v, self._zero
         reg = pin.computeJointTorqueRegressor
-        m0, d0 = self._model_g0, self._data_g0
-        S = reg(self._model_g2, self._data_g2, q, v + qd_r, zero).copy()
-        S -= reg(m0, d0, q, v, zero)
-        S -= reg(m0, d0, q, qd_r, zero)
-        S *= 0.5
+        S = reg(self._model_g4, self._data_g4, q, v + qd_r, zero).copy()
+        S -= reg(self._model_g0, self._data_g0, q, v - qd_r, zero)
+        S *= 0.25
         self._pol = (st, qd_r, S)
         return S
 
