@@ -226,3 +226,111 @@ def test_run_matches_reference_loop(planar):
     assert np.abs(log.force_true).max() > 1.0  # it touched
     np.testing.assert_array_equal(log.force, np.full_like(log.force, 99.0))  # what the controller left there
     np.testing.assert_allclose(log.extras["obstacle0_center"][-1], obstacle.center_at(log.t[-1]))
+
+
+def planned_rows(rng, n, k=2):
+    """Rows whose keys, types and shapes stay put for a while, then change (the recorder's plan)."""
+    solver = object()
+    for j, (row, _, _) in enumerate(random_rows(rng, n, k)):
+        errors = {"main": rng.normal(size=6), "active": np.asarray(float(j % 2)), "fortran": np.asfortranarray(
+            rng.normal(size=(2, 3))), "strided": rng.normal(size=8)[::2]}
+        extras = {"qp_ok": 1.0, "solution": solver, "qdd": rng.normal(size=3), "time": float(rng.uniform()),
+                  "level": np.int64(j), "count": j, "flag": j % 2 == 0}
+        if 20 <= j < 30:  # a key appears for a while (a contact switch), then goes
+            extras["contact"] = rng.normal(size=3)
+        if j == 35:  # a key missing for one row
+            del errors["main"]
+        if j == 40:  # the same keys, another order
+            extras = dict(reversed(extras.items()))
+        if 45 <= j < 50:  # a type changes (float -> NumPy scalar -> int), and a skipped object turns numeric
+            extras["time"] = np.float64(j) if j % 2 else j
+            extras["solution"] = 2.5
+        if j == 55:  # one key swapped for another: same count, other keys
+            extras["other"] = extras.pop("qdd")
+        yield row, errors, extras
+
+
+@pytest.mark.parametrize("capacity", [1, 7, 128])
+def test_recorder_plan_matches_reference(rng, capacity):
+    """Rows through the recorder's plan equal the value-by-value reference, through key, order and type
+    changes and growth; objects in ``extras`` are skipped with ``numeric_extras`` as before."""
+    ref, new = ReferenceRecorder(3, 3, 2, {}, capacity=capacity), LogRecorder(3, 3, 2, {}, capacity=capacity)
+    for row, errors, extras in planned_rows(rng, 70):
+        numeric = {key: val for key, val in extras.items() if isinstance(val, hi.sim.log._NUMERIC)}
+        ref.append(**dict(row), errors={key: np.copy(val) for key, val in errors.items()}, extras=numeric)
+        new.record(*row.values(), errors, extras, numeric_extras=True)
+    a, b = ref.build(), new.build()
+    assert_same_logs(a, b)
+    assert np.isnan(b.extras["contact"][:20]).all() and np.isnan(b.extras["contact"][30:]).all()
+    assert np.isnan(b.errors["main"][35]).all() and not np.isnan(b.errors["main"][36]).any()
+    assert np.isnan(b.extras["solution"][:45]).all() and (b.extras["solution"][45:50] == 2.5).all()
+
+
+def test_recorder_plan_checks_shapes():
+    """A shape change after the plan is made raises as without a plan."""
+    rec = LogRecorder(2, 2, 1, {})
+    q = np.zeros(2)
+    args = (0.0, q, q, q, np.zeros(3), np.eye(3), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), 0.0)
+    for _ in range(3):
+        rec.record(*args, {"e": np.ones(2), "s": 1.0}, {"x": np.ones(3)}, numeric_extras=True)
+    for errors, extras in (({"e": np.ones(3), "s": 1.0}, None), ({"e": np.ones(2), "s": np.ones(1)}, None),
+                           ({"e": np.ones(2), "s": 1.0}, {"x": np.ones((3, 1))})):
+        with pytest.raises(ValueError, match="changed shape"):
+            rec.record(*args, errors, extras, numeric_extras=True)
+    assert len(rec.build()) == 3
+
+
+class Diagnosed:
+    """Wraps a controller; its ``last`` gets a key for a while, loses one, changes a type, and has
+    events; ``seen`` keeps copies of what the simulator was given."""
+
+    def __init__(self, inner):
+        self.inner, self.seen, self.last = inner, [], None
+
+    def reset(self):
+        self.inner.reset()
+        self.seen.clear()
+        self.last = None
+
+    def compute(self, t, q, v, f_meas):
+        tau = self.inner.compute(t, q, v, f_meas)
+        last, j = self.inner.last, len(self.seen)
+        errors, extras = dict(last.errors), dict(last.extras)
+        if 10 <= j < 20:
+            extras["contact_switch"] = float(j)
+            errors["extra_error"] = np.full(2, float(j))
+        if j == 25:
+            del errors[next(iter(errors))]
+        if j == 30:
+            extras["qp_feasible"] = np.float64(extras.get("qp_feasible", 1.0))
+        events = (f"switch {j}",) if j in (10, 20) else ()
+        self.last = hi.ControlStep(t=last.t, tau=last.tau, errors=errors, force_desired=last.force_desired,
+                                   extras=extras, events=last.events + events)
+        self.seen.append((copy_series(errors), copy_series(extras), self.last.events))
+        return tau
+
+
+def copy_series(values):
+    return {key: (np.copy(val) if isinstance(val, np.ndarray) else val) for key, val in values.items()}
+
+
+@pytest.mark.parametrize("controller", ["ahic", "exhic"])
+def test_run_logs_diagnostics_as_reference(controller):
+    """A run's errors/extras/events (AHIC family: StackSolution objects among the extras) equal the
+    value-by-value reference, with keys appearing, vanishing and changing type mid-run."""
+    sc = hi.scenarios.build("panda_wipe", controller=controller)
+    ctrl = Diagnosed(sc.controller)
+    log = sc.simulator().run(ctrl, sc.q0, sc.v0, duration=0.08, progress=False)
+    assert len(ctrl.seen) == len(log) == 40
+    ref = ReferenceRecorder(sc.robot.nq, sc.robot.nv, 1, {}, capacity=8)
+    events = []
+    for j, (errors, extras, ev) in enumerate(ctrl.seen):
+        row = {name: getattr(log, name)[j] for name in hi.sim.log._ARRAYS}
+        numeric = {key: val for key, val in extras.items() if isinstance(val, hi.sim.log._NUMERIC)}
+        ref.append(**row, errors=errors, extras=numeric)
+        events.extend(ev)
+    assert_same_logs(ref.build(), log)
+    assert log.meta["events"] == events and "switch 10" in events
+    assert "extra_error" in log.errors and "contact_switch" in log.extras
+    if controller == "ahic":
+        assert any(type(val).__name__ == "StackSolution" for val in ctrl.inner.last.extras.values())

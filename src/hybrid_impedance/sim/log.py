@@ -5,8 +5,9 @@ from __future__ import annotations
 import json
 import os
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from operator import attrgetter, itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,11 @@ LOG_FORMAT_VERSION = 1
 
 #: Types of the ``extras`` values the simulator logs (others, e.g. solver objects, are skipped).
 _NUMERIC = (int, float, np.ndarray, np.generic)
+
+#: Types written straight into a 1-D series (the fast path of :meth:`LogRecorder.put`).
+_SCALARS = (float, int, bool)
+
+_shape = attrgetter("shape")
 
 _ARRAYS = ("t", "q", "v", "tau", "tip_position", "tip_rotation", "force", "force_true", "force_desired", "step_time")
 
@@ -144,6 +150,11 @@ class LogRecorder:
     the caller may reuse its buffers afterwards); :meth:`append` is the keyword form.
     A named series (``errors``/``extras``) appears at its first sample (earlier rows NaN),
     keeps NaN where a row lacks it, and must keep its shape.
+
+    :meth:`record` keeps a *plan* per group (``errors``, ``extras``): the keys of the last row,
+    the type of each value, the shapes of its arrays and the series they go to. A row with the
+    same keys, types and shapes is written by the plan (the same stores as :meth:`put`'s, with
+    the checks done once per row); any other row goes through :meth:`put` and makes a new plan.
     """
 
     def __init__(self, nq: int, nv: int, k: int, meta: Mapping[str, Any], capacity: int = 1024):
@@ -155,6 +166,7 @@ class LogRecorder:
                         "force": (k, 3), "force_true": (k, 3), "force_desired": (k, 3), "step_time": ()}
         self._errors: dict[str, np.ndarray] = {}
         self._extras: dict[str, np.ndarray] = {}
+        self._plans: dict[tuple[int, bool], tuple | None] = {}  # (id(store), numeric_only) → plan
         self._alloc({name: np.full((self.capacity, *shape), np.nan) for name, shape in self._shapes.items()})
 
     def _alloc(self, core: dict[str, np.ndarray]) -> None:
@@ -169,6 +181,7 @@ class LogRecorder:
                 bigger = np.full((self.capacity, *arr.shape[1:]), np.nan)
                 bigger[: arr.shape[0]] = arr
                 store[key] = bigger
+        self._plans.clear()  # they hold the old series
         self._alloc(self._core)
 
     def append(self, **values: Any) -> None:
@@ -197,10 +210,33 @@ class LogRecorder:
         self._force_desired[i] = force_desired
         self._step_time[i] = step_time
         if errors:
-            self.put(self._errors, errors, i)
+            self._put_planned(self._errors, errors, i, False)
         if extras:
-            self.put(self._extras, extras, i, numeric_extras)
+            self._put_planned(self._extras, extras, i, numeric_extras)
         self.n += 1
+
+    def _put_planned(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
+                     numeric_only: bool) -> None:
+        """:meth:`put` through the store's plan when ``values`` fits it, else :meth:`put` and a
+        new plan from this row (the series then all exist)."""
+        slot = (id(store), numeric_only)
+        plan = self._plans.get(slot)
+        if plan is not None:
+            n, get_all, types, get_arrays, shapes, get_direct, series, others = plan
+            if len(values) == n:
+                try:
+                    vals = get_all(values)
+                except KeyError:
+                    vals = None
+                if (vals is not None and tuple(map(type, vals)) == types
+                        and (not shapes or tuple(map(_shape, get_arrays(values))) == shapes)):
+                    for arr, val in zip(series, get_direct(values), strict=True):
+                        arr[i] = val  # what put's fast paths write
+                    if others:
+                        self.put(store, {key: values[key] for key in others}, i, numeric_only)
+                    return
+        self.put(store, values, i, numeric_only)
+        self._plans[slot] = _make_plan(store, values, numeric_only)
 
     def put(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
             numeric_only: bool = False) -> None:
@@ -231,6 +267,7 @@ class LogRecorder:
             series[i] = arr
 
     def build(self, status: str = "complete") -> Log:
+        """The :class:`Log` of the rows so far (copies; recording may go on)."""
         T = self.n
         meta = {**self.meta, "status": status, "samples": T}
         core = {name: self._core[name][:T].copy() for name in _ARRAYS}
@@ -240,3 +277,44 @@ class LogRecorder:
             extras={k: v[:T].copy() for k, v in self._extras.items()},
             meta=meta,
         )
+
+
+def _getter(keys: list[str]) -> Callable[[Mapping[str, Any]], tuple]:
+    """``values → tuple(values[k] for k in keys)`` in one C call (``itemgetter`` returns a bare
+    value for one key)."""
+    if len(keys) >= 2:
+        return itemgetter(*keys)
+    if keys:
+        key = keys[0]
+        return lambda values: (values[key],)
+    return lambda values: ()
+
+
+def _make_plan(store: dict[str, np.ndarray], values: Mapping[str, Any], numeric_only: bool) -> tuple:
+    """Plan of :meth:`LogRecorder._put_planned` for rows like ``values``, made right after ``put``
+    wrote them (so each numeric key has its series, of the value's shape).
+
+    Returns:
+        (number of keys, getter of all values, their types, getter of the arrays, their shapes,
+        getter of the values written directly, their series, the other keys), the others being
+        values that ``put`` converts (lists, NumPy scalars, ...): they still go through ``put``.
+    """
+    keys = list(values)
+    types, arrays, shapes, direct, series, others = [], [], [], [], [], []
+    for key in keys:
+        val = values[key]
+        tv = type(val)
+        types.append(tv)
+        arr = store.get(key)
+        if tv in _SCALARS and arr is not None and arr.ndim == 1:
+            direct.append(key)
+            series.append(arr)
+        elif tv is np.ndarray and arr is not None and arr.shape[1:] == val.shape:
+            arrays.append(key)
+            shapes.append(val.shape)
+            direct.append(key)
+            series.append(arr)
+        elif not (numeric_only and not isinstance(val, _NUMERIC)):  # a skipped value just keeps its type
+            others.append(key)
+    return (len(keys), _getter(keys), tuple(types), _getter(arrays), tuple(shapes), _getter(direct),
+            tuple(series), tuple(others))

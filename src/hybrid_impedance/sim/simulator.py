@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from .._blas import single_threaded_blas
 from .._validation import as_vector, positive
@@ -42,6 +43,40 @@ STEP_SAFETY = 0.5
 
 #: Wall time after which an automatic progress bar appears [s].
 PROGRESS_AFTER = 2.0
+
+
+@njit(cache=True, nogil=True)
+def _euler(v: np.ndarray, a: np.ndarray, dt: float, dq: np.ndarray) -> np.ndarray:
+    """Semi-implicit Euler velocity update: returns a new v⁺ = v + Δt·a (nv,) and writes Δt·v⁺ into
+    ``dq`` (nv,); the same two roundings per entry as NumPy's ``v + dt * a`` and ``dt * v`` (no
+    fastmath, so no fused multiply-add)."""
+    out = np.empty_like(v)
+    for i in range(v.shape[0]):
+        w = v[i] + dt * a[i]
+        out[i] = w
+        dq[i] = dt * w
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _all_finite(x: np.ndarray) -> bool:
+    """``np.isfinite(x).all()`` for a 1-D float array, without the temporary."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _all_finite2(x: np.ndarray, y: np.ndarray) -> bool:
+    """``_all_finite(x) and _all_finite(y)`` in one call."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    for i in range(y.shape[0]):
+        if not math.isfinite(y[i]):
+            return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -339,8 +374,8 @@ class Simulator:
         sensor = self.sensor
         ideal = type(sensor).sample is ForceSensor.sample and sensor.ideal  # sample() would copy F
         damping = self.joint_damping if self.joint_damping.any() else None  # D q̇ = 0 exactly
-        isfinite = np.isfinite
         nv_shape = (robot.nv,)
+        dq = np.empty(robot.nv)  # Δt·v⁺, only read by integrate
         record = self._recorder(rec, controller)
         blas = single_threaded_blas()
         blas.__enter__()
@@ -358,7 +393,7 @@ class Simulator:
                     from ..errors import DimensionError
 
                     raise DimensionError("controller torque", nv_shape, tau.shape)
-                if not isfinite(tau).all():
+                if not _all_finite(tau):
                     raise NonFiniteError("controller torque", f"at t = {t:.4f} s: {tau}")
                 record(t, q, v, tau, f_meas, F, c1 - c0)
                 if callback is not None:
@@ -367,13 +402,13 @@ class Simulator:
                     tau_total = tau if JtF is None else tau - JtF
                     if damping is not None:
                         tau_total = tau_total - damping * v
-                    a = aba(model, data, q, v, tau_total)
-                    v = v + dt * a
-                    q = integrate(model, q, dt * v)
+                    # v is a new array each step (the callback may keep it); dq is reused
+                    v = _euler(v, aba(model, data, q, v, tau_total), dt, dq)
+                    q = integrate(model, q, dq)
                     t_phys = t + dt
                     F, JtF = contact(q, v, t_phys)
                     t = t_phys
-                if not (isfinite(q).all() and isfinite(v).all()):
+                if not _all_finite2(q, v):
                     raise HybridImpedanceError(f"simulation diverged at t = {t:.4f} s (non-finite state)")
                 if bar is not None:
                     bar.update(1)
