@@ -247,6 +247,8 @@ def planned_rows(rng, n, k=2):
             extras["solution"] = 2.5
         if j == 55:  # one key swapped for another: same count, other keys
             extras["other"] = extras.pop("qdd")
+        if j in (60, 61, 64):  # rows without errors or extras: NaN there, the plan skips them
+            errors, extras = ({}, extras) if j < 64 else (errors, {})
         yield row, errors, extras
 
 
@@ -264,6 +266,9 @@ def test_recorder_plan_matches_reference(rng, capacity):
     assert np.isnan(b.extras["contact"][:20]).all() and np.isnan(b.extras["contact"][30:]).all()
     assert np.isnan(b.errors["main"][35]).all() and not np.isnan(b.errors["main"][36]).any()
     assert np.isnan(b.extras["solution"][:45]).all() and (b.extras["solution"][45:50] == 2.5).all()
+    assert np.isnan(b.errors["main"][60:62]).all() and np.isnan(b.extras["qp_ok"][64]) and b.extras["qp_ok"][65] == 1
+    new.put(new._extras, {"qp_ok": 7.0}, 66)  # put after held rows: the later write stays
+    assert new.build().extras["qp_ok"][66] == 7.0
 
 
 def test_recorder_plan_checks_shapes():
@@ -334,3 +339,20 @@ def test_run_logs_diagnostics_as_reference(controller):
     assert "extra_error" in log.errors and "contact_switch" in log.extras
     if controller == "ahic":
         assert any(type(val).__name__ == "StackSolution" for val in ctrl.inner.last.extras.values())
+
+
+def test_callback_may_keep_the_state(planar):
+    """The state handed to a callback is not changed afterwards (the loop updates v in place only
+    without a callback), and a run with a callback logs the same numbers as one without."""
+    q0 = np.deg2rad([60, -90, -30.0])
+    tip = planar.state(q0).tip_position
+    sim = hi.Simulator(planar, [hi.Plane(point=tip + [0, 0.002, 0], normal=(0, 1, 0), stiffness=5e4, damping=40.0)])
+    ctrl = hi.GravityCompensation(planar, force=(0, -5, 0), damping=2.0)
+    kept = []
+    log = sim.run(ctrl, q0, duration=0.1, progress=False, callback=lambda t, q, v: kept.append((q, v)))
+    np.testing.assert_array_equal(np.array([q for q, _ in kept]), log.q)
+    np.testing.assert_array_equal(np.array([v for _, v in kept]), log.v)
+    plain = sim.run(ctrl, q0, duration=0.1, progress=False)
+    for name in hi.sim.log._ARRAYS[:-1]:
+        np.testing.assert_array_equal(getattr(plain, name), getattr(log, name))
+    assert np.abs(log.v).max() > 0.0

@@ -155,6 +155,8 @@ class LogRecorder:
     the type of each value, the shapes of its arrays and the series they go to. A row with the
     same keys, types and shapes is written by the plan (the same stores as :meth:`put`'s, with
     the checks done once per row); any other row goes through :meth:`put` and makes a new plan.
+    The plan copies arrays at once but keeps Python numbers (immutable) as tuples and writes
+    them, all rows in one go, at the next :meth:`build`, :meth:`put`, growth or new plan.
     """
 
     def __init__(self, nq: int, nv: int, k: int, meta: Mapping[str, Any], capacity: int = 1024):
@@ -175,6 +177,7 @@ class LogRecorder:
          self._force_true, self._force_desired, self._step_time) = (core[name] for name in _ARRAYS)
 
     def _grow(self) -> None:
+        self._flush()
         self.capacity *= 2
         for store in (self._core, self._errors, self._extras):
             for key, arr in store.items():
@@ -222,27 +225,43 @@ class LogRecorder:
         slot = (id(store), numeric_only)
         plan = self._plans.get(slot)
         if plan is not None:
-            n, get_all, types, get_arrays, shapes, get_direct, series, others = plan
+            n, get_all, types, get_arrays, shapes, array_series, get_numbers, rows, others = plan
             if len(values) == n:
                 try:
                     vals = get_all(values)
                 except KeyError:
                     vals = None
-                if (vals is not None and tuple(map(type, vals)) == types
-                        and (not shapes or tuple(map(_shape, get_arrays(values))) == shapes)):
-                    for arr, val in zip(series, get_direct(values), strict=True):
-                        arr[i] = val  # what put's fast paths write
-                    if others:
-                        self.put(store, {key: values[key] for key in others}, i, numeric_only)
-                    return
-        self.put(store, values, i, numeric_only)
+                if vals is not None and tuple(map(type, vals)) == types:
+                    arrays = get_arrays(values)
+                    if tuple(map(_shape, arrays)) == shapes:
+                        for arr, val in zip(array_series, arrays, strict=True):
+                            arr[i] = val  # what put's fast path writes
+                        if rows is not None:  # immutable numbers: written at the next flush
+                            rows.append(i)
+                            rows.numbers.extend(get_numbers(values))
+                        if others:
+                            self._put(store, {key: values[key] for key in others}, i, numeric_only)
+                        return
+            _flush(plan)
+        self._put(store, values, i, numeric_only)
         self._plans[slot] = _make_plan(store, values, numeric_only)
+
+    def _flush(self) -> None:
+        """Write the Python numbers the plans hold back into their series."""
+        for plan in self._plans.values():
+            _flush(plan)
 
     def put(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
             numeric_only: bool = False) -> None:
         """Write the named series ``values`` into row ``i`` of ``store`` (``self._errors`` or
         ``self._extras``). ``numeric_only``: skip values that are not numbers or arrays (as
         :class:`~hybrid_impedance.sim.Simulator` does for ``extras``)."""
+        self._flush()
+        self._put(store, values, i, numeric_only)
+
+    def _put(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
+             numeric_only: bool = False) -> None:
+        """:meth:`put` without the flush."""
         for key, val in values.items():
             tv = type(val)
             # fast paths: a Python number or a float array of the series' shape
@@ -268,6 +287,7 @@ class LogRecorder:
 
     def build(self, status: str = "complete") -> Log:
         """The :class:`Log` of the rows so far (copies; recording may go on)."""
+        self._flush()
         T = self.n
         meta = {**self.meta, "status": status, "samples": T}
         core = {name: self._core[name][:T].copy() for name in _ARRAYS}
@@ -296,25 +316,50 @@ def _make_plan(store: dict[str, np.ndarray], values: Mapping[str, Any], numeric_
 
     Returns:
         (number of keys, getter of all values, their types, getter of the arrays, their shapes,
-        getter of the values written directly, their series, the other keys), the others being
-        values that ``put`` converts (lists, NumPy scalars, ...): they still go through ``put``.
+        their series, getter of the Python numbers, the rows held back as (row, numbers) and
+        their series, or ``None`` without numbers, the other keys), the others being values
+        that ``put`` converts (lists, NumPy scalars, ...): they still go through ``put``.
     """
     keys = list(values)
-    types, arrays, shapes, direct, series, others = [], [], [], [], [], []
+    types, arrays, shapes, array_series, numbers, number_series, others = [], [], [], [], [], [], []
     for key in keys:
         val = values[key]
         tv = type(val)
         types.append(tv)
         arr = store.get(key)
         if tv in _SCALARS and arr is not None and arr.ndim == 1:
-            direct.append(key)
-            series.append(arr)
+            numbers.append(key)
+            number_series.append(arr)
         elif tv is np.ndarray and arr is not None and arr.shape[1:] == val.shape:
             arrays.append(key)
             shapes.append(val.shape)
-            direct.append(key)
-            series.append(arr)
+            array_series.append(arr)
         elif not (numeric_only and not isinstance(val, _NUMERIC)):  # a skipped value just keeps its type
             others.append(key)
-    return (len(keys), _getter(keys), tuple(types), _getter(arrays), tuple(shapes), _getter(direct),
-            tuple(series), tuple(others))
+    rows = _HeldRows(number_series) if numbers else None
+    return (len(keys), _getter(keys), tuple(types), _getter(arrays), tuple(shapes), tuple(array_series),
+            _getter(numbers), rows, tuple(others))
+
+
+class _HeldRows(list):
+    """Row indices of a plan whose Python numbers (``numbers``, flat, row after row) are not yet in
+    their ``series`` (one per number of a row). Floats are not tracked by the garbage collector,
+    so holding them back costs no collections."""
+
+    def __init__(self, series: list[np.ndarray]) -> None:
+        super().__init__()
+        self.series = series
+        self.numbers: list[float | int | bool] = []
+
+
+def _flush(plan: tuple) -> None:
+    """Write a plan's held-back numbers: ``series[rows] = numbers`` per series, through one float
+    array (each number converted as ``series[i] = number`` would)."""
+    rows = plan[7]
+    if rows:
+        block = np.array(rows.numbers, dtype=float).reshape(len(rows), len(rows.series))
+        index = np.array(rows, dtype=np.intp)
+        for j, arr in enumerate(rows.series):
+            arr[index] = block[:, j]
+        rows.clear()
+        rows.numbers.clear()

@@ -46,16 +46,14 @@ PROGRESS_AFTER = 2.0
 
 
 @njit(cache=True, nogil=True)
-def _euler(v: np.ndarray, a: np.ndarray, dt: float, dq: np.ndarray) -> np.ndarray:
-    """Semi-implicit Euler velocity update: returns a new v⁺ = v + Δt·a (nv,) and writes Δt·v⁺ into
-    ``dq`` (nv,); the same two roundings per entry as NumPy's ``v + dt * a`` and ``dt * v`` (no
-    fastmath, so no fused multiply-add)."""
-    out = np.empty_like(v)
+def _euler(v: np.ndarray, a: np.ndarray, dt: float, dq: np.ndarray, out: np.ndarray) -> None:
+    """Semi-implicit Euler velocity update: ``out`` (nv,) = v⁺ = v + Δt·a and ``dq`` (nv,) = Δt·v⁺
+    (``out`` may be ``v``); the same two roundings per entry as NumPy's ``v + dt * a`` and
+    ``dt * v`` (no fastmath, so no fused multiply-add)."""
     for i in range(v.shape[0]):
         w = v[i] + dt * a[i]
         out[i] = w
         dq[i] = dt * w
-    return out
 
 
 @njit(cache=True, nogil=True)
@@ -376,6 +374,10 @@ class Simulator:
         damping = self.joint_damping if self.joint_damping.any() else None  # D q̇ = 0 exactly
         nv_shape = (robot.nv,)
         dq = np.empty(robot.nv)  # Δt·v⁺, only read by integrate
+        # v is updated in place unless a callback may keep it: everything else reads it at once
+        # (aba, contact) or gets a copy (controller, log)
+        fresh_v = callback is not None
+        empty, nv = np.empty, robot.nv
         record = self._recorder(rec, controller)
         blas = single_threaded_blas()
         blas.__enter__()
@@ -402,8 +404,9 @@ class Simulator:
                     tau_total = tau if JtF is None else tau - JtF
                     if damping is not None:
                         tau_total = tau_total - damping * v
-                    # v is a new array each step (the callback may keep it); dq is reused
-                    v = _euler(v, aba(model, data, q, v, tau_total), dt, dq)
+                    v_next = empty(nv) if fresh_v else v
+                    _euler(v, aba(model, data, q, v, tau_total), dt, dq, v_next)
+                    v = v_next
                     q = integrate(model, q, dq)
                     t_phys = t + dt
                     F, JtF = contact(q, v, t_phys)
