@@ -7,7 +7,8 @@ import os
 import zipfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from operator import attrgetter, itemgetter
+from itertools import repeat
+from operator import attrgetter, itemgetter, setitem
 from pathlib import Path
 from typing import Any
 
@@ -234,8 +235,8 @@ class LogRecorder:
                 if vals is not None and tuple(map(type, vals)) == types:
                     arrays = get_arrays(values)
                     if tuple(map(_shape, arrays)) == shapes:
-                        for arr, val in zip(array_series, arrays, strict=True):
-                            arr[i] = val  # what put's fast path writes
+                        for _ in map(setitem, array_series, repeat(i), arrays):  # arr[i] = val, as put
+                            pass
                         if rows is not None:  # immutable numbers: written at the next flush
                             rows.append(i)
                             rows.numbers.extend(get_numbers(values))
