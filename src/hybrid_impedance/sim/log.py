@@ -25,8 +25,8 @@ LOG_FORMAT_VERSION = 1
 #: Types of the ``extras`` values the simulator logs (others, e.g. solver objects, are skipped).
 _NUMERIC = (int, float, np.ndarray, np.generic)
 
-#: Types written straight into a 1-D series (the fast path of :meth:`LogRecorder.put`).
-_SCALARS = (float, int, bool)
+#: Python numbers the recorder's plan holds back until a flush (converting them can never fail).
+_HELD = (float, bool)
 
 _shape = attrgetter("shape")
 
@@ -156,8 +156,8 @@ class LogRecorder:
     the type of each value, the shapes of its arrays and the series they go to. A row with the
     same keys, types and shapes is written by the plan (the same stores as :meth:`put`'s, with
     the checks done once per row); any other row goes through :meth:`put` and makes a new plan.
-    The plan copies arrays at once but keeps Python numbers (immutable) as tuples and writes
-    them, all rows in one go, at the next :meth:`build`, :meth:`put`, growth or new plan.
+    The plan copies arrays at once but holds Python floats and bools (immutable) back in a list
+    and writes them, all rows in one go, at the next :meth:`build`, :meth:`put`, growth or new plan.
     """
 
     def __init__(self, nq: int, nv: int, k: int, meta: Mapping[str, Any], capacity: int = 1024):
@@ -169,7 +169,7 @@ class LogRecorder:
                         "force": (k, 3), "force_true": (k, 3), "force_desired": (k, 3), "step_time": ()}
         self._errors: dict[str, np.ndarray] = {}
         self._extras: dict[str, np.ndarray] = {}
-        self._plans: dict[tuple[int, bool], tuple | None] = {}  # (id(store), numeric_only) → plan
+        self._plans: dict[tuple[int, bool], tuple] = {}  # (id(store), numeric_only) → plan
         self._alloc({name: np.full((self.capacity, *shape), np.nan) for name, shape in self._shapes.items()})
 
     def _alloc(self, core: dict[str, np.ndarray]) -> None:
@@ -237,7 +237,7 @@ class LogRecorder:
                     if tuple(map(_shape, arrays)) == shapes:
                         for _ in map(setitem, array_series, repeat(i), arrays):  # arr[i] = val, as put
                             pass
-                        if rows is not None:  # immutable numbers: written at the next flush
+                        if rows is not None:  # immutable: written at the next flush
                             rows.append(i)
                             rows.numbers.extend(get_numbers(values))
                         if others:
@@ -317,9 +317,9 @@ def _make_plan(store: dict[str, np.ndarray], values: Mapping[str, Any], numeric_
 
     Returns:
         (number of keys, getter of all values, their types, getter of the arrays, their shapes,
-        their series, getter of the Python numbers, the rows held back as (row, numbers) and
-        their series, or ``None`` without numbers, the other keys), the others being values
-        that ``put`` converts (lists, NumPy scalars, ...): they still go through ``put``.
+        their series, getter of the floats and bools, their :class:`_HeldRows` (``None`` if
+        there are none), the other keys), the others being values that ``put`` converts (ints,
+        lists, NumPy scalars, ...): they still go through ``put``.
     """
     keys = list(values)
     types, arrays, shapes, array_series, numbers, number_series, others = [], [], [], [], [], [], []
@@ -328,7 +328,7 @@ def _make_plan(store: dict[str, np.ndarray], values: Mapping[str, Any], numeric_
         tv = type(val)
         types.append(tv)
         arr = store.get(key)
-        if tv in _SCALARS and arr is not None and arr.ndim == 1:
+        if tv in _HELD and arr is not None and arr.ndim == 1:
             numbers.append(key)
             number_series.append(arr)
         elif tv is np.ndarray and arr is not None and arr.shape[1:] == val.shape:
@@ -350,7 +350,7 @@ class _HeldRows(list):
     def __init__(self, series: list[np.ndarray]) -> None:
         super().__init__()
         self.series = series
-        self.numbers: list[float | int | bool] = []
+        self.numbers: list[float | bool] = []
 
 
 def _flush(plan: tuple) -> None:
