@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 import os
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from itertools import repeat
+from operator import attrgetter, itemgetter, setitem
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,11 @@ LOG_FORMAT_VERSION = 1
 
 #: Types of the ``extras`` values the simulator logs (others, e.g. solver objects, are skipped).
 _NUMERIC = (int, float, np.ndarray, np.generic)
+
+#: Python numbers the recorder's plan holds back until a flush (converting them can never fail).
+_HELD = (float, bool)
+
+_shape = attrgetter("shape")
 
 _ARRAYS = ("t", "q", "v", "tau", "tip_position", "tip_rotation", "force", "force_true", "force_desired", "step_time")
 
@@ -144,6 +151,13 @@ class LogRecorder:
     the caller may reuse its buffers afterwards); :meth:`append` is the keyword form.
     A named series (``errors``/``extras``) appears at its first sample (earlier rows NaN),
     keeps NaN where a row lacks it, and must keep its shape.
+
+    :meth:`record` keeps a *plan* per group (``errors``, ``extras``): the keys of the last row,
+    the type of each value, the shapes of its arrays and the series they go to. A row with the
+    same keys, types and shapes is written by the plan (the same stores as :meth:`put`'s, with
+    the checks done once per row); any other row goes through :meth:`put` and makes a new plan.
+    The plan copies arrays at once but holds Python floats and bools (immutable) back in a list
+    and writes them, all rows in one go, at the next :meth:`build`, :meth:`put`, growth or new plan.
     """
 
     def __init__(self, nq: int, nv: int, k: int, meta: Mapping[str, Any], capacity: int = 1024):
@@ -155,6 +169,7 @@ class LogRecorder:
                         "force": (k, 3), "force_true": (k, 3), "force_desired": (k, 3), "step_time": ()}
         self._errors: dict[str, np.ndarray] = {}
         self._extras: dict[str, np.ndarray] = {}
+        self._plans: dict[tuple[int, bool], tuple] = {}  # (id(store), numeric_only) → plan
         self._alloc({name: np.full((self.capacity, *shape), np.nan) for name, shape in self._shapes.items()})
 
     def _alloc(self, core: dict[str, np.ndarray]) -> None:
@@ -163,12 +178,14 @@ class LogRecorder:
          self._force_true, self._force_desired, self._step_time) = (core[name] for name in _ARRAYS)
 
     def _grow(self) -> None:
+        self._flush()
         self.capacity *= 2
         for store in (self._core, self._errors, self._extras):
             for key, arr in store.items():
                 bigger = np.full((self.capacity, *arr.shape[1:]), np.nan)
                 bigger[: arr.shape[0]] = arr
                 store[key] = bigger
+        self._plans.clear()  # they hold the old series
         self._alloc(self._core)
 
     def append(self, **values: Any) -> None:
@@ -197,16 +214,55 @@ class LogRecorder:
         self._force_desired[i] = force_desired
         self._step_time[i] = step_time
         if errors:
-            self.put(self._errors, errors, i)
+            self._put_planned(self._errors, errors, i, False)
         if extras:
-            self.put(self._extras, extras, i, numeric_extras)
+            self._put_planned(self._extras, extras, i, numeric_extras)
         self.n += 1
+
+    def _put_planned(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
+                     numeric_only: bool) -> None:
+        """:meth:`put` through the store's plan when ``values`` fits it, else :meth:`put` and a
+        new plan from this row (the series then all exist)."""
+        slot = (id(store), numeric_only)
+        plan = self._plans.get(slot)
+        if plan is not None:
+            n, get_all, types, get_arrays, shapes, array_series, get_numbers, rows, others = plan
+            if len(values) == n:
+                try:
+                    vals = get_all(values)
+                except KeyError:
+                    vals = None
+                if vals is not None and tuple(map(type, vals)) == types:
+                    arrays = get_arrays(values)
+                    if tuple(map(_shape, arrays)) == shapes:
+                        for _ in map(setitem, array_series, repeat(i), arrays):  # arr[i] = val, as put
+                            pass
+                        if rows is not None:  # immutable: written at the next flush
+                            rows.append(i)
+                            rows.numbers.extend(get_numbers(values))
+                        if others:
+                            self._put(store, {key: values[key] for key in others}, i, numeric_only)
+                        return
+            _flush(plan)
+        self._put(store, values, i, numeric_only)
+        self._plans[slot] = _make_plan(store, values, numeric_only)
+
+    def _flush(self) -> None:
+        """Write the Python numbers the plans hold back into their series."""
+        for plan in self._plans.values():
+            _flush(plan)
 
     def put(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
             numeric_only: bool = False) -> None:
         """Write the named series ``values`` into row ``i`` of ``store`` (``self._errors`` or
         ``self._extras``). ``numeric_only``: skip values that are not numbers or arrays (as
         :class:`~hybrid_impedance.sim.Simulator` does for ``extras``)."""
+        self._flush()
+        self._put(store, values, i, numeric_only)
+
+    def _put(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
+             numeric_only: bool = False) -> None:
+        """:meth:`put` without the flush."""
         for key, val in values.items():
             tv = type(val)
             # fast paths: a Python number or a float array of the series' shape
@@ -231,6 +287,8 @@ class LogRecorder:
             series[i] = arr
 
     def build(self, status: str = "complete") -> Log:
+        """The :class:`Log` of the rows so far (copies; recording may go on)."""
+        self._flush()
         T = self.n
         meta = {**self.meta, "status": status, "samples": T}
         core = {name: self._core[name][:T].copy() for name in _ARRAYS}
@@ -240,3 +298,69 @@ class LogRecorder:
             extras={k: v[:T].copy() for k, v in self._extras.items()},
             meta=meta,
         )
+
+
+def _getter(keys: list[str]) -> Callable[[Mapping[str, Any]], tuple]:
+    """``values → tuple(values[k] for k in keys)`` in one C call (``itemgetter`` returns a bare
+    value for one key)."""
+    if len(keys) >= 2:
+        return itemgetter(*keys)
+    if keys:
+        key = keys[0]
+        return lambda values: (values[key],)
+    return lambda values: ()
+
+
+def _make_plan(store: dict[str, np.ndarray], values: Mapping[str, Any], numeric_only: bool) -> tuple:
+    """Plan of :meth:`LogRecorder._put_planned` for rows like ``values``, made right after ``put``
+    wrote them (so each numeric key has its series, of the value's shape).
+
+    Returns:
+        (number of keys, getter of all values, their types, getter of the arrays, their shapes,
+        their series, getter of the floats and bools, their :class:`_HeldRows` (``None`` if
+        there are none), the other keys), the others being values that ``put`` converts (ints,
+        lists, NumPy scalars, ...): they still go through ``put``.
+    """
+    keys = list(values)
+    types, arrays, shapes, array_series, numbers, number_series, others = [], [], [], [], [], [], []
+    for key in keys:
+        val = values[key]
+        tv = type(val)
+        types.append(tv)
+        arr = store.get(key)
+        if tv in _HELD and arr is not None and arr.ndim == 1:
+            numbers.append(key)
+            number_series.append(arr)
+        elif tv is np.ndarray and arr is not None and arr.shape[1:] == val.shape:
+            arrays.append(key)
+            shapes.append(val.shape)
+            array_series.append(arr)
+        elif not (numeric_only and not isinstance(val, _NUMERIC)):  # a skipped value just keeps its type
+            others.append(key)
+    rows = _HeldRows(number_series) if numbers else None
+    return (len(keys), _getter(keys), tuple(types), _getter(arrays), tuple(shapes), tuple(array_series),
+            _getter(numbers), rows, tuple(others))
+
+
+class _HeldRows(list):
+    """Row indices of a plan whose Python numbers (``numbers``, flat, row after row) are not yet in
+    their ``series`` (one per number of a row). Floats are not tracked by the garbage collector,
+    so holding them back costs no collections."""
+
+    def __init__(self, series: list[np.ndarray]) -> None:
+        super().__init__()
+        self.series = series
+        self.numbers: list[float | bool] = []
+
+
+def _flush(plan: tuple) -> None:
+    """Write a plan's held-back numbers: ``series[rows] = numbers`` per series, through one float
+    array (each number converted as ``series[i] = number`` would)."""
+    rows = plan[7]
+    if rows:
+        block = np.array(rows.numbers, dtype=float).reshape(len(rows), len(rows.series))
+        index = np.array(rows, dtype=np.intp)
+        for j, arr in enumerate(rows.series):
+            arr[index] = block[:, j]
+        rows.clear()
+        rows.numbers.clear()
