@@ -143,6 +143,85 @@ def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
 
 
 @njit(**_JIT)
+def _task_factor_R(At, lam):
+    """R (m, m), R⁻¹ and ok of the thin QR of [At; λI] (RᵀR = AtᵀAt + λ²I; ``_kernels.damped_right_inverse``)."""
+    n, m = At.shape
+    if lam > 0.0:
+        X = np.zeros((n + m, m))
+        X[:n] = At
+        for i in range(m):
+            X[n + i, i] = lam
+    else:
+        X = At
+    Fq, _ = K._householder(X)
+    R = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i, m):
+            R[i, j] = Fq[i, j]
+    R_inv, ok = K.upper_inverse(R)
+    return R, R_inv, ok
+
+
+@njit(**_JIT)
+def _gram_solve(R_inv, y):
+    """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y for upper-triangular R⁻¹ (b, b)."""
+    b = y.shape[0]
+    z = np.empty(b)
+    for i in range(b):  # z = R⁻ᵀ y
+        s = 0.0
+        for j in range(i + 1):
+            s += R_inv[j, i] * y[j]
+        z[i] = s
+    out = np.empty(b)
+    for i in range(b):  # R⁻¹ z
+        s = 0.0
+        for j in range(i, b):
+            s += R_inv[i, j] * z[j]
+        out[i] = s
+    return out
+
+
+@njit(**_JIT)
+def _S_dot_times(z, Jd, B, C, metric_H):
+    r"""Ṡ z with S = J W⁻¹ Jᵀ: J̇ B z + Bᵀ J̇ᵀ z − Bᵀ Ẇ B z, B = W⁻¹Jᵀ, Ẇ = C + Cᵀ (docs/theory.md §4.3)."""
+    Bz = K.mv(B, z)
+    out = K.mv(Jd, Bz) + K.mtv(B, K.mtv(Jd, z))
+    if metric_H:
+        out -= K.mtv(B, K.mv(C, Bz) + K.mtv(C, Bz))
+    return out
+
+
+@njit(**_JIT)
+def _E_P_dot(y, k, e, ed, has_Ed, gF, S, E_Fs, N, N_dot, E_P, R_N_inv, Jd, B, C, metric_H):
+    r"""Ė_P y (``drifts.compute_drifts``, docs/theory.md §4.3) for E_F = eᵀ (k = 1); zero for k = 0.
+
+    gF = (E_F S E_Fᵀ)⁻¹ (a scalar), S = J W⁻¹ Jᵀ + λ²I, E_Fs = E_F^# (m,).
+    """
+    mk = N.shape[1]
+    if k == 0:
+        return np.zeros(mk)
+    m = e.shape[0]
+    b = gF * (e @ y)
+    Et_b = b * e
+    SdE = _S_dot_times(Et_b, Jd, B, C, metric_H)
+    c = e @ SdE
+    if has_Ed:
+        S_Etb = K.mv(S, Et_b)
+        S_edb = K.mv(S, b * ed)
+        c += ed @ S_Etb + e @ S_edb
+    S_e = K.mv(S, e)
+    T_dot_y = np.empty(m)
+    for i in range(m):  # −Ė_F^# a
+        T_dot_y[i] = -(SdE[i] - S_e[i] * (gF * c))
+    if has_Ed:
+        T_dot_y -= S_edb + E_Fs * (ed @ y)
+    rhs_P = K.mtv(N, T_dot_y)
+    if has_Ed:
+        rhs_P -= K.mtv(N, K.mv(N_dot, K.mv(E_P, y)))
+    return _gram_solve(R_N_inv, rhs_P)
+
+
+@njit(**_JIT)
 def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_hat, n_dot,
                x, R, p_d, pd_dot, pd_ddot, R_d, grad, has_grad, f_d, surf, idx, par, GP, GN, out):
     r"""One ExHIC torque (docs/theory.md §4.2) and what the controller reports.
@@ -161,6 +240,12 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀, λ_max, κ, θ_d, K_F, B_F, M_F, rank tolerance of the basis),
     GP (3, m, m) = K_P, B_P, M_P and GN (2, r, r) = B_N, M_N in task space.
 
+    The decomposition (docs/theory.md §1–§3) and drifts (§4.3) of
+    ``_kernels.extended_from_factor`` and ``_kernels.drifts``, restricted to what the
+    law reads: no J⁺, M, J_E or their inverses; J's Householder QR serves both the
+    null basis and, when λ = 0, the transport V̇ = −J⁺J̇V; E_F = n̂ᵀ is one row,
+    so its QR is a norm; Ṡ and Ė_P enter as products with vectors only.
+
     Writes ``out`` (:func:`out_size`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
     λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
     motion), then λ, manipulability, tangential and orientation error norms. Returns
@@ -177,123 +262,268 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     metric_H = idx[I_METRIC_H] != 0
     has_M_P, has_M_F, has_M_N = idx[I_HAS_MP] != 0, idx[I_HAS_MF] != 0, idx[I_HAS_MN] != 0
     sigma0, lam_max, kappa, theta_d = par[P_SIGMA0], par[P_LAMBDA_MAX], par[P_KAPPA], par[P_THETA_D]
-    K_P, B_P, M_P = GP[0], GP[1], GP[2]
-    B_N, M_N = GN[0], GN[1]
-    K_F = np.full((k, k), par[P_K_F])
-    B_F = np.full((k, k), par[P_B_F])
-    M_F = np.full((k, k), par[P_M_F])
     r = n - m
-    ident = not metric_H
+    mk = m - k
+    has_Ed = has_Ed and k > 0
+
+    # task rows, and the linear quantities in them (E_F = eᵀ, docs/theory.md §2.1)
     J = np.empty((m, n))
     Jd = np.empty((m, n))
+    Jt = np.empty((n, m))
     for i in range(m):
-        J[i] = tipJ[rows[i]]
-        Jd[i] = tipJd[rows[i]]
-    E = np.zeros((k, m))
-    Ed = np.zeros((k, m))
-    if k > 0:
-        E[0] = _embed(n_hat, pos_index, pos_src, m)
+        for j in range(n):
+            J[i, j] = tipJ[rows[i], j]
+            Jd[i, j] = tipJd[rows[i], j]
+            Jt[j, i] = J[i, j]
+    e = np.zeros(m)
+    ed = np.zeros(m)
+    F_task = np.zeros(m)
+    xd_dot = np.zeros(m)
+    xd_ddot = np.zeros(m)
+    for i in range(npos):
+        a, s = pos_index[i], pos_src[i]
+        F_task[a] = F[s]
+        xd_dot[a] = pd_dot[s]
+        xd_ddot[a] = pd_ddot[s]
+        if k > 0:
+            e[a] = n_hat[s]
         if has_Ed:
-            Ed[0] = _embed(n_dot, pos_index, pos_src, m)
-    F_task = _embed(F, pos_index, pos_src, m)
+            ed[a] = n_dot[s]
     if k > 0:
         p_d = project(surf, p_d)
     xe = task_error(kind, x, R, p_d, R_d, theta_d)
-    xd_dot = _embed(pd_dot, pos_index, pos_src, m)
-    xd_ddot = _embed(pd_ddot, pos_index, pos_src, m)
 
     L, okH = K.cholesky_lower(H)
-    W = H if metric_H else np.eye(n)
 
-    # singularity-robust damping from σ_min(J L⁻ᵀ); the QR's R bounds it from below
-    Jt = np.ascontiguousarray(J.T)
-    At = Jt if ident else K.solve_lower(L, Jt)
-    A_pinv, R_, R_inv, ok = K.damped_right_inverse(np.ascontiguousarray(At.T), 0.0)
+    # J's QR: the null basis V (docs/theory.md §1.5; ``_kernels.null_basis_aligned``)
+    FJ, tauJ = K._householder(Jt)
+    RJ = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i, m):
+            RJ[i, j] = FJ[i, j]
+    RJ_inv, okJ = K.upper_inverse(RJ)
+    if r == 0:
+        V = np.zeros((n, 0))
+    elif okJ and 1.0 / K.fro(RJ_inv) > par[P_RANK_TOL] * K.fro(RJ):
+        Q = K._complement(FJ, tauJ, m, n)
+        V = K.mm(Q, K.polar(K.mm(Q.T, V_prev)))
+    else:
+        V = K.null_basis_aligned(J, V_prev, par[P_RANK_TOL])
+    if k == E_prev.shape[0] and (k == 0 or np.all(e == E_prev[0])):
+        N = N_prev.copy()  # same force directions: the aligned basis is N_prev itself
+    else:
+        N = K.null_basis_aligned(e.reshape(k, m) if k else np.zeros((0, m)), N_prev, par[P_RANK_TOL])
+
+    # task metric RᵀR = J W⁻¹ Jᵀ + λ²I, singularity-robust λ from σ_min(J L⁻ᵀ) (docs/theory.md §1.1, §1.3)
+    At = Jt if not metric_H else K.solve_lower(L, Jt)
+    if metric_H:
+        R_, R_inv, ok = _task_factor_R(At, 0.0)
+    else:
+        R_, R_inv, ok = RJ, RJ_inv, okJ
     lam = 0.0
     if sigma0 > 0.0 and lam_max > 0.0:
         if not (ok and 1.0 / K.fro(R_inv) >= sigma0):
             sigma = np.linalg.svd(At)[1][-1] if m <= n else 0.0
             lam = K.damping_from_sigma(sigma, sigma0, lam_max)
             if lam > 0.0:
-                A_pinv, R_, R_inv, ok = K.damped_right_inverse(np.ascontiguousarray(At.T), lam)
+                R_, R_inv, ok = _task_factor_R(At, lam)
+    status = K.OK if ok else K.ERR_DAMPING
+    B = Jt if not metric_H else K.solve_lower_t(L, At)  # W⁻¹ Jᵀ (n, m)
+    S = np.empty((m, m))  # J W⁻¹ Jᵀ + λ²I
+    for i in range(m):
+        for j in range(i, m):
+            s = 0.0
+            for l in range(n):
+                s += At[l, i] * At[l, j]
+            S[i, j] = s
+            S[j, i] = s
+        S[i, i] += lam * lam
 
-    V = K.null_basis_aligned(J, V_prev, par[P_RANK_TOL])
-    if E.shape == E_prev.shape and np.all(E == E_prev):
-        N = N_prev.copy()  # same force directions: the aligned basis is N_prev itself
-    else:
-        N = K.null_basis_aligned(E, N_prev, par[P_RANK_TOL])
-    (status, _J_pinv, _M, M_inv, W_inv_Jt, J_N, WV, E_P, E_Fs, J_P, J_F, _J_E, _J_E_inv,
-     Lam_P, Lam_F, Lam_N, R_, R_inv, R_F_inv, R_N_inv, R_V_inv) = K.extended_from_factor(
-        J, L, W, ident, H, V, E, N, lam, metric_H, At, A_pinv, R_, R_inv, ok, False)
+    # force coordinates (§2.3): with y = R e, E_F^# = Rᵀ y / |y|², Λ_F = 1/|y|²
+    E_Fs = np.zeros(m)
+    gF = 0.0
+    if k > 0:
+        y = K.mv(R_, e)
+        yy = y @ y
+        if status == K.OK and not yy > 0.0:
+            status = K.ERR_FORCE
+        gF = 1.0 / yy
+        E_Fs = K.mtv(R_, y) * gF
+
+    # motion coordinates (§2.2): E_P = N⁺ (I − E_F^# E_F)
+    Q_N, _R_N, R_N_inv, ok = K.qr_factor(N)
+    if status == K.OK and not ok:
+        status = K.ERR_MOTION
+    N_pinv = K.mm(R_N_inv, Q_N.T)
+    E_P = N_pinv.copy()
+    if k > 0:
+        c_P = K.mv(N_pinv, E_Fs)
+        for i in range(mk):
+            for j in range(m):
+                E_P[i, j] -= c_P[i] * e[j]
+
+    # null-space coordinates (§1.4): J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
+    Q_V, R_V, R_V_inv, ok = K.qr_factor(V.copy() if not metric_H else K.mm(L.T, V))
+    if status == K.OK and not ok:
+        status = K.ERR_NULL
+    J_N = K.mm(R_V_inv, (Q_V if not metric_H else K.mm(L, Q_V)).T)
     if not okH:
         status = ERR_INERTIA
 
+    # inertias (§3.2): Λ_P = (R⁻ᵀN)ᵀ(R⁻ᵀN), Λ_F = 1/|y|², Λ_N = R_Vᵀ R_V; with W = I (§3.3)
+    # the blocks of J_E⁻ᵀ H J_E⁻¹: Λ_P = (J⁺N)ᵀ H J⁺N, Λ_F = (J⁺E_F^#)ᵀ H J⁺E_F^#, Λ_N = Vᵀ H V
+    if metric_H:
+        RiN = K.mm(R_inv.T, N)
+        Lam_P = K.mm(RiN.T, RiN)
+        Lam_F = gF
+        Lam_N = K.mm(R_V.T, R_V)
+    else:
+        if lam == 0.0:  # J⁺ = Q R_J⁻ᵀ from J's QR
+            J_pinv = np.zeros((n, m))
+            J_pinv[:m] = RJ_inv.T
+            K._apply_reflectors(FJ, tauJ, J_pinv)
+        else:
+            J_pinv = K.damped_right_inverse(J, lam)[0]
+        JpN = K.mm(J_pinv, N)
+        Lam_P = K.sym(K.mm(JpN.T, K.mm(H, JpN)))
+        JpF = K.mv(J_pinv, E_Fs)
+        Lam_F = JpF @ K.mv(H, JpF)
+        Lam_N = K.sym(K.mm(V.T, K.mm(H, V)))
+    J_P = K.mm(E_P, J)
+    J_F = K.mtv(J, e)  # the row E_F J
+
     # desired motion: tangential part only in contact
     if k > 0:
-        P = K.mm(N, N.T)
-        xd_dot = K.mv(P, xd_dot)
-        xd_ddot = K.mv(P, xd_ddot)
-    Wd = C + C.T
-    (st2, h_P, h_F, h_N, _Jdot_v, _V_dot, _N_dot, _S_dot, E_P_dot_xd) = K.drifts(
-        J, Jd, v, W, ident, Wd, metric_H, Ed, has_Ed, xd_dot, True,
-        N, V, E_P, W_inv_Jt, M_inv, E, E_Fs, R_F_inv, R_N_inv, R_V_inv, J_N, WV, lam)
-    if status == K.OK:
-        status = st2
+        xd_dot = K.mv(N, K.mtv(N, xd_dot))
+        xd_ddot = K.mv(N, K.mtv(N, xd_ddot))
+
+    # drifts (§4.3): V̇ = −J⁺_λ J̇ V, Ṅ = −E_F⁺ Ė_F N
     x_dot = K.mv(J, v)
+    Jdv = K.mv(Jd, v)
+    V_dot = np.zeros((n, r))
+    if r > 0:
+        Z = K.mm(Jd, V)
+        if lam == 0.0:  # J⁺ = Q R_J⁻ᵀ from J's QR above
+            for c in range(r):
+                for i in range(m):
+                    s = 0.0
+                    for j in range(i + 1):
+                        s += RJ_inv[j, i] * Z[j, c]
+                    V_dot[i, c] = -s
+            K._apply_reflectors(FJ, tauJ, V_dot)
+            okT = okJ
+        else:
+            J_pinv, _, _, okT = K.damped_right_inverse(J, lam)
+            V_dot = -K.mm(J_pinv, Z)
+        if status == K.OK and not okT:
+            status = K.ERR_DAMPING
+    N_dot = np.zeros((m, mk))
+    h_F = e @ Jdv
+    if has_Ed:
+        ee = e @ e
+        if status == K.OK and not ee > 0.0:
+            status = K.ERR_FORCE
+        edN = K.mtv(N, ed)
+        for i in range(m):
+            for j in range(mk):
+                N_dot[i, j] = -e[i] * edN[j] / ee
+        h_F += ed @ x_dot
+    h_P = _E_P_dot(x_dot, k, e, ed, has_Ed, gF, S, E_Fs, N, N_dot, E_P, R_N_inv, Jd, B, C, metric_H) + K.mv(E_P, Jdv)
+    E_P_dot_xd = _E_P_dot(xd_dot, k, e, ed, has_Ed, gF, S, E_Fs, N, N_dot, E_P, R_N_inv, Jd, B, C, metric_H)
+    x_N_dot = K.mv(J_N, v)
+    w = v - K.mv(V, x_N_dot)
+    rhs_N = K.mtv(V_dot, w if not metric_H else K.mv(H, w)) - K.mtv(V if not metric_H else K.mm(H, V),
+                                                                     K.mv(V_dot, x_N_dot))
+    if metric_H:
+        rhs_N += K.mtv(V, K.mv(C, w) + K.mtv(C, w))
+    h_N = _gram_solve(R_V_inv, rhs_N)
 
     # motion target a_P (docs/theory.md §2.5, §4.1)
     e_P = K.mtv(N, xe)
     e_P_dot = K.mv(E_P, xd_dot - x_dot)
-    r_Pd_ddot = K.mv(E_P, xd_ddot) + E_P_dot_xd
-    wrench_P = K.mv(K.mm(N.T, K.mm(B_P, N)), e_P_dot) + K.mv(K.mm(N.T, K.mm(K_P, N)), e_P)
-    M_Pp = K.mm(N.T, K.mm(M_P, N)) if has_M_P else Lam_P
-    a_P = r_Pd_ddot + _target(M_Pp, True, Lam_P, wrench_P)
+    wrench_P = K.mtv(N, K.mv(GP[1], K.mv(N, e_P_dot)) + K.mv(GP[0], K.mv(N, e_P)))
+    M_Pp = K.mm(N.T, K.mm(GP[2], N)) if has_M_P else Lam_P
+    a_P = K.mv(E_P, xd_ddot) + E_P_dot_xd + K.spd_solve(M_Pp, wrench_P)
 
     # force target a_F, λ_F = E_F^#ᵀ F (docs/theory.md §2.3)
-    lam_F = K.mtv(E_Fs, F_task)
-    e_F = -f_d * np.ones(k) - lam_F
-    r_F_dot = K.mv(E, x_dot)
-    a_F = _target(M_F, has_M_F, Lam_F, K.mv(K_F, e_F) - K.mv(B_F, r_F_dot))
+    lam_F = E_Fs @ F_task
+    e_F = -f_d - lam_F
+    a_F = 0.0
+    if k > 0:
+        a_F = (par[P_K_F] * e_F - par[P_B_F] * (e @ x_dot)) / (par[P_M_F] if has_M_F else Lam_F)
 
     # null-space target a_N (docs/theory.md §4.4)
-    x_N_dot = K.mv(J_N, v)
     if r > 0 and has_grad:
-        x_Nd_dot = kappa * K.spd_solve(Lam_N, K.mtv(V, grad))
+        x_Nd_dot = kappa * (_gram_solve(R_V_inv, K.mtv(V, grad)) if metric_H else K.spd_solve(Lam_N, K.mtv(V, grad)))
     else:
         x_Nd_dot = np.zeros(r)
     e_N_dot = x_Nd_dot - x_N_dot
-    a_N = _target(M_N, has_M_N, Lam_N, K.mv(B_N, e_N_dot))
+    wrench_N = K.mv(GN[0], e_N_dot)
+    if has_M_N or not metric_H:
+        a_N = K.spd_solve(GN[1] if has_M_N else Lam_N, wrench_N)
+    else:
+        a_N = _gram_solve(R_V_inv, wrench_N)
 
     # τ = J_Eᵀ blockdiag(Λ_P, Λ_F, Λ_N)(a_E − h_E) + C q̇ + g + Jᵀ F (docs/theory.md §4.2)
-    tau = (K.mtv(J_P, K.mv(Lam_P, a_P - h_P)) + K.mtv(J_F, K.mv(Lam_F, a_F - h_F))
-           + K.mtv(J_N, K.mv(Lam_N, a_N - h_N)) + K.mv(C, v) + g + K.mtv(tipJ[:3], F))
+    tau = K.mtv(J_P, K.mv(Lam_P, a_P - h_P)) + K.mtv(J_N, K.mv(Lam_N, a_N - h_N)) + K.mv(C, v) + g
+    f_F = (a_F - h_F) * Lam_F
+    for j in range(n):
+        tau[j] += J_F[j] * f_F + tipJ[0, j] * F[0] + tipJ[1, j] * F[1] + tipJ[2, j] * F[2]
 
     # manipulability √det(J_m J_mᵀ) = ∏ diag(chol(J_m J_mᵀ)); 0 at a singularity
-    Jm = np.empty((manip_rows.shape[0], n))
-    for i in range(manip_rows.shape[0]):
-        Jm[i] = J[manip_rows[i]]
-    Lm, okm = K.cholesky_lower(K.mm(Jm, Jm.T))
+    nm = manip_rows.shape[0]
+    G = np.empty((nm, nm))
+    for i in range(nm):
+        for j in range(i, nm):
+            s = 0.0
+            for l in range(n):
+                s += J[manip_rows[i], l] * J[manip_rows[j], l]
+            G[i, j] = s
+            G[j, i] = s
+    Lm, okm = K.cholesky_lower(G)
     manip = 0.0
     if okm:
         manip = 1.0
-        for i in range(Lm.shape[0]):
+        for i in range(nm):
             manip *= Lm[i, i]
     tangential = 0.0
-    for i in range(pos_index.shape[0] - k):
+    for i in range(npos - k):
         tangential += e_P[i] * e_P[i]
     orientation = 0.0
     if kind == 3:
         orientation = np.sqrt(xe[3] ** 2 + xe[4] ** 2 + xe[5] ** 2)
 
-    f_des = np.full(3, np.nan)
-    if k > 0:
-        f_des = -f_d * n_hat
     i = 0
-    for block in (tau, a_P, a_F, a_N, h_P, h_F, h_N, e_P, e_F, lam_F, e_N_dot, x_N_dot, xe, f_des):
+    for block in (tau, a_P):
         out[i: i + block.shape[0]] = block
         i += block.shape[0]
+    if k > 0:
+        out[i] = a_F
+        i += 1
+    for block in (a_N, h_P):
+        out[i: i + block.shape[0]] = block
+        i += block.shape[0]
+    if k > 0:
+        out[i] = h_F
+        i += 1
+    for block in (h_N, e_P):
+        out[i: i + block.shape[0]] = block
+        i += block.shape[0]
+    if k > 0:
+        out[i] = e_F
+        out[i + 1] = lam_F
+        i += 2
+    for block in (e_N_dot, x_N_dot, xe):
+        out[i: i + block.shape[0]] = block
+        i += block.shape[0]
+    for j in range(3):
+        out[i + j] = -f_d * n_hat[j] if k > 0 else np.nan
+    i += 3
     out[i] = lam
     out[i + 1] = manip
     out[i + 2] = np.sqrt(tangential)
     out[i + 3] = orientation
-    return status, V, N, E
+    E_out = np.empty((k, m))
+    if k > 0:
+        E_out[0] = e
+    return status, V, N, E_out
