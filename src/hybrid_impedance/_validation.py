@@ -26,12 +26,20 @@ def as_vector(name: str, value: object, size: int | None = None) -> np.ndarray:
     return arr
 
 
+#: Up to this many entries :func:`all_finite` sums a Python list (cheaper than a NumPy call).
+_SMALL = 64
+
+
 def all_finite(arr: np.ndarray) -> bool:
-    """True when every entry of the float array is finite (one dot product in the usual case)."""
-    flat = arr.ravel()
-    if math.isfinite(flat.dot(flat)):
+    """True when every entry of the float array is finite (one sum or dot product in the usual case)."""
+    if arr.size <= _SMALL:
+        s = sum((arr if arr.ndim == 1 else arr.ravel()).tolist())
+    else:
+        flat = arr.ravel()
+        s = flat.dot(flat)
+    if math.isfinite(s):
         return True
-    return bool(np.isfinite(arr).all())  # the dot product overflowed, or there is a NaN/inf
+    return bool(np.isfinite(arr).all())  # the sum overflowed, or there is a NaN/inf
 
 
 def as_matrix(name: str, value: object, shape: tuple[int | None, int | None]) -> np.ndarray:

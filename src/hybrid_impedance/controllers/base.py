@@ -174,6 +174,7 @@ class ControllerBase:
         events: list[str] = []
         forces, fault = self._clean(t, f_meas, events)
         tau = None
+        prev = self._last
         if not fault:
             try:
                 tau = np.asarray(self._compute(t, qv, vv, forces), dtype=float)
@@ -190,11 +191,16 @@ class ControllerBase:
                 self._last = ControlStep(t=t, tau=tau, extras={"safe_mode": 1.0})
         tau = self._limit(t, tau, events)
         self.safe_mode = fault
-        last = self._last if self._last is not None else ControlStep(t=t, tau=tau)
-        extras = dict(last.extras)
+        last = self._last
+        extras = {} if last is None else dict(last.extras)
         extras["safe_mode"] = 1.0 if (fault or (events and "safe mode" in " ".join(events))) else 0.0
-        self._last = ControlStep(t=t, tau=tau, errors=last.errors, force_desired=last.force_desired,
-                                 extras=extras, events=last.events + tuple(events) if events else last.events)
+        if last is None or last is prev:  # no record of this step yet: a new one, from the last
+            last = ControlStep(t=t, tau=tau) if last is None else ControlStep(
+                t=t, tau=tau, errors=last.errors, force_desired=last.force_desired, events=last.events)
+            self._last = last
+        last.t, last.tau, last.extras = t, tau, extras  # this step's record, completed in place
+        if events:
+            last.events = last.events + tuple(events)
         return tau
 
     def _compute(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray) -> np.ndarray:
@@ -205,7 +211,9 @@ class ControllerBase:
         if f_meas is None:
             F = np.full((1, 3), np.nan) if self.uses_force else np.zeros((1, 3))
         else:
-            F = as_force_array(f_meas).copy()
+            F = np.array(f_meas, dtype=float, ndmin=2)  # a copy; (1, 3) for a (3,) reading
+            if F.ndim != 2 or F.shape[1] != 3:
+                F = as_force_array(f_meas).copy()  # planar (2,) readings; wrong shapes raise
         if self.safety.tare <= 0 and all_finite(F):  # the usual case: valid readings, no tare
             self._valid_forces, self._valid_time = F, t
             if self.safe_mode:

@@ -240,6 +240,7 @@ class ExHIC(ControllerBase):
         self._zeros_3 = np.zeros(3)
         self._auto = self.contact.mode == "auto"
         self._sphere = isinstance(surface, Sphere)
+        self._plane = isinstance(surface, Plane)
         self._surf = np.zeros(8)  # the kernel's surface model (SURF_* code, point/normal or centre/radius)
         if isinstance(surface, Plane):
             self._surf[0], self._surf[1:4], self._surf[4:7] = SURF_PLANE, surface.point, surface.normal
@@ -368,64 +369,68 @@ class ExHIC(ControllerBase):
         F = forces[0]
         x = st.tip_position
         tip_J = st.tip_jacobian
+        surface = self.surface
 
         # contact mode and the normal n̂ (E_F = n̂ᵀ, docs/theory.md §2.1)
         events: tuple[str, ...] = ()
         n_hat = n_dot = self._zeros_3
-        if self.surface is not None:
-            n_hat, n_dot = self._normal(x, st, t)
+        if surface is not None:
+            n_hat, n_dot = (surface.normal, self._zeros_3) if self._plane else self._normal(x, st, t)
             if self._auto and self._update_mode(t, -float(n_hat @ F)):
                 events = (f"contact {'on' if self._in_contact else 'off'} at t = {t:.4f} s",)
-        k = 1 if (self._in_contact and self.surface is not None) else 0
+        k = 1 if (self._in_contact and surface is not None) else 0
         if k != self._mode_k:
             self._N.reset()
             self._mode_k = k
-        if self._V.basis is None:
-            self._V.compute(tip_J[self._rows])
-        if self._N.basis is None:
+        V_basis, N_basis = self._V, self._N
+        if V_basis._V is None:
+            V_basis.compute(tip_J[self._rows])
+        if N_basis._V is None:
             E0 = self._zeros_0m if k == 0 else self._task_vector(n_hat)[None, :]
-            self._N.compute(E0)
+            N_basis.compute(E0)
             self._E_prev = self._zeros_0m[:, :0]  # align the new basis once
 
         p_d, pd_dot, pd_ddot = self._traj(t)
         has_grad = self._r > 0 and self.null_objective is not None
         grad = self._objective_gradient(st, t) if has_grad else self._zeros_n
-        f_d = self._force_desired(t)
+        f = self.force
+        f_d = float(f(t)) if callable(f) else float(f)
         out = np.empty(self._out_size[k])
+        H = st.H
         status, V, N, E_F = exhic_step(
-            st.H, st.C, st.g, st.v, tip_J, st.tip_jacobian_dot, F, self._V.basis, self._N.basis, self._E_prev,
+            H, st.C, st.g, st.v, tip_J, st.tip_jacobian_dot, F, V_basis._V, N_basis._V, self._E_prev,
             k, self._sphere, n_hat, n_dot, x, st.tip_rotation, _f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr,
-            grad, has_grad, f_d, self._surface_now(t), self._idx, self._par, self._GP, self._GN, out)
+            grad, has_grad, f_d, self._surface_now(t) if self._sphere else self._surf, self._idx, self._par,
+            self._GP, self._GN, out)
         lam = float(out[-4])
-        if status != _K.OK:
+        if status:
             raise _kernel_error(status, lam)
-        self._V._V, self._N._V = V, N  # the transported bases (NullSpaceBasis state)
+        V_basis._V, N_basis._V = V, N  # the transported bases (NullSpaceBasis state)
         self._E_prev = E_F
-        self._inputs = (tip_J, st.H, V, E_F, N, lam)
+        self._inputs = (tip_J, H, V, E_F, N, lam)
 
-        sl = self._slices[k]
-        e_F, lam_F, xe = out[sl[4]], out[sl[5]], out[sl[8]]
-        tau = out[sl[0]]
+        s_tau, s_aE, s_hE, _, s_eF, s_lamF, s_eN, s_xN, s_xe, s_fd = self._slices[k]
+        tau = out[s_tau]
         extras: dict[str, object] = {
-            "mode": float(k), "damping": lam, "lambda_F": float(lam_F[0]) if k else 0.0,
-            "manipulability": float(out[-3]), "a_E": out[sl[1]], "h_E": out[sl[2]],
+            "mode": float(k), "damping": lam, "lambda_F": float(out[s_lamF.start]) if k else 0.0,
+            "manipulability": float(out[-3]), "a_E": out[s_aE], "h_E": out[s_hE],
             "solve_time": time.perf_counter() - t0,
         }
         if self.diagnostics:
             ets = self.decomposition()
             extras["ets"] = ets
             extras["coupling"] = ets.coupling()
-        errors = {
-            "position": xe[: self._n_pos],
-            "tangential": np.array(float(out[-2]) if self.surface is not None else 0.0),
-            "force": np.array(float(e_F[0]) if k else np.nan),
-            "null_velocity": out[sl[6]],
-            "x_N_dot": out[sl[7]],
+        n_out = out.shape[0]
+        errors = {  # 0-d entries: views of out (or constants)
+            "position": out[s_xe.start: s_xe.start + self._n_pos],
+            "tangential": out[n_out - 2, ...] if surface is not None else np.array(0.0),
+            "force": out[s_eF.start, ...] if k else np.array(np.nan),
+            "null_velocity": out[s_eN],
+            "x_N_dot": out[s_xN],
         }
         if self._kind == 3:
-            errors["orientation"] = np.array(float(out[-1]))
-        self._last = ControlStep(t=t, tau=tau, errors=errors, force_desired=out[sl[9]].reshape(1, 3), extras=extras,
-                                 events=events)
+            errors["orientation"] = out[n_out - 1, ...]
+        self._last = ControlStep(t, tau, errors, out[s_fd].reshape(1, 3), extras, events)
         return tau
 
     def _gain_or_zero(self, block: str) -> np.ndarray:
@@ -440,7 +445,7 @@ class ExHIC(ControllerBase):
             return as_vector("null_objective gradient", self.null_objective(st, t), self.robot.nv)
         if self.null_objective == "manipulability":
             return st.manipulability_gradient(self._manip_rows())
-        return -(st.q - self._posture)
+        return self._posture - st.q  # −(q − q_posture), exactly
 
     @property
     def null_space_basis(self) -> np.ndarray | None:
