@@ -89,8 +89,13 @@ def task_error(kind, x, R, p_d, R_d, theta_d):
     if kind == 2:
         return p_d - x
     out = np.empty(6)
-    out[:3] = p_d - x
-    out[3:] = log3(R_d @ R.T)
+    for i in range(3):
+        out[i] = p_d[i] - x[i]
+    Re = np.empty((3, 3))  # R_d Rᵀ
+    for i in range(3):
+        for j in range(3):
+            Re[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
+    out[3:] = log3(Re)
     return out
 
 
@@ -163,6 +168,28 @@ def _task_factor_R(At, lam):
 
 
 @njit(**_JIT)
+def _mv_to(A, x, out):
+    """out ← A x (A (p, q), x (q,), out (p,)); returns out."""
+    for i in range(A.shape[0]):
+        s = 0.0
+        for j in range(A.shape[1]):
+            s += A[i, j] * x[j]
+        out[i] = s
+    return out
+
+
+@njit(**_JIT)
+def _mtv_to(A, x, out):
+    """out ← Aᵀ x (A (p, q), x (p,), out (q,)); returns out."""
+    for j in range(A.shape[1]):
+        s = 0.0
+        for i in range(A.shape[0]):
+            s += A[i, j] * x[i]
+        out[j] = s
+    return out
+
+
+@njit(**_JIT)
 def _gram_solve(R_inv, y):
     """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y for upper-triangular R⁻¹ (b, b)."""
     b = y.shape[0]
@@ -184,37 +211,45 @@ def _gram_solve(R_inv, y):
 @njit(**_JIT)
 def _S_dot_times(z, Jd, B, C, metric_H):
     r"""Ṡ z with S = J W⁻¹ Jᵀ: J̇ B z + Bᵀ J̇ᵀ z − Bᵀ Ẇ B z, B = W⁻¹Jᵀ, Ẇ = C + Cᵀ (docs/theory.md §4.3)."""
+    m, n = Jd.shape
     Bz = K.mv(B, z)
-    out = K.mv(Jd, Bz) + K.mtv(B, K.mtv(Jd, z))
+    u = K.mtv(Jd, z)  # J̇ᵀ z − Ẇ B z
     if metric_H:
-        out -= K.mtv(B, K.mv(C, Bz) + K.mtv(C, Bz))
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += (C[i, j] + C[j, i]) * Bz[j]
+            u[i] -= s
+    out = K.mtv(B, u)
+    for i in range(m):
+        s = 0.0
+        for j in range(n):
+            s += Jd[i, j] * Bz[j]
+        out[i] += s
     return out
 
 
 @njit(**_JIT)
-def _E_P_dot(y, k, e, ed, has_Ed, gF, S, E_Fs, N, N_dot, E_P, R_N_inv, Jd, B, C, metric_H):
+def _E_P_dot(y, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv):
     r"""Ė_P y (``drifts.compute_drifts``, docs/theory.md §4.3) for E_F = eᵀ (k = 1); zero for k = 0.
 
-    gF = (E_F S E_Fᵀ)⁻¹ (a scalar), S = J W⁻¹ Jᵀ + λ²I, E_Fs = E_F^# (m,).
+    With b = g_F eᵀy, g_F = (e S eᵀ)⁻¹, S = J W⁻¹ Jᵀ + λ²I: Ė_F^# a = b Ṡe − g_F c Se (+ b S ė),
+    c = b (eᵀṠe + ėᵀSe + eᵀSė); Ė_P y = (NᵀN)⁻¹ Nᵀ (−Ė_F^# a − E_F^# ėᵀy − Ṅ E_P y).
+    Se = S e, Sde = Ṡ e, Sed = S ė and cE = ėᵀSe + eᵀSė (0 without Ė_F) are y-independent.
     """
     mk = N.shape[1]
     if k == 0:
         return np.zeros(mk)
     m = e.shape[0]
     b = gF * (e @ y)
-    Et_b = b * e
-    SdE = _S_dot_times(Et_b, Jd, B, C, metric_H)
-    c = e @ SdE
-    if has_Ed:
-        S_Etb = K.mv(S, Et_b)
-        S_edb = K.mv(S, b * ed)
-        c += ed @ S_Etb + e @ S_edb
-    S_e = K.mv(S, e)
+    gc = gF * b * ((e @ Sde) + cE)
     T_dot_y = np.empty(m)
-    for i in range(m):  # −Ė_F^# a
-        T_dot_y[i] = -(SdE[i] - S_e[i] * (gF * c))
+    for i in range(m):
+        T_dot_y[i] = Se[i] * gc - b * Sde[i]
     if has_Ed:
-        T_dot_y -= S_edb + E_Fs * (ed @ y)
+        edy = ed @ y
+        for i in range(m):
+            T_dot_y[i] -= b * Sed[i] + E_Fs[i] * edy
     rhs_P = K.mtv(N, T_dot_y)
     if has_Ed:
         rhs_P -= K.mtv(N, K.mv(N_dot, K.mv(E_P, y)))
@@ -393,13 +428,15 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     J_F = K.mtv(J, e)  # the row E_F J
 
     # desired motion: tangential part only in contact
+    sc = np.empty(12 * m + 5 * n)  # scratch vectors of the drifts and targets (one allocation)
     if k > 0:
-        xd_dot = K.mv(N, K.mtv(N, xd_dot))
-        xd_ddot = K.mv(N, K.mtv(N, xd_ddot))
+        t_mk = sc[:mk]
+        xd_dot = _mv_to(N, _mtv_to(N, xd_dot, t_mk), sc[m: 2 * m])
+        xd_ddot = _mv_to(N, _mtv_to(N, xd_ddot, t_mk), sc[2 * m: 3 * m])
 
     # drifts (§4.3): V̇ = −J⁺_λ J̇ V, Ṅ = −E_F⁺ Ė_F N
-    x_dot = K.mv(J, v)
-    Jdv = K.mv(Jd, v)
+    x_dot = _mv_to(J, v, sc[3 * m: 4 * m])
+    Jdv = _mv_to(Jd, v, sc[4 * m: 5 * m])
     V_dot = np.zeros((n, r))
     if r > 0:
         Z = K.mm(Jd, V)
@@ -428,22 +465,70 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
             for j in range(mk):
                 N_dot[i, j] = -e[i] * edN[j] / ee
         h_F += ed @ x_dot
-    h_P = _E_P_dot(x_dot, k, e, ed, has_Ed, gF, S, E_Fs, N, N_dot, E_P, R_N_inv, Jd, B, C, metric_H) + K.mv(E_P, Jdv)
-    E_P_dot_xd = _E_P_dot(xd_dot, k, e, ed, has_Ed, gF, S, E_Fs, N, N_dot, E_P, R_N_inv, Jd, B, C, metric_H)
+    Se = _mv_to(S, e, sc[5 * m: 6 * m]) if k > 0 else e
+    Sde = _S_dot_times(e, Jd, B, C, metric_H) if k > 0 else Se
+    Sed = _mv_to(S, ed, sc[6 * m: 7 * m]) if has_Ed else Se
+    cE = (ed @ Se + e @ Sed) if has_Ed else 0.0
+    h_P = _E_P_dot(x_dot, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv)
+    for i in range(mk):
+        s = 0.0
+        for j in range(m):
+            s += E_P[i, j] * Jdv[j]
+        h_P[i] += s
+    E_P_dot_xd = _E_P_dot(xd_dot, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv)
+    # h_N = (R_VᵀR_V)⁻¹ (V̇ᵀ W w − Vᵀ W V̇ ẋ_N + Vᵀ Ẇ w), w = q̇ − V ẋ_N, Ẇ = C + Cᵀ
     x_N_dot = K.mv(J_N, v)
-    w = v - K.mv(V, x_N_dot)
-    rhs_N = K.mtv(V_dot, w if not metric_H else K.mv(H, w)) - K.mtv(V if not metric_H else K.mm(H, V),
-                                                                     K.mv(V_dot, x_N_dot))
-    if metric_H:
-        rhs_N += K.mtv(V, K.mv(C, w) + K.mtv(C, w))
+    w = _mv_to(V, x_N_dot, sc[7 * m: 7 * m + n])
+    for i in range(n):
+        w[i] = v[i] - w[i]
+    Vdu = _mv_to(V_dot, x_N_dot, sc[7 * m + n: 7 * m + 2 * n])
+    Ww = sc[7 * m + 2 * n: 7 * m + 3 * n]  # W w
+    WVdu = sc[7 * m + 3 * n: 7 * m + 4 * n]  # W V̇ ẋ_N
+    Wdw = sc[7 * m + 4 * n: 7 * m + 5 * n]  # Ẇ w
+    Wdw[:] = 0.0
+    for i in range(n):
+        if metric_H:
+            s1 = 0.0
+            s2 = 0.0
+            s3 = 0.0
+            for j in range(n):
+                s1 += H[i, j] * w[j]
+                s2 += H[i, j] * Vdu[j]
+                s3 += (C[i, j] + C[j, i]) * w[j]
+            Ww[i], WVdu[i], Wdw[i] = s1, s2, s3
+        else:
+            Ww[i], WVdu[i] = w[i], Vdu[i]
+    rhs_N = np.empty(r)
+    for c in range(r):
+        s1 = 0.0
+        for i in range(n):
+            s1 += V_dot[i, c] * Ww[i] + V[i, c] * (Wdw[i] - WVdu[i])
+        rhs_N[c] = s1
     h_N = _gram_solve(R_V_inv, rhs_N)
 
     # motion target a_P (docs/theory.md §2.5, §4.1)
+    o = 7 * m + 5 * n
     e_P = K.mtv(N, xe)
-    e_P_dot = K.mv(E_P, xd_dot - x_dot)
-    wrench_P = K.mtv(N, K.mv(GP[1], K.mv(N, e_P_dot)) + K.mv(GP[0], K.mv(N, e_P)))
+    d_x = sc[o: o + m]
+    for i in range(m):
+        d_x[i] = xd_dot[i] - x_dot[i]
+    e_P_dot = _mv_to(E_P, d_x, sc[o + m: o + m + mk])
+    u1 = _mv_to(N, e_P_dot, sc[o + 2 * m: o + 3 * m])
+    u2 = _mv_to(N, e_P, sc[o + 3 * m: o + 4 * m])
+    z = sc[o + 4 * m: o + 5 * m]  # B_P N ė_P + K_P N e_P
+    for i in range(m):
+        s = 0.0
+        for j in range(m):
+            s += GP[1, i, j] * u1[j] + GP[0, i, j] * u2[j]
+        z[i] = s
+    wrench_P = K.mtv(N, z)
     M_Pp = K.mm(N.T, K.mm(GP[2], N)) if has_M_P else Lam_P
-    a_P = K.mv(E_P, xd_ddot) + E_P_dot_xd + K.spd_solve(M_Pp, wrench_P)
+    a_P = K.spd_solve(M_Pp, wrench_P)
+    for i in range(mk):
+        s = E_P_dot_xd[i]
+        for j in range(m):
+            s += E_P[i, j] * xd_ddot[j]
+        a_P[i] += s
 
     # force target a_F, λ_F = E_F^#ᵀ F (docs/theory.md §2.3)
     lam_F = E_Fs @ F_task
@@ -465,10 +550,19 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         a_N = _gram_solve(R_V_inv, wrench_N)
 
     # τ = J_Eᵀ blockdiag(Λ_P, Λ_F, Λ_N)(a_E − h_E) + C q̇ + g + Jᵀ F (docs/theory.md §4.2)
-    tau = K.mtv(J_P, K.mv(Lam_P, a_P - h_P)) + K.mtv(J_N, K.mv(Lam_N, a_N - h_N)) + K.mv(C, v) + g
+    f_P = K.mv(Lam_P, a_P - h_P)
     f_F = (a_F - h_F) * Lam_F
+    f_N = K.mv(Lam_N, a_N - h_N)
+    tau = np.empty(n)
     for j in range(n):
-        tau[j] += J_F[j] * f_F + tipJ[0, j] * F[0] + tipJ[1, j] * F[1] + tipJ[2, j] * F[2]
+        s = g[j] + J_F[j] * f_F + tipJ[0, j] * F[0] + tipJ[1, j] * F[1] + tipJ[2, j] * F[2]
+        for i in range(n):
+            s += C[j, i] * v[i]
+        for i in range(mk):
+            s += J_P[i, j] * f_P[i]
+        for i in range(r):
+            s += J_N[i, j] * f_N[i]
+        tau[j] = s
 
     # manipulability √det(J_m J_mᵀ) = ∏ diag(chol(J_m J_mᵀ)); 0 at a singularity
     nm = manip_rows.shape[0]
