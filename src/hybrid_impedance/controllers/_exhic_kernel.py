@@ -284,7 +284,8 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     Writes ``out`` (:func:`out_size`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
     λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
     motion), then λ, manipulability, tangential and orientation error norms. Returns
-    ``(status, V, N, E_F)``; status is a ``_kernels`` code (``OK`` = 0).
+    ``(status, V, N, E_F)``; status is a ``_kernels`` code (``OK`` = 0); N and E_F are
+    N_prev and E_prev themselves while the force directions stay the same.
     """
     n = H.shape[0]
     m = idx[I_M]
@@ -302,19 +303,22 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     has_Ed = has_Ed and k > 0
 
     # task rows, and the linear quantities in them (E_F = eᵀ, docs/theory.md §2.1)
-    J = np.empty((m, n))
-    Jd = np.empty((m, n))
-    Jt = np.empty((n, m))
+    buf = np.empty(3 * m * n + 5 * m)  # one allocation for the inputs in task rows
+    J = buf[: m * n].reshape((m, n))
+    Jd = buf[m * n: 2 * m * n].reshape((m, n))
+    Jt = buf[2 * m * n: 3 * m * n].reshape((n, m))
     for i in range(m):
         for j in range(n):
             J[i, j] = tipJ[rows[i], j]
             Jd[i, j] = tipJd[rows[i], j]
             Jt[j, i] = J[i, j]
-    e = np.zeros(m)
-    ed = np.zeros(m)
-    F_task = np.zeros(m)
-    xd_dot = np.zeros(m)
-    xd_ddot = np.zeros(m)
+    vec = buf[3 * m * n:]
+    vec[:] = 0.0
+    e = vec[:m]
+    ed = vec[m: 2 * m]
+    F_task = vec[2 * m: 3 * m]
+    xd_dot = vec[3 * m: 4 * m]
+    xd_ddot = vec[4 * m:]
     for i in range(npos):
         a, s = pos_index[i], pos_src[i]
         F_task[a] = F[s]
@@ -344,8 +348,9 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         V = K.mm(Q, K.polar(K.mm(Q.T, V_prev)))
     else:
         V = K.null_basis_aligned(J, V_prev, par[P_RANK_TOL])
-    if k == E_prev.shape[0] and (k == 0 or np.all(e == E_prev[0])):
-        N = N_prev.copy()  # same force directions: the aligned basis is N_prev itself
+    same_E = E_prev.shape[0] == k and E_prev.shape[1] == m and (k == 0 or np.all(e == E_prev[0]))
+    if same_E:
+        N = N_prev  # same force directions: the aligned basis is N_prev itself (returned as it is)
     else:
         N = K.null_basis_aligned(e.reshape(k, m) if k else np.zeros((0, m)), N_prev, par[P_RANK_TOL])
 
@@ -617,7 +622,9 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     out[i + 1] = manip
     out[i + 2] = np.sqrt(tangential)
     out[i + 3] = orientation
+    if same_E:
+        return status, V, N, E_prev
     E_out = np.empty((k, m))
     if k > 0:
-        E_out[0] = e
+        E_out[0] = e  # a copy: e lives in the scratch buffer
     return status, V, N, E_out
