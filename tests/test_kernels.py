@@ -214,6 +214,8 @@ def _cases():
     yield "panda position free, W=I", PANDA, PANDA_Q0, dict(task="position", metric="I", null_objective="posture",
                                                             gains=hi.ExHICGains(M_P=2.0, K_P=400.0, M_N=0.5))
     yield "panda damped", PANDA, PANDA_Q0, dict(task="pose", gains=gains, damping=(10.0, 0.2))
+    yield "panda position damped, W=I", PANDA, PANDA_Q0, dict(task="position", metric="I", damping=(10.0, 0.2),
+                                                              surface=plane, force=10.0, null_objective="posture")
     yield "planar xy plane", PLANAR, PLANAR_Q0, dict(surface=hi.Plane(point=(0.5, 0, 0), normal=(-1, 0, 0)),
                                                      force=20.0)
     yield "planar xytheta", PLANAR, PLANAR_Q0, dict(task="xytheta", gains=hi.ExHICGains(M_F=2.0))

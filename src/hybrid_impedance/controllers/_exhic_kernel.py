@@ -1,8 +1,10 @@
 r"""The compiled ExHIC step (private): decomposition, drifts and law in one call.
 
-Operation for operation the law of :meth:`ExHIC._compute` (docs/theory.md §1–§4),
-built from the kernels of :mod:`hybrid_impedance.subspaces._kernels`; the
-controller gathers its inputs (state, geometry, targets) and unpacks the result.
+The law of :meth:`ExHIC._compute` (docs/theory.md §1–§4) on the factorisations of
+:mod:`hybrid_impedance.subspaces._kernels` (the same Householder QRs), reduced to
+the quantities the law reads and equal to the composition of the public
+functions up to round-off (``tests/test_kernels.py``); the controller gathers
+its inputs (state, geometry, targets) and unpacks the result.
 """
 
 from __future__ import annotations
@@ -16,14 +18,6 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 #: H not numerically positive definite (raised as ``numpy.linalg.LinAlgError``).
 ERR_INERTIA = 5
-
-
-@njit(**_JIT)
-def _target(M, has_M, Lam, wrench):
-    """M⁻¹ wrench with the block's target inertia (Λ of the block when ``not has_M``)."""
-    if wrench.shape[0] == 0:
-        return np.zeros(0)
-    return K.spd_solve(M if has_M else Lam, wrench)
 
 
 #: Task kinds (``ExHIC.task.kind``) as the kernel's integer codes.
@@ -60,15 +54,6 @@ def log3(R):
                 out[j] = a if sgn * out[i0] >= 0.0 else -a
         return theta * out
     return w * (theta / (2.0 * np.sin(theta)))
-
-
-@njit(**_JIT)
-def _embed(x3, pos_index, pos_src, m):
-    """A (3,) linear quantity in the m task rows (zeros on orientation rows)."""
-    out = np.zeros(m)
-    for i in range(pos_index.shape[0]):
-        out[pos_index[i]] = x3[pos_src[i]]
-    return out
 
 
 @njit(**_JIT)
