@@ -293,7 +293,8 @@ def qp_usage(step: Step, calls: int = CYCLE) -> dict[str, float]:
         if last is None or "solution" not in last.extras:  # a safe-mode step: no stack solved
             continue
         sol = last.extras["solution"]
-        qp += any(lev.used_qp for lev in sol.levels)
+        # AHICSelfMotion's velocity stack too (its solution is not in the extras, only whether it took ProxQP)
+        qp += any(lev.used_qp for lev in sol.levels) or last.extras.get("velocity_qp", 0.0) > 0.0
         best += bool(sol.best_effort)
     return {"qp_fraction": qp / calls, "best_effort_fraction": best / calls}
 

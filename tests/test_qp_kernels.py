@@ -391,7 +391,7 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
     ref = getattr(hi, cls)(R, copy.deepcopy(main), copy.deepcopy(extra), **kw)
     assert fast._compiled == ("stages" if cls == "AdaptiveAHIC" else "step")
     ref._compiled = None  # every step by the reference path
-    calls, needs_qp = [], []
+    calls, needs_qp, vel_qp = [], [], []
     original = fast._references_reference
     fast._references_reference = lambda *a: calls.append(1) or original(*a)
     ref_original = ref._references_reference
@@ -399,6 +399,7 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
     def ref_path(*a):
         out = ref_original(*a)
         needs_qp.append(any(lev.used_qp for sol in (out.velocity, out.acceleration) for lev in sol.levels))
+        vel_qp.append(any(lev.used_qp for lev in out.velocity.levels))
         return out
 
     ref._references_reference = ref_path
@@ -412,6 +413,7 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
         tau_r = ref.compute(t, q, v, F)
         np.testing.assert_allclose(tau_f, tau_r, rtol=1e-8, atol=1e-8 * (1 + np.abs(tau_r).max()))
         ef, er = fast.last.extras, ref.last.extras
+        assert er["velocity_qp"] == float(vel_qp[-1])  # reported, so that benchmarks count it
         for key in ("qd_r", "qdd_r"):
             np.testing.assert_allclose(ef[key], er[key], rtol=1e-8, atol=1e-8 * (1 + np.abs(er[key]).max()))
         lf, lr = ef["solution"].levels, er["solution"].levels

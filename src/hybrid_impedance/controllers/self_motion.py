@@ -123,6 +123,9 @@ class AHICSelfMotion(AHIC):
     at q̇_r, a mismatch :math:`\dot J_c s` that vanishes with s; active damping or
     inequalities make the resolution map nonlinear, and the remaining mismatch
     enters as a bounded disturbance of :math:`H\dot s + Cs + K_Ds = 0`.
+
+    ``last.extras`` holds :class:`AHIC`'s entries for the acceleration stack, and ``qd_r``,
+    ``qdd_r`` (nv,) and ``velocity_qp`` (1.0 when the velocity stack needed ProxQP this step).
     """
 
     def __init__(self, robot: RobotModel, main: HybridTask, tasks: Sequence[Task | Sequence[Task]] = (), *,
@@ -462,7 +465,9 @@ class AHICSelfMotion(AHIC):
             return ControlStep(t=t, tau=tau, errors={"s": s.copy()},
                                extras={"qd_r": ref.qd_r.copy(), "qdd_r": ref.qdd_r.copy(), "solve_time": elapsed})
         base = self._diagnostics(t, st, rows, sol, tau, elapsed)  # a fresh step: extend its dicts in place
-        base.extras.update(qd_r=ref.qd_r.copy(), qdd_r=ref.qdd_r.copy())
+        vel = ref.velocity
+        base.extras.update(qd_r=ref.qd_r.copy(), qdd_r=ref.qdd_r.copy(),
+                           velocity_qp=float(vel is not None and any(lev.used_qp for lev in vel.levels)))
         base.errors["s"] = s.copy()
         return base
 
