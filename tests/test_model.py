@@ -239,3 +239,14 @@ def test_stale_state_raises(planar):
     planar.state([0.0, 0.0, 0.0], workspace=ws)
     with pytest.raises(hi.HybridImpedanceError, match="stale"):
         old.point("link2")
+
+
+def test_nle_with_and_without_C(planar):
+    """nle by RNEA (C not formed) equals C q̇ + g (C and g computed first)."""
+    q, v = [0.1, 0.2, 0.3], [0.3, -0.2, 0.5]
+    alone = hi.RobotState(planar, q, v)
+    first = hi.RobotState(planar, q, v)
+    Cv_g = first.C @ first.v + first.g
+    np.testing.assert_allclose(alone.nle, Cv_g, rtol=1e-12, atol=1e-12)
+    assert "C" not in alone.__dict__  # the RNEA pass did not need the Coriolis matrix
+    np.testing.assert_array_equal(first.nle, Cv_g)

@@ -458,3 +458,25 @@ def test_adapt_kernel_equals_python_update(sigma, dead_zone):
     ctrl._t_adapt, ctrl._t_now = 0.0, 1e300
     ctrl._adapt(np.full((7, p), 1e300), np.ones(7))  # a non-finite update is refused
     np.testing.assert_array_equal(ctrl.estimates, bad)
+
+
+def test_pose_error_kernel_matches_pinocchio_log3():
+    """The compiled pose error T [p_d − x; log3(R_d Rᵀ)] against NumPy and pinocchio.log3 (also near π)."""
+    import pinocchio as pin
+
+    rng = np.random.default_rng(31)
+    out = np.empty(6)
+    for trial in range(200):
+        R_d = pin.exp3(rng.standard_normal(3))
+        axis = rng.standard_normal(3)
+        axis /= np.linalg.norm(axis)
+        angle = np.pi - 10.0 ** rng.uniform(-8, -1) if trial % 4 == 0 else rng.uniform(0, np.pi)
+        R = pin.exp3(angle * axis).T @ R_d  # R_d Rᵀ = exp(angle · axis)
+        p, x = rng.standard_normal(3), rng.standard_normal(3)
+        Rf = pin.exp3(rng.standard_normal(3))
+        T = np.kron(np.eye(2), Rf.T)
+        want = np.concatenate([p - x, pin.log3(R_d @ R.T)])
+        kern.pose_error(p, x, R_d, R, T, False, out)
+        np.testing.assert_allclose(out, T @ want, atol=1e-9)
+        kern.pose_error(p, x, R_d, R, np.eye(6), True, out)
+        np.testing.assert_allclose(out, want, atol=1e-9)

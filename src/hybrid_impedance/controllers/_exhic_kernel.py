@@ -13,6 +13,7 @@ import numpy as np
 from numba import njit
 
 from ..subspaces import _kernels as K
+from ..subspaces._kernels import log3
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
@@ -22,38 +23,6 @@ ERR_INERTIA = 5
 
 #: Task kinds (``ExHIC.task.kind``) as the kernel's integer codes.
 KIND_CODES = {"xy": 0, "xytheta": 1, "position": 2, "pose": 3}
-
-
-@njit(**_JIT)
-def log3(R):
-    r"""SO(3) logarithm ω (3,) with exp([ω]×) = R, |ω| ≤ π (as ``pinocchio.log3``)."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    c = min(max(0.5 * (tr - 1.0), -1.0), 1.0)
-    theta = np.arccos(c)
-    w = np.empty(3)
-    w[0] = R[2, 1] - R[1, 2]
-    w[1] = R[0, 2] - R[2, 0]
-    w[2] = R[1, 0] - R[0, 1]
-    if theta < 1e-4:  # Taylor expansion of θ / (2 sin θ)
-        return w * (0.5 + theta * theta / 12.0)
-    if theta > np.pi - 1e-3:  # axis from the symmetric part, sign from the skew part
-        out = np.empty(3)
-        for i in range(3):
-            out[i] = np.sqrt(max((R[i, i] - c) / (1.0 - c), 0.0))
-            if w[i] < 0.0:
-                out[i] = -out[i]
-        # fix the relative signs with the off-diagonal sums R_ij + R_ji = 2(1 − c) a_i a_j
-        i0 = 0
-        for i in range(3):
-            if out[i] * out[i] > out[i0] * out[i0]:
-                i0 = i
-        for j in range(3):
-            if j != i0:
-                sgn = R[i0, j] + R[j, i0]
-                a = abs(out[j])
-                out[j] = a if sgn * out[i0] >= 0.0 else -a
-        return theta * out
-    return w * (theta / (2.0 * np.sin(theta)))
 
 
 @njit(**_JIT)

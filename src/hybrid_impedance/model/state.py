@@ -263,8 +263,12 @@ class RobotState:
 
     @cached_property
     def nle(self) -> np.ndarray:
-        """(nv,) nonlinear effects C q̇ + g [Nm]."""
-        return self.C @ self.v + self.g
+        """(nv,) nonlinear effects C q̇ + g [Nm]: from C and g when both are already computed, else by
+        one RNEA pass (``nonLinearEffects``: the same vector up to round-off, without forming C)."""
+        d = self.__dict__
+        if "C" in d and "g" in d:
+            return self.C @ self.v + self.g
+        return pin.nonLinearEffects(self.robot.model, self._ws.dyn, self.q, self.v).copy()
 
     @cached_property
     def H_dot(self) -> np.ndarray:

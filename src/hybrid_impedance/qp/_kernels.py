@@ -28,6 +28,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ..subspaces._kernels import log3 as _log3
+
 # small products and triangular solves shared with the subspace kernels
 from ..subspaces._kernels import mm as _mm
 from ..subspaces._kernels import mtv as _mtv
@@ -808,3 +810,22 @@ def adapt_estimates(est, Y, s, gamma, sigma, a0, dt, dead_zone, nb, eps, out, ok
         out[j] = x
     pseudo_inertia_above(out[: 10 * nb], eps, ok)
     return True
+
+
+@njit(cache=True, nogil=True)
+def pose_error(p_d, x, R_d, R, T, T_eye, out):
+    r"""A pose task's error X_d − X (docs/theory.md §5.1) into ``out`` (6,): T [p_d − x; log(R_d Rᵀ)]
+    (``T_eye``: T = I), the SO(3) logarithm as ``pinocchio.log3``. p_d, x (3,) [m]; R_d, R (3, 3); T (6, 6)."""
+    Re = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Re[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
+    w = _log3(Re)
+    e = np.empty(6)
+    for i in range(3):
+        e[i] = p_d[i] - x[i]
+        e[3 + i] = w[i]
+    if T_eye:
+        out[:] = e
+    else:
+        out[:] = _mv(T, e)

@@ -15,7 +15,6 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-import pinocchio as pin
 
 from .._validation import as_gain, as_matrix, as_vector
 from ..errors import TaskDefinitionError
@@ -155,16 +154,19 @@ class HybridTask(Task):
         """(m,) X_d − X in the constraint frame (orientation: SO(3) log of R_d Rᵀ, or the angle)."""
         self._init(state)
         p, _, _ = self._traj(t)  # type: ignore[misc]
+        if self.kind == "pose":  # compiled: T [p_d − x; log3(R_d Rᵀ)]
+            out = np.empty(6)
+            _kernels.pose_error(p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float),
+                                state.tip_position, self._R_d, state.tip_rotation, self._T, self._T_eye, out)
+            return out
         dp = p - state.tip_position
         if self.kind == "xy":
             e = dp[:2]
         elif self.kind == "xytheta":
             d = self._theta_d - state.tip_angle  # type: ignore[operator]
             e = np.array([dp[0], dp[1], np.arctan2(np.sin(d), np.cos(d))])
-        elif self.kind == "position":
-            e = dp
         else:
-            e = np.concatenate([dp, pin.log3(self._R_d @ state.tip_rotation.T)])
+            e = dp
         return e if self._T_eye else self._T @ e
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
