@@ -21,6 +21,7 @@ import pinocchio as pin
 from .._validation import as_gain, positive
 from ..model import RobotModel, RobotState
 from ..qp import _kernels
+from ..subspaces._kernels import symmetrize_upper
 from .base import ControlStep
 from .self_motion import AHICSelfMotion, References
 
@@ -46,6 +47,8 @@ def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
 
 def _project_bodies(out: np.ndarray, ok: np.ndarray, eps: float) -> None:
     """Project, in place, the bodies of ``out`` whose ``ok`` flag is False (:func:`project_consistent`)."""
+    if ok.all():
+        return
     for b in np.flatnonzero(~ok).tolist():
         seg = out[10 * b : 10 * b + 10]
         Jm = pin.PseudoInertia.FromDynamicParameters(seg).toMatrix()
@@ -96,7 +99,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         # a copy of the model holding the current estimates: H(â), g(â), C(â) by CRBA/RNEA
         self._model_hat = pin.Model(robot.model)
         self._data_hat = self._model_hat.createData()
-        self._hat_values: np.ndarray | None = None
+        self._hat_values: bytes | None = None
         self._zero = np.zeros(robot.nv)
         # the regressors of the law, on copies of the kinematics with gravity 0 and 4g: Y_SL(q̇_r, 0) =
         # ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)] (polarisation, docs/theory.md §7.2) in 2 calls
@@ -106,7 +109,6 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._data_g0, self._data_g4 = self._model_g0.createData(), self._model_g4.createData()
         self._pol: tuple | None = None
         self._ok_buf = np.empty(self.a0.size // 10, dtype=np.bool_)
-        self._lower = np.tril_indices(robot.nv, -1)
         self._gamma_src: np.ndarray | None = None
         self.reset()
 
@@ -119,11 +121,12 @@ class AdaptiveAHIC(AHICSelfMotion):
     def _hat(self) -> tuple[pin.Model, pin.Data]:
         """The model with the body estimates â as its inertias (updated when they change)."""
         a = self.estimates[: self.a0.size]
-        if self._hat_values is None or not np.array_equal(a, self._hat_values):
+        key = a.tobytes()  # the values as they are (cheaper to compare than np.array_equal)
+        if key != self._hat_values:
             model = self._model_hat
             for i in range(1, model.njoints):
                 model.inertias[i] = pin.Inertia.FromDynamicParameters(a[10 * (i - 1) : 10 * i])
-            self._hat_values = a.copy()
+            self._hat_values = key
         return self._model_hat, self._data_hat
 
     def _torque_affine(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,9 +145,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         if self.estimate_friction:
             n = self.robot.nv
             c = c + a[nb : nb + n] * st.v + a[nb + n :] * np.sign(st.v)
-        H_hat = np.array(pin.crba(model, data, st.q))
-        low = self._lower
-        H_hat[low] = H_hat.T[low]  # crba fills the upper triangle: mirror it
+        H_hat = symmetrize_upper(pin.crba(model, data, st.q))  # crba fills the upper triangle: mirror it
         c = c - self._damping(st, st.v - qd_r) + self._ff
         return H_hat, c
 
