@@ -72,6 +72,7 @@ class References:
 
     qd_r: np.ndarray
     qdd_r: np.ndarray
+    #: the velocity stack's solution (``None`` when the compiled step solved it in closed form)
     velocity: StackSolution | None = None
     acceleration: StackSolution | None = None
     extras: dict = field(default_factory=dict)
@@ -305,7 +306,6 @@ class AHICSelfMotion(AHIC):
         t0 = time.perf_counter()
         H_metric = self.stack.metric == "H"
         Lm = L if H_metric else _NO_MATRIX
-        Wdot = st.H_dot if H_metric else _NO_MATRIX
         lb, ub, hi = self.stack._limit_args(st)
         has_box, has_tau = lb is not None, hi is not None
         if not has_box:
@@ -321,12 +321,12 @@ class AHICSelfMotion(AHIC):
             fv, fc = self.friction if self.friction is not None else (self._no_vec, self._no_vec)
             status = _kernels.self_motion_step(
                 A, bv, ba, Dh, w, offs, self._vmax(), vs._dkind, vs._dthr, vs._dmax, J, Jdot, Lm, H_metric,
-                Wdot, H_metric, prev, self._sm_params, acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub,
+                H_metric, prev, self._sm_params, acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub,
                 st.H, st.C, st.g, st.v, K_D, kd, self._ff, fv, fc, self.friction is not None, hi, has_tau, qp,
                 qd_r, qdd_r, tau, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V, *cache)
             if status != _kernels.OK:
                 return None
-            share = (time.perf_counter() - t0) / (2 * len(vs._names) + 1)
+            share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
         else:  # an overridden torque model (AdaptiveAHIC): G, c from Python between the stages
             vmax = self._vmax()
             status = _kernels.closed_form_stack(
@@ -337,18 +337,19 @@ class AHICSelfMotion(AHIC):
                 return None
             G, c = self._torque_affine(st, qd_r)
             status = _kernels.acceleration_stage(
-                qd_r, A, ba, Dh, w, offs, J, Jdot, Lm, H_metric, Wdot, H_metric, prev, self._sm_params,
+                qd_r, A, ba, Dh, w, offs, J, Jdot, Lm, H_metric, st.C, H_metric, prev, self._sm_params,
                 acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub, G, c, hi, has_tau, qp, qdd_r, acs._eps_buf,
                 acs._res_buf, V, *cache)
             if status != _kernels.OK:
                 return None
             tau = None
-            share = (time.perf_counter() - t0) / (2 * len(vs._names) + 1)
+            share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
         if n > me:
             self._V_sm = V
-        vsol = vs._closed_form_solution(qd_r, share)
+        qd_r.flags.writeable = False  # as the solution objects' x
         asol = acs._closed_form_solution(qdd_r, share)
-        return References(qd_r=qd_r, qdd_r=qdd_r, velocity=vsol, acceleration=asol, tau=tau)
+        # the velocity stack took the closed form: nothing of it is reported (velocity=None, velocity_qp 0)
+        return References(qd_r=qd_r, qdd_r=qdd_r, velocity=None, acceleration=asol, tau=tau)
 
     def _vmax(self) -> np.ndarray:
         """v_max (n,) [rad/s]: the velocity stack's box is −v_max ≤ q̇_r ≤ v_max."""

@@ -666,7 +666,7 @@ SELF_MOTION_FAILED = 3
 
 @njit(cache=True, nogil=True)
 def acceleration_stage(
-    qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, Wdot, has_Wdot, V_prev, sm, dkind, dthr, dmax,
+    qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_Wdot, V_prev, sm, dkind, dthr, dmax,
     has_box, lb, ub, G, c, tau_hi, has_tau, qp, x_out, eps_out, res_out, V_out, cA, cU, cs, cV, meta,
 ):
     r"""The acceleration stack of :class:`~hybrid_impedance.controllers.AHICSelfMotion` (docs/theory.md §6.6)
@@ -679,7 +679,8 @@ def acceleration_stage(
     Args:
         qd_r (n,); A (m, n), b0 (m,), Dh (m, n), w (m,), offs (K+1,) int64: the stacked rows
         of the task levels; J, Jdot (m_e, n): the main task's rows and their derivative;
-        L, has_L, Wdot, has_Wdot: the metric's lower factor and Ẇ; V_prev (n, r): the
+        L, has_L: the metric's lower factor; C (n, n) the Christoffel Coriolis matrix, read when
+        ``has_Wdot`` (W = H, so Ẇ = Ḣ = C + Cᵀ, docs/theory.md §0.4); V_prev (n, r): the
         previous self-motion basis (r = n − m_e, may be 0); sm (3,): σ₀, λ_max and the SVD
         tolerance of the self-motion level; dkind, dthr, dmax (K+1,): the damping of the
         acceleration solver's levels; G (n, n), c (n,), tau_hi (n,): the torque rows
@@ -695,6 +696,7 @@ def acceleration_stage(
     JN = np.empty((r, n))
     hN = np.empty(r)
     if r > 0:
+        Wdot = C + C.T if has_Wdot else C
         if not self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, sm[0], sm[1], sm[2],
                                  V_out, JN, hN, cA, cU, cs, cV, meta):
             return SELF_MOTION_FAILED
@@ -730,7 +732,7 @@ def acceleration_stage(
 
 @njit(cache=True, nogil=True)
 def self_motion_step(
-    A, bv, b0, Dh, w, offs, vmax, dkv, dtv, dmv, J, Jdot, L, has_L, Wdot, has_Wdot, V_prev, sm,
+    A, bv, b0, Dh, w, offs, vmax, dkv, dtv, dmv, J, Jdot, L, has_L, has_Wdot, V_prev, sm,
     dka, dta, dma, has_box, lb, ub, H, C, g, v, KD, kd, ff, fv, fc, has_friction, tau_hi, has_tau, qp,
     qd_out, qdd_out, tau_out, eps_v, res_v, eps_a, res_a, V_out, cA, cU, cs, cV, meta,
 ):
@@ -768,7 +770,7 @@ def self_motion_step(
     c = Cq + g - damp + ff
     if has_friction:
         c = c + fric
-    st = acceleration_stage(qd_out, A, b0, Dh, w, offs, J, Jdot, L, has_L, Wdot, has_Wdot, V_prev, sm, dka,
+    st = acceleration_stage(qd_out, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_Wdot, V_prev, sm, dka,
                             dta, dma, has_box, lb, ub, H, c, tau_hi, has_tau, qp, qdd_out, eps_a, res_a, V_out,
                             cA, cU, cs, cV, meta)
     if st != OK:
