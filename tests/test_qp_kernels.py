@@ -172,16 +172,16 @@ def _panda_case():
 
     R = hi.load_robot("panda")
     q0 = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
-    main = T.HybridTask(
-        R,
-        kind="pose",
-        selection=(1, 1, 0, 1, 1, 1),
-        force=(0, 0, -10, 0, 0, 0),
-        mass=[2, 2, 2, 0.2, 0.2, 0.2],
-        damping=[60, 60, 200, 6, 6, 6],
-        stiffness=[400, 400, 0, 40, 40, 40],
-    )
-    return hi, R, q0, main, [[T.PostureTask(q0)]]
+    return hi, R, q0, _panda_main(R), [[T.PostureTask(q0)]]
+
+
+def _panda_main(R):
+    """The Panda benchmark's pose task: 10 N down, the other five axes in motion control."""
+    from hybrid_impedance import tasks as T
+
+    return T.HybridTask(R, kind="pose", selection=(1, 1, 0, 1, 1, 1), force=(0, 0, -10, 0, 0, 0),
+                        mass=[2, 2, 2, 0.2, 0.2, 0.2], damping=[60, 60, 200, 6, 6, 6],
+                        stiffness=[400, 400, 0, 40, 40, 40])
 
 
 @pytest.mark.parametrize("metric", ["H", "I"])
@@ -256,15 +256,7 @@ def test_controller_fast_path_equals_reference_solves(cls):
     limits = hi.Limits(tau_scale=0.2) if cls == "AHIC" else hi.Limits()
 
     def make(use_kernel):
-        m = T.HybridTask(
-            R,
-            kind="pose",
-            selection=(1, 1, 0, 1, 1, 1),
-            force=(0, 0, -10, 0, 0, 0),
-            mass=[2, 2, 2, 0.2, 0.2, 0.2],
-            damping=[60, 60, 200, 6, 6, 6],
-            stiffness=[400, 400, 0, 40, 40, 40],
-        )
+        m = _panda_main(R)
         c = getattr(hi, cls)(R, m, [[T.PostureTask(q0)]], limits=limits)
         solvers = [c.stack.solver] + [getattr(c, a) for a in ("_vel_solver", "_acc_solver") if hasattr(c, a)]
         for s in solvers:

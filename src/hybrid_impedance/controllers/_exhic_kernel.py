@@ -122,28 +122,6 @@ def _task_factor_R(At, lam):
 
 
 @njit(**_JIT)
-def _mv_to(A, x, out):
-    """out ← A x (A (p, q), x (q,), out (p,)); returns out."""
-    for i in range(A.shape[0]):
-        s = 0.0
-        for j in range(A.shape[1]):
-            s += A[i, j] * x[j]
-        out[i] = s
-    return out
-
-
-@njit(**_JIT)
-def _mtv_to(A, x, out):
-    """out ← Aᵀ x (A (p, q), x (p,), out (q,)); returns out."""
-    for j in range(A.shape[1]):
-        s = 0.0
-        for i in range(A.shape[0]):
-            s += A[i, j] * x[i]
-        out[j] = s
-    return out
-
-
-@njit(**_JIT)
 def _gram_solve(R_inv, y):
     """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y for upper-triangular R⁻¹ (b, b)."""
     b = y.shape[0]
@@ -390,12 +368,12 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     sc = np.empty(12 * m + 5 * n)  # scratch vectors of the drifts and targets (one allocation)
     if k > 0:
         t_mk = sc[:mk]
-        xd_dot = _mv_to(N, _mtv_to(N, xd_dot, t_mk), sc[m: 2 * m])
-        xd_ddot = _mv_to(N, _mtv_to(N, xd_ddot, t_mk), sc[2 * m: 3 * m])
+        xd_dot = K.mv_to(N, K.mtv_to(N, xd_dot, t_mk), sc[m: 2 * m])
+        xd_ddot = K.mv_to(N, K.mtv_to(N, xd_ddot, t_mk), sc[2 * m: 3 * m])
 
     # drifts (§4.3): V̇ = −J⁺_λ J̇ V, Ṅ = −E_F⁺ Ė_F N
-    x_dot = _mv_to(J, v, sc[3 * m: 4 * m])
-    Jdv = _mv_to(Jd, v, sc[4 * m: 5 * m])
+    x_dot = K.mv_to(J, v, sc[3 * m: 4 * m])
+    Jdv = K.mv_to(Jd, v, sc[4 * m: 5 * m])
     V_dot = np.zeros((n, r))
     if r > 0:
         Z = K.mm(Jd, V)
@@ -424,9 +402,9 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
             for j in range(mk):
                 N_dot[i, j] = -e[i] * edN[j] / ee
         h_F += ed @ x_dot
-    Se = _mv_to(S, e, sc[5 * m: 6 * m]) if k > 0 else e
+    Se = K.mv_to(S, e, sc[5 * m: 6 * m]) if k > 0 else e
     Sde = _S_dot_times(e, Jd, B, C, metric_H) if k > 0 else Se
-    Sed = _mv_to(S, ed, sc[6 * m: 7 * m]) if has_Ed else Se
+    Sed = K.mv_to(S, ed, sc[6 * m: 7 * m]) if has_Ed else Se
     cE = (ed @ Se + e @ Sed) if has_Ed else 0.0
     h_P = _E_P_dot(x_dot, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv)
     for i in range(mk):
@@ -437,10 +415,10 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     E_P_dot_xd = _E_P_dot(xd_dot, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv)
     # h_N = (R_VᵀR_V)⁻¹ (V̇ᵀ W w − Vᵀ W V̇ ẋ_N + Vᵀ Ẇ w), w = q̇ − V ẋ_N, Ẇ = C + Cᵀ
     x_N_dot = K.mv(J_N, v)
-    w = _mv_to(V, x_N_dot, sc[7 * m: 7 * m + n])
+    w = K.mv_to(V, x_N_dot, sc[7 * m: 7 * m + n])
     for i in range(n):
         w[i] = v[i] - w[i]
-    Vdu = _mv_to(V_dot, x_N_dot, sc[7 * m + n: 7 * m + 2 * n])
+    Vdu = K.mv_to(V_dot, x_N_dot, sc[7 * m + n: 7 * m + 2 * n])
     Ww = sc[7 * m + 2 * n: 7 * m + 3 * n]  # W w
     WVdu = sc[7 * m + 3 * n: 7 * m + 4 * n]  # W V̇ ẋ_N
     Wdw = sc[7 * m + 4 * n: 7 * m + 5 * n]  # Ẇ w
@@ -471,9 +449,9 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     d_x = sc[o: o + m]
     for i in range(m):
         d_x[i] = xd_dot[i] - x_dot[i]
-    e_P_dot = _mv_to(E_P, d_x, sc[o + m: o + m + mk])
-    u1 = _mv_to(N, e_P_dot, sc[o + 2 * m: o + 3 * m])
-    u2 = _mv_to(N, e_P, sc[o + 3 * m: o + 4 * m])
+    e_P_dot = K.mv_to(E_P, d_x, sc[o + m: o + m + mk])
+    u1 = K.mv_to(N, e_P_dot, sc[o + 2 * m: o + 3 * m])
+    u2 = K.mv_to(N, e_P, sc[o + 3 * m: o + 4 * m])
     z = sc[o + 4 * m: o + 5 * m]  # B_P N ė_P + K_P N e_P
     for i in range(m):
         s = 0.0

@@ -65,9 +65,8 @@ def mm(A, B):
 
 
 @njit(**_JIT)
-def mv(A, x):
-    """A @ x for a 2-D A and a 1-D x, empty ones included."""
-    out = np.zeros(A.shape[0])
+def mv_to(A, x, out):
+    """out ← A x (A (p, q), x (q,), out (p,)); returns out."""
     for i in range(A.shape[0]):
         s = 0.0
         for j in range(A.shape[1]):
@@ -77,14 +76,26 @@ def mv(A, x):
 
 
 @njit(**_JIT)
+def mtv_to(A, x, out):
+    """out ← Aᵀ x (A (p, q), x (p,), out (q,)); returns out."""
+    for j in range(A.shape[1]):
+        s = 0.0
+        for i in range(A.shape[0]):
+            s += A[i, j] * x[i]
+        out[j] = s
+    return out
+
+
+@njit(**_JIT)
+def mv(A, x):
+    """A @ x for a 2-D A and a 1-D x, empty ones included."""
+    return mv_to(A, x, np.empty(A.shape[0]))
+
+
+@njit(**_JIT)
 def mtv(A, x):
     """Aᵀ @ x for a 2-D A and a 1-D x."""
-    out = np.zeros(A.shape[1])
-    for i in range(A.shape[0]):
-        xi = x[i]
-        for j in range(A.shape[1]):
-            out[j] += A[i, j] * xi
-    return out
+    return mtv_to(A, x, np.empty(A.shape[1]))
 
 
 @njit(**_JIT)
