@@ -422,6 +422,127 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
     assert sum(needs_qp) < 20  # most steps by the compiled stages
 
 
+def _ahic_case(variant):
+    """(robot, main task, additional levels, AHIC keywords, force reading) of a compiled-step variant."""
+    import hybrid_impedance as hi
+    from hybrid_impedance import tasks as T
+
+    if variant.startswith("planar"):
+        R = hi.load_robot("planar_3r")
+        q0 = np.array([0.3, -1.2, -0.9])
+        if variant == "planar xytheta":
+            main = T.HybridTask(R, kind="xytheta", selection=(1, 0, 1), force=(0, -20, 0), mass=5,
+                                damping=(224, 1414, 20), stiffness=(2500, 0, 100))
+        else:  # xy in a rotated constraint frame
+            c, s = np.cos(0.4), np.sin(0.4)
+            main = T.HybridTask(R, kind="xy", frame=[[c, -s, 0], [s, c, 0], [0, 0, 1]], selection=(1, 0),
+                                force=(0, -15), mass=3, damping=(100, 300), stiffness=(900, 0))
+        return R, q0, main, [[T.PostureTask(q0, gain=5.0, damping=2.0)]], {}, np.array([0.0, -20.0, 0.0])
+    R = hi.load_robot("panda")
+    q0 = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
+    main = _panda_main(R)
+    levels = [[T.PostureTask(q0, gain=20.0, damping=10.0)]]
+    kw, F = {}, np.array([0.0, 0.0, -10.0])
+    if variant == "panda metric=I":
+        kw = {"metric": "I"}
+    elif variant == "panda weighted":
+        kw = {"formulation": "weighted"}
+    elif variant == "panda no limits":
+        kw, F = {"limits": None}, None
+    elif variant == "panda tight torques":
+        kw = {"limits": hi.Limits(tau_scale=0.12)}
+    elif variant == "panda manipulability":
+        levels = [[T.ManipulabilityTask(gain=2.0, damping=1.0, weight=2.0)], levels[0]]
+    elif variant == "panda position frame":
+        c, s = np.cos(0.3), np.sin(0.3)
+        main = T.HybridTask(R, kind="position", frame=[[1, 0, 0], [0, c, -s], [0, s, c]], selection=(1, 1, 0),
+                            force=(0, 0, -10), mass=2, damping=(60, 60, 200), stiffness=(400, 400, 0))
+    return R, q0, main, levels, kw, F
+
+
+_AHIC_VARIANTS = ["panda", "panda metric=I", "panda weighted", "panda no limits", "panda tight torques",
+                  "panda manipulability", "panda position frame", "planar xytheta", "planar xy frame"]
+
+
+@pytest.mark.parametrize("variant", _AHIC_VARIANTS)
+def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
+    """AHIC's compiled step (``_kernels.ahic_step``) gives the reference path's torques, q̈, level
+    results, errors and desired forces step after step; where the closed form declines (ProxQP)
+    the reference path runs instead."""
+    import copy
+
+    import hybrid_impedance as hi
+    from hybrid_impedance.qp import _kernels as kern
+
+    R, q0, main, levels, kw, F = _ahic_case(variant)
+    fast = hi.AHIC(R, main, levels, **kw)
+    ref = hi.AHIC(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
+    ref._use_compiled = False
+    statuses = []
+    original = kern.ahic_step
+    monkeypatch.setattr(kern, "ahic_step", lambda *a: statuses.append(original(*a)) or statuses[-1])
+    rng = np.random.default_rng(5)
+    n = R.nv
+    q, v = q0.copy(), np.zeros(n)
+    used_qp = []
+    for k in range(40):
+        t = 0.002 * k
+        tau_f = fast.compute(t, q, v, F)
+        tau_r = ref.compute(t, q, v, F)
+        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
+        ef, er = fast.last.extras, ref.last.extras
+        assert ef.keys() == er.keys()
+        np.testing.assert_allclose(ef["qdd"], er["qdd"], rtol=1e-9, atol=1e-9 * (1 + np.abs(er["qdd"]).max()))
+        lf, lr = ef["solution"].levels, er["solution"].levels
+        assert [(a.name, a.status, a.used_qp) for a in lf] == [(b.name, b.status, b.used_qp) for b in lr]
+        for a, b in zip(lf, lr, strict=True):
+            assert a.residual == pytest.approx(b.residual, rel=1e-6, abs=1e-8)
+            assert a.damping == pytest.approx(b.damping, rel=1e-8, abs=1e-12)
+        used_qp.append(any(lev.used_qp for lev in lr))
+        assert fast.last.errors.keys() == ref.last.errors.keys()
+        for key, val in ref.last.errors.items():
+            np.testing.assert_allclose(fast.last.errors[key], val, rtol=1e-9, atol=1e-12, equal_nan=True)
+        np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
+        q = q + 0.002 * v
+        v = 0.9 * v + 0.05 * rng.standard_normal(n)
+    assert len(statuses) == 40  # every step tried the compiled one
+    assert [s != kern.OK for s in statuses] == used_qp  # and left it exactly where ProxQP was needed
+    if variant == "panda tight torques":
+        assert 0 < sum(used_qp) < 40
+    else:
+        assert sum(used_qp) <= 20  # the compiled step did most of them
+
+
+def test_compiled_ahic_step_applies_only_to_library_tasks():
+    """A user task, a subclass that changes the law, or a non-diagonal M: the reference path."""
+    import hybrid_impedance as hi
+    from hybrid_impedance import tasks as T
+
+    R, q0, main, levels, _, F = _ahic_case("panda")
+    assert hi.AHIC(R, main, levels)._compiled_plan() is not None
+
+    class Height(T.Task):
+        def kinematics(self, state, t):
+            J = state.tip_jacobian[2:3]
+            return T.TaskKinematics(z=state.tip_position[2:3], J=J, drift=state.tip_drift[2:3], zdot=J @ state.v)
+
+        def target(self, kin, t, forces):
+            return 25.0 * (0.4 - kin.z) - 10.0 * kin.zdot
+
+    assert hi.AHIC(R, main, [[Height()], *levels])._compiled_plan() is None
+
+    class Louder(hi.AHIC):
+        def _feedforward(self, rows):
+            return 2.0 * super()._feedforward(rows)
+
+    assert Louder(R, main, levels)._compiled_plan() is None
+    ctrl = hi.AHIC(R, T.HybridTask(R, kind="pose", mass=np.full((6, 6), 0.1) + np.eye(6)), levels)
+    ctrl.compute(0.0, q0, np.zeros(7), F)
+    assert ctrl._compiled_plan() is not None and ctrl.main._Mdiag is None  # the plan holds, the step declines
+    ctrl.stack.levels.append([Height()])  # a level added later is seen
+    assert ctrl._compiled_plan() is None
+
+
 @pytest.mark.parametrize("sigma, dead_zone", [(0.0, 0.0), (0.5, 0.0), (0.0, 10.0), (0.3, 0.05)])
 def test_adapt_kernel_equals_python_update(sigma, dead_zone):
     """The compiled estimate update (diagonal Γ) equals the NumPy update and its projection."""

@@ -24,13 +24,48 @@ from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
 from ..subspaces import Metric
-from ..tasks import HybridTask, Task, TaskContext, TaskKinematics, TaskRows
+from ..tasks import (
+    CompatibilityTask,
+    HybridTask,
+    ManipulabilityTask,
+    PostureTask,
+    Task,
+    TaskContext,
+    TaskKinematics,
+    TaskRows,
+)
 from ..tasks.base import _context
 from .base import ControllerBase, ControlStep, Safety
 
 #: Logged "active:<task>" flags (shared, read-only 0-d arrays).
 _ONE, _ZERO = np.array(1.0), np.array(0.0)
 _ONE.flags.writeable = _ZERO.flags.writeable = False
+
+#: The additional tasks the compiled AHIC step evaluates (exact classes; docs/theory.md §11).
+_COMPILED_GRADIENT_TASKS = (PostureTask, ManipulabilityTask, CompatibilityTask)
+_NO_FORCE = np.zeros(3)
+_EYE3 = np.eye(3)
+_NO_FORCE.flags.writeable = _EYE3.flags.writeable = False
+
+
+@dataclass(frozen=True, eq=False)
+class _CompiledPlan:
+    """What the compiled AHIC step needs of one task stack, fixed while the stack's tasks are.
+
+    ``gradient``: the additional tasks in stacking order with their kind (0: a posture,
+    1: another gradient task, its gradient and value from Python); ``offs`` (K+1,) the
+    levels' row offsets; ``rows`` the main task's tip rows; ``keys``: each additional
+    task's ("task:<name>", "active:<name>") log keys; the rest: per-step buffers.
+    """
+
+    gradient: tuple[tuple[Task, int], ...]
+    offs: np.ndarray
+    rows: np.ndarray
+    kind: int
+    keys: tuple[tuple[str, str], ...]
+    Gr: np.ndarray
+    params: np.ndarray  # (3, P): gain, damping, weight
+    gkind: np.ndarray
 
 __all__ = ["AHIC", "DEFAULT_LIMITS", "Limits", "TaskStack"]
 
@@ -284,6 +319,8 @@ class AHIC(ControllerBase):
         self._level_keys: list[tuple[str, str, str, str]] = []
         self._task_keys: dict[str, tuple[str, str]] = {}
         self._fd_cache: tuple | None = None
+        self._plan_cache: tuple | None = None
+        self._use_compiled = True  # False: the reference path only (tests compare the two)
 
     def reset(self) -> None:
         super().reset()
@@ -313,6 +350,11 @@ class AHIC(ControllerBase):
         """Torque (nv,) [Nm] from q, v and the force readings (k, 3) [N] (docs/theory.md §5.4)."""
         t0 = time.perf_counter()
         st = self._state(q, v)
+        plan = self._compiled_plan()
+        if plan is not None:
+            tau = self._compute_compiled(t, st, forces, plan, t0)
+            if tau is not None:
+                return tau
         L = cholesky_lower(st.H)
         self._forces = forces
         ctx = _context(t, st, forces)
@@ -322,6 +364,117 @@ class AHIC(ControllerBase):
         tau = st.H @ sol.x + st.nle + ff
         self._last = self._diagnostics(t, st, rows, sol, tau, time.perf_counter() - t0)
         return tau
+
+    # -- the compiled step (library tasks only) ------------------------------
+
+    def _compiled_plan(self) -> _CompiledPlan | None:
+        """The :class:`_CompiledPlan` of the current stack, or ``None`` when the compiled step does not
+        apply: a subclass that changes the law or its diagnostics, a task other than the main
+        :class:`~hybrid_impedance.tasks.HybridTask` (alone first in level 0) and the library's gradient
+        tasks (posture, manipulability, compatibility), or a solver that is not the closed form's."""
+        if not self._use_compiled:
+            return None
+        stack = self.stack
+        key = tuple(map(tuple, stack.levels))
+        cached = self._plan_cache
+        if cached is not None and cached[0] == key and cached[1] is stack.solver:
+            return cached[2]
+        plan = self._make_plan(key)
+        self._plan_cache = (key, stack.solver, plan)
+        return plan
+
+    def _make_plan(self, levels: tuple[tuple[Task, ...], ...]) -> _CompiledPlan | None:
+        cls, stack, main, n = type(self), self.stack, self.main, self.robot.nv
+        if (cls._feedforward is not AHIC._feedforward or cls._diagnostics is not AHIC._diagnostics
+                or cls._state is not ControllerBase._state or type(stack) is not TaskStack
+                or type(stack.solver) is not PriorityQP or type(main) is not HybridTask
+                or not levels or levels[0][0] is not main):
+            return None
+        gradient, offs, m = [], [0], main.m
+        for k, level in enumerate(levels):
+            rows = m if k == 0 else 0
+            for task in level[1:] if k == 0 else level:
+                if type(task) not in _COMPILED_GRADIENT_TASKS or task is main:
+                    return None
+                posture = type(task) is PostureTask and self.robot.nq == n and np.shape(task.posture) == (n,)
+                gradient.append((task, 0 if posture else 1))
+                rows += n
+            offs.append(offs[-1] + rows)
+        P = len(gradient)
+        keys = tuple((f"task:{t.name}", f"active:{t.name}") for t, _ in gradient)
+        return _CompiledPlan(
+            gradient=tuple(gradient), offs=np.array(offs, dtype=np.int64),
+            rows=np.array(main.task_rows, dtype=np.int64), kind=_kernels.KIND_CODES[main.kind], keys=keys,
+            Gr=np.zeros((P, n)), params=np.zeros((3, P)), gkind=np.array([k for _, k in gradient], dtype=np.int64))
+
+    def _compute_compiled(self, t: float, st: RobotState, forces: np.ndarray, plan: _CompiledPlan,
+                          t0: float) -> np.ndarray | None:
+        """:meth:`_compute` in one compiled call (``_kernels.ahic_step``): the same rows, stack and law
+        as the reference path, which runs instead (``None`` returned) when the main task's M is not
+        diagonal or the stack needs ProxQP (or H is not positive definite: it then raises there)."""
+        main, stack = self.main, self.stack
+        solver = stack.solver
+        if not (solver.closed_form and solver._use_kernel):
+            return None
+        if main.S is not main._S_src or main.M is not main._M_src:
+            main._derive()
+        if main._Mdiag is None:
+            return None
+        main._init(st)
+        p_d, v_d, a_d = main._traj(t)  # type: ignore[misc]
+        c = np.asarray
+        Gr, prm = plan.Gr, plan.params
+        for i, (task, kind) in enumerate(plan.gradient):
+            Gr[i] = task.posture if kind == 0 else task.gradient(st)
+            prm[0, i], prm[1, i], prm[2, i] = task.gain, task.damping, task.weight
+        lb, ub, hi = stack._limit_args(st)
+        n, m = self.robot.nv, main.m
+        tau, qdd, err, ferr = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
+        gval = np.empty(len(plan.gradient))
+        R_d = main._R_d if main._R_d is not None else _EYE3
+        theta_d = main._theta_d if main._theta_d is not None else 0.0
+        eps, res = solver._eps_buf, solver._res_buf
+        f0 = forces[0] if forces.size else _NO_FORCE
+        k0 = time.perf_counter()
+        status = _kernels.ahic_step(
+            st.H, st.nle, st.tip_jacobian, st.tip_jacobian_dot, st.q, st.v, st.tip_position, st.tip_rotation,
+            plan.rows, main._T, main._T_eye, plan.kind, c(p_d, float), c(v_d, float), c(a_d, float), R_d,
+            float(theta_d), main._E, main.B, main.K, main._sel, main._free, main._Mdiag, main.desired_force(t),
+            f0, float(main.weight), plan.gkind, Gr, prm[0], prm[1], prm[2], plan.offs,
+            stack.metric == "H", solver._dkind, solver._dthr, solver._dmax, lb is not None,
+            solver._no_box if lb is None else lb, solver._no_box if ub is None else ub, hi is not None,
+            solver._no_box if hi is None else hi, solver._qp_params(),
+            tau, qdd, err, ferr, gval, eps, res, *solver._svd_cache)
+        if status != _kernels.OK:
+            return None
+        k1 = time.perf_counter()
+        sol = solver._closed_form_solution(qdd, (k1 - k0) / len(solver._names))
+        errors: dict[str, np.ndarray] = {"main": err, "main_force": ferr}
+        for i, ((task, kind), (k_task, k_active)) in enumerate(zip(plan.gradient, plan.keys, strict=True)):
+            errors[k_task] = np.array([gval[i] if kind == 0 else task.value(st)])
+            errors[k_active] = _ONE
+        self._forces = forces
+        self._last = self._step_record(t, errors, sol, tau, k1 - t0, self._force_desired_rows(t, forces.shape[0], ()))
+        return tau
+
+    def _step_record(self, t: float, errors: dict[str, np.ndarray], sol: StackSolution, tau: np.ndarray,
+                     elapsed: float, fd: np.ndarray) -> ControlStep:
+        """The :class:`ControlStep` of one step: the errors, the stack's status per level, q̈."""
+        extras: dict[str, object] = {
+            "qp_feasible": float(sol.feasible), "qp_best_effort": float(sol.best_effort), "solve_time": elapsed,
+            "qdd": sol.x.copy(), "solution": sol,
+        }
+        keys = self._level_keys
+        if len(keys) != len(sol.levels):
+            keys = self._level_keys = [(f"level{k}_residual", f"level{k}_time", f"level{k}_qp", f"level{k}_solved")
+                                       for k in range(len(sol.levels))]
+        for (k_res, k_time, k_qp, k_ok), lev in zip(keys, sol.levels, strict=True):
+            extras[k_res] = lev.residual
+            extras[k_time] = lev.solve_time
+            extras[k_qp] = float(lev.used_qp)
+            extras[k_ok] = float(lev.status == "solved")
+        events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
+        return ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
 
     def _force_desired_rows(self, t: float, k: int, fd_rows) -> np.ndarray:
         """(max(k, 1), 3) desired forces in the world for the log (NaN where none); a constant
@@ -372,19 +525,4 @@ class AHIC(ControllerBase):
         force_err = main.desired_force(t) - main.measured_force(forces)
         force_err[main._motion_axes] = np.nan  # np.where(S == 0, F_d − F_e, nan)
         errors = {"main": err, "main_force": force_err, **errors}
-        extras: dict[str, object] = {
-            "qp_feasible": float(sol.feasible), "qp_best_effort": float(sol.best_effort), "solve_time": elapsed,
-            "qdd": sol.x.copy(), "solution": sol,
-        }
-        keys = self._level_keys
-        if len(keys) != len(sol.levels):
-            keys = self._level_keys = [(f"level{k}_residual", f"level{k}_time", f"level{k}_qp", f"level{k}_solved")
-                                       for k in range(len(sol.levels))]
-        for (k_res, k_time, k_qp, k_ok), lev in zip(keys, sol.levels, strict=True):
-            extras[k_res] = lev.residual
-            extras[k_time] = lev.solve_time
-            extras[k_qp] = float(lev.used_qp)
-            extras[k_ok] = float(lev.status == "solved")
-        fd = self._force_desired_rows(t, forces.shape[0], fd_rows)
-        events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
-        return ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
+        return self._step_record(t, errors, sol, tau, elapsed, self._force_desired_rows(t, forces.shape[0], fd_rows))

@@ -28,6 +28,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ..subspaces._kernels import cholesky_lower as _cholesky
 from ..subspaces._kernels import log3 as _log3
 
 # small products and triangular solves shared with the subspace kernels
@@ -35,6 +36,7 @@ from ..subspaces._kernels import mm as _mm
 from ..subspaces._kernels import mtv as _mtv
 from ..subspaces._kernels import mv as _mv
 from ..subspaces._kernels import solve_lower_t_vec as _lt_solve
+from ..subspaces._kernels import solve_lower_vec as _l_solve
 
 __all__ = ["FALLBACK", "INCONSISTENT", "OK", "closed_form_stack", "joint_bounds"]
 
@@ -831,3 +833,144 @@ def pose_error(p_d, x, R_d, R, T, T_eye, out):
         out[:] = e
     else:
         out[:] = _mv(T, e)
+
+
+#: Main-task kinds of :func:`ahic_step` (``HybridTask.kind``).
+KIND_CODES = {"pose": 0, "position": 1, "xy": 2, "xytheta": 3}
+
+#: Status of :func:`ahic_step` when H is not positive definite (the reference path then raises).
+NOT_POSITIVE_DEFINITE = 4
+
+
+@njit(cache=True, nogil=True)
+def ahic_step(
+    H, nle, J6, dJ6, q, v, x, R,
+    rows, T, T_eye, kind, p_d, v_d, a_d, R_d, theta_d, E, B, K, sel, free, Mdiag, Fd, f0, w_main,
+    gkind, Gr, gain, damp, gw, offs,
+    has_L, dkind, dthr, dmax, has_box, lb, ub, has_tau, tau_hi, qp,
+    tau_out, qdd_out, err_out, ferr_out, gval_out, eps_out, res_out, cA, cU, cs, cV, meta,
+):
+    r"""One :class:`~hybrid_impedance.controllers.AHIC` step for the library's own tasks (docs/theory.md §11):
+    the main :class:`~hybrid_impedance.tasks.HybridTask`'s rows and CTA (§5.1–§5.2), the gradient
+    tasks' rows Lᵀ and targets Lᵀ q̈₀ (§5.5), the prioritised stack under the box and the torque
+    rows (:func:`closed_form_stack`) and the computed-torque law τ = H q̈* + C q̇ + g + J_eᵀ F_e (§5.4).
+
+    Args:
+        H (n, n) symmetric inertia; nle (n,) C q̇ + g; J6, dJ6 (6, n) the tip Jacobian and its
+            derivative (LOCAL_WORLD_ALIGNED); q, v (n,); x (3,), R (3, 3) the tip pose.
+        Main task: ``rows`` (m,) int64 of the 6 tip rows, T (m, m) world → constraint rows
+            (``T_eye``: T = I), ``kind`` (:data:`KIND_CODES`), p_d, v_d, a_d (3,) the desired tip
+            position, velocity, acceleration, R_d (3, 3) or ``theta_d`` the orientation target;
+            E (m, 3), B, K (m, m), sel, free, Mdiag, Fd (m,) as :func:`hybrid_target`; f0 (3,) the
+            measured tip force (its Jᵀ F feed-forward only when finite); w_main: its row weight.
+        Gradient tasks (P of them, in stacking order): ``gkind`` (P,) int64, 0 for a posture
+            (Gr[i] = q_ref, ∇w = q_ref − q, its value −½‖∇w‖² into gval_out[i]) and 1 for a
+            gradient computed by the caller (Gr[i] = ∇w); gain, damp, gw (P,): κ, D₀, weight.
+        offs (K+1,) int64: the levels' row offsets (main task first, then n rows per gradient task).
+        has_L, dkind, dthr, dmax, has_box, lb, ub, qp: as :func:`closed_form_stack` (qp: rank_tol,
+            margin, feas_tol); ``has_tau``, tau_hi (n,): the rows −τ_hi − c ≤ H q̈ ≤ τ_hi − c with
+            c = nle + J_eᵀF_e.
+        Outputs: tau_out, qdd_out (n,); err_out (m,) X_d − X; ferr_out (m,) F_d − F_e on the force
+            axes (NaN on motion axes); gval_out (P,); eps_out, res_out (K,).
+        cA, cU, cs, cV, meta: the SVD cache.
+
+    Returns:
+        :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT` or :data:`NOT_POSITIVE_DEFINITE`.
+    """
+    n = v.shape[0]
+    m = rows.shape[0]
+    L, ok = _cholesky(H)
+    if not ok:
+        return NOT_POSITIVE_DEFINITE
+    # the main task: rows, drift, velocity, error, CTA
+    d6 = _mv(dJ6, v)
+    Jr = np.empty((m, n))
+    dr = np.empty(m)
+    for i in range(m):
+        Jr[i] = J6[rows[i]]
+        dr[i] = d6[rows[i]]
+    if T_eye:
+        J, drift = Jr, dr
+    else:
+        J, drift = _mm(T, Jr), _mv(T, dr)
+    zdot = _mv(J, v)
+    if kind == 0:
+        pose_error(p_d, x, R_d, R, T, T_eye, err_out)
+    else:
+        e = np.empty(m)
+        e[0] = p_d[0] - x[0]
+        e[1] = p_d[1] - x[1]
+        if kind == 1:
+            e[2] = p_d[2] - x[2]
+        elif kind == 3:
+            d = theta_d - math.atan2(R[1, 0], R[0, 0])
+            e[2] = math.atan2(math.sin(d), math.cos(d))
+        err_out[:] = e if T_eye else _mv(T, e)
+    z = -err_out
+    cta = np.empty(m)
+    hybrid_target(B, K, sel, free, Mdiag, E, v_d, a_d, zdot, z, Fd, f0, cta)
+    finite = True
+    for k in range(3):
+        if not math.isfinite(f0[k]):
+            finite = False
+    for i in range(m):
+        if sel[i] == 0.0:
+            fe = 0.0
+            for k in range(3):
+                fe += E[i, k] * f0[k]
+            ferr_out[i] = Fd[i] - fe
+        else:
+            ferr_out[i] = math.nan
+    ff = np.zeros(n)
+    if finite:
+        for j in range(n):
+            ff[j] = J6[0, j] * f0[0] + J6[1, j] * f0[1] + J6[2, j] * f0[2]
+    # the stacked rows
+    M = offs[offs.shape[0] - 1]
+    A = np.empty((M, n))
+    b = np.empty(M)
+    w = np.empty(M)
+    for i in range(m):
+        A[i] = J[i]
+        b[i] = cta[i] - drift[i]
+        w[i] = w_main
+    r = m
+    for t in range(gkind.shape[0]):
+        if gkind[t] == 0:
+            g = Gr[t] - q
+            val = 0.0
+            for j in range(n):
+                val += g[j] * g[j]
+            gval_out[t] = -0.5 * val
+        else:
+            g = Gr[t].copy()
+        xg = _lt_solve(L, _l_solve(L, g))
+        for j in range(n):
+            xg[j] = gain[t] * xg[j] - damp[t] * v[j]
+        for i in range(n):
+            acc = 0.0
+            for k in range(i, n):  # Lᵀ is upper triangular
+                A[r + i, k] = L[k, i]
+                acc += L[k, i] * xg[k]
+            for k in range(i):
+                A[r + i, k] = 0.0
+            b[r + i] = acc
+            w[r + i] = gw[t]
+        r += n
+    c = nle + ff
+    if has_tau:
+        lo = np.empty(n)
+        up = np.empty(n)
+        for i in range(n):
+            lo[i] = -tau_hi[i] - c[i]
+            up[i] = tau_hi[i] - c[i]
+        G = H
+    else:
+        lo = up = np.zeros(0)
+        G = np.zeros((0, n))
+    st = closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, ub, G, lo, up,
+                           qp[0], qp[1], qp[2], qdd_out, eps_out, res_out, cA, cU, cs, cV, meta)
+    if st != OK:
+        return st
+    tau_out[:] = _mv(H, qdd_out) + nle + ff
+    return OK
