@@ -133,9 +133,16 @@ def test_svd_cache_returns_the_same_decomposition():
         np.testing.assert_array_equal(x, y)
     B = A.copy()
     B[2, 3] += 1e-15
-    other = kern._svd_cached(B, 1e-11, *cache)  # a miss: recomputed and stored
-    np.testing.assert_array_equal(other[2], kern._svd(B, 1e-11)[2])
-    np.testing.assert_array_equal(cache[0][:6], B)
+    for _ in range(30):  # misses, each started from the last V (the next steps' rows): SVDs of B
+        B = B + 1e-3 * rng.standard_normal(B.shape)
+        ok, U, s, V = kern._svd_cached(B, 1e-11, *cache)
+        assert ok
+        np.testing.assert_array_equal(cache[0][:6], B)  # stored
+        cold = kern._svd(B, 1e-11)
+        np.testing.assert_allclose(s, cold[2], rtol=1e-12, atol=1e-10 * s[0])
+        np.testing.assert_allclose((U * s) @ V.T, B, atol=1e-13 * s[0])
+        np.testing.assert_allclose(V.T @ V, np.eye(7), atol=1e-13)
+        np.testing.assert_allclose(np.abs(U[:, :6].T @ cold[1][:, :6]), np.eye(6), atol=1e-9)  # up to sign
     big = rng.standard_normal((20, 7))  # larger than the buffers: computed, not stored
     np.testing.assert_array_equal(kern._svd_cached(big, 1e-11, *cache)[2], kern._svd(big, 1e-11)[2])
     np.testing.assert_array_equal(cache[0][:6], B)

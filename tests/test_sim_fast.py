@@ -96,6 +96,34 @@ def test_contact_forces_match_reference(name, rng):
     np.testing.assert_array_equal(tau, tau_ref)
 
 
+@pytest.mark.parametrize("name", ["planar_3r", "panda"])
+def test_planes_only_contact_matches_reference(name, rng):
+    """Planes only: the compiled path (:func:`_plane_point`) against the reference, to rounding."""
+    robot = hi.load_robot(name)
+    q0 = np.deg2rad([60, -90, -30.0]) if robot.planar else np.array([0, 0.3, 0, -2.2, 0, 2.5, 0.785])
+    link = robot.model.frames[robot.model.frames[robot.tip_id].parentFrame].name
+    tip = robot.state(q0).tip_position
+    up = np.array([0.0, 1.0, 0.0]) if robot.planar else np.array([0.0, 0.0, 1.0])
+    side = np.array([1.0, 0.0, 0.0])
+    planes = [hi.Plane(point=tip + 0.004 * up, normal=up, stiffness=5e4, damping=30.0, friction=0.4),
+              hi.Plane(point=tip + 0.002 * up, normal=up + 0.3 * side, stiffness=3e4, points=(1, 2)),
+              hi.Plane(point=tip - 0.003 * side, normal=side, stiffness=1e4, damping=5.0, points=(1,))]
+    several = [hi.ContactPoint(), hi.ContactPoint(offset=(0.01, -0.02, 0.0)), hi.ContactPoint(link, (0, 0.01, 0))]
+    for points in ([hi.ContactPoint()], several):
+        sim = hi.Simulator(robot, planes if len(points) > 1 else planes[:1], contact_points=points)
+        pushed = 0
+        for _ in range(200):
+            q = q0 + rng.normal(0, 0.01, robot.nq)
+            v = rng.normal(0, 0.5, robot.nv)
+            F, tau = sim.contact_forces(q, v, 0.0)
+            assert sim._planes is not None  # the planes-only path ran
+            F_ref, tau_ref = reference_contact_forces(sim, q, v, 0.0)
+            np.testing.assert_allclose(F, F_ref, rtol=1e-12, atol=1e-12 * (1 + np.abs(F_ref).max()))
+            np.testing.assert_allclose(tau, tau_ref, rtol=1e-12, atol=1e-12 * (1 + np.abs(tau_ref).max()))
+            pushed += bool(tau.any())
+        assert 50 < pushed < 200  # in and out of contact
+
+
 def test_no_surfaces_gives_zero_force(planar):
     sim = hi.Simulator(planar)
     F, tau = sim.contact_forces(np.zeros(3), np.ones(3), 0.0)

@@ -12,6 +12,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit
 
 from ._validation import as_vector, positive
 from .errors import DimensionError
@@ -84,6 +85,9 @@ class Polyline(Trajectory):
         return a + s * d, (ds / T) * d, (dds / T**2) * d
 
 
+_CIRCLE_FIELDS = frozenset(("center", "u", "w", "radius", "frequency", "phase", "ramp"))
+
+
 class Circle(Trajectory):
     r"""Circle of radius ρ about ``center`` in the plane spanned by unit axes (u, w).
 
@@ -105,7 +109,20 @@ class Circle(Trajectory):
         self.w = w / np.linalg.norm(w)
         self.phase = float(phase)
         self.ramp = positive("ramp", ramp, allow_zero=True)
-        self._center_t, self._u_t, self._w_t = (tuple(map(float, x)) for x in (self.center, self.u, self.w))
+        self._ready = True
+        self._refresh()
+
+    def __setattr__(self, name: str, value: object) -> None:
+        super().__setattr__(name, value)
+        if name in _CIRCLE_FIELDS and self.__dict__.get("_ready"):
+            self._refresh()
+
+    def _refresh(self) -> None:
+        """The evaluation's copies of the fields (taken again whenever a field is assigned)."""
+        d = self.__dict__
+        d["_center_t"], d["_u_t"], d["_w_t"] = (tuple(map(float, x)) for x in (self.center, self.u, self.w))
+        d["_params"] = np.array([*self.center, *self.u, *self.w, self.radius, self.frequency, self.phase, self.ramp])
+        d["_fast"] = type(self)._angle is Circle._angle and type(self).__call__ is Circle.__call__
 
     def _angle(self, t: float) -> tuple[float, float, float]:
         om = 2 * np.pi * self.frequency
@@ -119,6 +136,9 @@ class Circle(Trajectory):
         return self.phase + om * (max(t, 0.0) - self.ramp + shift), om, 0.0
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._fast:  # compiled, the same operations
+            out = _circle(float(t), self._params)
+            return out[0], out[1], out[2]
         phi, dphi, ddphi = self._angle(t)
         c, s = math.cos(phi), math.sin(phi)
         rho, rho_dphi, dphi2 = self.radius, self.radius * dphi, dphi * dphi
@@ -131,3 +151,33 @@ class Circle(Trajectory):
             v.append(rho_dphi * tangent)
             a.append(rho * (ddphi * tangent - dphi2 * radial))
         return np.array(p), np.array(v), np.array(a)
+
+
+@njit(cache=True, nogil=True)
+def _circle(t, prm):
+    """:meth:`Circle.__call__` compiled: rows p, ṗ, p̈ (3, 3) of the circle ``prm`` = (center, u, w,
+    radius, frequency, phase, ramp), in the order of operations of :meth:`Circle._angle`."""
+    radius, frequency, phase, ramp = prm[9], prm[10], prm[11], prm[12]
+    om = 2 * np.pi * frequency
+    if ramp > 0 and t < ramp:
+        tau = max(t, 0.0) / ramp
+        integral = ramp * (2.5 * tau**4 - 3 * tau**5 + tau**6)
+        if tau <= 0.0:
+            s_, ds = 0.0, 0.0
+        else:
+            t2, t3 = tau * tau, tau * tau * tau
+            s_, ds = 10 * t3 - 15 * t3 * tau + 6 * t3 * t2, 30 * t2 - 60 * t3 + 30 * t2 * t2
+        phi, dphi, ddphi = phase + om * integral, om * s_, om * ds / ramp
+    else:
+        phi, dphi, ddphi = phase + om * (max(t, 0.0) - ramp + ramp * 0.5), om, 0.0
+    c, s = math.cos(phi), math.sin(phi)
+    rho_dphi, dphi2 = radius * dphi, dphi * dphi
+    out = np.empty((3, 3))
+    for i in range(3):
+        ui, wi = prm[3 + i], prm[6 + i]
+        radial = c * ui + s * wi
+        tangent = c * wi - s * ui
+        out[0, i] = prm[i] + radius * radial
+        out[1, i] = rho_dphi * tangent
+        out[2, i] = radius * (ddphi * tangent - dphi2 * radial)
+    return out

@@ -22,6 +22,7 @@ from scipy.linalg import lapack
 from .._validation import all_finite, positive
 from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
+from ..model.state import tip_terms
 from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
 from ..subspaces import Metric
 from ..tasks import (
@@ -66,6 +67,7 @@ class _CompiledPlan:
     Gr: np.ndarray
     params: np.ndarray  # (3, P): gain, damping, weight
     gkind: np.ndarray
+    stateless: bool  # no task reads a RobotState
 
 __all__ = ["AHIC", "DEFAULT_LIMITS", "Limits", "TaskStack"]
 
@@ -216,13 +218,13 @@ class TaskStack:
             return np.zeros((0, self.robot.nv)), z, z, np.array(offs, dtype=np.int64)
         return np.concatenate(As), np.concatenate(bs), np.concatenate(ws), np.array(offs, dtype=np.int64)
 
-    def _joint_bounds(self, st: RobotState, horizon: float) -> tuple[np.ndarray, np.ndarray]:
+    def _joint_bounds(self, q: np.ndarray, v: np.ndarray, horizon: float) -> tuple[np.ndarray, np.ndarray]:
         """(lb, ub) of :func:`joint_acceleration_bounds` for the robot's limits: validated by the
         public function the first time (and whenever the limits change), then the compiled kernel."""
         R = self.robot
         old = self._bounds_key
         if old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max or old[3] != horizon:
-            b = joint_acceleration_bounds(st.q, st.v, R.q_min, R.q_max, R.v_max, horizon=horizon)
+            b = joint_acceleration_bounds(q, v, R.q_min, R.q_max, R.v_max, horizon=horizon)
             c = np.ascontiguousarray
             self._bounds_key = (R.q_min, R.q_max, R.v_max, horizon)
             self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float))
@@ -230,7 +232,7 @@ class TaskStack:
         T = float(horizon)
         n = self.robot.nv
         lb, ub = np.empty(n), np.empty(n)
-        _kernels.joint_bounds(st.q, st.v, *self._bounds_args, T, T, lb, ub)  # type: ignore[call-arg]
+        _kernels.joint_bounds(q, v, *self._bounds_args, T, T, lb, ub)  # type: ignore[call-arg]
         return lb, ub
 
     def _solve_fast(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:
@@ -244,27 +246,47 @@ class TaskStack:
         A, b, w, offs = self._stacked(levels)
         return self._solve_stacked(st, L, A, b, w, offs, G, c, solver)
 
-    def _limit_args(self, st: RobotState) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    def _limit_args(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None,
+                                                                 np.ndarray | None]:
         """(lb, ub, τ_hi) of this step's limits: the joint acceleration box (``None`` without joint
         limits) and the torque bound τ_hi = tau_scale · τ_max (``None`` without torque limits)."""
-        lb = ub = hi = None
+        lb = ub = None
         lim = self.limits
         if lim is not None and lim.joints:
-            lb, ub = self._joint_bounds(st, lim.horizon)
-        if lim is not None and lim.torques:
-            tau_max = self.robot.tau_max
-            box = self._tau_box
-            if box[0] is not tau_max or box[1] != lim.tau_scale:
-                hi = lim.tau_scale * tau_max
-                box = self._tau_box = (tau_max, lim.tau_scale, -hi, hi)
-            hi = box[3]
-        return lb, ub, hi
+            lb, ub = self._joint_bounds(q, v, lim.horizon)
+        return lb, ub, self._tau_hi()
+
+    def _tau_hi(self) -> np.ndarray | None:
+        """τ_hi = tau_scale · τ_max (``None`` without torque limits), the same array while neither changes."""
+        lim = self.limits
+        if lim is None or not lim.torques:
+            return None
+        tau_max = self.robot.tau_max
+        box = self._tau_box
+        if box[0] is not tau_max or box[1] != lim.tau_scale:
+            hi = lim.tau_scale * tau_max
+            box = self._tau_box = (tau_max, lim.tau_scale, -hi, hi)
+        return box[3]
+
+    def _limit_inputs(self, q: np.ndarray, v: np.ndarray) -> tuple[tuple[np.ndarray, ...] | None, float,
+                                                                   np.ndarray | None]:
+        """What a compiled step needs to form :meth:`_limit_args` itself: ((q_min, q_max, v_max) or
+        ``None`` without joint limits, the horizon [s], τ_hi or ``None``). The limits are validated
+        by the public function the first time and whenever they change (as :meth:`_joint_bounds`)."""
+        lim = self.limits
+        if lim is None or not lim.joints:
+            return None, 0.0, self._tau_hi()
+        R, old = self.robot, self._bounds_key
+        if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max
+                or old[3] != lim.horizon):
+            self._joint_bounds(q, v, lim.horizon)
+        return self._bounds_args, float(lim.horizon), self._tau_hi()
 
     def _solve_stacked(self, st: RobotState, L: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray,
                        offs: np.ndarray, G: np.ndarray, c: np.ndarray, solver: PriorityQP | None = None
                        ) -> StackSolution:
         """:meth:`_solve_levels` on rows already stacked (A, b, w and the (K+1,) offsets)."""
-        lb, ub, hi = self._limit_args(st)
+        lb, ub, hi = self._limit_args(st.q, st.v)
         Gm = l = u = None
         if hi is not None:
             Gm, l, u = G, self._tau_box[2] - c, hi - c  # torque_limit_rows(G, c, hi): l = −hi − c, u = hi − c
@@ -349,12 +371,12 @@ class AHIC(ControllerBase):
     def _compute(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray) -> np.ndarray:
         """Torque (nv,) [Nm] from q, v and the force readings (k, 3) [N] (docs/theory.md §5.4)."""
         t0 = time.perf_counter()
-        st = self._state(q, v)
         plan = self._compiled_plan()
         if plan is not None:
-            tau = self._compute_compiled(t, st, forces, plan, t0)
+            tau = self._compute_compiled(t, q, v, forces, plan, t0)
             if tau is not None:
                 return tau
+        st = self._state(q, v)
         L = cholesky_lower(st.H)
         self._forces = forces
         ctx = _context(t, st, forces)
@@ -405,13 +427,16 @@ class AHIC(ControllerBase):
         return _CompiledPlan(
             gradient=tuple(gradient), offs=np.array(offs, dtype=np.int64),
             rows=np.array(main.task_rows, dtype=np.int64), kind=_kernels.KIND_CODES[main.kind], keys=keys,
-            Gr=np.zeros((P, n)), params=np.zeros((3, P)), gkind=np.array([k for _, k in gradient], dtype=np.int64))
+            Gr=np.zeros((P, n)), params=np.zeros((3, P)), gkind=np.array([k for _, k in gradient], dtype=np.int64),
+            stateless=all(k == 0 for _, k in gradient))
 
-    def _compute_compiled(self, t: float, st: RobotState, forces: np.ndarray, plan: _CompiledPlan,
+    def _compute_compiled(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray, plan: _CompiledPlan,
                           t0: float) -> np.ndarray | None:
         """:meth:`_compute` in one compiled call (``_kernels.ahic_step``): the same rows, stack and law
         as the reference path, which runs instead (``None`` returned) when the main task's M is not
-        diagonal or the stack needs ProxQP (or H is not positive definite: it then raises there)."""
+        diagonal or the stack needs ProxQP (or H is not positive definite: it then raises there).
+        Without gradient tasks that read a :class:`RobotState`, none is built after the first step
+        (:func:`~hybrid_impedance.model.state.tip_terms`)."""
         main, stack = self.main, self.stack
         solver = stack.solver
         if not (solver.closed_form and solver._use_kernel):
@@ -420,14 +445,23 @@ class AHIC(ControllerBase):
             main._derive()
         if main._Mdiag is None:
             return None
-        main._init(st)
+        st = None
+        if plan.stateless and main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
+                main._theta_d is not None or main.kind != "xytheta"):
+            x, R, J6, dJ6, H, nle = tip_terms(self.robot, self.workspace, q, v)
+        else:
+            st = self._state(q, v)
+            main._init(st)
+            x, R, J6, dJ6, H, nle = st.tip_position, st.tip_rotation, st.tip_jacobian, st.tip_jacobian_dot, st.H, st.nle
         p_d, v_d, a_d = main._traj(t)  # type: ignore[misc]
         c = np.asarray
         Gr, prm = plan.Gr, plan.params
         for i, (task, kind) in enumerate(plan.gradient):
             Gr[i] = task.posture if kind == 0 else task.gradient(st)
             prm[0, i], prm[1, i], prm[2, i] = task.gain, task.damping, task.weight
-        lb, ub, hi = stack._limit_args(st)
+        box, horizon, hi = stack._limit_inputs(q, v)
+        no = solver._no_box
+        q_min, q_max, v_max = (no, no, no) if box is None else box
         n, m = self.robot.nv, main.m
         tau, qdd, err, ferr = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
         gval = np.empty(len(plan.gradient))
@@ -437,13 +471,12 @@ class AHIC(ControllerBase):
         f0 = forces[0] if forces.size else _NO_FORCE
         k0 = time.perf_counter()
         status = _kernels.ahic_step(
-            st.H, st.nle, st.tip_jacobian, st.tip_jacobian_dot, st.q, st.v, st.tip_position, st.tip_rotation,
+            H, nle, J6, dJ6, q, v, x, R,
             plan.rows, main._T, main._T_eye, plan.kind, c(p_d, float), c(v_d, float), c(a_d, float), R_d,
             float(theta_d), main._E, main.B, main.K, main._sel, main._free, main._Mdiag, main.desired_force(t),
             f0, float(main.weight), plan.gkind, Gr, prm[0], prm[1], prm[2], plan.offs,
-            stack.metric == "H", solver._dkind, solver._dthr, solver._dmax, lb is not None,
-            solver._no_box if lb is None else lb, solver._no_box if ub is None else ub, hi is not None,
-            solver._no_box if hi is None else hi, solver._qp_params(),
+            stack.metric == "H", solver._dkind, solver._dthr, solver._dmax, box is not None, q_min, q_max, v_max,
+            horizon, hi is not None, no if hi is None else hi, solver._qp_params(),
             tau, qdd, err, ferr, gval, eps, res, *solver._svd_cache)
         if status != _kernels.OK:
             return None
@@ -480,11 +513,11 @@ class AHIC(ControllerBase):
         """(max(k, 1), 3) desired forces in the world for the log (NaN where none); a constant
         F_d gives the same read-only array every step."""
         main = self.main
-        constant = not callable(main.force_desired) and not fd_rows
-        key = (k, main._E, main._sel, main.force_desired)
+        f = main.force_desired
+        constant = not fd_rows and not callable(f)
         cache = self._fd_cache
-        same = cache is not None and cache[0] == k and all(a is b for a, b in zip(cache[1:4], key[1:], strict=True))
-        if constant and same:
+        if (constant and cache is not None and cache[0] == k and cache[1] is main._E and cache[2] is main._sel
+                and cache[3] is f):
             return cache[4]
         fd = np.full((max(k, 1), 3), np.nan)
         if main._any_force:
@@ -494,7 +527,7 @@ class AHIC(ControllerBase):
                 fd[idx] = -task.f_d * task.surface.normal
         if constant:
             fd.flags.writeable = False
-            self._fd_cache = (*key, fd)
+            self._fd_cache = (k, main._E, main._sel, f, fd)
         return fd
 
     def _diagnostics(self, t: float, st: RobotState, rows, sol: StackSolution, tau: np.ndarray,

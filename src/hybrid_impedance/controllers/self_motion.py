@@ -306,7 +306,7 @@ class AHICSelfMotion(AHIC):
         t0 = time.perf_counter()
         H_metric = self.stack.metric == "H"
         Lm = L if H_metric else _NO_MATRIX
-        lb, ub, hi = self.stack._limit_args(st)
+        lb, ub, hi = self.stack._limit_args(st.q, st.v)
         has_box, has_tau = lb is not None, hi is not None
         if not has_box:
             lb = ub = self._no_vec

@@ -83,6 +83,23 @@ def skew(r: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
 
 
+def tip_terms(robot: RobotModel, ws: Workspace, q: np.ndarray, v: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What a tip-task step reads of a :class:`RobotState`, without building one (the controllers'
+    compiled steps; trusted q (nq,), v (nv,)): tip position (3,) and rotation (3, 3), the tip
+    Jacobian and its derivative (6, nv, LOCAL_WORLD_ALIGNED), H (nv, nv) with at least its upper
+    triangle filled, and C q̇ + g (nv,). The same Pinocchio calls as the state's; the arrays may
+    be views of ``ws``'s data, valid until its next use (states built before become stale)."""
+    model, tip = robot.model, robot.tip_id
+    ws.generation += 1
+    kin, dyn = ws.kin, ws.dyn
+    pin.computeJointJacobiansTimeVariation(model, kin, q, v)
+    oMf = pin.updateFramePlacement(model, kin, tip)
+    J = pin.getFrameJacobian(model, kin, tip, _LWA)
+    dJ = pin.getFrameJacobianTimeVariation(model, kin, tip, _LWA)
+    return (oMf.translation, oMf.rotation, J, dJ, pin.crba(model, dyn, q), pin.nonLinearEffects(model, dyn, q, v))
+
+
 class RobotState:
     r"""Dynamic quantities of a robot at (q, q̇), each computed at most once.
 

@@ -37,6 +37,7 @@ from ..subspaces._kernels import mtv as _mtv
 from ..subspaces._kernels import mv as _mv
 from ..subspaces._kernels import solve_lower_t_vec as _lt_solve
 from ..subspaces._kernels import solve_lower_vec as _l_solve
+from ..subspaces._kernels import symmetrize_upper as _symmetrize_upper
 
 __all__ = ["FALLBACK", "INCONSISTENT", "OK", "closed_form_stack", "joint_bounds"]
 
@@ -90,6 +91,12 @@ def _whiten(A, L):
 
 @njit(cache=True, nogil=True)
 def _svd(A, tiny):
+    """:func:`_svd_from` the identity (A's own columns)."""
+    return _svd_from(A, tiny, np.zeros((0, 0)), False)
+
+
+@njit(cache=True, nogil=True)
+def _svd_from(A, tiny, V0, warm):
     """Thin SVD of a small matrix by one-sided (Hestenes) Jacobi rotations.
 
     Returns ``(ok, U, s, V)``: s (d,) the column norms of A V in descending order (the
@@ -104,6 +111,11 @@ def _svd(A, tiny):
     always in the released null space. Otherwise a pair is rotated until its columns
     are orthogonal to m·ε relative.
 
+    ``warm``: the rotations start from the orthogonal V0 (d, d) instead of the identity (the
+    columns of A V0): with the previous control step's V, whose columns are nearly A's right
+    singular vectors, one or two sweeps instead of about six. The result is an SVD of A
+    just the same (to rounding; singular vectors up to sign, as above).
+
     For the sizes of a task level (a few rows, ≤ a few dozen columns) this is several
     times faster than LAPACK's gesdd, whose set-up dominates at this size, and it has
     high relative accuracy (Demmel & Veselić); the singular values agree with gesdd's to
@@ -111,12 +123,16 @@ def _svd(A, tiny):
     singular value), which the cascade's results do not depend on.
     """
     m, d = A.shape
-    W = A.copy()
-    V = np.eye(d)
+    if warm:
+        W = _mm(A, V0)
+        V = V0.copy()
+    else:
+        W = A.copy()
+        V = np.eye(d)
     total = 0.0
     for k in range(m):
         for i in range(d):
-            total += W[k, i] * W[k, i]
+            total += A[k, i] * A[k, i]
     floor = tiny * tiny * total
     tol = max(m, 1) * 2.220446049250313e-16
     ok = False
@@ -186,12 +202,15 @@ def _svd(A, tiny):
 def _svd_cached(A, tiny, cA, cU, cs, cV, meta):
     """:func:`_svd` of A, reusing the last result when A is bit for bit the matrix it was computed
     for (the velocity and acceleration stacks and the self-motion level of one step whiten the
-    same task rows): the buffers cA (p, n), cU (p, n), cs (n,), cV (n, n) and meta
+    same task rows), else started from the last V when A has its shape (the next control step's
+    rows: :func:`_svd_from`, warm): the buffers cA (p, n), cU (p, n), cs (n,), cV (n, n) and meta
     ``[valid, m, d]`` (int64) are owned by the caller. Matrices larger than the buffers are not
-    cached. The result is the same as without the cache (a deterministic function of A).
+    cached. A hit returns the stored result; a miss an SVD of A (equal to the cold one's up to
+    rounding and the signs of the singular vectors).
     """
     m, d = A.shape
     fits = m <= cA.shape[0] and d <= cA.shape[1]
+    warm = False
     if fits and meta[0] == 1 and meta[1] == m and meta[2] == d:
         same = True
         for i in range(m):
@@ -203,7 +222,8 @@ def _svd_cached(A, tiny, cA, cU, cs, cV, meta):
                 break
         if same:
             return True, cU[:m, :d].copy(), cs[:d].copy(), cV[:d, :d].copy()
-    ok, U, s, V = _svd(A, tiny)
+        warm = True
+    ok, U, s, V = _svd_from(A, tiny, cV[:d, :d], warm)
     if fits and ok:
         cA[:m, :d] = A
         cU[:m, :d] = U
@@ -847,7 +867,7 @@ def ahic_step(
     H, nle, J6, dJ6, q, v, x, R,
     rows, T, T_eye, kind, p_d, v_d, a_d, R_d, theta_d, E, B, K, sel, free, Mdiag, Fd, f0, w_main,
     gkind, Gr, gain, damp, gw, offs,
-    has_L, dkind, dthr, dmax, has_box, lb, ub, has_tau, tau_hi, qp,
+    has_L, dkind, dthr, dmax, has_box, q_min, q_max, v_max, horizon, has_tau, tau_hi, qp,
     tau_out, qdd_out, err_out, ferr_out, gval_out, eps_out, res_out, cA, cU, cs, cV, meta,
 ):
     r"""One :class:`~hybrid_impedance.controllers.AHIC` step for the library's own tasks (docs/theory.md §11):
@@ -856,7 +876,7 @@ def ahic_step(
     rows (:func:`closed_form_stack`) and the computed-torque law τ = H q̈* + C q̇ + g + J_eᵀ F_e (§5.4).
 
     Args:
-        H (n, n) symmetric inertia; nle (n,) C q̇ + g; J6, dJ6 (6, n) the tip Jacobian and its
+        H (n, n) the inertia (its upper triangle is read); nle (n,) C q̇ + g; J6, dJ6 (6, n) the tip Jacobian and its
             derivative (LOCAL_WORLD_ALIGNED); q, v (n,); x (3,), R (3, 3) the tip pose.
         Main task: ``rows`` (m,) int64 of the 6 tip rows, T (m, m) world → constraint rows
             (``T_eye``: T = I), ``kind`` (:data:`KIND_CODES`), p_d, v_d, a_d (3,) the desired tip
@@ -867,9 +887,9 @@ def ahic_step(
             (Gr[i] = q_ref, ∇w = q_ref − q, its value −½‖∇w‖² into gval_out[i]) and 1 for a
             gradient computed by the caller (Gr[i] = ∇w); gain, damp, gw (P,): κ, D₀, weight.
         offs (K+1,) int64: the levels' row offsets (main task first, then n rows per gradient task).
-        has_L, dkind, dthr, dmax, has_box, lb, ub, qp: as :func:`closed_form_stack` (qp: rank_tol,
-            margin, feas_tol); ``has_tau``, tau_hi (n,): the rows −τ_hi − c ≤ H q̈ ≤ τ_hi − c with
-            c = nle + J_eᵀF_e.
+        has_L, dkind, dthr, dmax, qp: as :func:`closed_form_stack` (qp: rank_tol, margin, feas_tol);
+            ``has_box``, q_min, q_max, v_max (n,), ``horizon`` [s]: the box of :func:`joint_bounds`;
+            ``has_tau``, tau_hi (n,): the rows −τ_hi − c ≤ H q̈ ≤ τ_hi − c with c = nle + J_eᵀF_e.
         Outputs: tau_out, qdd_out (n,); err_out (m,) X_d − X; ferr_out (m,) F_d − F_e on the force
             axes (NaN on motion axes); gval_out (P,); eps_out, res_out (K,).
         cA, cU, cs, cV, meta: the SVD cache.
@@ -879,6 +899,7 @@ def ahic_step(
     """
     n = v.shape[0]
     m = rows.shape[0]
+    H = _symmetrize_upper(H)
     L, ok = _cholesky(H)
     if not ok:
         return NOT_POSITIVE_DEFINITE
@@ -958,6 +979,10 @@ def ahic_step(
             w[r + i] = gw[t]
         r += n
     c = nle + ff
+    lb = np.empty(n)
+    ub = np.empty(n)
+    if has_box:
+        joint_bounds(q, v, q_min, q_max, v_max, horizon, horizon, lb, ub)
     if has_tau:
         lo = np.empty(n)
         up = np.empty(n)

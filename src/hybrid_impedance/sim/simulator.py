@@ -29,7 +29,7 @@ from .._validation import as_vector, positive
 from .._version import __version__
 from ..errors import HybridImpedanceError, InvalidParameter, NonFiniteError, UnstableStepError
 from ..model import RobotModel, skew
-from .contacts import ContactPoint, Plane, Surface, force_law
+from .contacts import FRICTION_VELOCITY, ContactPoint, Plane, Surface, force_law
 from .log import Log, LogRecorder
 from .sensor import ForceSensor
 
@@ -75,6 +75,72 @@ def _all_finite2(x: np.ndarray, y: np.ndarray) -> bool:
         if not math.isfinite(y[i]):
             return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def _plane_point(Rf, pos, J, off, has_off, v, N, P, prm, Fi, y):
+    """One contact point against planes only (the hot path of :meth:`Simulator._contact`, compiled):
+    the point x = pos + Rf·off (``has_off``) of a frame at (Rf, pos) with LWA Jacobian J (6, nv),
+    planes with outward normals N (S, 3) through points P (S, 3), ``prm`` (S, 3) = (K, D, μ) each.
+
+    Fills Fi (3,) with the sum of :func:`~hybrid_impedance.sim.contacts.force_law` over the planes
+    the point is under, and y (nv,) = J_pᵀ Fi when some of them pushes (f_n > 0). Returns 0 (under
+    no plane), 1 (forces, none pushing) or 2 (pushing).
+    """
+    nv = v.shape[0]
+    x = np.empty(3)
+    r = np.zeros(3)
+    for a in range(3):
+        if has_off:
+            r[a] = Rf[a, 0] * off[0] + Rf[a, 1] * off[1] + Rf[a, 2] * off[2]
+        x[a] = pos[a] + r[a]
+    Jp = np.empty((3, nv))
+    xdot = np.zeros(3)
+    found = pushes = have = False
+    for s in range(N.shape[0]):
+        dist = 0.0
+        for a in range(3):
+            dist += N[s, a] * (x[a] - P[s, a])
+        if dist >= 0.0:
+            continue
+        if not have:
+            for j in range(nv):
+                if has_off:  # J_v − [r]× J_ω
+                    Jp[0, j] = J[0, j] - (r[1] * J[5, j] - r[2] * J[4, j])
+                    Jp[1, j] = J[1, j] - (r[2] * J[3, j] - r[0] * J[5, j])
+                    Jp[2, j] = J[2, j] - (r[0] * J[4, j] - r[1] * J[3, j])
+                else:
+                    Jp[0, j], Jp[1, j], Jp[2, j] = J[0, j], J[1, j], J[2, j]
+            for a in range(3):
+                acc = 0.0
+                for j in range(nv):
+                    acc += Jp[a, j] * v[j]
+                xdot[a] = acc
+            have = True
+        K, D, mu = prm[s, 0], prm[s, 1], prm[s, 2]
+        ndr = N[s, 0] * xdot[0] + N[s, 1] * xdot[1] + N[s, 2] * xdot[2]
+        fn = max(0.0, K * -dist + D * -ndr)
+        f = np.empty(3)
+        for a in range(3):
+            f[a] = -fn * N[s, a]
+        if mu > 0.0 and fn > 0.0:
+            vt = np.empty(3)
+            for a in range(3):
+                vt[a] = xdot[a] - ndr * N[s, a]
+            den = math.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + vt[2] * vt[2] + FRICTION_VELOCITY**2)
+            for a in range(3):
+                f[a] = f[a] + mu * fn * vt[a] / den
+        pushes = pushes or fn > 0.0
+        for a in range(3):
+            Fi[a] = f[a] if not found else Fi[a] + f[a]
+        found = True
+    if not found:
+        return 0
+    if not pushes:
+        return 1
+    for j in range(nv):
+        y[j] = Fi[0] * Jp[0, j] + Fi[1] * Jp[1, j] + Fi[2] * Jp[2, j]
+    return 2
 
 
 @dataclass(frozen=True)
@@ -160,6 +226,7 @@ class Simulator:
         self.last_log: Log | None = None
         self._plan_for: list[Surface] | None = None  # the surfaces ``_plan`` was made for
         self._plan: list = []
+        self._planes: list | None = None  # the plan of the planes-only path (None: general)
         self._model, self._k, self._nv = robot.model, len(self.contact_points), robot.nv
 
     # -- stability --------------------------------------------------------
@@ -241,6 +308,42 @@ class Simulator:
                 plan.append((i, fid, off if off.any() else None, surfaces))
         return plan
 
+    def _plane_plan(self, plan) -> list[tuple] | None:
+        """:meth:`_contact_plan` for :func:`_plane_point` when every surface is a :class:`Plane` (standard
+        force law): per point (index, frame id, offset, has offset, N (S, 3), P (S, 3), (K, D, μ) (S, 3)),
+        or ``None`` (the general path)."""
+        out = []
+        for i, fid, off, surfaces in plan:
+            if any(kind != 0 for kind, *_ in surfaces):
+                return None
+            N = np.array([n for _, _, n, _, _, _, _ in surfaces], dtype=float)
+            P = np.array([p for _, _, _, p, _, _, _ in surfaces], dtype=float)
+            prm = np.array([(K, D, mu) for *_, K, D, mu in surfaces], dtype=float)
+            has_off = off is not None
+            out.append((i, fid, off if has_off else np.zeros(3), has_off, N, P, prm))
+        return out
+
+    def _contact_planes(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`_contact` against planes only (:meth:`_plane_plan`), the joint Jacobians current."""
+        model, data, nv = self._model, self.data, self._nv
+        F = JtF = None
+        for i, fid, off, has_off, N, P, prm in self._planes:  # type: ignore[union-attr]
+            pose = pin.updateFramePlacement(model, data, fid)
+            J = pin.getFrameJacobian(model, data, fid, _LWA)
+            Fi, y = np.empty(3), np.empty(nv)
+            code = _plane_point(pose.rotation, pose.translation, J, off, has_off, v, N, P, prm, Fi, y)
+            if code == 0:
+                continue
+            if self._k == 1:
+                F = Fi.reshape(1, 3)
+            else:
+                if F is None:
+                    F = np.zeros((self._k, 3))
+                F[i] = Fi
+            if code == 2:
+                JtF = y if JtF is None else JtF + y
+        return (np.zeros((self._k, 3)) if F is None else F), JtF
+
     def contact_forces(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """True contact forces (k, 3) [N] (robot on environment, world) and their joint torque −Σ J_pᵀ F_p.
 
@@ -256,8 +359,11 @@ class Simulator:
         if self._plan_for != self.contacts:
             self._plan = self._contact_plan()
             self._plan_for = list(self.contacts)
+            self._planes = self._plane_plan(self._plan)
         model, data = self._model, self.data
         pin.computeJointJacobians(model, data, q)
+        if self._planes is not None:
+            return self._contact_planes(v)
         F = JtF = None
         for i, fid, off, surfaces in self._plan:
             pose = pin.updateFramePlacement(model, data, fid)
