@@ -600,3 +600,25 @@ def test_pose_error_kernel_matches_pinocchio_log3():
         np.testing.assert_allclose(out, T @ want, atol=1e-9)
         kern.pose_error(p, x, R_d, R, np.eye(6), True, out)
         np.testing.assert_allclose(out, want, atol=1e-9)
+
+
+def test_closed_form_solution_levels_are_made_on_first_read():
+    """A closed-form StackSolution builds its LevelResults when read; it pickles and prints as any."""
+    import pickle
+
+    import hybrid_impedance as hi
+
+    rng = np.random.default_rng(4)
+    qp = hi.qp.PriorityQP(5, [hi.qp.LevelSpec("a"), hi.qp.LevelSpec("b", damping="auto")])
+    A1, A2 = rng.standard_normal((2, 5)), rng.standard_normal((3, 5))
+    b1, b2 = rng.standard_normal(2), rng.standard_normal(3)
+    sol = qp.solve([(A1, b1), (A2, b2)])
+    assert "_levels" not in sol.__dict__
+    assert isinstance(sol, hi.qp.StackSolution)
+    assert [lev.name for lev in sol.levels] == ["a", "b"] and sol.levels is sol.levels
+    assert all(lev.status == "solved" and not lev.used_qp for lev in sol.levels)
+    assert sol.levels[0].residual == pytest.approx(np.linalg.norm(A1 @ sol.x - b1), abs=1e-12)
+    assert sol.levels[1].residual == pytest.approx(np.linalg.norm(A2 @ sol.x - b2), rel=1e-12)
+    back = pickle.loads(pickle.dumps(sol))
+    assert back.levels == sol.levels and np.array_equal(back.x, sol.x)
+    assert "levels=(LevelResult(name='a'" in repr(sol)

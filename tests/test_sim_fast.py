@@ -366,7 +366,7 @@ def test_run_logs_diagnostics_as_reference(controller):
     assert log.meta["events"] == events and "switch 10" in events
     assert "extra_error" in log.errors and "contact_switch" in log.extras
     if controller == "ahic":
-        assert any(type(val).__name__ == "StackSolution" for val in ctrl.inner.last.extras.values())
+        assert any(isinstance(val, hi.qp.StackSolution) for val in ctrl.inner.last.extras.values())
 
 
 def test_callback_may_keep_the_state(planar):

@@ -5,10 +5,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from .errors import DimensionError, InvalidGain, InvalidParameter, NonFiniteError
 
-__all__ = ["all_finite", "as_gain", "as_matrix", "as_vector", "positive"]
+__all__ = ["all_finite", "as_gain", "as_matrix", "as_vector", "finite_vector", "finite_vectors", "positive",
+           "state_vectors"]
 
 
 def as_vector(name: str, value: object, size: int | None = None) -> np.ndarray:
@@ -24,6 +26,43 @@ def as_vector(name: str, value: object, size: int | None = None) -> np.ndarray:
     if not all_finite(arr):
         raise NonFiniteError(name, f"{arr}")
     return arr
+
+
+@njit(cache=True, nogil=True)
+def finite_vector(x: np.ndarray) -> bool:
+    """``np.isfinite(x).all()`` for a 1-D float array, without the temporary (compiled)."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def finite_vectors(x: np.ndarray, y: np.ndarray) -> bool:
+    """``finite_vector(x) and finite_vector(y)`` in one call."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    for i in range(y.shape[0]):
+        if not math.isfinite(y[i]):
+            return False
+    return True
+
+
+_F64 = np.dtype(np.float64)
+
+
+def state_vectors(q: object, v: object, nq: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(as_vector("q", q, nq), as_vector("v", v, nv))``, with one compiled check for float64
+    vectors of the right sizes (the usual case).
+
+    Raises:
+        DimensionError, NonFiniteError: as :func:`as_vector`.
+    """
+    if (type(q) is np.ndarray and type(v) is np.ndarray and q.dtype is _F64 and v.dtype is _F64
+            and q.shape == (nq,) and v.shape == (nv,) and finite_vectors(q, v)):
+        return q, v
+    return as_vector("q", q, nq), as_vector("v", v, nv)
 
 
 #: Up to this many entries :func:`all_finite` sums a Python list (cheaper than a NumPy call).

@@ -343,6 +343,7 @@ class AHIC(ControllerBase):
         self._fd_cache: tuple | None = None
         self._plan_cache: tuple | None = None
         self._use_compiled = True  # False: the reference path only (tests compare the two)
+        self._extras_template: tuple | None = None
 
     def reset(self) -> None:
         super().reset()
@@ -481,13 +482,30 @@ class AHIC(ControllerBase):
         if status != _kernels.OK:
             return None
         k1 = time.perf_counter()
-        sol = solver._closed_form_solution(qdd, (k1 - k0) / len(solver._names))
+        share = (k1 - k0) / len(solver._names)
+        sol = solver._closed_form_solution(qdd, share)
         errors: dict[str, np.ndarray] = {"main": err, "main_force": ferr}
         for i, ((task, kind), (k_task, k_active)) in enumerate(zip(plan.gradient, plan.keys, strict=True)):
-            errors[k_task] = np.array([gval[i] if kind == 0 else task.value(st)])
+            errors[k_task] = gval[i : i + 1] if kind == 0 else np.array([task.value(st)])
             errors[k_active] = _ONE
         self._forces = forces
-        self._last = self._step_record(t, errors, sol, tau, k1 - t0, self._force_desired_rows(t, forces.shape[0], ()))
+        # the extras of _step_record for a closed-form solution, from a template
+        keys = self._level_keys
+        if len(keys) != len(res):
+            self._step_record(t, errors, sol, tau, k1 - t0, None)  # makes the level keys
+            keys = self._level_keys
+        template = self._extras_template
+        if template is None or template[0] is not keys:
+            ex = {"qp_feasible": 1.0, "qp_best_effort": 0.0, "solve_time": 0.0, "qdd": None, "solution": None}
+            for _, _, k_qp, k_ok in keys:
+                ex[k_qp], ex[k_ok] = 0.0, 1.0
+            template = self._extras_template = (keys, ex)
+        extras = template[1].copy()
+        extras["solve_time"], extras["qdd"], extras["solution"] = k1 - t0, qdd.copy(), sol
+        for (k_res, k_time, _, _), r in zip(keys, sol.__dict__["_cascade"][1], strict=True):
+            extras[k_res] = r
+            extras[k_time] = share
+        self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
 
     def _step_record(self, t: float, errors: dict[str, np.ndarray], sol: StackSolution, tau: np.ndarray,
@@ -497,15 +515,25 @@ class AHIC(ControllerBase):
             "qp_feasible": float(sol.feasible), "qp_best_effort": float(sol.best_effort), "solve_time": elapsed,
             "qdd": sol.x.copy(), "solution": sol,
         }
+        cascade = sol.__dict__.get("_cascade")  # a closed-form solution: its levels without building them
+        K = len(cascade[0]) if cascade is not None else len(sol.levels)
         keys = self._level_keys
-        if len(keys) != len(sol.levels):
+        if len(keys) != K:
             keys = self._level_keys = [(f"level{k}_residual", f"level{k}_time", f"level{k}_qp", f"level{k}_solved")
-                                       for k in range(len(sol.levels))]
-        for (k_res, k_time, k_qp, k_ok), lev in zip(keys, sol.levels, strict=True):
-            extras[k_res] = lev.residual
-            extras[k_time] = lev.solve_time
-            extras[k_qp] = float(lev.used_qp)
-            extras[k_ok] = float(lev.status == "solved")
+                                       for k in range(K)]
+        if cascade is not None:
+            share = cascade[3]
+            for (k_res, k_time, k_qp, k_ok), r in zip(keys, cascade[1], strict=True):
+                extras[k_res] = r
+                extras[k_time] = share
+                extras[k_qp] = 0.0
+                extras[k_ok] = 1.0
+        else:
+            for (k_res, k_time, k_qp, k_ok), lev in zip(keys, sol.levels, strict=True):
+                extras[k_res] = lev.residual
+                extras[k_time] = lev.solve_time
+                extras[k_qp] = float(lev.used_qp)
+                extras[k_ok] = float(lev.status == "solved")
         events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
         return ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
 

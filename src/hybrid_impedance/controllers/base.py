@@ -15,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from .._validation import all_finite, as_vector
+from .._validation import all_finite, state_vectors
 from ..errors import DimensionError, NonFiniteError
 from ..model import RobotModel, RobotState, Workspace
 
@@ -169,8 +169,7 @@ class ControllerBase:
         t = float(t)
         if not math.isfinite(t):
             raise NonFiniteError("t", str(t))
-        qv = as_vector("q", q, self.robot.nq)
-        vv = as_vector("v", v, self.robot.nv)
+        qv, vv = state_vectors(q, v, self.robot.nq, self.robot.nv)
         events: list[str] = []
         forces, fault = self._clean(t, f_meas, events)
         tau = None

@@ -468,7 +468,8 @@ class AHICSelfMotion(AHIC):
         base = self._diagnostics(t, st, rows, sol, tau, elapsed)  # a fresh step: extend its dicts in place
         vel = ref.velocity
         base.extras.update(qd_r=ref.qd_r.copy(), qdd_r=ref.qdd_r.copy(),
-                           velocity_qp=float(vel is not None and any(lev.used_qp for lev in vel.levels)))
+                           velocity_qp=float(vel is not None and "_cascade" not in vel.__dict__  # closed form: no QP
+                                             and any(lev.used_qp for lev in vel.levels)))
         base.errors["s"] = s.copy()
         return base
 

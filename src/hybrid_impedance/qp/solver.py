@@ -520,29 +520,15 @@ class PriorityQP:
 
     def _closed_form_solution(self, x: np.ndarray, share: float) -> StackSolution:
         """The :class:`StackSolution` of a closed-form cascade: q̈ = x (n,) (made read-only), each
-        level's ε and residual from the solver's buffers, ``share`` [s] as each level's time."""
-        eps, res = self._eps_buf, self._res_buf
+        level's ε and residual from the solver's buffers, ``share`` [s] as each level's time (its
+        :class:`LevelResult` objects are built when ``levels`` is first read)."""
         x.flags.writeable = False
-        new = object.__new__  # the frozen dataclasses without their __init__ (trusted fields)
-        results = []
-        for name, r, e in zip(self._names, res.tolist(), eps.tolist(), strict=True):
-            lev = new(LevelResult)
-            d = lev.__dict__
-            d["name"] = name
-            d["status"] = "solved"
-            d["residual"] = r
-            d["solve_time"] = share
-            d["iterations"] = 0
-            d["damping"] = e
-            d["used_qp"] = False
-            d["feasible"] = True
-            results.append(lev)
-        sol = new(StackSolution)
+        sol = object.__new__(_ClosedFormSolution)  # the frozen dataclass without its __init__ (trusted fields)
         d = sol.__dict__
         d["x"] = x
-        d["levels"] = tuple(results)
         d["feasible"] = True
         d["best_effort"] = False
+        d["_cascade"] = (self._names, self._res_buf.tolist(), self._eps_buf.tolist(), share)
         return sol
 
     def _solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:
@@ -887,3 +873,21 @@ def _vector(name: str, value: object, m: int, *, allow_inf: bool = False) -> np.
     if np.isnan(arr).any() if allow_inf else not np.isfinite(arr).all():
         raise NonFiniteError(name)
     return arr
+
+
+class _ClosedFormSolution(StackSolution):
+    """A :class:`StackSolution` of the closed-form cascade: every level solved, no ProxQP. Its
+    ``levels`` are made from the levels' names, residuals, dampings and time share on first read
+    (most control steps never read them)."""
+
+    @property
+    def levels(self) -> tuple[LevelResult, ...]:  # type: ignore[override]
+        d = self.__dict__
+        made = d.get("_levels")
+        if made is None:
+            names, res, eps, share = d["_cascade"]
+            made = d["_levels"] = tuple(
+                LevelResult(name=name, status="solved", residual=r, solve_time=share, iterations=0, damping=e,
+                            used_qp=False, feasible=True)
+                for name, r, e in zip(names, res, eps, strict=True))
+        return made

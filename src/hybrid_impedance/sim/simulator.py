@@ -26,6 +26,8 @@ from numba import njit
 
 from .._blas import single_threaded_blas
 from .._validation import as_vector, positive
+from .._validation import finite_vector as _all_finite
+from .._validation import finite_vectors as _all_finite2
 from .._version import __version__
 from ..errors import HybridImpedanceError, InvalidParameter, NonFiniteError, UnstableStepError
 from ..model import RobotModel, skew
@@ -54,27 +56,6 @@ def _euler(v: np.ndarray, a: np.ndarray, dt: float, dq: np.ndarray, out: np.ndar
         w = v[i] + dt * a[i]
         out[i] = w
         dq[i] = dt * w
-
-
-@njit(cache=True, nogil=True)
-def _all_finite(x: np.ndarray) -> bool:
-    """``np.isfinite(x).all()`` for a 1-D float array, without the temporary."""
-    for i in range(x.shape[0]):
-        if not math.isfinite(x[i]):
-            return False
-    return True
-
-
-@njit(cache=True, nogil=True)
-def _all_finite2(x: np.ndarray, y: np.ndarray) -> bool:
-    """``_all_finite(x) and _all_finite(y)`` in one call."""
-    for i in range(x.shape[0]):
-        if not math.isfinite(x[i]):
-            return False
-    for i in range(y.shape[0]):
-        if not math.isfinite(y[i]):
-            return False
-    return True
 
 
 @njit(cache=True, nogil=True)
