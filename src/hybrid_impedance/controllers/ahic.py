@@ -36,6 +36,7 @@ from ..tasks import (
     TaskRows,
 )
 from ..tasks.base import _context
+from ..trajectories import Circle, _circle
 from .base import ControllerBase, ControlStep, Safety
 
 #: Logged "active:<task>" flags (shared, read-only 0-d arrays).
@@ -64,8 +65,7 @@ class _CompiledPlan:
     rows: np.ndarray
     kind: int
     keys: tuple[tuple[str, str], ...]
-    Gr: np.ndarray
-    params: np.ndarray  # (3, P): gain, damping, weight
+    grad: np.ndarray  # (P, n + 3): q_ref or ∇w, gain, damping, weight
     gkind: np.ndarray
     stateless: bool  # no task reads a RobotState
 
@@ -140,6 +140,7 @@ class TaskStack:
         self.solver = PriorityQP(robot.nv, specs, on_infeasible=on_infeasible)  # type: ignore[arg-type]
         self._bounds_key: tuple | None = None
         self._bounds_args: tuple = ()
+        self._bounds_pack = np.zeros((3, robot.nv))  # the same, (3, n)
         self._tau_box: tuple = (None, None, None, None)  # (tau_max, tau_scale, −hi, hi)
 
     @property
@@ -228,6 +229,7 @@ class TaskStack:
             c = np.ascontiguousarray
             self._bounds_key = (R.q_min, R.q_max, R.v_max, horizon)
             self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float))
+            self._bounds_pack = np.vstack(self._bounds_args)
             return b.lb, b.ub
         T = float(horizon)
         n = self.robot.nv
@@ -268,11 +270,11 @@ class TaskStack:
             box = self._tau_box = (tau_max, lim.tau_scale, -hi, hi)
         return box[3]
 
-    def _limit_inputs(self, q: np.ndarray, v: np.ndarray) -> tuple[tuple[np.ndarray, ...] | None, float,
-                                                                   np.ndarray | None]:
-        """What a compiled step needs to form :meth:`_limit_args` itself: ((q_min, q_max, v_max) or
-        ``None`` without joint limits, the horizon [s], τ_hi or ``None``). The limits are validated
-        by the public function the first time and whenever they change (as :meth:`_joint_bounds`)."""
+    def _limit_inputs(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, float, np.ndarray | None]:
+        """What a compiled step needs to form :meth:`_limit_args` itself: ((3, n) rows q_min, q_max,
+        v_max or ``None`` without joint limits, the horizon [s], τ_hi or ``None``). The limits are
+        validated by the public function the first time and whenever they change (as
+        :meth:`_joint_bounds`)."""
         lim = self.limits
         if lim is None or not lim.joints:
             return None, 0.0, self._tau_hi()
@@ -280,7 +282,7 @@ class TaskStack:
         if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max
                 or old[3] != lim.horizon):
             self._joint_bounds(q, v, lim.horizon)
-        return self._bounds_args, float(lim.horizon), self._tau_hi()
+        return self._bounds_pack, float(lim.horizon), self._tau_hi()
 
     def _solve_stacked(self, st: RobotState, L: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray,
                        offs: np.ndarray, G: np.ndarray, c: np.ndarray, solver: PriorityQP | None = None
@@ -428,7 +430,7 @@ class AHIC(ControllerBase):
         return _CompiledPlan(
             gradient=tuple(gradient), offs=np.array(offs, dtype=np.int64),
             rows=np.array(main.task_rows, dtype=np.int64), kind=_kernels.KIND_CODES[main.kind], keys=keys,
-            Gr=np.zeros((P, n)), params=np.zeros((3, P)), gkind=np.array([k for _, k in gradient], dtype=np.int64),
+            grad=np.zeros((P, n + 3)), gkind=np.array([k for _, k in gradient], dtype=np.int64),
             stateless=all(k == 0 for _, k in gradient))
 
     def _compute_compiled(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray, plan: _CompiledPlan,
@@ -444,7 +446,7 @@ class AHIC(ControllerBase):
             return None
         if main.S is not main._S_src or main.M is not main._M_src:
             main._derive()
-        if main._Mdiag is None:
+        if main._pack is None:  # M not diagonal
             return None
         st = None
         if plan.stateless and main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
@@ -454,31 +456,32 @@ class AHIC(ControllerBase):
             st = self._state(q, v)
             main._init(st)
             x, R, J6, dJ6, H, nle = st.tip_position, st.tip_rotation, st.tip_jacobian, st.tip_jacobian_dot, st.H, st.nle
-        p_d, v_d, a_d = main._traj(t)  # type: ignore[misc]
-        c = np.asarray
-        Gr, prm = plan.Gr, plan.params
+        traj = main._traj
+        if type(traj) is Circle and traj._fast:
+            pva = _circle(float(t), traj._params)  # what traj(t) returns, as rows
+        else:
+            pva = np.array(traj(t), dtype=float)  # type: ignore[misc]
+        grad = plan.grad
+        n = self.robot.nv
         for i, (task, kind) in enumerate(plan.gradient):
-            Gr[i] = task.posture if kind == 0 else task.gradient(st)
-            prm[0, i], prm[1, i], prm[2, i] = task.gain, task.damping, task.weight
+            grad[i, :n] = task.posture if kind == 0 else task.gradient(st)
+            grad[i, n], grad[i, n + 1], grad[i, n + 2] = task.gain, task.damping, task.weight
         box, horizon, hi = stack._limit_inputs(q, v)
         no = solver._no_box
-        q_min, q_max, v_max = (no, no, no) if box is None else box
-        n, m = self.robot.nv, main.m
+        m = main.m
         tau, qdd, err, ferr = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
         gval = np.empty(len(plan.gradient))
         R_d = main._R_d if main._R_d is not None else _EYE3
         theta_d = main._theta_d if main._theta_d is not None else 0.0
-        eps, res = solver._eps_buf, solver._res_buf
         f0 = forces[0] if forces.size else _NO_FORCE
         k0 = time.perf_counter()
         status = _kernels.ahic_step(
             H, nle, J6, dJ6, q, v, x, R,
-            plan.rows, main._T, main._T_eye, plan.kind, c(p_d, float), c(v_d, float), c(a_d, float), R_d,
-            float(theta_d), main._E, main.B, main.K, main._sel, main._free, main._Mdiag, main.desired_force(t),
-            f0, float(main.weight), plan.gkind, Gr, prm[0], prm[1], prm[2], plan.offs,
-            stack.metric == "H", solver._dkind, solver._dthr, solver._dmax, box is not None, q_min, q_max, v_max,
-            horizon, hi is not None, no if hi is None else hi, solver._qp_params(),
-            tau, qdd, err, ferr, gval, eps, res, *solver._svd_cache)
+            plan.rows, plan.kind, main._pack, main._T_eye, pva, R_d, float(theta_d), main.B, main.K,
+            main.desired_force(t), f0, float(main.weight), plan.gkind, grad, plan.offs,
+            stack.metric == "H", solver._damping_pack, box is not None, stack._bounds_pack, horizon,
+            hi is not None, no if hi is None else hi, solver._qp_params(),
+            tau, qdd, err, ferr, gval, solver._eps_buf, solver._res_buf, *solver._svd_cache)
         if status != _kernels.OK:
             return None
         k1 = time.perf_counter()
@@ -491,7 +494,7 @@ class AHIC(ControllerBase):
         self._forces = forces
         # the extras of _step_record for a closed-form solution, from a template
         keys = self._level_keys
-        if len(keys) != len(res):
+        if len(keys) != len(solver._names):
             self._step_record(t, errors, sol, tau, k1 - t0, None)  # makes the level keys
             keys = self._level_keys
         template = self._extras_template

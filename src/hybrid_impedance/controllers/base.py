@@ -15,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from .._validation import all_finite, state_vectors
+from .._validation import finite_vector, state_vectors
 from ..errors import DimensionError, NonFiniteError
 from ..model import RobotModel, RobotState, Workspace
 
@@ -177,7 +177,7 @@ class ControllerBase:
         if not fault:
             try:
                 tau = np.asarray(self._compute(t, qv, vv, forces), dtype=float)
-                if tau.shape != (self.robot.nv,) or not all_finite(tau):
+                if tau.shape != (self.robot.nv,) or not finite_vector(tau):
                     events.append(f"non-finite torque from the law at t = {t:.4f} s: safe mode for this step")
                     tau = None
             except (np.linalg.LinAlgError, NonFiniteError, FloatingPointError) as err:
@@ -191,7 +191,9 @@ class ControllerBase:
         tau = self._limit(t, tau, events)
         self.safe_mode = fault
         last = self._last
-        extras = {} if last is None else dict(last.extras)
+        # this step's own record (fresh from _compute): completed in place; a kept one: copied
+        extras = {} if last is None else last.extras if last is not prev and type(last.extras) is dict else dict(
+            last.extras)
         extras["safe_mode"] = 1.0 if (fault or (events and "safe mode" in " ".join(events))) else 0.0
         if last is None or last is prev:  # no record of this step yet: a new one, from the last
             last = ControlStep(t=t, tau=tau) if last is None else ControlStep(
@@ -213,7 +215,7 @@ class ControllerBase:
             F = np.array(f_meas, dtype=float, ndmin=2)  # a copy; (1, 3) for a (3,) reading
             if F.ndim != 2 or F.shape[1] != 3:
                 F = as_force_array(f_meas).copy()  # planar (2,) readings; wrong shapes raise
-        if self.safety.tare <= 0 and all_finite(F):  # the usual case: valid readings, no tare
+        if self.safety.tare <= 0 and finite_vector(F.reshape(-1)):  # the usual case: valid readings, no tare
             self._valid_forces, self._valid_time = F, t
             if self.safe_mode:
                 events.append(f"force readings valid again at t = {t:.4f} s: leaving safe mode")

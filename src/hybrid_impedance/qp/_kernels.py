@@ -865,9 +865,9 @@ NOT_POSITIVE_DEFINITE = 4
 @njit(cache=True, nogil=True)
 def ahic_step(
     H, nle, J6, dJ6, q, v, x, R,
-    rows, T, T_eye, kind, p_d, v_d, a_d, R_d, theta_d, E, B, K, sel, free, Mdiag, Fd, f0, w_main,
-    gkind, Gr, gain, damp, gw, offs,
-    has_L, dkind, dthr, dmax, has_box, q_min, q_max, v_max, horizon, has_tau, tau_hi, qp,
+    rows, kind, main, T_eye, pva, R_d, theta_d, B, K, Fd, f0, w_main,
+    gkind, grad, offs,
+    has_L, damping, has_box, bounds, horizon, has_tau, tau_hi, qp,
     tau_out, qdd_out, err_out, ferr_out, gval_out, eps_out, res_out, cA, cU, cs, cV, meta,
 ):
     r"""One :class:`~hybrid_impedance.controllers.AHIC` step for the library's own tasks (docs/theory.md §11):
@@ -878,18 +878,20 @@ def ahic_step(
     Args:
         H (n, n) the inertia (its upper triangle is read); nle (n,) C q̇ + g; J6, dJ6 (6, n) the tip Jacobian and its
             derivative (LOCAL_WORLD_ALIGNED); q, v (n,); x (3,), R (3, 3) the tip pose.
-        Main task: ``rows`` (m,) int64 of the 6 tip rows, T (m, m) world → constraint rows
-            (``T_eye``: T = I), ``kind`` (:data:`KIND_CODES`), p_d, v_d, a_d (3,) the desired tip
-            position, velocity, acceleration, R_d (3, 3) or ``theta_d`` the orientation target;
-            E (m, 3), B, K (m, m), sel, free, Mdiag, Fd (m,) as :func:`hybrid_target`; f0 (3,) the
-            measured tip force (its Jᵀ F feed-forward only when finite); w_main: its row weight.
+        Main task: ``rows`` (m,) int64 of the 6 tip rows, ``kind`` (:data:`KIND_CODES`),
+            ``main`` (m, m + 6) = [T | E | sel | free | Mdiag] with T (m, m) world → constraint rows
+            (``T_eye``: T = I) and E, sel, free, Mdiag as :func:`hybrid_target`; ``pva`` (3, 3) the
+            desired tip position, velocity, acceleration; R_d (3, 3) or ``theta_d`` the orientation
+            target; B, K (m, m), Fd (m,) as :func:`hybrid_target`; f0 (3,) the measured tip force (its
+            Jᵀ F feed-forward only when finite); w_main: its row weight.
         Gradient tasks (P of them, in stacking order): ``gkind`` (P,) int64, 0 for a posture
-            (Gr[i] = q_ref, ∇w = q_ref − q, its value −½‖∇w‖² into gval_out[i]) and 1 for a
-            gradient computed by the caller (Gr[i] = ∇w); gain, damp, gw (P,): κ, D₀, weight.
+            (∇w = q_ref − q, its value −½‖∇w‖² into gval_out[i]) and 1 for a gradient computed by
+            the caller; ``grad`` (P, n + 3) = [q_ref or ∇w | κ | D₀ | weight].
         offs (K+1,) int64: the levels' row offsets (main task first, then n rows per gradient task).
-        has_L, dkind, dthr, dmax, qp: as :func:`closed_form_stack` (qp: rank_tol, margin, feas_tol);
-            ``has_box``, q_min, q_max, v_max (n,), ``horizon`` [s]: the box of :func:`joint_bounds`;
-            ``has_tau``, tau_hi (n,): the rows −τ_hi − c ≤ H q̈ ≤ τ_hi − c with c = nle + J_eᵀF_e.
+        has_L, qp: as :func:`closed_form_stack` (qp: rank_tol, margin, feas_tol); ``damping``
+            (3, K) its dkind, dthr, dmax; ``has_box``, ``bounds`` (3, n) = (q_min, q_max, v_max),
+            ``horizon`` [s]: the box of :func:`joint_bounds`; ``has_tau``, tau_hi (n,): the rows
+            −τ_hi − c ≤ H q̈ ≤ τ_hi − c with c = nle + J_eᵀF_e.
         Outputs: tau_out, qdd_out (n,); err_out (m,) X_d − X; ferr_out (m,) F_d − F_e on the force
             axes (NaN on motion axes); gval_out (P,); eps_out, res_out (K,).
         cA, cU, cs, cV, meta: the SVD cache.
@@ -899,6 +901,12 @@ def ahic_step(
     """
     n = v.shape[0]
     m = rows.shape[0]
+    T = main[:, :m]
+    E = main[:, m : m + 3]
+    sel = main[:, m + 3]
+    free = main[:, m + 4]
+    Mdiag = main[:, m + 5]
+    p_d, v_d, a_d = pva[0], pva[1], pva[2]
     H = _symmetrize_upper(H)
     L, ok = _cholesky(H)
     if not ok:
@@ -957,17 +965,20 @@ def ahic_step(
         w[i] = w_main
     r = m
     for t in range(gkind.shape[0]):
+        g = np.empty(n)
         if gkind[t] == 0:
-            g = Gr[t] - q
             val = 0.0
             for j in range(n):
+                g[j] = grad[t, j] - q[j]
                 val += g[j] * g[j]
             gval_out[t] = -0.5 * val
         else:
-            g = Gr[t].copy()
+            for j in range(n):
+                g[j] = grad[t, j]
+        gain, damp, gw = grad[t, n], grad[t, n + 1], grad[t, n + 2]
         xg = _lt_solve(L, _l_solve(L, g))
         for j in range(n):
-            xg[j] = gain[t] * xg[j] - damp[t] * v[j]
+            xg[j] = gain * xg[j] - damp * v[j]
         for i in range(n):
             acc = 0.0
             for k in range(i, n):  # Lᵀ is upper triangular
@@ -976,13 +987,13 @@ def ahic_step(
             for k in range(i):
                 A[r + i, k] = 0.0
             b[r + i] = acc
-            w[r + i] = gw[t]
+            w[r + i] = gw
         r += n
     c = nle + ff
     lb = np.empty(n)
     ub = np.empty(n)
     if has_box:
-        joint_bounds(q, v, q_min, q_max, v_max, horizon, horizon, lb, ub)
+        joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
     if has_tau:
         lo = np.empty(n)
         up = np.empty(n)
@@ -993,7 +1004,11 @@ def ahic_step(
     else:
         lo = up = np.zeros(0)
         G = np.zeros((0, n))
-    st = closed_form_stack(A, b, w, offs, L, has_L, dkind, dthr, dmax, has_box, lb, ub, G, lo, up,
+    K_ = damping.shape[1]
+    dkind = np.empty(K_, dtype=np.int64)
+    for k in range(K_):
+        dkind[k] = int(damping[0, k])
+    st = closed_form_stack(A, b, w, offs, L, has_L, dkind, damping[1], damping[2], has_box, lb, ub, G, lo, up,
                            qp[0], qp[1], qp[2], qdd_out, eps_out, res_out, cA, cU, cs, cV, meta)
     if st != OK:
         return st

@@ -314,6 +314,7 @@ class PriorityQP:
             else:
                 self._dthr[k] = float(d)
         self._names = tuple(names)
+        self._damping_pack = np.vstack([self._dkind.astype(float), self._dthr, self._dmax])  # (3, K), compiled steps
         self._no_rows = np.zeros((0, self._n))
         self._no_vec = np.zeros(0)
         self._no_box = np.zeros(self._n)

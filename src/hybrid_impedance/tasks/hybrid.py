@@ -114,6 +114,9 @@ class HybridTask(Task):
         self._any_force = bool(self._force_axes.any())
         M = self.M
         self._Mdiag = np.diag(M).copy() if np.count_nonzero(M - np.diag(np.diag(M))) == 0 else None
+        # [T | E | sel | free | Mdiag] (m, m + 6): the compiled AHIC step's view of the constant pieces
+        self._pack = None if self._Mdiag is None else np.hstack(
+            [self._T, self._E, self._sel[:, None], self._free[:, None], self._Mdiag[:, None]])
 
     def _row_transform(self, R: np.ndarray) -> np.ndarray:
         """(m, m) rotation of the task rows from world to constraint axes."""
