@@ -28,6 +28,7 @@ from scipy.linalg import lapack
 from .._validation import as_gain, positive
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels
+from ..qp.solver import svd_cache
 from ..subspaces import (
     Metric,
     NullSpaceBasis,
@@ -157,6 +158,7 @@ class AHICSelfMotion(AHIC):
         # one SVD cache for both stacks and the self-motion level: they whiten the same main-task rows
         self._svd_cache = self._vel_solver._svd_cache
         self._acc_solver._svd_cache = self._svd_cache
+        self._svd_cache_J = svd_cache(robot.nv)  # the self-motion level's SVD of J (warm from the last step's)
         self._levels = levels
         # the compiled stages: the whole step ("step") unless a subclass changes the torque model, the
         # law or the damping; both stacks around its Python torque model ("stages") if only that changes
@@ -323,7 +325,7 @@ class AHICSelfMotion(AHIC):
                 A, bv, ba, Dh, w, offs, self._vmax(), vs._dkind, vs._dthr, vs._dmax, J, Jdot, Lm, H_metric,
                 H_metric, prev, self._sm_params, acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub,
                 st.H, st.C, st.g, st.v, K_D, kd, self._ff, fv, fc, self.friction is not None, hi, has_tau, qp,
-                qd_r, qdd_r, tau, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V, *cache)
+                qd_r, qdd_r, tau, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V, *cache, *self._svd_cache_J)
             if status != _kernels.OK:
                 return None
             share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
@@ -339,7 +341,7 @@ class AHICSelfMotion(AHIC):
             status = _kernels.acceleration_stage(
                 qd_r, A, ba, Dh, w, offs, J, Jdot, Lm, H_metric, st.C, H_metric, prev, self._sm_params,
                 acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub, G, c, hi, has_tau, qp, qdd_r, acs._eps_buf,
-                acs._res_buf, V, *cache)
+                acs._res_buf, V, *cache, *self._svd_cache_J)
             if status != _kernels.OK:
                 return None
             tau = None
@@ -393,7 +395,7 @@ class AHICSelfMotion(AHIC):
         H_metric = self.stack.metric == "H"
         ok = _kernels.self_motion_level(J, Jdot, L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
                                         qd_r, prev, _SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY, V, J_N, h_N,
-                                        *self._svd_cache)
+                                        *self._svd_cache, *self._svd_cache_J)
         if not ok:  # pragma: no cover - a non-converged Jacobi sweep
             lev = self._self_motion_level(st, qd_r)
             return lev[0], lev[1]

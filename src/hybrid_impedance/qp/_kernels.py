@@ -524,6 +524,11 @@ def self_motion_level(
     cs,
     cV,
     meta,
+    jA,
+    jU,
+    js,
+    jV,
+    jmeta,
 ):
     r"""The self-motion level :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task (docs/theory.md §6.6).
 
@@ -544,7 +549,8 @@ def self_motion_level(
         Ẇ (``has_Wdot``); qd_r (n,); V_prev (n, r) the previous basis; threshold σ₀,
         lambda_max; tiny as :func:`_svd`. Outputs: V_out (n, r), JN_out (r, n), hN_out (r,).
         cA, cU, cs, cV, meta: the SVD cache of :func:`_svd_cached` (J L⁻ᵀ is the whitened
-        main-task level the stacks of the same step have just decomposed).
+        main-task level the stacks of the same step have just decomposed); jA, jU, js, jV, jmeta:
+        the SVD cache of J itself (the last step's J: the sweeps start from its V).
 
     Returns:
         True, or False if an SVD did not converge or the polar factor is degenerate
@@ -552,7 +558,7 @@ def self_motion_level(
     """
     m, n = J.shape
     r = n - m
-    ok, Uj, sj, Vj = _svd(J, tiny)
+    ok, Uj, sj, Vj = _svd_cached(J, tiny, jA, jU, js, jV, jmeta)
     if not ok:
         return False
     Q = np.ascontiguousarray(Vj[:, m:])
@@ -690,6 +696,7 @@ SELF_MOTION_FAILED = 3
 def acceleration_stage(
     qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_Wdot, V_prev, sm, dkind, dthr, dmax,
     has_box, lb, ub, G, c, tau_hi, has_tau, qp, x_out, eps_out, res_out, V_out, cA, cU, cs, cV, meta,
+    jA, jU, js, jV, jmeta,
 ):
     r"""The acceleration stack of :class:`~hybrid_impedance.controllers.AHICSelfMotion` (docs/theory.md §6.6)
     given q̇_r: the levels' rows with b = b₀ − D_h q̇_r (D_h: the hybrid tasks' J̇ rows, zero
@@ -708,7 +715,7 @@ def acceleration_stage(
         acceleration solver's levels; G (n, n), c (n,), tau_hi (n,): the torque rows
         (``has_tau``); qp (3,): rank_tol, margin, feas_tol of the solver.
         Outputs: x_out (n,) q̈_r, eps_out, res_out (K+1,), V_out (n, r) the new basis.
-        cA, cU, cs, cV, meta: the SVD cache.
+        cA, cU, cs, cV, meta: the SVD cache; jA, jU, js, jV, jmeta: that of J (:func:`self_motion_level`).
 
     Returns:
         :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT` or :data:`SELF_MOTION_FAILED`.
@@ -720,7 +727,7 @@ def acceleration_stage(
     if r > 0:
         Wdot = C + C.T if has_Wdot else C
         if not self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, sm[0], sm[1], sm[2],
-                                 V_out, JN, hN, cA, cU, cs, cV, meta):
+                                 V_out, JN, hN, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta):
             return SELF_MOTION_FAILED
     Af = np.empty((m + r, n))
     bf = np.empty(m + r)
@@ -756,7 +763,7 @@ def acceleration_stage(
 def self_motion_step(
     A, bv, b0, Dh, w, offs, vmax, dkv, dtv, dmv, J, Jdot, L, has_L, has_Wdot, V_prev, sm,
     dka, dta, dma, has_box, lb, ub, H, C, g, v, KD, kd, ff, fv, fc, has_friction, tau_hi, has_tau, qp,
-    qd_out, qdd_out, tau_out, eps_v, res_v, eps_a, res_a, V_out, cA, cU, cs, cV, meta,
+    qd_out, qdd_out, tau_out, eps_v, res_v, eps_a, res_a, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
 ):
     r"""One :class:`~hybrid_impedance.controllers.AHICSelfMotion` step after its task rows (docs/theory.md §6):
     the velocity stack (rows A with b = bv under |q̇_r| ≤ v_max), then with
@@ -794,7 +801,7 @@ def self_motion_step(
         c = c + fric
     st = acceleration_stage(qd_out, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_Wdot, V_prev, sm, dka,
                             dta, dma, has_box, lb, ub, H, c, tau_hi, has_tau, qp, qdd_out, eps_a, res_a, V_out,
-                            cA, cU, cs, cV, meta)
+                            cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
     if st != OK:
         return 2
     tau = _mv(H, qdd_out) + Cq + g
