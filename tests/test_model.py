@@ -250,3 +250,26 @@ def test_nle_with_and_without_C(planar):
     np.testing.assert_allclose(alone.nle, Cv_g, rtol=1e-12, atol=1e-12)
     assert "C" not in alone.__dict__  # the RNEA pass did not need the Coriolis matrix
     np.testing.assert_array_equal(first.nle, Cv_g)
+
+
+def test_tip_terms_equal_the_state_and_make_older_states_stale():
+    """``tip_terms`` (the compiled steps' Pinocchio terms) are the RobotState's, and a state built
+    on the same workspace before them is stale afterwards."""
+    import hybrid_impedance as hi
+    from hybrid_impedance.model.state import Workspace, tip_terms
+
+    R = hi.load_robot("panda")
+    rng = np.random.default_rng(8)
+    q, v = R.neutral() + 0.3 * rng.standard_normal(7), rng.standard_normal(7)
+    st = hi.RobotState(R, q, v)
+    ws = Workspace(R)
+    old = hi.RobotState(R, q, v, workspace=ws)
+    x, Rot, J, dJ, H, nle = tip_terms(R, ws, q, v)
+    np.testing.assert_allclose(x, st.tip_position, atol=1e-15)
+    np.testing.assert_allclose(Rot, st.tip_rotation, atol=1e-15)
+    np.testing.assert_allclose(J, st.tip_jacobian, atol=1e-15)
+    np.testing.assert_allclose(dJ, st.tip_jacobian_dot, atol=1e-15)
+    np.testing.assert_allclose(np.triu(H), np.triu(st.H), atol=1e-14)
+    np.testing.assert_allclose(nle, st.nle, atol=1e-12)
+    with pytest.raises(hi.HybridImpedanceError, match="stale"):
+        old.point(R.tip)  # it would read tip_terms' kinematics

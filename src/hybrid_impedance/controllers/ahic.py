@@ -493,10 +493,7 @@ class AHIC(ControllerBase):
             errors[k_active] = _ONE
         self._forces = forces
         # the extras of _step_record for a closed-form solution, from a template
-        keys = self._level_keys
-        if len(keys) != len(solver._names):
-            self._step_record(t, errors, sol, tau, k1 - t0, None)  # makes the level keys
-            keys = self._level_keys
+        keys = self._level_keys_for(len(solver._names))
         template = self._extras_template
         if template is None or template[0] is not keys:
             ex = {"qp_feasible": 1.0, "qp_best_effort": 0.0, "solve_time": 0.0, "qdd": None, "solution": None}
@@ -511,6 +508,14 @@ class AHIC(ControllerBase):
         self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
 
+    def _level_keys_for(self, K: int) -> list[tuple[str, str, str, str]]:
+        """The extras keys (residual, time, qp, solved) of each of K levels (the same list while K is)."""
+        keys = self._level_keys
+        if len(keys) != K:
+            keys = self._level_keys = [(f"level{k}_residual", f"level{k}_time", f"level{k}_qp", f"level{k}_solved")
+                                       for k in range(K)]
+        return keys
+
     def _step_record(self, t: float, errors: dict[str, np.ndarray], sol: StackSolution, tau: np.ndarray,
                      elapsed: float, fd: np.ndarray) -> ControlStep:
         """The :class:`ControlStep` of one step: the errors, the stack's status per level, q̈."""
@@ -519,11 +524,7 @@ class AHIC(ControllerBase):
             "qdd": sol.x.copy(), "solution": sol,
         }
         cascade = sol.__dict__.get("_cascade")  # a closed-form solution: its levels without building them
-        K = len(cascade[0]) if cascade is not None else len(sol.levels)
-        keys = self._level_keys
-        if len(keys) != K:
-            keys = self._level_keys = [(f"level{k}_residual", f"level{k}_time", f"level{k}_qp", f"level{k}_solved")
-                                       for k in range(K)]
+        keys = self._level_keys_for(len(cascade[0]) if cascade is not None else len(sol.levels))
         if cascade is not None:
             share = cascade[3]
             for (k_res, k_time, k_qp, k_ok), r in zip(keys, cascade[1], strict=True):
