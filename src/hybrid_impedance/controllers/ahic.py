@@ -142,6 +142,7 @@ class TaskStack:
         self._bounds_args: tuple = ()
         self._bounds_pack = np.zeros((3, robot.nv))  # the same, (3, n)
         self._tau_box: tuple = (None, None, None, None)  # (tau_max, tau_scale, −hi, hi)
+        self._inputs: tuple | None = None  # _limit_inputs' last answer and what it was for
 
     @property
     def tasks(self) -> list[Task]:
@@ -275,14 +276,21 @@ class TaskStack:
         v_max or ``None`` without joint limits, the horizon [s], τ_hi or ``None``). The limits are
         validated by the public function the first time and whenever they change (as
         :meth:`_joint_bounds`)."""
-        lim = self.limits
+        lim, R = self.limits, self.robot
+        c = self._inputs
+        if (c is not None and c[0] is lim and c[1] is R.q_min and c[2] is R.q_max and c[3] is R.v_max
+                and c[4] is R.tau_max):
+            return c[5]
         if lim is None or not lim.joints:
-            return None, 0.0, self._tau_hi()
-        R, old = self.robot, self._bounds_key
-        if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max
-                or old[3] != lim.horizon):
-            self._joint_bounds(q, v, lim.horizon)
-        return self._bounds_pack, float(lim.horizon), self._tau_hi()
+            out = (None, 0.0, self._tau_hi())
+        else:
+            old = self._bounds_key
+            if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max
+                    or old[3] != lim.horizon):
+                self._joint_bounds(q, v, lim.horizon)
+            out = (self._bounds_pack, float(lim.horizon), self._tau_hi())
+        self._inputs = (lim, R.q_min, R.q_max, R.v_max, R.tau_max, out)  # Limits is frozen: its identity suffices
+        return out
 
     def _solve_stacked(self, st: RobotState, L: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray,
                        offs: np.ndarray, G: np.ndarray, c: np.ndarray, solver: PriorityQP | None = None

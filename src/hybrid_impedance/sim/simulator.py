@@ -59,9 +59,9 @@ def _euler(v: np.ndarray, a: np.ndarray, dt: float, dq: np.ndarray, out: np.ndar
 
 
 @njit(cache=True, nogil=True)
-def _plane_point(Rf, pos, J, off, has_off, v, N, P, prm, Fi, y):
+def _plane_point(M, J, off, has_off, v, N, P, prm, Fi, y):
     """One contact point against planes only (the hot path of :meth:`Simulator._contact`, compiled):
-    the point x = pos + Rf·off (``has_off``) of a frame at (Rf, pos) with LWA Jacobian J (6, nv),
+    the point x = pos + Rf·off (``has_off``) of a frame at M = [Rf pos; 0 1] (4, 4) with LWA Jacobian J (6, nv),
     planes with outward normals N (S, 3) through points P (S, 3), ``prm`` (S, 3) = (K, D, μ) each.
 
     Fills Fi (3,) with the sum of :func:`~hybrid_impedance.sim.contacts.force_law` over the planes
@@ -73,8 +73,8 @@ def _plane_point(Rf, pos, J, off, has_off, v, N, P, prm, Fi, y):
     r = np.zeros(3)
     for a in range(3):
         if has_off:
-            r[a] = Rf[a, 0] * off[0] + Rf[a, 1] * off[1] + Rf[a, 2] * off[2]
-        x[a] = pos[a] + r[a]
+            r[a] = M[a, 0] * off[0] + M[a, 1] * off[1] + M[a, 2] * off[2]
+        x[a] = M[a, 3] + r[a]
     Jp = np.empty((3, nv))
     xdot = np.zeros(3)
     found = pushes = have = False
@@ -312,7 +312,7 @@ class Simulator:
             pose = pin.updateFramePlacement(model, data, fid)
             J = pin.getFrameJacobian(model, data, fid, _LWA)
             Fi, y = np.empty(3), np.empty(nv)
-            code = _plane_point(pose.rotation, pose.translation, J, off, has_off, v, N, P, prm, Fi, y)
+            code = _plane_point(pose.homogeneous, J, off, has_off, v, N, P, prm, Fi, y)
             if code == 0:
                 continue
             if self._k == 1:
