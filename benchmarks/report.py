@@ -63,6 +63,11 @@ def load(path: str | Path) -> Run:
     return Run(str(path), machine, timer, stats, extra)
 
 
+def _qp_share(fractions) -> str:
+    """The median share of steps that needed ProxQP, as a percentage ("—" when not recorded)."""
+    return f"{100 * _med(fractions):.0f} %" if fractions else "—"
+
+
 def _med(values: Sequence[float]) -> float:
     return float(statistics.median(values)) if values else float("nan")
 
@@ -237,10 +242,11 @@ def render(runs: Sequence[Run], *, markdown: bool = False) -> str:
                          _fmt_us(agg.median("test_exhic_joints", p)), _fmt_us(agg.best("test_exhic_joints", p)),
                          f"{agg.ratio('test_exhic_joints', p, 'test_floor_joints', p):.0f}",
                          _fmt_us(agg.median("test_ahic_joints", p)), _fmt_us(agg.best("test_ahic_joints", p)),
-                         f"{agg.ratio('test_ahic_joints', p, 'test_floor_joints', p):.0f}"])
+                         f"{agg.ratio('test_ahic_joints', p, 'test_floor_joints', p):.0f}",
+                         _qp_share(agg.extra("test_ahic_joints", p, "qp_fraction"))])
         out += ["Scaling with joints (planar nR arm, 0.1 m / 1 kg links; AHIC: 2 levels + limits)"]
         out += _table(["n", "floor median", "ExHIC median", "ExHIC min", "ExHIC ×floor", "AHIC median", "AHIC min",
-                       "AHIC ×floor"], rows, markdown)
+                       "AHIC ×floor", "AHIC steps using ProxQP"], rows, markdown)
         out.append("")
 
     # -- scaling with levels ----------------------------------------------------------------
@@ -256,9 +262,8 @@ def render(runs: Sequence[Run], *, markdown: bool = False) -> str:
             else:
                 per_med = _fmt_us((med - prev[1]) / (lv - prev[0]))
                 per_min = _fmt_us((best - prev[2]) / (lv - prev[0]))
-            fr = agg.extra("test_ahic_levels", p, "qp_fraction")
             rows.append([str(lv), _fmt_us(med), _fmt_us(best), per_med, per_min,
-                         f"{100 * _med(fr):.0f} %" if fr else "—"])
+                         _qp_share(agg.extra("test_ahic_levels", p, "qp_fraction"))])
             prev = (lv, med, best)
         out += ["Scaling with priority levels (AHIC on a planar 15R arm, limits on; medians)"]
         out += _table(["levels", "median", "min", "added per level (median)", "added per level (min)",
