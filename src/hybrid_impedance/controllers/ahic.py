@@ -189,15 +189,17 @@ class TaskStack:
 
     # -- the controllers' hot path (trusted inputs) ---------------------------
 
-    def _rows_fast(self, ctx: TaskContext, L: np.ndarray) -> list[list[tuple[Task, TaskRows | None, TaskKinematics]]]:
-        """:meth:`rows` given the lower Cholesky factor L of H (the gradient tasks' rows are Lᵀ)."""
+    def _rows_fast(self, ctx: TaskContext, L: np.ndarray, targets: bool = True
+                   ) -> list[list[tuple[Task, TaskRows | None, TaskKinematics]]]:
+        """:meth:`rows` given the lower Cholesky factor L of H (the gradient tasks' rows are Lᵀ);
+        ``targets=False``: the library's tasks without their targets (``Task._rows_fast``)."""
         st, t = ctx.state, ctx.t
         out = []
         for g in self.levels:
             level = []
             for task in g:
                 kin = task._kinematics_chol(st, t, L)
-                level.append((task, task._rows_fast(kin, ctx), kin))
+                level.append((task, task._rows_fast(kin, ctx, targets), kin))
             out.append(level)
         return out
 

@@ -251,7 +251,8 @@ class AHICSelfMotion(AHIC):
                 active_names.add(task.name)
                 A = r.A
                 if isinstance(task, GradientTask):
-                    bv = A @ (task.gain * _cho_solve(L, task.gradient(st)))  # q̇₀ = gain · H⁻¹ ∇w
+                    qd0 = kin.extras.get("qd0")  # q̇₀ = gain · H⁻¹ ∇w, from the task's kinematics when given
+                    bv = A @ (task.gain * _cho_solve(L, task.gradient(st)) if qd0 is None else qd0)
                     ba = np.zeros(A.shape[0])  # drift 0
                 else:
                     tgt, zdd_t = self._target_kin(task, kin, t, dt)
@@ -444,7 +445,7 @@ class AHICSelfMotion(AHIC):
         L = cholesky_lower(st.H)
         self._forces = forces
         ctx = _context(t, st, forces)
-        rows = self.stack._rows_fast(ctx, L)
+        rows = self.stack._rows_fast(ctx, L, targets=False)  # the references set their own targets
         self._ff = self._feedforward(rows)
         ref = self.reference(t, st) if self.reference is not None else self._references(ctx, rows, L)
         s = st.v - ref.qd_r

@@ -452,9 +452,9 @@ def hybrid_target(B, K, sel, free, Mdiag, E, v, a, zdot, z, Fd, f, out):
 
 
 @njit(cache=True, nogil=True)
-def posture_step(L, q, posture, v, gain, damping, qdd0):
-    r"""q̈₀ = κ H⁻¹(q_ref − q) − D₀ q̇ into qdd0 (H = L Lᵀ, two triangular solves); returns
-    the value w = −½‖q − q_ref‖² (:class:`~hybrid_impedance.tasks.PostureTask`)."""
+def posture_step(L, q, posture, v, gain, damping, qdd0, qd0):
+    r"""q̈₀ = κ H⁻¹(q_ref − q) − D₀ q̇ into qdd0 and q̇₀ = κ H⁻¹(q_ref − q) into qd0 (H = L Lᵀ, two
+    triangular solves); returns the value w = −½‖q − q_ref‖² (:class:`~hybrid_impedance.tasks.PostureTask`)."""
     n = q.shape[0]
     y = np.empty(n)
     for j in range(n):  # L y = q_ref − q
@@ -465,7 +465,8 @@ def posture_step(L, q, posture, v, gain, damping, qdd0):
     x = _lt_solve(L, y)
     val = 0.0
     for i in range(n):
-        qdd0[i] = gain * x[i] - damping * v[i]
+        qd0[i] = gain * x[i]
+        qdd0[i] = qd0[i] - damping * v[i]
         d = q[i] - posture[i]
         val += d * d
     return -0.5 * val

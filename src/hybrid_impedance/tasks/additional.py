@@ -285,8 +285,9 @@ class GradientTask(Task):
         x, info = _POTRS(L, self.gradient(state), lower=1)
         if info != 0:  # pragma: no cover - L comes from a successful potrf
             raise np.linalg.LinAlgError(f"potrs failed (info {info})")
-        qdd0 = self.gain * x - self.damping * state.v
-        return _kinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})
+        qd0 = self.gain * x
+        return _kinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None,
+                           {"qdd0": qd0 - self.damping * state.v, "qd0": qd0})
 
 
 _POTRS = lapack.dpotrs
@@ -352,6 +353,6 @@ class PostureTask(GradientTask):
                 or self.posture.shape != state.q.shape or state.q.shape != state.v.shape):
             return super()._kinematics_chol(state, t, L)
         n = state.robot.nv
-        qdd0 = np.empty(n)
-        w = _kernels.posture_step(L, state.q, self.posture, state.v, self.gain, self.damping, qdd0)
-        return _kinematics(np.array([w]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0})
+        qdd0, qd0 = np.empty(n), np.empty(n)
+        w = _kernels.posture_step(L, state.q, self.posture, state.v, self.gain, self.damping, qdd0, qd0)
+        return _kinematics(np.array([w]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0, "qd0": qd0})

@@ -187,20 +187,29 @@ class Task:
         gradient tasks use it instead of ``state.H_cho``, the others ignore it."""
         return self.kinematics(state, t)
 
-    def _rows_fast(self, kin: TaskKinematics, ctx: TaskContext) -> TaskRows | None:
-        """:meth:`rows_from` for the controllers: without the shape checks for trusted tasks."""
+    def _rows_fast(self, kin: TaskKinematics, ctx: TaskContext, target: bool = True) -> TaskRows | None:
+        """:meth:`rows_from` for the controllers: without the shape checks for trusted tasks.
+        ``target=False``: a trusted task's rows without its target (``b`` and ``target`` ``None``:
+        for controllers that set their own, as the self-motion ones do)."""
         if type(self) not in Task._trusted_types:
             return self.rows_from(kin, ctx)
         if not self.active(kin, ctx.t):
             return None
+        if not target:
+            m = kin.J.shape[0]
+            return _task_rows(self.name, kin.J, None, self._weights(m), kin, None, self.force(kin, ctx.forces))
         zdd = self.target(kin, ctx.t, ctx.forces)
-        m = zdd.shape[0]
+        return _task_rows(self.name, kin.J, zdd - kin.drift, self._weights(zdd.shape[0]), kin, zdd,
+                          self.force(kin, ctx.forces))
+
+    def _weights(self, m: int) -> np.ndarray:
+        """(m,) row weights, the same read-only array between steps while m and the weight stay."""
         w = self.__dict__.get("_weight_row")
         if w is None or w.shape[0] != m or (m and w[0] != self.weight):
-            w = np.full(m, self.weight)  # shared between steps: read-only
+            w = np.full(m, self.weight)
             w.flags.writeable = False
             self.__dict__["_weight_row"] = w
-        return _task_rows(self.name, kin.J, zdd - kin.drift, w, kin, zdd, self.force(kin, ctx.forces))
+        return w
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r})"
