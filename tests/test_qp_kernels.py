@@ -369,6 +369,15 @@ def _planar_square_case():
     return hi, R, q0, main, [[T.PostureTask(q0)]]
 
 
+def _assert_same_levels(fast, ref):
+    """Two StackSolutions report the same levels: names, statuses, ProxQP use, residuals, damping."""
+    lf, lr = fast.levels, ref.levels
+    assert [(a.name, a.status, a.used_qp) for a in lf] == [(b.name, b.status, b.used_qp) for b in lr]
+    for a, b in zip(lf, lr, strict=True):
+        assert a.residual == pytest.approx(b.residual, rel=1e-6, abs=1e-8)
+        assert a.damping == pytest.approx(b.damping, rel=1e-8, abs=1e-12)
+
+
 _COMPILED_VARIANTS = {
     "default": ("panda", "AHICSelfMotion", {}),
     "K_D=H": ("panda", "AHICSelfMotion", {"K_D": ("H", 5.0)}),
@@ -417,11 +426,7 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
         assert er["velocity_qp"] == float(vel_qp[-1])  # reported, so that benchmarks count it
         for key in ("qd_r", "qdd_r"):
             np.testing.assert_allclose(ef[key], er[key], rtol=1e-8, atol=1e-8 * (1 + np.abs(er[key]).max()))
-        lf, lr = ef["solution"].levels, er["solution"].levels
-        assert [(a.name, a.status, a.used_qp) for a in lf] == [(b.name, b.status, b.used_qp) for b in lr]
-        for a, b in zip(lf, lr, strict=True):
-            assert a.residual == pytest.approx(b.residual, rel=1e-6, abs=1e-8)
-            assert a.damping == pytest.approx(b.damping, rel=1e-8, abs=1e-12)
+        _assert_same_levels(ef["solution"], er["solution"])
         q = q + 0.002 * v
         v = 0.9 * v + 0.05 * rng.standard_normal(n)
     # the reference path ran where ProxQP was needed and, with self-motion (r > 0), at the first step
@@ -502,12 +507,8 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
         ef, er = fast.last.extras, ref.last.extras
         assert ef.keys() == er.keys()
         np.testing.assert_allclose(ef["qdd"], er["qdd"], rtol=1e-9, atol=1e-9 * (1 + np.abs(er["qdd"]).max()))
-        lf, lr = ef["solution"].levels, er["solution"].levels
-        assert [(a.name, a.status, a.used_qp) for a in lf] == [(b.name, b.status, b.used_qp) for b in lr]
-        for a, b in zip(lf, lr, strict=True):
-            assert a.residual == pytest.approx(b.residual, rel=1e-6, abs=1e-8)
-            assert a.damping == pytest.approx(b.damping, rel=1e-8, abs=1e-12)
-        used_qp.append(any(lev.used_qp for lev in lr))
+        _assert_same_levels(ef["solution"], er["solution"])
+        used_qp.append(any(lev.used_qp for lev in er["solution"].levels))
         assert fast.last.errors.keys() == ref.last.errors.keys()
         for key, val in ref.last.errors.items():
             np.testing.assert_allclose(fast.last.errors[key], val, rtol=1e-9, atol=1e-12, equal_nan=True)

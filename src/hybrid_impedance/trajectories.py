@@ -47,6 +47,10 @@ class Trajectory:
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError
 
+    def _pva(self, t: float) -> np.ndarray:
+        """(3, 3) rows p, ṗ, p̈ of ``self(t)`` (the compiled control steps read them so)."""
+        return np.array(self(t), dtype=float)
+
 
 class Constant(Trajectory):
     """Hold a fixed point."""
@@ -139,6 +143,13 @@ class Circle(Trajectory):
         if self._fast:  # compiled, the same operations
             out = _circle(float(t), self._params)
             return out[0], out[1], out[2]
+        return self._python_call(t)
+
+    def _pva(self, t: float) -> np.ndarray:
+        return _circle(float(t), self._params) if self._fast else super()._pva(t)
+
+    def _python_call(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`__call__` in Python (subclasses that change :meth:`_angle` get it)."""
         phi, dphi, ddphi = self._angle(t)
         c, s = math.cos(phi), math.sin(phi)
         rho, rho_dphi, dphi2 = self.radius, self.radius * dphi, dphi * dphi

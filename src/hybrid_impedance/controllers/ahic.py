@@ -36,7 +36,7 @@ from ..tasks import (
     TaskRows,
 )
 from ..tasks.base import _context
-from ..trajectories import Circle, _circle
+from ..trajectories import Trajectory
 from .base import ControllerBase, ControlStep, Safety
 
 #: Logged "active:<task>" flags (shared, read-only 0-d arrays).
@@ -467,10 +467,7 @@ class AHIC(ControllerBase):
             main._init(st)
             x, R, J6, dJ6, H, nle = st.tip_position, st.tip_rotation, st.tip_jacobian, st.tip_jacobian_dot, st.H, st.nle
         traj = main._traj
-        if type(traj) is Circle and traj._fast:
-            pva = _circle(float(t), traj._params)  # what traj(t) returns, as rows
-        else:
-            pva = np.array(traj(t), dtype=float)  # type: ignore[misc]
+        pva = traj._pva(t) if isinstance(traj, Trajectory) else np.array(traj(t), dtype=float)  # rows p, ṗ, p̈
         grad = plan.grad
         n = self.robot.nv
         for i, (task, kind) in enumerate(plan.gradient):

@@ -688,6 +688,21 @@ def hybrid_target_step(
     hybrid_target(B, K, sel, free, Mdiag, E, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)
 
 
+@njit(cache=True, nogil=True)
+def _torque_rows(G, c, tau_hi, has_tau):
+    """(G, l, u) of the torque rows −τ_hi − c ≤ G q̈ ≤ τ_hi − c (``torque_limit_rows``), or empty
+    rows on G's n columns without torque limits."""
+    n = G.shape[1]
+    if not has_tau:
+        return np.zeros((0, n)), np.zeros(0), np.zeros(0)
+    lo = np.empty(n)
+    up = np.empty(n)
+    for i in range(n):
+        lo[i] = -tau_hi[i] - c[i]
+        up[i] = tau_hi[i] - c[i]
+    return G, lo, up
+
+
 #: Status of :func:`acceleration_stage` / :func:`self_motion_step` when the self-motion
 #: level's SVD or polar factor failed (the caller then runs the reference path).
 SELF_MOTION_FAILED = 3
@@ -746,16 +761,7 @@ def acceleration_stage(
     of = np.empty(K + 1, dtype=np.int64)
     of[:K] = offs
     of[K] = m + r
-    if has_tau:
-        lo = np.empty(n)
-        up = np.empty(n)
-        for i in range(n):
-            lo[i] = -tau_hi[i] - c[i]
-            up[i] = tau_hi[i] - c[i]
-        Gm = G
-    else:
-        lo = up = np.zeros(0)
-        Gm = np.zeros((0, n))
+    Gm, lo, up = _torque_rows(G, c, tau_hi, has_tau)
     return closed_form_stack(Af, bf, wf, of, L, has_L, dkind, dthr, dmax, has_box, lb, ub, Gm, lo, up,
                              qp[0], qp[1], qp[2], x_out, eps_out, res_out, cA, cU, cs, cV, meta)
 
@@ -1002,16 +1008,7 @@ def ahic_step(
     ub = np.empty(n)
     if has_box:
         joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
-    if has_tau:
-        lo = np.empty(n)
-        up = np.empty(n)
-        for i in range(n):
-            lo[i] = -tau_hi[i] - c[i]
-            up[i] = tau_hi[i] - c[i]
-        G = H
-    else:
-        lo = up = np.zeros(0)
-        G = np.zeros((0, n))
+    G, lo, up = _torque_rows(H, c, tau_hi, has_tau)
     K_ = damping.shape[1]
     dkind = np.empty(K_, dtype=np.int64)
     for k in range(K_):
