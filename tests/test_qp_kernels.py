@@ -400,7 +400,8 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
     fast = getattr(hi, cls)(R, main, extra, **kw)
     ref = getattr(hi, cls)(R, copy.deepcopy(main), copy.deepcopy(extra), **kw)
     assert fast._compiled == ("stages" if cls == "AdaptiveAHIC" else "step")
-    ref._compiled = None  # every step by the reference path
+    ref._compiled, ref._fused = None, False  # every step by the reference path
+    fast._fused = False  # the stages around the task rows (as for a subclass with its own rows)
     calls, needs_qp, vel_qp = [], [], []
     original = fast._references_reference
     fast._references_reference = lambda *a: calls.append(1) or original(*a)
@@ -551,6 +552,75 @@ def test_compiled_ahic_step_applies_only_to_library_tasks():
     assert ctrl._compiled_plan() is not None and ctrl.main._Mdiag is None  # the plan holds, the step declines
     ctrl.stack.levels.append([Height()])  # a level added later is seen
     assert ctrl._compiled_plan() is None
+
+
+_FUSED_VARIANTS = {
+    "panda": {}, "panda K_D=H": {"K_D": ("H", 5.0)}, "panda friction": {"friction": (0.2, 0.05)},
+    "panda metric=I": {}, "panda no limits": {}, "panda tight torques": {}, "panda manipulability": {},
+    "panda position frame": {}, "planar xytheta": {}, "planar xy frame": {},
+}
+
+
+@pytest.mark.parametrize("variant", sorted(_FUSED_VARIANTS))
+def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypatch):
+    """AHICSelfMotion's whole step in one compiled call (``_kernels.self_motion_task_step``: task rows,
+    integrated target, both stacks, law) gives the reference path's torques, references, level
+    results, errors and extras step after step, and declines exactly where that path leaves the
+    closed form (and on the first step, which has no self-motion basis to align to)."""
+    import copy
+
+    import hybrid_impedance as hi
+    from hybrid_impedance.qp import _kernels as kern
+
+    R, q0, main, levels, kw, F = _ahic_case(variant)
+    kw = {**kw, **_FUSED_VARIANTS[variant]}
+    if variant == "panda tight torques":  # 0.12 leaves the closed form in every step here
+        kw["limits"] = hi.Limits(tau_scale=0.85)
+    fast = hi.AHICSelfMotion(R, main, levels, **kw)
+    ref = hi.AHICSelfMotion(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
+    assert fast._fused
+    ref._fused = False
+    statuses = []
+    original = kern.self_motion_task_step
+    monkeypatch.setattr(kern, "self_motion_task_step", lambda *a: statuses.append(original(*a)) or statuses[-1])
+    rng = np.random.default_rng(5)
+    n = R.nv
+    q, v = q0.copy(), np.zeros(n)
+    used_qp = []
+    for k in range(40):
+        t = 0.002 * k
+        tau_f = fast.compute(t, q, v, F)
+        tau_r = ref.compute(t, q, v, F)
+        ef, er = fast.last.extras, ref.last.extras
+        # the reference path left the closed form (ProxQP, or a level it found infeasible without one)
+        used_qp.append(er["velocity_qp"] == 1.0
+                       or any(lev.used_qp or lev.status != "solved" for lev in er["solution"].levels))
+        # closed-form steps agree to rounding; ProxQP on an infeasible level (both controllers run the
+        # same Python path there) to its iterative accuracy, up to 1e-6 relative here
+        tol = 1e-5 if used_qp[-1] else 1e-9
+        np.testing.assert_allclose(tau_f, tau_r, rtol=tol, atol=tol * (1 + np.abs(tau_r).max()))
+        assert ef.keys() == er.keys()
+        for key in ("qd_r", "qdd_r", "qdd"):
+            np.testing.assert_allclose(ef[key], er[key], rtol=tol, atol=tol * (1 + np.abs(er[key]).max()))
+        assert ef["velocity_qp"] == er["velocity_qp"]
+        if not used_qp[-1]:  # (an infeasible level's ProxQP status may differ from such inputs)
+            _assert_same_levels(ef["solution"], er["solution"])
+        assert fast.last.errors.keys() == ref.last.errors.keys()
+        for key, val in ref.last.errors.items():
+            np.testing.assert_allclose(fast.last.errors[key], val, rtol=tol, atol=1e-12 if tol < 1e-6 else tol,
+                                       equal_nan=True)
+        np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
+        for name, tgt in ref._targets.items():
+            np.testing.assert_allclose(fast._targets[name].z, tgt.z, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(fast._targets[name].zdot, tgt.zdot, rtol=1e-9, atol=1e-12)
+        q = q + 0.002 * v
+        v = 0.9 * v + 0.05 * rng.standard_normal(n)
+    first = int(n > main.m)  # with self-motion the first step has no basis: the reference path, untried
+    assert len(statuses) == 40 - first
+    assert [s != kern.OK for s in statuses] == used_qp[first:]
+    assert 40 - sum(used_qp) >= 5  # the compiled step ran
+    if variant == "panda tight torques":
+        assert sum(used_qp) > 0
 
 
 @pytest.mark.parametrize("sigma, dead_zone", [(0.0, 0.0), (0.5, 0.0), (0.0, 10.0), (0.3, 0.05)])

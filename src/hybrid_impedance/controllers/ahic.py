@@ -22,7 +22,7 @@ from scipy.linalg import lapack
 from .._validation import all_finite, positive
 from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
-from ..model.state import tip_terms
+from ..model.state import tip_dynamics, tip_terms
 from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
 from ..subspaces import Metric
 from ..tasks import (
@@ -454,28 +454,16 @@ class AHIC(ControllerBase):
         solver = stack.solver
         if not (solver.closed_form and solver._use_kernel):
             return None
-        if main.S is not main._S_src or main.M is not main._M_src:
-            main._derive()
-        if main._pack is None:  # M not diagonal
+        terms = self._compiled_terms(q, v, plan, dynamics=False)
+        if terms is None:
             return None
-        st = None
-        if plan.stateless and main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
-                main._theta_d is not None or main.kind != "xytheta"):
-            x, R, J6, dJ6, H, nle = tip_terms(self.robot, self.workspace, q, v)
-        else:
-            st = self._state(q, v)
-            main._init(st)
-            x, R, J6, dJ6, H, nle = st.tip_position, st.tip_rotation, st.tip_jacobian, st.tip_jacobian_dot, st.H, st.nle
+        st, (x, R, J6, dJ6, H, nle) = terms
         traj = main._traj
         pva = traj._pva(t) if isinstance(traj, Trajectory) else np.array(traj(t), dtype=float)  # rows p, ṗ, p̈
-        grad = plan.grad
-        n = self.robot.nv
-        for i, (task, kind) in enumerate(plan.gradient):
-            grad[i, :n] = task.posture if kind == 0 else task.gradient(st)
-            grad[i, n], grad[i, n + 1], grad[i, n + 2] = task.gain, task.damping, task.weight
+        grad = self._gradient_inputs(plan, st)
         box, horizon, hi = stack._limit_inputs(q, v)
         no = solver._no_box
-        m = main.m
+        n, m = self.robot.nv, main.m
         tau, qdd, err, ferr = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
         gval = np.empty(len(plan.gradient))
         R_d = main._R_d if main._R_d is not None else _EYE3
@@ -494,13 +482,51 @@ class AHIC(ControllerBase):
         k1 = time.perf_counter()
         share = (k1 - k0) / len(solver._names)
         sol = solver._closed_form_solution(qdd, share)
+        self._forces = forces
+        errors = self._compiled_errors(plan, st, err, ferr, gval)
+        extras = self._compiled_extras(sol, qdd, share, k1 - t0)
+        self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
+        return tau
+
+    def _compiled_terms(self, q: np.ndarray, v: np.ndarray, plan: _CompiledPlan, dynamics: bool) -> tuple | None:
+        """(state or ``None``, the Pinocchio terms) of a compiled step: (x, R, J, J̇, H, C q̇ + g), or with
+        ``dynamics`` (x, R, J, J̇, H, C, g); ``None`` when the main task's M is not diagonal (the step
+        then declines). Without gradient tasks that read a :class:`RobotState`, and once the main
+        task has its targets, no state is built (:func:`~hybrid_impedance.model.state.tip_terms`)."""
+        main = self.main
+        if main.S is not main._S_src or main.M is not main._M_src:
+            main._derive()
+        if main._pack is None:  # M not diagonal
+            return None
+        if plan.stateless and main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
+                main._theta_d is not None or main.kind != "xytheta"):
+            fn = tip_dynamics if dynamics else tip_terms
+            return None, fn(self.robot, self.workspace, q, v)
+        st = self._state(q, v)
+        main._init(st)
+        tip = (st.tip_position, st.tip_rotation, st.tip_jacobian, st.tip_jacobian_dot, st.H)
+        return st, (*tip, st.C, st.g) if dynamics else (*tip, st.nle)
+
+    def _gradient_inputs(self, plan: _CompiledPlan, st: RobotState | None) -> np.ndarray:
+        """The plan's (P, n + 3) gradient rows [q_ref or ∇w | κ | D₀ | weight] of this step."""
+        grad, n = plan.grad, self.robot.nv
+        for i, (task, kind) in enumerate(plan.gradient):
+            grad[i, :n] = task.posture if kind == 0 else task.gradient(st)
+            grad[i, n], grad[i, n + 1], grad[i, n + 2] = task.gain, task.damping, task.weight
+        return grad
+
+    def _compiled_errors(self, plan: _CompiledPlan, st: RobotState | None, err: np.ndarray, ferr: np.ndarray,
+                         gval: np.ndarray) -> dict[str, np.ndarray]:
+        """The errors of a compiled step: the main task's, then each gradient task's value and flag."""
         errors: dict[str, np.ndarray] = {"main": err, "main_force": ferr}
         for i, ((task, kind), (k_task, k_active)) in enumerate(zip(plan.gradient, plan.keys, strict=True)):
             errors[k_task] = gval[i : i + 1] if kind == 0 else np.array([task.value(st)])
             errors[k_active] = _ONE
-        self._forces = forces
-        # the extras of _step_record for a closed-form solution, from a template
-        keys = self._level_keys_for(len(solver._names))
+        return errors
+
+    def _compiled_extras(self, sol: StackSolution, qdd: np.ndarray, share: float, elapsed: float) -> dict:
+        """The extras of :meth:`_step_record` for a closed-form solution, from a template."""
+        keys = self._level_keys_for(len(sol.__dict__["_cascade"][1]))
         template = self._extras_template
         if template is None or template[0] is not keys:
             ex = {"qp_feasible": 1.0, "qp_best_effort": 0.0, "solve_time": 0.0, "qdd": None, "solution": None}
@@ -508,12 +534,11 @@ class AHIC(ControllerBase):
                 ex[k_qp], ex[k_ok] = 0.0, 1.0
             template = self._extras_template = (keys, ex)
         extras = template[1].copy()
-        extras["solve_time"], extras["qdd"], extras["solution"] = k1 - t0, qdd.copy(), sol
+        extras["solve_time"], extras["qdd"], extras["solution"] = elapsed, qdd.copy(), sol
         for (k_res, k_time, _, _), r in zip(keys, sol.__dict__["_cascade"][1], strict=True):
             extras[k_res] = r
             extras[k_time] = share
-        self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
-        return tau
+        return extras
 
     def _level_keys_for(self, K: int) -> list[tuple[str, str, str, str]]:
         """The extras keys (residual, time, qp, solved) of each of K levels (the same list while K is)."""

@@ -40,7 +40,8 @@ from ..subspaces import (
 )
 from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics
 from ..tasks.base import _context, _kinematics
-from .ahic import AHIC, DEFAULT_LIMITS, Limits, cholesky_lower
+from ..trajectories import Trajectory
+from .ahic import _EYE3, _NO_FORCE, AHIC, DEFAULT_LIMITS, Limits, cholesky_lower
 from .base import ControlStep
 
 __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
@@ -170,6 +171,10 @@ class AHICSelfMotion(AHIC):
             self._compiled = "step"
         else:
             self._compiled = "stages"
+        # the whole step with its task rows in one compiled call (library tasks, _kernels.self_motion_task_step)
+        own = ("_references", "_target_kin", "_step", "_main_rows", "_coordinate_rate", "_references_compiled")
+        self._fused = self._compiled == "step" and all(getattr(cls, k) is getattr(AHICSelfMotion, k) for k in own)
+        self._friction_pack = np.zeros((2, robot.nv))
         self._sm_params = np.array([_SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY])
         self._no_vec, self._no_rows = np.zeros(0), np.zeros((0, robot.nv))
         self._no_gain, self._no_basis = np.zeros((robot.nv, robot.nv)), np.zeros((robot.nv, 0))
@@ -441,6 +446,12 @@ class AHICSelfMotion(AHIC):
         """Torque (nv,) [Nm] (docs/theory.md §6.5)."""
         t0 = time.perf_counter()
         self._t_now = float(t)
+        if self._fused and self.reference is None:
+            plan = self._compiled_plan()
+            if plan is not None:
+                tau = self._compute_fused(t, q, v, forces, plan, t0)
+                if tau is not None:
+                    return tau
         st = self._state(q, v)
         L = cholesky_lower(st.H)
         self._forces = forces
@@ -451,6 +462,83 @@ class AHICSelfMotion(AHIC):
         s = st.v - ref.qd_r
         tau = ref.tau if ref.tau is not None else self._law(st, ref, s)
         self._last = self._step(t, st, rows, ref, s, tau, time.perf_counter() - t0)
+        return tau
+
+    def _compute_fused(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray, plan, t0: float
+                       ) -> np.ndarray | None:
+        """:meth:`_compute` in one compiled call (``_kernels.self_motion_task_step``) for the library's
+        own tasks (:meth:`AHIC._compiled_plan`): the rows, integrated target, both stacks and the law of
+        the reference path, which runs instead (``None`` returned, nothing changed) on the first step
+        after a reset, when the main task's M is not diagonal or a stack needs ProxQP."""
+        vs, acs = self._vel_solver, self._acc_solver
+        main, stack = self.main, self.stack
+        n, m = self.robot.nv, main.m
+        prev = self._V_sm if n > m else self._no_basis
+        if (prev is None or prev.shape != (n, n - m)
+                or not (vs.closed_form and vs._use_kernel and acs.closed_form and acs._use_kernel)):
+            return None
+        terms = self._compiled_terms(q, v, plan, dynamics=True)
+        if terms is None:
+            return None
+        st, (x, R, J6, dJ6, H, C, g) = terms
+        traj = main._traj
+        tgt = self._targets.get(main.name)
+        dt = 0.0 if self._t_prev is None else t - self._t_prev
+        if tgt is None:
+            mode, zt, zdt = 0, np.empty(m), np.empty(m)
+        else:  # new arrays, as the reference path's update makes
+            mode, zt, zdt = (2 if dt > 0 else 1), tgt.z.copy(), tgt.zdot.copy()
+        if isinstance(traj, Trajectory):
+            pva = traj._pva(t)
+            pva_prev = traj._pva(t - dt) if mode == 2 else pva
+        else:
+            pva = np.array(traj(t), dtype=float)
+            pva_prev = np.array(traj(t - dt), dtype=float) if mode == 2 else pva
+        Fd = main.desired_force(t)
+        Fd_prev = main.desired_force(t - dt) if mode == 2 else Fd
+        grad = self._gradient_inputs(plan, st)
+        box, horizon, hi = stack._limit_inputs(q, v)
+        K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
+        fr = self._friction_pack
+        if self.friction is not None:
+            fr[0], fr[1] = self.friction
+        qd_r, qdd_r, tau, V = np.empty(n), np.empty(n), np.empty(n), np.empty((n, n - m))
+        err, ferr, gval = np.empty(m), np.empty(m), np.empty(len(plan.gradient))
+        f0 = forces[0] if forces.size else _NO_FORCE
+        k0 = time.perf_counter()
+        status = _kernels.self_motion_task_step(
+            H, C, g, J6, dJ6, q, v, x, R,
+            plan.rows, plan.kind, main._pack, main._T_eye, pva, pva_prev,
+            main._R_d if main._R_d is not None else _EYE3, float(main._theta_d or 0.0), main.B, main.K, Fd, Fd_prev,
+            f0, float(main.weight), mode, float(dt), self.reference_gain, zt, zdt, plan.gkind, grad, plan.offs,
+            self._vmax(), vs._damping_pack, stack.metric == "H", prev, self._sm_params, acs._damping_pack,
+            box is not None, stack._bounds_pack, horizon, K_D, kd, fr, self.friction is not None,
+            self._no_vec if hi is None else hi, hi is not None, acs._qp_params(),
+            qd_r, qdd_r, tau, err, ferr, gval, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V,
+            *self._svd_cache, *self._svd_cache_J)
+        if status != _kernels.OK:
+            return None
+        k1 = time.perf_counter()
+        self._t_prev = t
+        targets = self._targets
+        if tgt is None:
+            targets[main.name] = TargetState(zt, zdt)
+        elif mode == 2:
+            tgt.z, tgt.zdot = zt, zdt
+        if len(targets) > 1:  # only the main task has a target: the others deactivated
+            for name in [k for k in targets if k != main.name]:
+                del targets[name]
+        if n > m:
+            self._V_sm = V
+        self._forces = forces
+        share = (k1 - k0) / len(acs._names)  # the call split over the reported levels
+        qd_r.flags.writeable = False  # as the solution objects' x
+        sol = acs._closed_form_solution(qdd_r, share)
+        errors = self._compiled_errors(plan, st, err, ferr, gval)
+        errors["s"] = v - qd_r
+        extras = self._compiled_extras(sol, qdd_r, share, time.perf_counter() - t0)
+        extras.update(qd_r=qd_r.copy(), qdd_r=qdd_r.copy(), velocity_qp=0.0)
+        self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
 
     def _damping(self, st: RobotState, s: np.ndarray) -> np.ndarray:

@@ -83,6 +83,18 @@ def skew(r: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
 
 
+def _tip_kinematics(robot: RobotModel, ws: Workspace, q: np.ndarray, v: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Tip position, rotation, Jacobian and its derivative of :func:`tip_terms` (bumps ``ws.generation``)."""
+    model, tip = robot.model, robot.tip_id
+    ws.generation += 1
+    kin = ws.kin
+    pin.computeJointJacobiansTimeVariation(model, kin, q, v)
+    oMf = pin.updateFramePlacement(model, kin, tip)
+    return (oMf.translation, oMf.rotation, pin.getFrameJacobian(model, kin, tip, _LWA),
+            pin.getFrameJacobianTimeVariation(model, kin, tip, _LWA))
+
+
 def tip_terms(robot: RobotModel, ws: Workspace, q: np.ndarray, v: np.ndarray
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What a tip-task step reads of a :class:`RobotState`, without building one (the controllers'
@@ -90,14 +102,16 @@ def tip_terms(robot: RobotModel, ws: Workspace, q: np.ndarray, v: np.ndarray
     Jacobian and its derivative (6, nv, LOCAL_WORLD_ALIGNED), H (nv, nv) with at least its upper
     triangle filled, and C q̇ + g (nv,). The same Pinocchio calls as the state's; the arrays may
     be views of ``ws``'s data, valid until its next use (states built before become stale)."""
-    model, tip = robot.model, robot.tip_id
-    ws.generation += 1
-    kin, dyn = ws.kin, ws.dyn
-    pin.computeJointJacobiansTimeVariation(model, kin, q, v)
-    oMf = pin.updateFramePlacement(model, kin, tip)
-    J = pin.getFrameJacobian(model, kin, tip, _LWA)
-    dJ = pin.getFrameJacobianTimeVariation(model, kin, tip, _LWA)
-    return (oMf.translation, oMf.rotation, J, dJ, pin.crba(model, dyn, q), pin.nonLinearEffects(model, dyn, q, v))
+    model, dyn = robot.model, ws.dyn
+    return (*_tip_kinematics(robot, ws, q, v), pin.crba(model, dyn, q), pin.nonLinearEffects(model, dyn, q, v))
+
+
+def tip_dynamics(robot: RobotModel, ws: Workspace, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, ...]:
+    """:func:`tip_terms` with the Christoffel Coriolis matrix C (nv, nv) and the gravity torque g (nv,)
+    [Nm] in place of C q̇ + g: (x, R, J, J̇, H, C, g), as the state's ``C`` and ``g``."""
+    model, dyn = robot.model, ws.dyn
+    return (*_tip_kinematics(robot, ws, q, v), pin.crba(model, dyn, q), pin.computeCoriolisMatrix(model, dyn, q, v),
+            pin.computeGeneralizedGravity(model, dyn, q))
 
 
 class RobotState:

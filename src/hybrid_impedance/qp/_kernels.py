@@ -877,6 +877,94 @@ NOT_POSITIVE_DEFINITE = 4
 
 
 @njit(cache=True, nogil=True)
+def _main_terms(J6, dJ6, v, x, R, rows, kind, T, T_eye, p_d, R_d, theta_d, err_out):
+    """A :class:`~hybrid_impedance.tasks.HybridTask`'s rows J = T J6[rows] (m, n), their derivative
+    T J̇6[rows] (m, n) and velocity J q̇ (m,); its error X_d − X into err_out (m,) (docs/theory.md §5.1)."""
+    m = rows.shape[0]
+    n = v.shape[0]
+    Jr = np.empty((m, n))
+    Jdr = np.empty((m, n))
+    for i in range(m):
+        Jr[i] = J6[rows[i]]
+        Jdr[i] = dJ6[rows[i]]
+    if T_eye:
+        J, Jd = Jr, Jdr
+    else:
+        J, Jd = _mm(T, Jr), _mm(T, Jdr)
+    if kind == 0:
+        pose_error(p_d, x, R_d, R, T, T_eye, err_out)
+    else:
+        e = np.empty(m)
+        e[0] = p_d[0] - x[0]
+        e[1] = p_d[1] - x[1]
+        if kind == 1:
+            e[2] = p_d[2] - x[2]
+        elif kind == 3:
+            d = theta_d - math.atan2(R[1, 0], R[0, 0])
+            e[2] = math.atan2(math.sin(d), math.cos(d))
+        err_out[:] = e if T_eye else _mv(T, e)
+    return J, Jd, _mv(J, v)
+
+
+@njit(cache=True, nogil=True)
+def _force_terms(sel, E, Fd, f0, J6, ferr_out):
+    """The main task's force error F_d − E f₀ on the force axes (NaN on motion axes) into ferr_out (m,),
+    and its feed-forward J_eᵀ f₀ (n,) (zero when the reading f₀ (3,) is not finite)."""
+    finite = True
+    for k in range(3):
+        if not math.isfinite(f0[k]):
+            finite = False
+    for i in range(sel.shape[0]):
+        if sel[i] == 0.0:
+            fe = 0.0
+            for k in range(3):
+                fe += E[i, k] * f0[k]
+            ferr_out[i] = Fd[i] - fe
+        else:
+            ferr_out[i] = math.nan
+    n = J6.shape[1]
+    ff = np.zeros(n)
+    if finite:
+        for j in range(n):
+            ff[j] = J6[0, j] * f0[0] + J6[1, j] * f0[1] + J6[2, j] * f0[2]
+    return ff
+
+
+@njit(cache=True, nogil=True)
+def _gradient_rows(L, q, v, gkind, grad, damped, r, A, b, w, gval_out):
+    r"""The gradient tasks' rows Lᵀ into A[r:], their targets Lᵀ q̈₀ (``damped``: q̈₀ = κ H⁻¹∇w − D₀ q̇)
+    or Lᵀ q̇₀ (q̇₀ = κ H⁻¹∇w) into b[r:] and weights into w[r:] (docs/theory.md §5.5); ``gkind``,
+    ``grad`` and gval_out as :func:`ahic_step`."""
+    n = v.shape[0]
+    for t in range(gkind.shape[0]):
+        g = np.empty(n)
+        if gkind[t] == 0:
+            val = 0.0
+            for j in range(n):
+                g[j] = grad[t, j] - q[j]
+                val += g[j] * g[j]
+            gval_out[t] = -0.5 * val
+        else:
+            for j in range(n):
+                g[j] = grad[t, j]
+        gain, damp, gw = grad[t, n], grad[t, n + 1], grad[t, n + 2]
+        xg = _lt_solve(L, _l_solve(L, g))
+        for j in range(n):
+            xg[j] = gain * xg[j] - damp * v[j] if damped else gain * xg[j]
+        for i in range(n):
+            acc = 0.0
+            for k in range(i, n):  # Lᵀ is upper triangular
+                A[r + i, k] = L[k, i]
+                acc += L[k, i] * xg[k]
+            for k in range(i):
+                A[r + i, k] = 0.0
+            b[r + i] = acc
+            w[r + i] = gw
+        r += n
+
+
+
+@njit(cache=True, nogil=True)
 def ahic_step(
     H, nle, J6, dJ6, q, v, x, R,
     rows, kind, main, T_eye, pva, R_d, theta_d, B, K, Fd, f0, w_main,
@@ -920,54 +1008,17 @@ def ahic_step(
     sel = main[:, m + 3]
     free = main[:, m + 4]
     Mdiag = main[:, m + 5]
-    p_d, v_d, a_d = pva[0], pva[1], pva[2]
+    v_d, a_d = pva[1], pva[2]
     H = _symmetrize_upper(H)
     L, ok = _cholesky(H)
     if not ok:
         return NOT_POSITIVE_DEFINITE
-    # the main task: rows, drift, velocity, error, CTA
-    d6 = _mv(dJ6, v)
-    Jr = np.empty((m, n))
-    dr = np.empty(m)
-    for i in range(m):
-        Jr[i] = J6[rows[i]]
-        dr[i] = d6[rows[i]]
-    if T_eye:
-        J, drift = Jr, dr
-    else:
-        J, drift = _mm(T, Jr), _mv(T, dr)
-    zdot = _mv(J, v)
-    if kind == 0:
-        pose_error(p_d, x, R_d, R, T, T_eye, err_out)
-    else:
-        e = np.empty(m)
-        e[0] = p_d[0] - x[0]
-        e[1] = p_d[1] - x[1]
-        if kind == 1:
-            e[2] = p_d[2] - x[2]
-        elif kind == 3:
-            d = theta_d - math.atan2(R[1, 0], R[0, 0])
-            e[2] = math.atan2(math.sin(d), math.cos(d))
-        err_out[:] = e if T_eye else _mv(T, e)
+    J, Jd, zdot = _main_terms(J6, dJ6, v, x, R, rows, kind, T, T_eye, pva[0], R_d, theta_d, err_out)
+    drift = _mv(Jd, v)
     z = -err_out
     cta = np.empty(m)
     hybrid_target(B, K, sel, free, Mdiag, E, v_d, a_d, zdot, z, Fd, f0, cta)
-    finite = True
-    for k in range(3):
-        if not math.isfinite(f0[k]):
-            finite = False
-    for i in range(m):
-        if sel[i] == 0.0:
-            fe = 0.0
-            for k in range(3):
-                fe += E[i, k] * f0[k]
-            ferr_out[i] = Fd[i] - fe
-        else:
-            ferr_out[i] = math.nan
-    ff = np.zeros(n)
-    if finite:
-        for j in range(n):
-            ff[j] = J6[0, j] * f0[0] + J6[1, j] * f0[1] + J6[2, j] * f0[2]
+    ff = _force_terms(sel, E, Fd, f0, J6, ferr_out)
     # the stacked rows
     M = offs[offs.shape[0] - 1]
     A = np.empty((M, n))
@@ -977,32 +1028,7 @@ def ahic_step(
         A[i] = J[i]
         b[i] = cta[i] - drift[i]
         w[i] = w_main
-    r = m
-    for t in range(gkind.shape[0]):
-        g = np.empty(n)
-        if gkind[t] == 0:
-            val = 0.0
-            for j in range(n):
-                g[j] = grad[t, j] - q[j]
-                val += g[j] * g[j]
-            gval_out[t] = -0.5 * val
-        else:
-            for j in range(n):
-                g[j] = grad[t, j]
-        gain, damp, gw = grad[t, n], grad[t, n + 1], grad[t, n + 2]
-        xg = _lt_solve(L, _l_solve(L, g))
-        for j in range(n):
-            xg[j] = gain * xg[j] - damp * v[j]
-        for i in range(n):
-            acc = 0.0
-            for k in range(i, n):  # Lᵀ is upper triangular
-                A[r + i, k] = L[k, i]
-                acc += L[k, i] * xg[k]
-            for k in range(i):
-                A[r + i, k] = 0.0
-            b[r + i] = acc
-            w[r + i] = gw
-        r += n
+    _gradient_rows(L, q, v, gkind, grad, True, m, A, b, w, gval_out)
     c = nle + ff
     lb = np.empty(n)
     ub = np.empty(n)
@@ -1019,3 +1045,111 @@ def ahic_step(
         return st
     tau_out[:] = _mv(H, qdd_out) + nle + ff
     return OK
+
+
+@njit(cache=True, nogil=True)
+def _self_motion_rows(
+    H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main,
+    mode, dt, lam, zt, zdt, gkind, grad, offs, err_out, ferr_out, gval_out,
+):
+    r"""The task rows of :class:`~hybrid_impedance.controllers.AHICSelfMotion` for the library's own tasks
+    (docs/theory.md §6.2–§6.3, §11): the main task's rows A = J, velocity targets
+    Ż_r − (ż − J q̇) with Ż_r = ż_t − Λ(z − z_t), acceleration targets Z̈_r = z̈_t − Λ(ż − ż_t) and
+    derivative rows D_h = J̇ (its drift is taken at q̇_r), after the integrated target (z_t, ż_t)
+    (in place) is started (``mode`` 0: from the measured z, ż), held (1) or advanced one period
+    dt (2: :func:`hybrid_target_step`; pva_prev, Fd_prev: the desired motion and force at t − dt);
+    then the gradient tasks' rows Lᵀ with targets Lᵀ q̇₀ (acceleration target 0).
+
+    Other arguments as :func:`ahic_step`. Returns (ok, H symmetrised, L, A, bv, ba, D_h, w, J, J̇,
+    J_eᵀ f₀); ok is False when H is not positive definite.
+    """
+    n = v.shape[0]
+    m = rows.shape[0]
+    E = main[:, m : m + 3]
+    sel = main[:, m + 3]
+    free = main[:, m + 4]
+    Mdiag = main[:, m + 5]
+    H = _symmetrize_upper(H)
+    L, ok = _cholesky(H)
+    M = offs[offs.shape[0] - 1]
+    A = np.zeros((M, n))
+    bv = np.zeros(M)
+    ba = np.zeros(M)
+    Dh = np.zeros((M, n))
+    w = np.empty(M)
+    J, Jd, zdot = _main_terms(J6, dJ6, v, x, R, rows, kind, main[:, :m], T_eye, pva[0], R_d, theta_d, err_out)
+    ff = _force_terms(sel, E, Fd, f0, J6, ferr_out)
+    if not ok:
+        return False, H, L, A, bv, ba, Dh, w, J, Jd, ff
+    zdd = np.empty(m)
+    if mode == 0:
+        for i in range(m):
+            zt[i] = -err_out[i]
+            zdt[i] = zdot[i]
+    if mode == 2:
+        hybrid_target_step(B, K, sel, free, Mdiag, E, pva_prev[1], pva_prev[2], Fd_prev, pva[1], pva[2], Fd, f0, dt,
+                           zt, zdt, zdd)
+    else:
+        hybrid_target(B, K, sel, free, Mdiag, E, pva[1], pva[2], zdt, zt, Fd, f0, zdd)
+    Jv = _mv(J, v)
+    for i in range(m):
+        A[i] = J[i]
+        Dh[i] = Jd[i]
+        bv[i] = zdt[i] - lam * (-err_out[i] - zt[i]) - (zdot[i] - Jv[i])
+        ba[i] = zdd[i] - lam * (zdot[i] - zdt[i])
+        w[i] = w_main
+    _gradient_rows(L, q, v, gkind, grad, False, m, A, bv, w, gval_out)
+    return True, H, L, A, bv, ba, Dh, w, J, Jd, ff
+
+
+@njit(cache=True, nogil=True)
+def self_motion_task_step(
+    H, C, g, J6, dJ6, q, v, x, R,
+    rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main, mode, dt, lam, zt, zdt,
+    gkind, grad, offs,
+    vmax, damp_v, has_L, V_prev, sm, damp_a, has_box, bounds, horizon, KD, kd, friction, has_friction,
+    tau_hi, has_tau, qp,
+    qd_out, qdd_out, tau_out, err_out, ferr_out, gval_out, eps_v, res_v, eps_a, res_a, V_out,
+    cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
+):
+    r"""One :class:`~hybrid_impedance.controllers.AHICSelfMotion` step for the library's own tasks
+    (docs/theory.md §6, §11): the rows of :func:`_self_motion_rows`, then :func:`self_motion_step`.
+
+    Args:
+        H (n, n) (its upper triangle is read), C (n, n) the Christoffel Coriolis matrix, g (n,);
+            J6, dJ6, q, v, x, R as :func:`ahic_step`.
+        Main task and gradient tasks: as :func:`ahic_step`, with the integrated target (zt, zdt)
+            (m,) in place, ``mode``, dt [s], pva_prev, Fd_prev as :func:`_self_motion_rows`, and
+            ``lam`` the reference gain Λ [1/s].
+        vmax (n,): the velocity stack's box; damp_v (3, K), damp_a (3, K+1): the damping (kind,
+            threshold, maximum) of the velocity and acceleration stacks' levels; has_box, bounds,
+            horizon: the joint box as :func:`ahic_step`; friction (2, n): viscous and Coulomb
+            coefficients (``has_friction``). Others as :func:`self_motion_step`.
+        Outputs: qd_out, qdd_out, tau_out (n,); err_out, ferr_out (m,), gval_out (P,) as
+            :func:`ahic_step`; eps_v, res_v (K,), eps_a, res_a (K+1,); V_out (n, r).
+
+    Returns:
+        :data:`OK`, 1 or 2 (a stack declined, as :func:`self_motion_step`) or
+        :data:`NOT_POSITIVE_DEFINITE`.
+    """
+    ok, H, L, A, bv, ba, Dh, w, J, Jd, ff = _self_motion_rows(
+        H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0,
+        w_main, mode, dt, lam, zt, zdt, gkind, grad, offs, err_out, ferr_out, gval_out)
+    if not ok:
+        return NOT_POSITIVE_DEFINITE
+    n = v.shape[0]
+    lb = np.empty(n)
+    ub = np.empty(n)
+    if has_box:
+        joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
+    dkv = np.empty(damp_v.shape[1], dtype=np.int64)
+    for k in range(dkv.shape[0]):
+        dkv[k] = int(damp_v[0, k])
+    dka = np.empty(damp_a.shape[1], dtype=np.int64)
+    for k in range(dka.shape[0]):
+        dka[k] = int(damp_a[0, k])
+    return self_motion_step(
+        A, bv, ba, Dh, w, offs, vmax, dkv, damp_v[1], damp_v[2], J, Jd, L, has_L, has_L, V_prev, sm,
+        dka, damp_a[1], damp_a[2], has_box, lb, ub, H, C, g, v, KD, kd, ff, friction[0], friction[1], has_friction,
+        tau_hi, has_tau, qp, qd_out, qdd_out, tau_out, eps_v, res_v, eps_a, res_a, V_out,
+        cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
