@@ -558,6 +558,8 @@ _FUSED_VARIANTS = {
     "panda": {}, "panda K_D=H": {"K_D": ("H", 5.0)}, "panda friction": {"friction": (0.2, 0.05)},
     "panda metric=I": {}, "panda no limits": {}, "panda tight torques": {}, "panda manipulability": {},
     "panda position frame": {}, "planar xytheta": {}, "planar xy frame": {},
+    "adaptive panda": {"friction": True, "gamma": 5.0}, "adaptive panda K_D=H": {"K_D": ("H", 5.0)},
+    "adaptive planar xytheta": {},
 }
 
 
@@ -572,17 +574,34 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
     import hybrid_impedance as hi
     from hybrid_impedance.qp import _kernels as kern
 
-    R, q0, main, levels, kw, F = _ahic_case(variant)
+    adaptive = variant.startswith("adaptive ")
+    R, q0, main, levels, kw, F = _ahic_case(variant.removeprefix("adaptive "))
     kw = {**kw, **_FUSED_VARIANTS[variant]}
     if variant == "panda tight torques":  # 0.12 leaves the closed form in every step here
         kw["limits"] = hi.Limits(tau_scale=0.85)
-    fast = hi.AHICSelfMotion(R, main, levels, **kw)
-    ref = hi.AHICSelfMotion(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
-    assert fast._fused
+    cls = hi.AdaptiveAHIC if adaptive else hi.AHICSelfMotion
+    fast = cls(R, main, levels, **kw)
+    ref = cls(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
+    assert fast._fused and fast._compiled == ("stages" if adaptive else "step")
     ref._fused = False
     statuses = []
-    original = kern.self_motion_task_step
-    monkeypatch.setattr(kern, "self_motion_task_step", lambda *a: statuses.append(original(*a)) or statuses[-1])
+    name = "self_motion_task_front" if adaptive else "self_motion_task_step"  # (front: then the stage's status)
+    original = getattr(kern, name)
+    stage = kern.acceleration_stage
+
+    def counted(*a):
+        out = original(*a)
+        statuses.append(out if not adaptive else out[0] if out[0] != kern.OK else None)
+        return out
+
+    def counted_stage(*a):
+        out = stage(*a)
+        if statuses and statuses[-1] is None:
+            statuses[-1] = out
+        return out
+
+    monkeypatch.setattr(kern, name, counted)
+    monkeypatch.setattr(kern, "acceleration_stage", counted_stage)
     rng = np.random.default_rng(5)
     n = R.nv
     q, v = q0.copy(), np.zeros(n)
@@ -610,9 +629,12 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
             np.testing.assert_allclose(fast.last.errors[key], val, rtol=tol, atol=1e-12 if tol < 1e-6 else tol,
                                        equal_nan=True)
         np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
-        for name, tgt in ref._targets.items():
-            np.testing.assert_allclose(fast._targets[name].z, tgt.z, rtol=1e-9, atol=1e-12)
-            np.testing.assert_allclose(fast._targets[name].zdot, tgt.zdot, rtol=1e-9, atol=1e-12)
+        for key, tgt in ref._targets.items():
+            np.testing.assert_allclose(fast._targets[key].z, tgt.z, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(fast._targets[key].zdot, tgt.zdot, rtol=1e-9, atol=1e-12)
+        if adaptive:
+            np.testing.assert_allclose(fast.estimates, ref.estimates, rtol=tol, atol=1e-12)
+            np.testing.assert_array_equal(ef["a_hat"], fast.estimates)
         q = q + 0.002 * v
         v = 0.9 * v + 0.05 * rng.standard_normal(n)
     first = int(n > main.m)  # with self-motion the first step has no basis: the reference path, untried

@@ -22,7 +22,6 @@ from .._validation import as_gain, positive
 from ..model import RobotModel, RobotState
 from ..qp import _kernels
 from ..subspaces._kernels import symmetrize_upper
-from .base import ControlStep
 from .self_motion import AHICSelfMotion, References
 
 __all__ = ["AdaptiveAHIC", "project_consistent"]
@@ -231,8 +230,6 @@ class AdaptiveAHIC(AHICSelfMotion):
         new[:nb] = project_consistent(new[:nb])
         self.estimates = new
 
-    def _step(self, t, st, rows, ref, s, tau, elapsed) -> ControlStep:
-        base = super()._step(t, st, rows, ref, s, tau, elapsed)  # a fresh step: extend its extras in place
-        base.extras["a_hat"] = self.estimates.copy()
-        base.extras["masses"] = self.estimates[: self.a0.size : 10].copy()
-        return base
+    def _extend_extras(self, extras: dict) -> None:
+        extras["a_hat"] = self.estimates.copy()
+        extras["masses"] = self.estimates[: self.a0.size : 10].copy()

@@ -488,17 +488,18 @@ class AHIC(ControllerBase):
         self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
 
-    def _compiled_terms(self, q: np.ndarray, v: np.ndarray, plan: _CompiledPlan, dynamics: bool) -> tuple | None:
+    def _compiled_terms(self, q: np.ndarray, v: np.ndarray, plan: _CompiledPlan, dynamics: bool,
+                        state: bool = False) -> tuple | None:
         """(state or ``None``, the Pinocchio terms) of a compiled step: (x, R, J, J̇, H, C q̇ + g), or with
         ``dynamics`` (x, R, J, J̇, H, C, g); ``None`` when the main task's M is not diagonal (the step
-        then declines). Without gradient tasks that read a :class:`RobotState`, and once the main
-        task has its targets, no state is built (:func:`~hybrid_impedance.model.state.tip_terms`)."""
+        then declines). Unless ``state``, without gradient tasks that read a :class:`RobotState` and
+        once the main task has its targets, no state is built (:func:`~hybrid_impedance.model.state.tip_terms`)."""
         main = self.main
         if main.S is not main._S_src or main.M is not main._M_src:
             main._derive()
         if main._pack is None:  # M not diagonal
             return None
-        if plan.stateless and main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
+        if not state and plan.stateless and main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
                 main._theta_d is not None or main.kind != "xytheta"):
             fn = tip_dynamics if dynamics else tip_terms
             return None, fn(self.robot, self.workspace, q, v)

@@ -171,9 +171,10 @@ class AHICSelfMotion(AHIC):
             self._compiled = "step"
         else:
             self._compiled = "stages"
-        # the whole step with its task rows in one compiled call (library tasks, _kernels.self_motion_task_step)
+        # the task rows compiled too (library tasks): in the whole step (_kernels.self_motion_task_step), or
+        # with the velocity stack before a torque model from Python (_kernels.self_motion_task_front)
         own = ("_references", "_target_kin", "_step", "_main_rows", "_coordinate_rate", "_references_compiled")
-        self._fused = self._compiled == "step" and all(getattr(cls, k) is getattr(AHICSelfMotion, k) for k in own)
+        self._fused = self._compiled is not None and all(getattr(cls, k) is getattr(AHICSelfMotion, k) for k in own)
         self._friction_pack = np.zeros((2, robot.nv))
         self._sm_params = np.array([_SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY])
         self._no_vec, self._no_rows = np.zeros(0), np.zeros((0, robot.nv))
@@ -477,7 +478,7 @@ class AHICSelfMotion(AHIC):
         if (prev is None or prev.shape != (n, n - m)
                 or not (vs.closed_form and vs._use_kernel and acs.closed_form and acs._use_kernel)):
             return None
-        terms = self._compiled_terms(q, v, plan, dynamics=True)
+        terms = self._compiled_terms(q, v, plan, dynamics=True, state=self._compiled != "step")
         if terms is None:
             return None
         st, (x, R, J6, dJ6, H, C, g) = terms
@@ -505,17 +506,31 @@ class AHICSelfMotion(AHIC):
         qd_r, qdd_r, tau, V = np.empty(n), np.empty(n), np.empty(n), np.empty((n, n - m))
         err, ferr, gval = np.empty(m), np.empty(m), np.empty(len(plan.gradient))
         f0 = forces[0] if forces.size else _NO_FORCE
-        k0 = time.perf_counter()
-        status = _kernels.self_motion_task_step(
-            H, C, g, J6, dJ6, q, v, x, R,
-            plan.rows, plan.kind, main._pack, main._T_eye, pva, pva_prev,
+        rows_args = (
+            H, J6, dJ6, q, v, x, R, plan.rows, plan.kind, main._pack, main._T_eye, pva, pva_prev,
             main._R_d if main._R_d is not None else _EYE3, float(main._theta_d or 0.0), main.B, main.K, Fd, Fd_prev,
             f0, float(main.weight), mode, float(dt), self.reference_gain, zt, zdt, plan.gkind, grad, plan.offs,
-            self._vmax(), vs._damping_pack, stack.metric == "H", prev, self._sm_params, acs._damping_pack,
-            box is not None, stack._bounds_pack, horizon, K_D, kd, fr, self.friction is not None,
-            self._no_vec if hi is None else hi, hi is not None, acs._qp_params(),
-            qd_r, qdd_r, tau, err, ferr, gval, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V,
-            *self._svd_cache, *self._svd_cache_J)
+            self._vmax(), vs._damping_pack, stack.metric == "H")
+        tau_hi, has_tau = (self._no_vec, False) if hi is None else (hi, True)
+        k0 = time.perf_counter()
+        if self._compiled == "step":
+            status = _kernels.self_motion_task_step(
+                *rows_args[:1], C, g, *rows_args[1:], prev, self._sm_params, acs._damping_pack,
+                box is not None, stack._bounds_pack, horizon, K_D, kd, fr, self.friction is not None,
+                tau_hi, has_tau, acs._qp_params(), qd_r, qdd_r, tau, err, ferr, gval, vs._eps_buf, vs._res_buf,
+                acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
+        else:  # a torque model of its own (AdaptiveAHIC): G, c from Python between the stages
+            qp = acs._qp_params()
+            status, _, L, A, ba, Dh, w, J, Jd, ff, lb, ub = _kernels.self_motion_task_front(
+                *rows_args, box is not None, stack._bounds_pack, horizon, qp, qd_r, err, ferr, gval,
+                vs._eps_buf, vs._res_buf, *self._svd_cache)
+            if status == _kernels.OK:
+                self._forces, self._ff = forces, ff
+                G, c = self._torque_affine(st, qd_r)
+                status = _kernels.acceleration_stage(
+                    qd_r, A, ba, Dh, w, plan.offs, J, Jd, L, rows_args[-1], C, rows_args[-1], prev, self._sm_params,
+                    acs._dkind, acs._dthr, acs._dmax, box is not None, lb, ub, G, c, tau_hi, has_tau, qp, qdd_r,
+                    acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
         if status != _kernels.OK:
             return None
         k1 = time.perf_counter()
@@ -534,12 +549,19 @@ class AHICSelfMotion(AHIC):
         share = (k1 - k0) / len(acs._names)  # the call split over the reported levels
         qd_r.flags.writeable = False  # as the solution objects' x
         sol = acs._closed_form_solution(qdd_r, share)
+        s_ = v - qd_r
+        if self._compiled != "step":
+            tau = self._law(st, References(qd_r=qd_r, qdd_r=qdd_r, acceleration=sol), s_)
         errors = self._compiled_errors(plan, st, err, ferr, gval)
-        errors["s"] = v - qd_r
+        errors["s"] = s_
         extras = self._compiled_extras(sol, qdd_r, share, time.perf_counter() - t0)
         extras.update(qd_r=qd_r.copy(), qdd_r=qdd_r.copy(), velocity_qp=0.0)
+        self._extend_extras(extras)
         self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
+
+    def _extend_extras(self, extras: dict) -> None:
+        """Add a subclass's own entries to a step's extras (in place; none here)."""
 
     def _damping(self, st: RobotState, s: np.ndarray) -> np.ndarray:
         """K_D s [N·m]."""
@@ -562,5 +584,6 @@ class AHICSelfMotion(AHIC):
                            velocity_qp=float(vel is not None and "_cascade" not in vel.__dict__  # closed form: no QP
                                              and any(lev.used_qp for lev in vel.levels)))
         base.errors["s"] = s.copy()
+        self._extend_extras(base.extras)
         return base
 

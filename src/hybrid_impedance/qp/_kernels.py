@@ -787,18 +787,30 @@ def self_motion_step(
         (nothing valid), 2 when the acceleration stage declined (q̇_r valid).
     """
     n = v.shape[0]
-    no_rows = np.zeros((0, n))
-    no_vec = np.zeros(0)
     lo = np.empty(n)
     for i in range(n):
         lo[i] = -vmax[i]
-    st = closed_form_stack(A, bv, w, offs, L, has_L, dkv, dtv, dmv, True, lo, vmax, no_rows, no_vec, no_vec,
-                           qp[0], qp[1], qp[2], qd_out, eps_v, res_v, cA, cU, cs, cV, meta)
+    st = closed_form_stack(A, bv, w, offs, L, has_L, dkv, dtv, dmv, True, lo, vmax, np.zeros((0, n)), np.zeros(0),
+                           np.zeros(0), qp[0], qp[1], qp[2], qd_out, eps_v, res_v, cA, cU, cs, cV, meta)
     if st != OK:
         return 1
-    s = v - qd_out
+    return _self_motion_law(A, b0, Dh, w, offs, J, Jdot, L, has_L, has_Wdot, V_prev, sm, dka, dta, dma, has_box,
+                            lb, ub, H, C, g, v, KD, kd, ff, fv, fc, has_friction, tau_hi, has_tau, qp,
+                            qd_out, qdd_out, tau_out, eps_a, res_a, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
+
+
+@njit(cache=True, nogil=True)
+def _self_motion_law(
+    A, b0, Dh, w, offs, J, Jdot, L, has_L, has_Wdot, V_prev, sm, dka, dta, dma, has_box, lb, ub, H, C, g, v, KD, kd,
+    ff, fv, fc, has_friction, tau_hi, has_tau, qp, qd_r, qdd_out, tau_out, eps_a, res_a, V_out,
+    cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
+):
+    """:func:`self_motion_step` after the velocity stack (q̇_r given): the acceleration stage with
+    G = H and its c, then the law. Returns :data:`OK` or 2 (the acceleration stage declined)."""
+    n = v.shape[0]
+    s = v - qd_r
     damp = kd * _mv(H, s) if kd > 0.0 else _mv(KD, s)
-    Cq = _mv(C, qd_out)
+    Cq = _mv(C, qd_r)
     fric = np.zeros(n)
     if has_friction:
         for i in range(n):
@@ -806,7 +818,7 @@ def self_motion_step(
     c = Cq + g - damp + ff
     if has_friction:
         c = c + fric
-    st = acceleration_stage(qd_out, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_Wdot, V_prev, sm, dka,
+    st = acceleration_stage(qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_Wdot, V_prev, sm, dka,
                             dta, dma, has_box, lb, ub, H, c, tau_hi, has_tau, qp, qdd_out, eps_a, res_a, V_out,
                             cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
     if st != OK:
@@ -874,6 +886,15 @@ KIND_CODES = {"pose": 0, "position": 1, "xy": 2, "xytheta": 3}
 
 #: Status of :func:`ahic_step` when H is not positive definite (the reference path then raises).
 NOT_POSITIVE_DEFINITE = 4
+
+
+@njit(cache=True, nogil=True)
+def _damping_kinds(damping):
+    """The (K,) int64 damping kinds of a solver's (3, K) damping pack (kind, threshold, maximum)."""
+    out = np.empty(damping.shape[1], dtype=np.int64)
+    for k in range(out.shape[0]):
+        out[k] = int(damping[0, k])
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -1035,12 +1056,8 @@ def ahic_step(
     if has_box:
         joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
     G, lo, up = _torque_rows(H, c, tau_hi, has_tau)
-    K_ = damping.shape[1]
-    dkind = np.empty(K_, dtype=np.int64)
-    for k in range(K_):
-        dkind[k] = int(damping[0, k])
-    st = closed_form_stack(A, b, w, offs, L, has_L, dkind, damping[1], damping[2], has_box, lb, ub, G, lo, up,
-                           qp[0], qp[1], qp[2], qdd_out, eps_out, res_out, cA, cU, cs, cV, meta)
+    st = closed_form_stack(A, b, w, offs, L, has_L, _damping_kinds(damping), damping[1], damping[2], has_box, lb, ub,
+                           G, lo, up, qp[0], qp[1], qp[2], qdd_out, eps_out, res_out, cA, cU, cs, cV, meta)
     if st != OK:
         return st
     tau_out[:] = _mv(H, qdd_out) + nle + ff
@@ -1103,6 +1120,39 @@ def _self_motion_rows(
 
 
 @njit(cache=True, nogil=True)
+def self_motion_task_front(
+    H, J6, dJ6, q, v, x, R,
+    rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main, mode, dt, lam, zt, zdt,
+    gkind, grad, offs, vmax, damp_v, has_L, has_box, bounds, horizon, qp,
+    qd_out, err_out, ferr_out, gval_out, eps_v, res_v, cA, cU, cs, cV, meta,
+):
+    r""":func:`self_motion_task_step` up to q̇_r, for a torque model computed between the stages (as
+    :class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s): the task rows and the velocity stack.
+
+    Returns (status, H symmetrised, L, A, ba, D_h, w, J, J̇, J_eᵀ f₀, lb, ub): the acceleration stage's inputs
+    (:func:`acceleration_stage`, with the joint box lb ≤ q̈ ≤ ub); status :data:`OK`, 1 (the
+    velocity stack declined) or :data:`NOT_POSITIVE_DEFINITE`.
+    """
+    ok, H, L, A, bv, ba, Dh, w, J, Jd, ff = _self_motion_rows(
+        H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0,
+        w_main, mode, dt, lam, zt, zdt, gkind, grad, offs, err_out, ferr_out, gval_out)
+    n = v.shape[0]
+    lb = np.empty(n)
+    ub = np.empty(n)
+    if not ok:
+        return NOT_POSITIVE_DEFINITE, H, L, A, ba, Dh, w, J, Jd, ff, lb, ub
+    if has_box:
+        joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
+    dkv = _damping_kinds(damp_v)
+    lo = np.empty(n)
+    for i in range(n):
+        lo[i] = -vmax[i]
+    st = closed_form_stack(A, bv, w, offs, L, has_L, dkv, damp_v[1], damp_v[2], True, lo, vmax, np.zeros((0, n)),
+                           np.zeros(0), np.zeros(0), qp[0], qp[1], qp[2], qd_out, eps_v, res_v, cA, cU, cs, cV, meta)
+    return (OK if st == OK else 1), H, L, A, ba, Dh, w, J, Jd, ff, lb, ub
+
+
+@njit(cache=True, nogil=True)
 def self_motion_task_step(
     H, C, g, J6, dJ6, q, v, x, R,
     rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main, mode, dt, lam, zt, zdt,
@@ -1132,24 +1182,14 @@ def self_motion_task_step(
         :data:`OK`, 1 or 2 (a stack declined, as :func:`self_motion_step`) or
         :data:`NOT_POSITIVE_DEFINITE`.
     """
-    ok, H, L, A, bv, ba, Dh, w, J, Jd, ff = _self_motion_rows(
-        H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0,
-        w_main, mode, dt, lam, zt, zdt, gkind, grad, offs, err_out, ferr_out, gval_out)
-    if not ok:
-        return NOT_POSITIVE_DEFINITE
-    n = v.shape[0]
-    lb = np.empty(n)
-    ub = np.empty(n)
-    if has_box:
-        joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
-    dkv = np.empty(damp_v.shape[1], dtype=np.int64)
-    for k in range(dkv.shape[0]):
-        dkv[k] = int(damp_v[0, k])
-    dka = np.empty(damp_a.shape[1], dtype=np.int64)
-    for k in range(dka.shape[0]):
-        dka[k] = int(damp_a[0, k])
-    return self_motion_step(
-        A, bv, ba, Dh, w, offs, vmax, dkv, damp_v[1], damp_v[2], J, Jd, L, has_L, has_L, V_prev, sm,
-        dka, damp_a[1], damp_a[2], has_box, lb, ub, H, C, g, v, KD, kd, ff, friction[0], friction[1], has_friction,
-        tau_hi, has_tau, qp, qd_out, qdd_out, tau_out, eps_v, res_v, eps_a, res_a, V_out,
-        cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
+    st, H, L, A, ba, Dh, w, J, Jd, ff, lb, ub = self_motion_task_front(
+        H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main,
+        mode, dt, lam, zt, zdt, gkind, grad, offs, vmax, damp_v, has_L, has_box, bounds, horizon, qp,
+        qd_out, err_out, ferr_out, gval_out, eps_v, res_v, cA, cU, cs, cV, meta)
+    if st != OK:
+        return st
+    dka = _damping_kinds(damp_a)
+    return _self_motion_law(A, ba, Dh, w, offs, J, Jd, L, has_L, has_L, V_prev, sm, dka, damp_a[1], damp_a[2],
+                            has_box, lb, ub, H, C, g, v, KD, kd, ff, friction[0], friction[1],
+                            has_friction, tau_hi, has_tau, qp, qd_out, qdd_out, tau_out, eps_a, res_a, V_out,
+                            cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
