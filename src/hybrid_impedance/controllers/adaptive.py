@@ -40,22 +40,8 @@ def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
     nb = out.size // 10
     ok = np.empty(nb, dtype=np.bool_)
     _kernels.pseudo_inertia_above(out, float(eps), ok)  # the bodies clearly inside the set stay as they are
-    _project_bodies(out, ok, eps)
+    _kernels.project_bodies(out, ok, float(eps))
     return out
-
-
-def _project_bodies(out: np.ndarray, ok: np.ndarray, eps: float) -> None:
-    """Project, in place, the bodies of ``out`` whose ``ok`` flag is False (:func:`project_consistent`)."""
-    if ok.all():
-        return
-    for b in np.flatnonzero(~ok).tolist():
-        seg = out[10 * b : 10 * b + 10]
-        Jm = pin.PseudoInertia.FromDynamicParameters(seg).toMatrix()
-        w, U = np.linalg.eigh(0.5 * (Jm + Jm.T))
-        if w.min() >= eps:
-            continue
-        Jc = (U * np.maximum(w, eps)) @ U.T
-        out[10 * b : 10 * b + 10] = pin.PseudoInertia.FromMatrix(Jc).toDynamicParameters()
 
 
 #: The pseudo-inertia floor of the projection [kg·m²] (``project_consistent``'s default).
@@ -109,6 +95,10 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._pol: tuple | None = None
         self._ok_buf = np.empty(self.a0.size // 10, dtype=np.bool_)
         self._gamma_src: np.ndarray | None = None
+        self._S_buf = np.empty((robot.nv, self.a0.size))  # Y_SL(q̇_r, 0) of the compiled step
+        cls = type(self)
+        self._own_model = all(getattr(cls, k) is getattr(AdaptiveAHIC, k) for k in (
+            "_torque_affine", "_law", "_adapt", "_damping", "_friction", "_polarisation", "_hat", "regressor"))
         self.reset()
 
     def reset(self) -> None:
@@ -200,18 +190,14 @@ class AdaptiveAHIC(AHICSelfMotion):
         t = self._t_now
         dt = 0.0 if self._t_adapt is None else max(t - self._t_adapt, 0.0)
         self._t_adapt = t
-        if self.Gamma is not self._gamma_src:  # Γ diagonal: Γ x = diag(Γ) * x exactly
-            G = self.Gamma
-            self._gamma_src = G
-            self._gamma_diag = np.diag(G).copy() if np.count_nonzero(G - np.diag(np.diag(G))) == 0 else None
-        gd = self._gamma_diag
+        gd = self._gamma_diagonal()
         nb = self.a0.size
         if gd is not None and Y.flags.c_contiguous:
             new = np.empty(self._a0_full.size)
             if not _kernels.adapt_estimates(self.estimates, Y, s, gd, float(self.sigma), self._a0_full, float(dt),
                                             float(self.dead_zone), nb // 10, _EPS_CONSISTENT, new, self._ok_buf):
                 return  # never let one bad step poison the estimates
-            _project_bodies(new, self._ok_buf, _EPS_CONSISTENT)
+            _kernels.project_bodies(new[:nb], self._ok_buf, _EPS_CONSISTENT)
             self.estimates = new
             return
 
@@ -229,6 +215,58 @@ class AdaptiveAHIC(AHICSelfMotion):
             return
         new[:nb] = project_consistent(new[:nb])
         self.estimates = new
+
+    def _gamma_diagonal(self) -> np.ndarray | None:
+        """diag(Γ) (p,) when Γ is diagonal (Γ x = diag(Γ) * x exactly), else ``None``."""
+        if self.Gamma is not self._gamma_src:
+            G = self.Gamma
+            self._gamma_src = G
+            self._gamma_diag = np.diag(G).copy() if np.count_nonzero(G - np.diag(np.diag(G))) == 0 else None
+        return self._gamma_diag
+
+    # -- the compiled step (docs/theory.md §11) -------------------------------
+
+    def _fused_needs_state(self) -> bool:
+        # the own torque model and law take arrays; a subclass's, or a full Γ, take the RobotState route
+        return not (self._own_model and self._gamma_diagonal() is not None)
+
+    def _fused_stage(self, st, q, v, C, qd_r, front, stage):
+        """:meth:`_torque_affine` and the acceleration stage in one compiled call (``_kernels.adaptive_stage``):
+        G = H(â) by CRBA, c from S = Y_SL(q̇_r, 0) (two regressors, kept for :meth:`_fused_law`), τ."""
+        if st is not None:
+            return super()._fused_stage(st, q, v, C, qd_r, front, stage)
+        acs = self._acc_solver
+        _, H, L, A, ba, Dh, w, J, Jd, ff, lb, ub = front
+        offs, has_L, prev, has_box, tau_hi, has_tau, qp, qdd_r, V = stage
+        model, data = self._hat()
+        H_hat = pin.crba(model, data, q)
+        reg = pin.computeJointTorqueRegressor
+        zero = self._zero
+        Y4 = reg(self._model_g4, self._data_g4, q, v + qd_r, zero)
+        Y0 = reg(self._model_g0, self._data_g0, q, v - qd_r, zero)
+        K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
+        S, tau = self._S_buf, np.empty(self.robot.nv)
+        status = _kernels.adaptive_stage(
+            qd_r, A, ba, Dh, w, offs, J, Jd, L, has_L, C, prev, self._sm_params, acs._damping_pack, has_box, lb, ub,
+            H_hat, Y4, Y0, self.estimates, v, H, K_D, kd, ff, self.estimate_friction, tau_hi, has_tau, qp,
+            S, qdd_r, tau, acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
+        return status, tau
+
+    def _fused_law(self, st, q, v, qd_r, qdd_r, sol, s, tau):
+        """The adaptation after :meth:`_fused_stage` (``_kernels.adaptive_update``: :meth:`_adapt` with
+        Y = Y_0(0, q̈_r) + S and the friction columns, then the projection); τ as that stage gave it."""
+        if st is not None:
+            return super()._fused_law(st, q, v, qd_r, qdd_r, sol, s, tau)
+        t = self._t_now
+        dt = 0.0 if self._t_adapt is None else max(t - self._t_adapt, 0.0)
+        self._t_adapt = t
+        Yq = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, q, self._zero, qdd_r)
+        new = np.empty(self._a0_full.size)
+        if _kernels.adaptive_update(self.estimates, Yq, self._S_buf, v, s, self._gamma_diag, float(self.sigma),
+                                    self._a0_full, float(dt), float(self.dead_zone), self.estimate_friction,
+                                    _EPS_CONSISTENT, new, self._ok_buf):
+            self.estimates = new  # (never let one bad step poison the estimates)
+        return tau
 
     def _extend_extras(self, extras: dict) -> None:
         extras["a_hat"] = self.estimates.copy()

@@ -478,7 +478,7 @@ class AHICSelfMotion(AHIC):
         if (prev is None or prev.shape != (n, n - m)
                 or not (vs.closed_form and vs._use_kernel and acs.closed_form and acs._use_kernel)):
             return None
-        terms = self._compiled_terms(q, v, plan, dynamics=True, state=self._compiled != "step")
+        terms = self._compiled_terms(q, v, plan, dynamics=True, state=self._fused_needs_state())
         if terms is None:
             return None
         st, (x, R, J6, dJ6, H, C, g) = terms
@@ -519,18 +519,16 @@ class AHICSelfMotion(AHIC):
                 box is not None, stack._bounds_pack, horizon, K_D, kd, fr, self.friction is not None,
                 tau_hi, has_tau, acs._qp_params(), qd_r, qdd_r, tau, err, ferr, gval, vs._eps_buf, vs._res_buf,
                 acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
-        else:  # a torque model of its own (AdaptiveAHIC): G, c from Python between the stages
+        else:  # a torque model of its own (AdaptiveAHIC): from Python between the stages
             qp = acs._qp_params()
-            status, _, L, A, ba, Dh, w, J, Jd, ff, lb, ub = _kernels.self_motion_task_front(
+            front = _kernels.self_motion_task_front(
                 *rows_args, box is not None, stack._bounds_pack, horizon, qp, qd_r, err, ferr, gval,
                 vs._eps_buf, vs._res_buf, *self._svd_cache)
+            status = front[0]
             if status == _kernels.OK:
-                self._forces, self._ff = forces, ff
-                G, c = self._torque_affine(st, qd_r)
-                status = _kernels.acceleration_stage(
-                    qd_r, A, ba, Dh, w, plan.offs, J, Jd, L, rows_args[-1], C, rows_args[-1], prev, self._sm_params,
-                    acs._dkind, acs._dthr, acs._dmax, box is not None, lb, ub, G, c, tau_hi, has_tau, qp, qdd_r,
-                    acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
+                self._forces = forces
+                status, tau = self._fused_stage(st, q, v, C, qd_r, front, (
+                    plan.offs, rows_args[-1], prev, box is not None, tau_hi, has_tau, qp, qdd_r, V))
         if status != _kernels.OK:
             return None
         k1 = time.perf_counter()
@@ -551,7 +549,7 @@ class AHICSelfMotion(AHIC):
         sol = acs._closed_form_solution(qdd_r, share)
         s_ = v - qd_r
         if self._compiled != "step":
-            tau = self._law(st, References(qd_r=qd_r, qdd_r=qdd_r, acceleration=sol), s_)
+            tau = self._fused_law(st, q, v, qd_r, qdd_r, sol, s_, tau)
         errors = self._compiled_errors(plan, st, err, ferr, gval)
         errors["s"] = s_
         extras = self._compiled_extras(sol, qdd_r, share, time.perf_counter() - t0)
@@ -559,6 +557,35 @@ class AHICSelfMotion(AHIC):
         self._extend_extras(extras)
         self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
+
+    def _fused_stage(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, C: np.ndarray, qd_r: np.ndarray,
+                     front: tuple, stage: tuple) -> tuple[int, np.ndarray | None]:
+        """The acceleration stage of :meth:`_compute_fused` after ``_kernels.self_motion_task_front``
+        (``front``: its answer) for a torque model of the controller's own: (G, c) of
+        :meth:`_torque_affine` (``st`` a :class:`RobotState`), the stack by
+        ``_kernels.acceleration_stage``. ``stage``: (offs, has_L, previous basis, has_box, τ_hi,
+        has_tau, qp parameters, q̈_r out, basis out). Returns (status, τ or ``None``: by :meth:`_fused_law`)."""
+        acs = self._acc_solver
+        _, _, L, A, ba, Dh, w, J, Jd, ff, lb, ub = front
+        offs, has_L, prev, has_box, tau_hi, has_tau, qp, qdd_r, V = stage
+        self._ff = ff
+        G, c = self._torque_affine(st, qd_r)
+        status = _kernels.acceleration_stage(
+            qd_r, A, ba, Dh, w, offs, J, Jd, L, has_L, C, has_L, prev, self._sm_params, acs._dkind, acs._dthr,
+            acs._dmax, has_box, lb, ub, G, c, tau_hi, has_tau, qp, qdd_r, acs._eps_buf, acs._res_buf, V,
+            *self._svd_cache, *self._svd_cache_J)
+        return status, None
+
+    def _fused_law(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, qd_r: np.ndarray, qdd_r: np.ndarray,
+                   sol: StackSolution, s: np.ndarray, tau: np.ndarray | None) -> np.ndarray:
+        """The torque of a step by :meth:`_fused_stage` once it is taken (``tau`` when that gave one)."""
+        if tau is not None:
+            return tau
+        return self._law(st, References(qd_r=qd_r, qdd_r=qdd_r, acceleration=sol), s)
+
+    def _fused_needs_state(self) -> bool:
+        """Whether :meth:`_fused_stage` reads a :class:`RobotState` (the whole compiled step does not)."""
+        return self._compiled != "step"
 
     def _extend_extras(self, extras: dict) -> None:
         """Add a subclass's own entries to a step's extras (in place; none here)."""
