@@ -75,6 +75,37 @@ def test_physical_consistency_projection():
     assert fixed[0] > 0
 
 
+def _projection_by_pinocchio(pi, eps):
+    """The projection of docs/theory.md §7.4 through pinocchio's PseudoInertia conversions (reference)."""
+    import pinocchio as pin
+
+    out = pi.copy()
+    for b in range(out.size // 10):
+        Jm = pin.PseudoInertia.FromDynamicParameters(out[10 * b : 10 * b + 10]).toMatrix()
+        w, U = np.linalg.eigh(0.5 * (Jm + Jm.T))
+        if w.min() >= eps:
+            continue
+        out[10 * b : 10 * b + 10] = pin.PseudoInertia.FromMatrix((U * np.maximum(w, eps)) @ U.T).toDynamicParameters()
+    return out
+
+
+@pytest.mark.parametrize("eps", [1e-8, 1e-3])
+def test_compiled_projection_equals_pinocchio_conversions(eps):
+    """project_consistent (compiled: eigenvalues of each body's 4×4 pseudo-inertia clipped) equals the
+    same projection through pinocchio.PseudoInertia, for bodies inside, near and outside the set."""
+    rng = np.random.default_rng(17)
+    pi = hi.load_robot("panda").dynamic_parameters()
+    moved = 0
+    for trial in range(60):
+        scale = (0.0, 0.02, 0.3, 3.0)[trial % 4]
+        x = pi * (1.0 + scale * rng.standard_normal(pi.size)) + 0.01 * scale * rng.standard_normal(pi.size)
+        want = _projection_by_pinocchio(x, eps)
+        got = hi.controllers.project_consistent(x, eps=eps)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+        moved += int(not np.array_equal(want, x))
+    assert moved >= 20  # the projection acted in many trials
+
+
 def test_self_motion_scenario_meets_every_criterion():
     res = hi.scenarios.run("ahic_self_motion", progress=False)
     assert res.passed, res.summary()
