@@ -499,8 +499,9 @@ class AHIC(ControllerBase):
             main._derive()
         if main._pack is None:  # M not diagonal
             return None
-        if not state and plan.stateless and main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
-                main._theta_d is not None or main.kind != "xytheta"):
+        targets_set = main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
+            main._theta_d is not None or main.kind != "xytheta")
+        if not state and plan.stateless and targets_set:
             fn = tip_dynamics if dynamics else tip_terms
             return None, fn(self.robot, self.workspace, q, v)
         st = self._state(q, v)

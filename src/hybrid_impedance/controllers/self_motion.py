@@ -603,8 +603,9 @@ class AHICSelfMotion(AHIC):
     def _step(self, t, st, rows, ref: References, s, tau, elapsed) -> ControlStep:
         sol = ref.acceleration or ref.velocity
         if sol is None:  # joint-space reference: no stack
-            return ControlStep(t=t, tau=tau, errors={"s": s.copy()},
-                               extras={"qd_r": ref.qd_r.copy(), "qdd_r": ref.qdd_r.copy(), "solve_time": elapsed})
+            extras = {"qd_r": ref.qd_r.copy(), "qdd_r": ref.qdd_r.copy(), "solve_time": elapsed}
+            self._extend_extras(extras)
+            return ControlStep(t=t, tau=tau, errors={"s": s.copy()}, extras=extras)
         base = self._diagnostics(t, st, rows, sol, tau, elapsed)  # a fresh step: extend its dicts in place
         vel = ref.velocity
         base.extras.update(qd_r=ref.qd_r.copy(), qdd_r=ref.qdd_r.copy(),
