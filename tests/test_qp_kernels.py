@@ -717,3 +717,30 @@ def test_closed_form_solution_levels_are_made_on_first_read():
     back = pickle.loads(pickle.dumps(sol))
     assert back.levels == sol.levels and np.array_equal(back.x, sol.x)
     assert "levels=(LevelResult(name='a'" in repr(sol)
+
+
+def test_priority_qp_reset_forgets_the_warm_starts():
+    """After ``reset()`` a solver answers exactly as a new one: the first level's SVD no longer starts
+    from the last step's (closed-form problems, where the answer is deterministic bit for bit)."""
+    from hybrid_impedance.qp import LevelSpec, PriorityQP
+
+    rng = np.random.default_rng(8)
+    specs = [LevelSpec("a", damping="auto"), "b"]
+    A0 = rng.standard_normal((4, 7))
+
+    def levels():
+        return [(A0 + 0.01 * rng.standard_normal((4, 7)), rng.standard_normal(4)), (np.eye(7), rng.standard_normal(7))]
+
+    used = PriorityQP(7, specs)
+    for _ in range(5):
+        used.solve(levels())
+    probe = levels()
+    warm = used.solve(probe)
+    used.reset()
+    again = used.solve(probe)
+    new = PriorityQP(7, specs).solve(probe)
+    assert all(lev.status == "solved" and not lev.used_qp for lev in new.levels)
+    np.testing.assert_array_equal(again.x, new.x)
+    # the warm-started answer is the same up to rounding, but not bit for bit: the reset is what makes it so
+    np.testing.assert_allclose(warm.x, new.x, rtol=1e-8, atol=1e-10)
+    assert not np.array_equal(warm.x, new.x)

@@ -384,3 +384,36 @@ def test_callback_may_keep_the_state(planar):
     for name in hi.sim.log._ARRAYS[:-1]:
         np.testing.assert_array_equal(getattr(plain, name), getattr(log, name))
     assert np.abs(log.v).max() > 0.0
+
+
+@pytest.mark.parametrize("callback", [False, True])
+def test_flat_joint_update_equals_pinocchio_integrate(callback):
+    """Revolute joints: q⁺ = q + Δt·v⁺ in the compiled Euler step gives the states of
+    ``pinocchio.integrate`` bit for bit (also with a callback, which gets fresh arrays)."""
+    sc = hi.scenarios.build("panda_wipe", duration=0.2)
+    logs, seen = [], []
+    for flat in (True, False):
+        sim = sc.simulator()
+        assert sim._flat_q
+        sim._flat_q = flat
+        kept = []
+        cb = (lambda t, q, v, kept=kept: kept.append(q)) if callback else None
+        logs.append(sim.run(sc.controller, sc.q0, sc.v0, duration=0.2, progress=False, callback=cb))
+        seen.append(kept)
+    np.testing.assert_array_equal(logs[0].q, logs[1].q)
+    np.testing.assert_array_equal(logs[0].v, logs[1].v)
+    np.testing.assert_array_equal(logs[0].force_true, logs[1].force_true)
+    if callback:  # every q the callback kept is its own array, as the log's row
+        np.testing.assert_array_equal(np.array(seen[0]), logs[0].q)
+        assert len({id(q) for q in seen[0]}) == len(seen[0])
+
+
+@pytest.mark.parametrize("controller", ["ahic", "ahic_self_motion", "adaptive", "exhic"])
+def test_a_reset_controller_repeats_its_run_exactly(controller):
+    """``reset()`` (which ``Simulator.run`` calls) forgets the warm starts too: the same controller
+    run twice gives the same log bit for bit."""
+    sc = hi.scenarios.build("panda_wipe", duration=0.1, controller=controller)
+    a = sc.simulator().run(sc.controller, sc.q0, sc.v0, duration=0.1, progress=False)
+    b = sc.simulator().run(sc.controller, sc.q0, sc.v0, duration=0.1, progress=False)
+    np.testing.assert_array_equal(a.tau, b.tau)
+    np.testing.assert_array_equal(a.q, b.q)

@@ -360,6 +360,7 @@ class AHIC(ControllerBase):
     def reset(self) -> None:
         super().reset()
         self.stack.reset()
+        self.stack.solver.reset()  # no warm start from the last run: a reset controller repeats it exactly
 
     def _feedforward(self, rows) -> np.ndarray:
         """Σ Jᵀ F over the tasks that measure a contact force (J_eᵀ F_e + J_cᵀ F_ze)."""

@@ -183,6 +183,9 @@ class AHICSelfMotion(AHIC):
 
     def reset(self) -> None:
         super().reset()
+        for solver in (self._vel_solver, self._acc_solver):  # (their SVD cache is shared)
+            solver.reset()
+        self._svd_cache_J[4][:] = 0
         self._targets: dict[str, TargetState] = {}
         self._t_prev: float | None = None
         self._null.reset()

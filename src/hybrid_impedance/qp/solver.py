@@ -329,6 +329,12 @@ class PriorityQP:
         """Number of decision variables."""
         return self._n
 
+    def reset(self) -> None:
+        """Forget every warm start (the cached SVD of the first level and ProxQP's objects with their
+        last solutions): the next :meth:`solve` computes exactly what a new solver's first one would."""
+        self._svd_cache[4][:] = 0
+        self._cache._slots.clear()
+
     @property
     def levels(self) -> tuple[LevelSpec, ...]:
         """The level settings, highest priority first."""

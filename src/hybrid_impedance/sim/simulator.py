@@ -59,6 +59,22 @@ def _euler(v: np.ndarray, a: np.ndarray, dt: float, dq: np.ndarray, out: np.ndar
 
 
 @njit(cache=True, nogil=True)
+def _euler_flat(v: np.ndarray, a: np.ndarray, dt: float, q: np.ndarray, v_out: np.ndarray, q_out: np.ndarray) -> None:
+    """:func:`_euler` and ``pinocchio.integrate`` for joints whose configuration is a vector space
+    (``_FLAT_JOINTS``: q⁺ = q + Δt·v⁺): v_out = v + Δt·a, q_out = q + Δt·v_out, in the same roundings
+    (the outputs may be the inputs)."""
+    for i in range(v.shape[0]):
+        w = v[i] + dt * a[i]
+        v_out[i] = w
+        q_out[i] = q[i] + dt * w
+
+
+#: Joints whose ``pinocchio.integrate`` is q + v (1-dof revolute and prismatic joints, bounded).
+_FLAT_JOINTS = frozenset(f"JointModel{k}" for k in (
+    "RX", "RY", "RZ", "PX", "PY", "PZ", "RevoluteUnaligned", "PrismaticUnaligned"))
+
+
+@njit(cache=True, nogil=True)
 def _plane_point(M, J, off, has_off, v, N, P, prm, Fi, y):
     """One contact point against planes only (the hot path of :meth:`Simulator._contact`, compiled):
     the point x = pos + Rf·off (``has_off``) of a frame at M = [Rf pos; 0 1] (4, 4) with LWA Jacobian J (6, nv),
@@ -207,8 +223,11 @@ class Simulator:
         self.last_log: Log | None = None
         self._plan_for: list[Surface] | None = None  # the surfaces ``_plan`` was made for
         self._plan: list = []
-        self._planes: list | None = None  # the plan of the planes-only path (None: general)
+        self._planes: Callable | None = None  # the planes-only path, a function of v (None: general)
         self._model, self._k, self._nv = robot.model, len(self.contact_points), robot.nv
+        model = robot.model
+        #: q⁺ = q + Δt·v⁺ in one compiled call (else ``pinocchio.integrate``)
+        self._flat_q = all(model.joints[i].shortname() in _FLAT_JOINTS for i in range(1, model.njoints))
 
     # -- stability --------------------------------------------------------
 
@@ -304,26 +323,43 @@ class Simulator:
             out.append((i, fid, off if has_off else np.zeros(3), has_off, N, P, prm))
         return out
 
-    def _contact_planes(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """:meth:`_contact` against planes only (:meth:`_plane_plan`), the joint Jacobians current."""
-        model, data, nv = self._model, self.data, self._nv
-        F = JtF = None
-        for i, fid, off, has_off, N, P, prm in self._planes:  # type: ignore[union-attr]
-            pose = pin.updateFramePlacement(model, data, fid)
-            J = pin.getFrameJacobian(model, data, fid, _LWA)
-            Fi, y = np.empty(3), np.empty(nv)
-            code = _plane_point(pose.homogeneous, J, off, has_off, v, N, P, prm, Fi, y)
-            if code == 0:
-                continue
-            if self._k == 1:
-                F = Fi.reshape(1, 3)
-            else:
-                if F is None:
-                    F = np.zeros((self._k, 3))
-                F[i] = Fi
-            if code == 2:
-                JtF = y if JtF is None else JtF + y
-        return (np.zeros((self._k, 3)) if F is None else F), JtF
+    def _contact_planes(self, planes: list[tuple]) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]:
+        """:meth:`_contact` against planes only (the points of :meth:`_plane_plan`) as a function of v,
+        the joint Jacobians current: one compiled call per point (:func:`_plane_point`)."""
+        model, data, nv, k = self._model, self.data, self._nv, self._k
+        placement, jacobian, point, empty = pin.updateFramePlacement, pin.getFrameJacobian, _plane_point, np.empty
+        if k == 1 and len(planes) == 1:  # the usual case: the tip
+            ((_, fid, off, has_off, N, P, prm),) = planes
+
+            def tip(v: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+                Fi, y = empty(3), empty(nv)
+                code = point(placement(model, data, fid).homogeneous, jacobian(model, data, fid, _LWA), off, has_off,
+                             v, N, P, prm, Fi, y)
+                if code == 0:
+                    return np.zeros((1, 3)), None
+                return Fi.reshape(1, 3), (y if code == 2 else None)
+
+            return tip
+
+        def points(v: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+            F = JtF = None
+            for i, fid, off, has_off, N, P, prm in planes:
+                Fi, y = empty(3), empty(nv)
+                code = point(placement(model, data, fid).homogeneous, jacobian(model, data, fid, _LWA), off, has_off,
+                             v, N, P, prm, Fi, y)
+                if code == 0:
+                    continue
+                if k == 1:
+                    F = Fi.reshape(1, 3)
+                else:
+                    if F is None:
+                        F = np.zeros((k, 3))
+                    F[i] = Fi
+                if code == 2:
+                    JtF = y if JtF is None else JtF + y
+            return (np.zeros((k, 3)) if F is None else F), JtF
+
+        return points
 
     def contact_forces(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """True contact forces (k, 3) [N] (robot on environment, world) and their joint torque −Σ J_pᵀ F_p.
@@ -340,11 +376,12 @@ class Simulator:
         if self._plan_for != self.contacts:
             self._plan = self._contact_plan()
             self._plan_for = list(self.contacts)
-            self._planes = self._plane_plan(self._plan)
+            planes = self._plane_plan(self._plan)
+            self._planes = None if planes is None else self._contact_planes(planes)
         model, data = self._model, self.data
         pin.computeJointJacobians(model, data, q)
         if self._planes is not None:
-            return self._contact_planes(v)
+            return self._planes(v)
         F = JtF = None
         for i, fid, off, surfaces in self._plan:
             pose = pin.updateFramePlacement(model, data, fid)
@@ -461,10 +498,10 @@ class Simulator:
         damping = self.joint_damping if self.joint_damping.any() else None  # D q̇ = 0 exactly
         nv_shape = (robot.nv,)
         dq = np.empty(robot.nv)  # Δt·v⁺, only read by integrate
-        # v is updated in place unless a callback may keep it: everything else reads it at once
-        # (aba, contact) or gets a copy (controller, log)
+        # v (and q, for flat joints) are updated in place unless a callback may keep them: everything
+        # else reads them at once (aba, contact) or gets a copy (controller, log)
         fresh_v = callback is not None
-        empty, nv = np.empty, robot.nv
+        empty, nv, nq, flat = np.empty, robot.nv, robot.nq, self._flat_q
         record = self._recorder(rec, controller)
         blas = single_threaded_blas()
         blas.__enter__()
@@ -492,9 +529,14 @@ class Simulator:
                     if damping is not None:
                         tau_total = tau_total - damping * v
                     v_next = empty(nv) if fresh_v else v
-                    _euler(v, aba(model, data, q, v, tau_total), dt, dq, v_next)
+                    if flat:
+                        q_next = empty(nq) if fresh_v else q
+                        _euler_flat(v, aba(model, data, q, v, tau_total), dt, q, v_next, q_next)
+                        q = q_next
+                    else:
+                        _euler(v, aba(model, data, q, v, tau_total), dt, dq, v_next)
+                        q = integrate(model, q, dq)
                     v = v_next
-                    q = integrate(model, q, dq)
                     t_phys = t + dt
                     F, JtF = contact(q, v, t_phys)
                     t = t_phys
