@@ -56,7 +56,13 @@ def load(path: str | Path) -> Run:
     for b in doc.get("benchmarks", []):
         fn = b["name"].split("[", 1)[0]
         params = tuple(sorted((b.get("params") or {}).items()))
-        stats[(fn, params)] = b["stats"]
+        st = dict(b["stats"])
+        positive = [x for x in st.get("data") or () if x > 0]
+        if st.get("min", 1.0) <= 0 and positive:
+            # a CPU-time clock can return the same reading around a ~10 µs call: a zero round is
+            # a clock artefact, not a measurement; the min is then the smallest real round
+            st["min"] = min(positive)
+        stats[(fn, params)] = st
         extra[(fn, params)] = b.get("extra_info", {})
     machine = dict(doc.get("machine_info", {}))
     timer = str(doc.get("benchmarks", [{}])[0].get("options", {}).get("timer", "?")) if doc.get("benchmarks") else "?"

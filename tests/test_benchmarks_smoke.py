@@ -125,3 +125,16 @@ def test_report_ratios_and_verdicts(tmp_path):
     assert "Scaling with joints" in text and "Scaling with priority levels" in text
     md = report.render([report.load(path)], markdown=True)
     assert "| test_exhic_step |" in md
+
+
+def test_report_ignores_a_zero_round_of_a_cpu_time_clock(tmp_path):
+    """A round of 0 s (the CPU-time clock read twice the same around a short call) is not the min."""
+    path = _fake_json(tmp_path)
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    for b in doc["benchmarks"]:
+        if b["name"] == "test_floor[panda]":
+            b["stats"].update(min=0.0, data=[0.0, 1.1e-5, 0.9e-5, 1.0e-5])
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    run = report.load(path)
+    assert run.stats[("test_floor", (("robot", "panda"),))]["min"] == 0.9e-5
+    assert "min/min: nan" not in report.render([run])
