@@ -155,7 +155,7 @@ def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
     surf = ctrl.surface
     E_F, E_Fdot = np.zeros((0, ctrl.m)), None
     if k:
-        n_hat, n_dot = ctrl._normal(x, st, t)
+        n_hat, n_dot = ctrl._normal(x, st.tip_velocity[:3], t)
         E_F = ctrl._task_vector(n_hat)[None, :]
         if isinstance(surf, hi.Sphere):
             E_Fdot = ctrl._task_vector(n_dot)[None, :]
@@ -261,3 +261,17 @@ def test_aligned_null_basis_through_a_rank_drop_matches_nullspace():
     prev = hi.subspaces.compute_null_space_basis(J)
     np.testing.assert_allclose(K.null_basis_aligned(J_lost, prev, RANK_TOL),
                                hi.subspaces.compute_null_space_basis(J_lost, prev), atol=1e-12)
+
+
+@pytest.mark.parametrize("objective, states", [("posture", 1), (None, 1), ("manipulability", 6)])
+def test_exhic_builds_a_state_only_where_a_step_reads_one(rng, objective, states):
+    """With the posture objective (or none) the steps after the first take the Pinocchio terms from the
+    workspace (``tip_dynamics``); the manipulability gradient reads a RobotState every step."""
+    ctrl = hi.ExHIC(PANDA, task="pose", surface=hi.Plane(point=(0, 0, 0.0), normal=(0, 0, 1.0)), force=10.0,
+                    null_objective=objective)
+    built = []
+    original = ctrl._state
+    ctrl._state = lambda q, v: built.append(1) or original(q, v)
+    for i in range(6):
+        ctrl.compute(0.01 * i, PANDA_Q0 + 0.01 * rng.normal(size=7), 0.1 * rng.normal(size=7), np.array([0, 0, -5.0]))
+    assert len(built) == states

@@ -27,9 +27,11 @@ import numpy as np
 from .._validation import as_gain, as_vector, positive
 from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
+from ..model.state import tip_dynamics
 from ..sim.contacts import Plane, Sphere, Surface
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
 from ..subspaces import _kernels as _K
+from ..subspaces._kernels import symmetrize_upper
 from ..trajectories import Constant, Trajectory
 from ._exhic_kernel import (
     ERR_INERTIA,
@@ -277,6 +279,8 @@ class ExHIC(ControllerBase):
         self._mode_k: int | None = None
         self._inputs: tuple | None = None
         self._ready = False  # targets taken from the first state
+        cls = type(self)
+        self._own_state = all(getattr(cls, k) is getattr(ExHIC, k) for k in ("_state", "_initialise"))
         self._E_prev = self._zeros_0m[:, :0]
 
     @property
@@ -302,8 +306,8 @@ class ExHIC(ControllerBase):
 
     # -- contact geometry -------------------------------------------------
 
-    def _normal(self, x: np.ndarray, st: RobotState, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Outward unit normal n̂ (3,) at the tip x and its time derivative (3,)."""
+    def _normal(self, x: np.ndarray, xdot: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Outward unit normal n̂ (3,) at the tip x [m] moving at ẋ (3,) [m/s], and its time derivative (3,)."""
         s = self.surface
         if isinstance(s, Plane):
             return s.normal, self._zeros_3
@@ -311,7 +315,7 @@ class ExHIC(ControllerBase):
         d = x - s.center_at(t)
         r = float(np.linalg.norm(d))
         n = d / r
-        rel = st.tip_velocity[:3] - s.velocity
+        rel = xdot - s.velocity
         return n, (rel - n * (n @ rel)) / r
 
     def _surface_now(self, t: float) -> np.ndarray:
@@ -363,19 +367,25 @@ class ExHIC(ControllerBase):
         and the targets, and unpacks what the kernel reports.
         """
         t0 = time.perf_counter()
-        st = self._state(q, v)
-        if not self._ready:
-            self._initialise(st)
+        st = None
+        no = self.null_objective
+        if self._ready and self._own_state and (no is None or no == "posture"):  # the Pinocchio terms, no state
+            x, R, tip_J, tip_dJ, H, C, g = tip_dynamics(self.robot, self.workspace, q, v)
+            H = symmetrize_upper(H)  # (a new array: decomposition() reads it later)
+        else:
+            st = self._state(q, v)
+            if not self._ready:
+                self._initialise(st)
+            x, R, tip_J, tip_dJ, H, C, g = (st.tip_position, st.tip_rotation, st.tip_jacobian, st.tip_jacobian_dot,
+                                            st.H, st.C, st.g)
         F = forces[0]
-        x = st.tip_position
-        tip_J = st.tip_jacobian
         surface = self.surface
 
         # contact mode and the normal n̂ (E_F = n̂ᵀ, docs/theory.md §2.1)
         events: tuple[str, ...] = ()
         n_hat = n_dot = self._zeros_3
         if surface is not None:
-            n_hat, n_dot = (surface.normal, self._zeros_3) if self._plane else self._normal(x, st, t)
+            n_hat, n_dot = (surface.normal, self._zeros_3) if self._plane else self._normal(x, tip_J[:3] @ v, t)
             if self._auto and self._update_mode(t, -float(n_hat @ F)):
                 events = (f"contact {'on' if self._in_contact else 'off'} at t = {t:.4f} s",)
         k = 1 if (self._in_contact and surface is not None) else 0
@@ -392,14 +402,18 @@ class ExHIC(ControllerBase):
 
         p_d, pd_dot, pd_ddot = self._traj(t)
         has_grad = self._r > 0 and self.null_objective is not None
-        grad = self._objective_gradient(st, t) if has_grad else self._zeros_n
+        if not has_grad:
+            grad = self._zeros_n
+        elif st is None:  # the posture objective (the stateless case): −(q − q_posture), exactly
+            grad = self._posture - q
+        else:
+            grad = self._objective_gradient(st, t)
         f = self.force
         f_d = float(f(t)) if callable(f) else float(f)
         out = np.empty(self._out_size[k])
-        H = st.H
         status, V, N, E_F = exhic_step(
-            H, st.C, st.g, st.v, tip_J, st.tip_jacobian_dot, F, V_basis._V, N_basis._V, self._E_prev,
-            k, self._sphere, n_hat, n_dot, x, st.tip_rotation, _f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr,
+            H, C, g, v, tip_J, tip_dJ, F, V_basis._V, N_basis._V, self._E_prev,
+            k, self._sphere, n_hat, n_dot, x, R, _f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr,
             grad, has_grad, f_d, self._surface_now(t) if self._sphere else self._surf, self._idx, self._par,
             self._GP, self._GN, out)
         lam = float(out[-4])
