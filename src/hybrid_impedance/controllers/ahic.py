@@ -45,9 +45,10 @@ _ONE.flags.writeable = _ZERO.flags.writeable = False
 
 #: The additional tasks the compiled AHIC step evaluates (exact classes; docs/theory.md §11).
 _COMPILED_GRADIENT_TASKS = (PostureTask, ManipulabilityTask, CompatibilityTask)
+# Kernel arguments in place of a missing force reading / orientation target. Never written, but left
+# writable: a read-only array is another numba type, and each type compiles the kernel once more.
 _NO_FORCE = np.zeros(3)
 _EYE3 = np.eye(3)
-_NO_FORCE.flags.writeable = _EYE3.flags.writeable = False
 
 
 @dataclass(frozen=True, eq=False)

@@ -159,7 +159,7 @@ class RobotState:
         #: (3,) tip position in the world [m].
         self.tip_position: np.ndarray = oMf.translation.copy()
         #: (3, 3) tip orientation (world ← tip).
-        self.tip_rotation: np.ndarray = oMf.rotation.copy()
+        self.tip_rotation: np.ndarray = oMf.rotation.copy(order="K")  # Fortran order, as the workspace view
         #: (6, nv) tip Jacobian, LOCAL_WORLD_ALIGNED.
         self.tip_jacobian: np.ndarray = pin.getFrameJacobian(model, kin, tip, _LWA)
         #: (6, nv) its time derivative.
