@@ -378,6 +378,16 @@ def _assert_same_levels(fast, ref):
         assert a.damping == pytest.approx(b.damping, rel=1e-8, abs=1e-12)
 
 
+def _walk(q0, seed, steps=40):
+    """(t, q, v) of a seeded random walk from (q0, 0) at 500 Hz, the states the compiled-step tests replay."""
+    rng = np.random.default_rng(seed)
+    q, v = q0.copy(), np.zeros(q0.shape[0])
+    for k in range(steps):
+        yield 0.002 * k, q, v
+        q = q + 0.002 * v
+        v = 0.9 * v + 0.05 * rng.standard_normal(q0.shape[0])
+
+
 _COMPILED_VARIANTS = {
     "default": ("panda", "AHICSelfMotion", {}),
     "K_D=H": ("panda", "AHICSelfMotion", {"K_D": ("H", 5.0)}),
@@ -414,12 +424,9 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
         return out
 
     ref._references_reference = ref_path
-    rng = np.random.default_rng(11)
     n = R.nv
-    q, v = q0.copy(), np.zeros(n)
     F = np.array([0.0, 0.0, -10.0]) if robot == "panda" else np.array([0.0, -20.0, 0.0])
-    for k in range(40):
-        t = 0.002 * k
+    for t, q, v in _walk(q0, 11):
         tau_f = fast.compute(t, q, v, F)
         tau_r = ref.compute(t, q, v, F)
         np.testing.assert_allclose(tau_f, tau_r, rtol=1e-8, atol=1e-8 * (1 + np.abs(tau_r).max()))
@@ -428,8 +435,6 @@ def test_compiled_self_motion_step_equals_reference_path(variant):
         for key in ("qd_r", "qdd_r"):
             np.testing.assert_allclose(ef[key], er[key], rtol=1e-8, atol=1e-8 * (1 + np.abs(er[key]).max()))
         _assert_same_levels(ef["solution"], er["solution"])
-        q = q + 0.002 * v
-        v = 0.9 * v + 0.05 * rng.standard_normal(n)
     # the reference path ran where ProxQP was needed and, with self-motion (r > 0), at the first step
     # (no previous basis to align to)
     first = int(n > main.m)
@@ -496,12 +501,8 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
     statuses = []
     original = kern.ahic_step
     monkeypatch.setattr(kern, "ahic_step", lambda *a: statuses.append(original(*a)) or statuses[-1])
-    rng = np.random.default_rng(5)
-    n = R.nv
-    q, v = q0.copy(), np.zeros(n)
     used_qp = []
-    for k in range(40):
-        t = 0.002 * k
+    for t, q, v in _walk(q0, 5):
         tau_f = fast.compute(t, q, v, F)
         tau_r = ref.compute(t, q, v, F)
         np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
@@ -514,8 +515,6 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
         for key, val in ref.last.errors.items():
             np.testing.assert_allclose(fast.last.errors[key], val, rtol=1e-9, atol=1e-12, equal_nan=True)
         np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
-        q = q + 0.002 * v
-        v = 0.9 * v + 0.05 * rng.standard_normal(n)
     assert len(statuses) == 40  # every step tried the compiled one
     assert [s != kern.OK for s in statuses] == used_qp  # and left it exactly where ProxQP was needed
     if variant == "panda tight torques":
@@ -602,13 +601,15 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
 
     monkeypatch.setattr(kern, name, counted)
     monkeypatch.setattr(kern, "acceleration_stage", counted_stage)
-    rng = np.random.default_rng(5)
+    staged, in_fast = [], [False]  # a step the whole call declined goes straight to the reference path
+    stages = kern.self_motion_step
+    monkeypatch.setattr(kern, "self_motion_step", lambda *a: staged.append(in_fast[0]) or stages(*a))
     n = R.nv
-    q, v = q0.copy(), np.zeros(n)
     used_qp = []
-    for k in range(40):
-        t = 0.002 * k
+    for t, q, v in _walk(q0, 5):
+        in_fast[0] = True
         tau_f = fast.compute(t, q, v, F)
+        in_fast[0] = False
         tau_r = ref.compute(t, q, v, F)
         ef, er = fast.last.extras, ref.last.extras
         # the reference path left the closed form (ProxQP, or a level it found infeasible without one)
@@ -635,10 +636,9 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
         if adaptive:
             np.testing.assert_allclose(fast.estimates, ref.estimates, rtol=tol, atol=1e-12)
             np.testing.assert_array_equal(ef["a_hat"], fast.estimates)
-        q = q + 0.002 * v
-        v = 0.9 * v + 0.05 * rng.standard_normal(n)
     first = int(n > main.m)  # with self-motion the first step has no basis: the reference path, untried
     assert len(statuses) == 40 - first
+    assert not any(staged)
     assert [s != kern.OK for s in statuses] == used_qp[first:]
     assert 40 - sum(used_qp) >= 5  # the compiled step ran
     if variant == "panda tight torques":

@@ -189,6 +189,7 @@ class AHICSelfMotion(AHIC):
         self._targets: dict[str, TargetState] = {}
         self._t_prev: float | None = None
         self._null.reset()
+        self._declined = False  # the whole compiled step declined this step (its stacks need ProxQP)
         self._V_sm: np.ndarray | None = None  # the self-motion level's null-space basis V of J
         self._vbox: tuple = (None, None)  # (v_max, −v_max) of the velocity stack's box
 
@@ -312,7 +313,9 @@ class AHICSelfMotion(AHIC):
         vs, acs = self._vel_solver, self._acc_solver
         n, me = self.robot.nv, J.shape[0]
         prev = self._V_sm if n > me else self._no_basis
-        if (self._compiled is None or not (vs.closed_form and vs._use_kernel and acs.closed_form and acs._use_kernel)
+        declined, self._declined = self._declined, False
+        if (declined or self._compiled is None
+                or not (vs.closed_form and vs._use_kernel and acs.closed_form and acs._use_kernel)
                 or prev is None or prev.shape != (n, n - me)):
             return None
         t0 = time.perf_counter()
@@ -533,6 +536,7 @@ class AHICSelfMotion(AHIC):
                 status, tau = self._fused_stage(st, q, v, C, qd_r, front, (
                     plan.offs, rows_args[-1], prev, box is not None, tau_hi, has_tau, qp, qdd_r, V))
         if status != _kernels.OK:
+            self._declined = True  # the same stacks would decline in the compiled stages: skip them
             return None
         k1 = time.perf_counter()
         self._t_prev = t

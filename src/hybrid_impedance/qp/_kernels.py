@@ -625,6 +625,19 @@ def self_motion_level(
 
 
 @njit(cache=True, nogil=True)
+def _pseudo_inertia(pi, o, J):
+    """Body parameters pi[o:o+10] = (m, h, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz) into their 4×4 pseudo-inertia
+    J = [[Σ, h], [hᵀ, m]], Σ = ½ tr(I) 𝟙 − I (docs/theory.md §7.4)."""
+    m, hx, hy, hz = pi[o], pi[o + 1], pi[o + 2], pi[o + 3]
+    ixx, ixy, iyy, ixz, iyz, izz = pi[o + 4], pi[o + 5], pi[o + 6], pi[o + 7], pi[o + 8], pi[o + 9]
+    half = 0.5 * (ixx + iyy + izz)
+    J[0, 0], J[0, 1], J[0, 2], J[0, 3] = half - ixx, -ixy, -ixz, hx
+    J[1, 0], J[1, 1], J[1, 2], J[1, 3] = -ixy, half - iyy, -iyz, hy
+    J[2, 0], J[2, 1], J[2, 2], J[2, 3] = -ixz, -iyz, half - izz, hz
+    J[3, 0], J[3, 1], J[3, 2], J[3, 3] = hx, hy, hz, m
+
+
+@njit(cache=True, nogil=True)
 def pseudo_inertia_above(pi, eps, ok):
     r"""ok[b] = whether body b's pseudo-inertia 𝒥 − eps·I is positive definite (Cholesky of the 4×4).
 
@@ -639,13 +652,7 @@ def pseudo_inertia_above(pi, eps, ok):
     C = np.empty((4, 4))
     for b in range(nb):
         o = 10 * b
-        m, hx, hy, hz = pi[o], pi[o + 1], pi[o + 2], pi[o + 3]
-        ixx, ixy, iyy, ixz, iyz, izz = pi[o + 4], pi[o + 5], pi[o + 6], pi[o + 7], pi[o + 8], pi[o + 9]
-        half = 0.5 * (ixx + iyy + izz)
-        J[0, 0], J[0, 1], J[0, 2], J[0, 3] = half - ixx, -ixy, -ixz, hx
-        J[1, 0], J[1, 1], J[1, 2], J[1, 3] = -ixy, half - iyy, -iyz, hy
-        J[2, 0], J[2, 1], J[2, 2], J[2, 3] = -ixz, -iyz, half - izz, hz
-        J[3, 0], J[3, 1], J[3, 2], J[3, 3] = hx, hy, hz, m
+        _pseudo_inertia(pi, o, J)
         good = True
         for j in range(4):
             acc = J[j, j] - eps
@@ -884,13 +891,7 @@ def project_bodies(pi, ok, eps):
         if ok[b]:
             continue
         o = 10 * b
-        m, hx, hy, hz = pi[o], pi[o + 1], pi[o + 2], pi[o + 3]
-        ixx, ixy, iyy, ixz, iyz, izz = pi[o + 4], pi[o + 5], pi[o + 6], pi[o + 7], pi[o + 8], pi[o + 9]
-        half = 0.5 * (ixx + iyy + izz)
-        J[0, 0], J[0, 1], J[0, 2], J[0, 3] = half - ixx, -ixy, -ixz, hx
-        J[1, 0], J[1, 1], J[1, 2], J[1, 3] = -ixy, half - iyy, -iyz, hy
-        J[2, 0], J[2, 1], J[2, 2], J[2, 3] = -ixz, -iyz, half - izz, hz
-        J[3, 0], J[3, 1], J[3, 2], J[3, 3] = hx, hy, hz, m
+        _pseudo_inertia(pi, o, J)
         w, U = np.linalg.eigh(J)
         if w.min() >= eps:
             continue
