@@ -417,3 +417,139 @@ def test_a_reset_controller_repeats_its_run_exactly(controller):
     b = sc.simulator().run(sc.controller, sc.q0, sc.v0, duration=0.1, progress=False)
     np.testing.assert_array_equal(a.tau, b.tau)
     np.testing.assert_array_equal(a.q, b.q)
+
+
+def small_layout():
+    """A layout with each kind of item: arrays (one 0-d, sharing a constant entry), floats, an object."""
+    errors = [("e", 0, (2,), "array"), ("flag", 5, (), "array")]
+    extras = [("x", 2, (3,), "array"), ("obj", 0, (), "object"), ("c", 5, (), "float"), ("safe_mode", 6, (), "float")]
+    template = np.zeros(7)
+    template[5] = 1.0
+    return hi.DiagnosticsLayout(errors, extras, template, lambda values, tag: (f"object {tag} {values[0]:g}",))
+
+
+def test_packed_step_unpacks_on_first_read():
+    """A packed ControlStep's dicts are the layout's items of its vector, made at the first read (repr
+    does not unpack it); after a read or an assignment the step is an ordinary one."""
+    layout = small_layout()
+    values = layout.new_values()
+    values[:5] = [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert layout.template[0] == 0.0  # a copy
+    step = hi.ControlStep.packed(0.5, np.ones(2), layout, values, lazy=(7,))
+    assert "object 7 1" in repr(step) and step._packed is not None
+    errors = step.errors
+    assert step._packed is None and list(errors) == ["e", "flag"]
+    np.testing.assert_array_equal(errors["e"], [1.0, 2.0])
+    assert errors["flag"].shape == () and errors["flag"] == 1.0
+    extras = step.extras
+    assert list(extras) == ["x", "obj", "c", "safe_mode"]
+    np.testing.assert_array_equal(extras["x"], [3.0, 4.0, 5.0])
+    assert extras["obj"] == "object 7 1" and type(extras["c"]) is float and extras["safe_mode"] == 0.0
+    other = hi.ControlStep.packed(0.5, np.ones(2), layout, layout.new_values(), lazy=(1,))
+    other.extras = {"mine": 1.0}
+    assert other._packed is None and other.extras == {"mine": 1.0} and list(other.errors) == ["e", "flag"]
+
+
+@pytest.mark.parametrize("items", [
+    ([("e", 0, (2,), "array")], []),  # no safe_mode
+    ([("e", 6, (2,), "array")], [("safe_mode", 0, (), "float")]),  # past the end
+    ([("e", 0, (2,), "float")], [("safe_mode", 0, (), "float")]),  # a float of shape (2,)
+])
+def test_layout_refuses_bad_items(items):
+    with pytest.raises(ValueError, match=r"safe_mode|bad layout item"):
+        hi.DiagnosticsLayout(*items, np.zeros(7))
+
+
+@pytest.mark.parametrize("capacity", [1, 4, 64])
+def test_recorder_logs_packed_rows_as_their_dicts(rng, capacity):
+    """Packed rows (two layouts) mixed with dict rows, through growth and a partial build, give the
+    log of the same rows given as dicts; a packed series of another shape raises."""
+    a = small_layout()
+    b = hi.DiagnosticsLayout([("e", 0, (2,), "array")], [("late", 2, (2, 2), "array"), ("safe_mode", 6, (), "float")],
+                             np.zeros(7))
+    ref, new = ReferenceRecorder(3, 3, 2, {}, capacity=8), LogRecorder(3, 3, 2, {}, capacity=capacity)
+    for j, (row, _, _) in enumerate(random_rows(rng, 30)):
+        layout = a if j % 3 else b
+        values = rng.normal(size=7)
+        step = hi.ControlStep.packed(row["t"], row["tau"], layout, values, lazy=(j,))
+        if j % 5 == 4:  # a dict row now and then, with a key of its own
+            errors, extras = {"e": rng.normal(size=2), "own": float(j)}, {"x": rng.normal(size=3)}
+            new.record(*row.values(), errors, extras, numeric_extras=True)
+        else:
+            new.record(*row.values(), packed=step._packed)
+            errors, extras = step.errors, {k: v for k, v in step.extras.items() if k != "obj"}
+        ref.append(**row, errors=copy_series(errors), extras=copy_series(extras))
+        if j == 17:
+            assert_same_logs(ref.build("partial"), new.build("partial"))
+    assert_same_logs(ref.build(), new.build())
+    bad = hi.DiagnosticsLayout([("e", 0, (3,), "array")], [("safe_mode", 6, (), "float")], np.zeros(7))
+    with pytest.raises(ValueError, match="changed shape"):
+        new.record(*row.values(), packed=(bad, np.zeros(7)))
+
+
+def test_compute_completes_a_packed_step_in_place():
+    """ControllerBase.compute writes safe_mode into the packed vector of this step and keeps it
+    packed; a kept (earlier) packed step is not changed: its entries go into a new record."""
+
+    class Packed(hi.GravityCompensation):
+        layout = small_layout()
+
+        def _compute(self, t, q, v, forces):
+            if t >= 0.5:  # keeps the last record
+                return np.zeros(3)
+            tau = super()._compute(t, q, v, forces)
+            self._last = hi.ControlStep.packed(t, tau, self.layout, self.layout.new_values(), lazy=(0,))
+            return tau
+
+    robot = hi.load_robot("planar_3r")
+    ctrl = Packed(robot)
+    q = np.deg2rad([30.0, 20.0, 10.0])
+    ctrl.compute(0.0, q, np.zeros(3))
+    first = ctrl.last
+    assert first._packed is not None and first._packed[1][6] == 0.0 and first.t == 0.0
+    first._packed[1][6] = 5.0  # so that the copy shows where it came from
+    ctrl.compute(1.0, q, np.zeros(3))
+    assert ctrl.last is not first and ctrl.last.t == 1.0 and first.t == 0.0
+    assert ctrl.last.extras["safe_mode"] == 0.0 and first.extras["safe_mode"] == 5.0
+    np.testing.assert_array_equal(ctrl.last.errors["e"], first.errors["e"])
+
+
+class Unpacking:
+    """Wraps a controller and reads its ``last.errors`` after each step (a packed step becomes an
+    ordinary one, logged from its dicts)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def reset(self):
+        self.inner.reset()
+
+    @property
+    def last(self):
+        return self.inner.last
+
+    def compute(self, t, q, v, f_meas):
+        tau = self.inner.compute(t, q, v, f_meas)
+        assert self.inner.last._packed is not None  # the compiled step's record
+        self.inner.last.errors  # noqa: B018 - unpacks it
+        return tau
+
+
+def test_packed_diagnostics_log_as_their_dicts():
+    """AHIC's compiled steps hand the simulator packed records; their log equals that of the same
+    steps unpacked (timings aside), in the same series order."""
+    sc = hi.scenarios.build("panda_wipe")
+    sim = sc.simulator()
+    packed = sim.run(sc.controller, sc.q0, sc.v0, duration=0.1, progress=False)
+    plain = sim.run(Unpacking(sc.controller), sc.q0, sc.v0, duration=0.1, progress=False)
+    timings = {"step_time", "solve_time"} | {k for k in plain.extras if k.endswith("_time")}
+    for name in hi.sim.log._ARRAYS:
+        if name != "step_time":
+            np.testing.assert_array_equal(getattr(packed, name), getattr(plain, name))
+    for group in ("errors", "extras"):
+        a, b = getattr(packed, group), getattr(plain, group)
+        assert list(a) == list(b) and len(a) >= 4
+        for key in a:
+            if key not in timings:
+                np.testing.assert_array_equal(a[key], b[key])
+    assert packed.extras["level1_qp"].shape == (50,) and not np.isnan(packed.extras["level0_residual"]).any()

@@ -7,7 +7,7 @@ Protocol ``compute(t, q, v, f_meas) -> tau``, ``reset()``, ``last``; baselines
 
 from .adaptive import AdaptiveAHIC, project_consistent
 from .ahic import AHIC, Limits, TaskStack
-from .base import Controller, ControllerBase, ControlStep, Safety, as_force_array
+from .base import Controller, ControllerBase, ControlStep, DiagnosticsLayout, Safety, as_force_array
 from .baselines import GravityCompensation, JointPD
 from .exhic import ContactSwitch, ExHIC, ExHICGains
 from .self_motion import AHICSelfMotion, JointReference, References
@@ -20,6 +20,7 @@ __all__ = [
     "ControlStep",
     "Controller",
     "ControllerBase",
+    "DiagnosticsLayout",
     "ExHIC",
     "ExHICGains",
     "GravityCompensation",

@@ -24,6 +24,7 @@ from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
 from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
+from ..qp.solver import closed_form_solution
 from ..subspaces import Metric
 from ..tasks import (
     CompatibilityTask,
@@ -37,7 +38,7 @@ from ..tasks import (
 )
 from ..tasks.base import _context
 from ..trajectories import Trajectory
-from .base import ControllerBase, ControlStep, Safety
+from .base import ControllerBase, ControlStep, DiagnosticsLayout, Safety
 
 #: Logged "active:<task>" flags (shared, read-only 0-d arrays).
 _ONE, _ZERO = np.array(1.0), np.array(0.0)
@@ -69,6 +70,43 @@ class _CompiledPlan:
     grad: np.ndarray  # (P, n + 3): q_ref or ∇w, gain, damping, weight
     gkind: np.ndarray
     stateless: bool  # no task reads a RobotState
+    layout: DiagnosticsLayout | None = None  # of the packed ControlStep (:func:`_stack_layout`)
+    out: np.ndarray | None = None  # (6,) int64: where the kernel writes err, ferr, gval, q̈, ε, residuals
+    slots: tuple[int, int] = (0, 0)  # the solve time's and the level time share's entries
+
+
+def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list[str]) -> tuple:
+    """(layout, kernel offsets (6,) int64, (solve-time entry, time-share entry)) of the packed
+    :class:`ControlStep` of a closed-form AHIC step: the entries of :meth:`AHIC._step_record` for a
+    main task of m rows, the gradient tasks' ``keys`` and the levels ``names`` (n joints)."""
+    P, K = len(keys), len(names)
+    sizes = {"err": m, "ferr": m, "gval": P, "qdd": n, "eps": K, "res": K, "time": 1, "share": 1, "safe": 1,
+             "one": 1, "zero": 1}
+    at, pos = {}, 0
+    for name, size in sizes.items():
+        at[name], pos = pos, pos + size
+    template = np.zeros(pos)
+    template[at["one"]] = 1.0
+    one, zero = at["one"], at["zero"]
+    errors = [("main", at["err"], (m,), "array"), ("main_force", at["ferr"], (m,), "array")]
+    for i, (k_task, k_active) in enumerate(keys):
+        errors += [(k_task, at["gval"] + i, (1,), "array"), (k_active, one, (), "array")]
+    extras = [("qp_feasible", one, (), "float"), ("qp_best_effort", zero, (), "float"),
+              ("solve_time", at["time"], (), "float"), ("qdd", at["qdd"], (n,), "array"), ("solution", 0, (), "object")]
+    for k in range(K):
+        extras += [(f"level{k}_qp", zero, (), "float"), (f"level{k}_solved", one, (), "float")]
+    for k in range(K):
+        extras += [(f"level{k}_residual", at["res"] + k, (), "float"), (f"level{k}_time", at["share"], (), "float")]
+    extras.append(("safe_mode", at["safe"], (), "float"))
+    q0, r0, e0, s0 = at["qdd"], at["res"], at["eps"], at["share"]
+
+    def objects(values: np.ndarray) -> tuple:
+        return (closed_form_solution(names, values[q0 : q0 + n].copy(), values[r0 : r0 + K].tolist(),
+                                     values[e0 : e0 + K].tolist(), float(values[s0])),)
+
+    layout = DiagnosticsLayout(errors, extras, template, objects)
+    offs = np.array([at[k] for k in ("err", "ferr", "gval", "qdd", "eps", "res")], dtype=np.int64)
+    return layout, offs, (at["time"], at["share"])
 
 __all__ = ["AHIC", "DEFAULT_LIMITS", "Limits", "TaskStack"]
 
@@ -439,11 +477,12 @@ class AHIC(ControllerBase):
             offs.append(offs[-1] + rows)
         P = len(gradient)
         keys = tuple((f"task:{t.name}", f"active:{t.name}") for t, _ in gradient)
+        layout, out, slots = _stack_layout(m, n, keys, stack.solver._names)
         return _CompiledPlan(
             gradient=tuple(gradient), offs=np.array(offs, dtype=np.int64),
             rows=np.array(main.task_rows, dtype=np.int64), kind=_kernels.KIND_CODES[main.kind], keys=keys,
             grad=np.zeros((P, n + 3)), gkind=np.array([k for _, k in gradient], dtype=np.int64),
-            stateless=all(k == 0 for _, k in gradient))
+            stateless=all(k == 0 for _, k in gradient), layout=layout, out=out, slots=slots)
 
     def _compute_compiled(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray, plan: _CompiledPlan,
                           t0: float) -> np.ndarray | None:
@@ -465,9 +504,7 @@ class AHIC(ControllerBase):
         grad = self._gradient_inputs(plan, st)
         box, horizon, hi = stack._limit_inputs(q, v)
         no = solver._no_box
-        n, m = self.robot.nv, main.m
-        tau, qdd, err, ferr = np.empty(n), np.empty(n), np.empty(m), np.empty(m)
-        gval = np.empty(len(plan.gradient))
+        tau, values = np.empty(self.robot.nv), plan.layout.new_values()
         R_d = main._R_d if main._R_d is not None else _EYE3
         theta_d = main._theta_d if main._theta_d is not None else 0.0
         f0 = forces[0] if forces.size else _NO_FORCE
@@ -478,16 +515,19 @@ class AHIC(ControllerBase):
             main.desired_force(t), f0, float(main.weight), plan.gkind, grad, plan.offs,
             stack.metric == "H", solver._damping_pack, box is not None, stack._bounds_pack, horizon,
             hi is not None, no if hi is None else hi, solver._qp_params(),
-            tau, qdd, err, ferr, gval, solver._eps_buf, solver._res_buf, *solver._svd_cache)
+            tau, values, plan.out, *solver._svd_cache)
         if status != _kernels.OK:
             return None
         k1 = time.perf_counter()
-        share = (k1 - k0) / len(solver._names)
-        sol = solver._closed_form_solution(qdd, share)
+        s_time, s_share = plan.slots
+        values[s_share] = (k1 - k0) / len(solver._names)
+        values[s_time] = k1 - t0
+        g0 = plan.out[2]
+        for i, (task, kind) in enumerate(plan.gradient):
+            if kind != 0:
+                values[g0 + i] = task.value(st)
         self._forces = forces
-        errors = self._compiled_errors(plan, st, err, ferr, gval)
-        extras = self._compiled_extras(sol, qdd, share, k1 - t0)
-        self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
+        self._last = ControlStep.packed(t, tau, plan.layout, values, self._force_desired_rows(t, forces.shape[0], ()))
         return tau
 
     def _compiled_terms(self, q: np.ndarray, v: np.ndarray, plan: _CompiledPlan, dynamics: bool,

@@ -10,7 +10,7 @@ last step as a :class:`ControlStep`; ``controller.reset()`` clears internal stat
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -19,10 +19,64 @@ from .._validation import finite_vector, state_vectors
 from ..errors import DimensionError, NonFiniteError
 from ..model import RobotModel, RobotState, Workspace
 
-__all__ = ["ControlStep", "Controller", "ControllerBase", "Safety", "as_force_array"]
+__all__ = ["ControlStep", "Controller", "ControllerBase", "DiagnosticsLayout", "Safety", "as_force_array"]
 
 
-@dataclass(slots=True)
+class DiagnosticsLayout:
+    """Where the named diagnostics of a *packed* :class:`ControlStep` lie in its value vector.
+
+    A packed step holds one fresh float vector (``size``,) per step instead of two dicts: the
+    simulator logs it in one row write, and the dicts are made only when ``errors`` or ``extras``
+    is read. Items are (key, start, shape, kind): ``kind`` ``"array"`` (a view of
+    ``values[start : start + prod(shape)]`` in ``shape``) or ``"float"`` (``float(values[start])``,
+    shape ()); ``objects(values, *lazy)``, if given, returns the non-numeric extras (not logged) in
+    the order of the ``"object"`` items (start and shape unused). ``template`` (``size``,) holds
+    the constant entries: a step's vector starts as its copy (:meth:`new_values`).
+
+    Every layout has the extras item ``safe_mode`` (``"float"``), which
+    :meth:`ControllerBase.compute` sets.
+    """
+
+    __slots__ = ("errors", "extras", "objects", "safe_mode", "size", "template")
+
+    def __init__(self, errors, extras, template: np.ndarray, objects: Any = None) -> None:
+        self.errors = tuple(errors)
+        self.extras = tuple(extras)
+        self.template = np.asarray(template, dtype=float)
+        self.size = self.template.shape[0]
+        self.objects = objects
+        starts = [start for key, start, _, kind in self.extras if key == "safe_mode" and kind == "float"]
+        if len(starts) != 1:
+            raise ValueError("a DiagnosticsLayout needs one 'safe_mode' float item in its extras")
+        self.safe_mode = starts[0]
+        for key, start, shape, kind in (*self.errors, *self.extras):
+            if kind == "object":
+                continue
+            size = int(np.prod(shape, dtype=np.int64))
+            if kind not in ("array", "float") or (kind == "float" and shape != ()) or not (
+                    0 <= start and start + size <= self.size):
+                raise ValueError(f"bad layout item {key!r}: start {start}, shape {shape}, kind {kind!r}")
+
+    def new_values(self) -> np.ndarray:
+        """A fresh value vector (``size``,) holding the template's constants."""
+        return self.template.copy()
+
+    def unpack(self, values: np.ndarray, lazy: tuple) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(errors, extras) dicts of a step's ``values`` (views of it for the arrays)."""
+        errors = {key: _item(values, start, shape, kind) for key, start, shape, kind in self.errors}
+        objects = iter(self.objects(values, *lazy)) if self.objects is not None else iter(())
+        extras = {key: next(objects) if kind == "object" else _item(values, start, shape, kind)
+                  for key, start, shape, kind in self.extras}
+        return errors, extras
+
+
+def _item(values: np.ndarray, start: int, shape: tuple, kind: str) -> Any:
+    if kind == "float":
+        return float(values[start])
+    size = int(np.prod(shape, dtype=np.int64))
+    return values[start : start + size].reshape(shape)
+
+
 class ControlStep:
     """Diagnostics of one control step.
 
@@ -32,14 +86,66 @@ class ControlStep:
         force_desired: (k, 3) desired forces (world) [N] or ``None``.
         extras: other named diagnostics (QP status per level, estimates, ...).
         events: human-readable events of this step (mode switches, faults).
+
+    The library's compiled steps make *packed* steps (:meth:`packed`): their ``errors`` and
+    ``extras`` are made from one value vector when first read (the simulator logs the vector
+    itself). Reading or assigning either turns the step into an ordinary one: the dicts may be
+    changed in place, and the simulator then logs them.
     """
 
-    t: float
-    tau: np.ndarray
-    errors: dict[str, np.ndarray] = field(default_factory=dict)
-    force_desired: np.ndarray | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
-    events: tuple[str, ...] = ()
+    __slots__ = ("_errors", "_extras", "_lazy", "_packed", "events", "force_desired", "t", "tau")
+
+    def __init__(self, t: float, tau: np.ndarray, errors: dict[str, np.ndarray] | None = None,
+                 force_desired: np.ndarray | None = None, extras: dict[str, Any] | None = None,
+                 events: tuple[str, ...] = ()) -> None:
+        self.t, self.tau, self.force_desired, self.events = t, tau, force_desired, events
+        self._errors = {} if errors is None else errors
+        self._extras = {} if extras is None else extras
+        self._packed: tuple[DiagnosticsLayout, np.ndarray] | None = None
+        self._lazy: tuple = ()
+
+    @classmethod
+    def packed(cls, t: float, tau: np.ndarray, layout: DiagnosticsLayout, values: np.ndarray,
+               force_desired: np.ndarray | None = None, events: tuple[str, ...] = (), lazy: tuple = ()) -> ControlStep:
+        """A packed step: ``values`` (``layout.size``,), fresh for this step (it is not copied),
+        and ``lazy``, the further arguments of ``layout.objects``."""
+        step = cls.__new__(cls)
+        step.t, step.tau, step.force_desired, step.events = t, tau, force_desired, events
+        step._errors = step._extras = None
+        step._packed, step._lazy = (layout, values), lazy
+        return step
+
+    def _unpack(self) -> None:
+        if self._packed is not None:
+            layout, values = self._packed
+            self._errors, self._extras = layout.unpack(values, self._lazy)
+            self._packed, self._lazy = None, ()
+
+    @property
+    def errors(self) -> dict[str, np.ndarray]:
+        self._unpack()
+        return self._errors  # type: ignore[return-value]
+
+    @errors.setter
+    def errors(self, value: dict[str, np.ndarray]) -> None:
+        self._unpack()
+        self._errors = value
+
+    @property
+    def extras(self) -> dict[str, Any]:
+        self._unpack()
+        return self._extras  # type: ignore[return-value]
+
+    @extras.setter
+    def extras(self, value: dict[str, Any]) -> None:
+        self._unpack()
+        self._extras = value
+
+    def __repr__(self) -> str:
+        errors, extras = (self._errors, self._extras) if self._packed is None else self._packed[0].unpack(
+            self._packed[1], self._lazy)  # without unpacking the step
+        return (f"ControlStep(t={self.t!r}, tau={self.tau!r}, errors={errors!r}, "
+                f"force_desired={self.force_desired!r}, extras={extras!r}, events={self.events!r})")
 
 
 @runtime_checkable
@@ -191,10 +297,18 @@ class ControllerBase:
         tau = self._limit(t, tau, events)
         self.safe_mode = fault
         last = self._last
+        safe = 1.0 if (fault or (events and "safe mode" in " ".join(events))) else 0.0
+        packed = None if last is prev or last is None else getattr(last, "_packed", None)
+        if packed is not None:  # this step's packed record: completed in place
+            packed[1][packed[0].safe_mode] = safe
+            last.t, last.tau = t, tau
+            if events:
+                last.events = last.events + tuple(events)
+            return tau
         # this step's own record (fresh from _compute): completed in place; a kept one: copied
         extras = {} if last is None else last.extras if last is not prev and type(last.extras) is dict else dict(
             last.extras)
-        extras["safe_mode"] = 1.0 if (fault or (events and "safe mode" in " ".join(events))) else 0.0
+        extras["safe_mode"] = safe
         if last is None or last is prev:  # no record of this step yet: a new one, from the last
             last = ControlStep(t=t, tau=tau) if last is None else ControlStep(
                 t=t, tau=tau, errors=last.errors, force_desired=last.force_desired, events=last.events)

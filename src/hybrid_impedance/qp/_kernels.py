@@ -1104,7 +1104,7 @@ def ahic_step(
     rows, kind, main, T_eye, pva, R_d, theta_d, B, K, Fd, f0, w_main,
     gkind, grad, offs,
     has_L, damping, has_box, bounds, horizon, has_tau, tau_hi, qp,
-    tau_out, qdd_out, err_out, ferr_out, gval_out, eps_out, res_out, cA, cU, cs, cV, meta,
+    tau_out, out, o, cA, cU, cs, cV, meta,
 ):
     r"""One :class:`~hybrid_impedance.controllers.AHIC` step for the library's own tasks (docs/theory.md §11):
     the main :class:`~hybrid_impedance.tasks.HybridTask`'s rows and CTA (§5.1–§5.2), the gradient
@@ -1128,8 +1128,9 @@ def ahic_step(
             (3, K) its dkind, dthr, dmax; ``has_box``, ``bounds`` (3, n) = (q_min, q_max, v_max),
             ``horizon`` [s]: the box of :func:`joint_bounds`; ``has_tau``, tau_hi (n,): the rows
             −τ_hi − c ≤ H q̈ ≤ τ_hi − c with c = nle + J_eᵀF_e.
-        Outputs: tau_out, qdd_out (n,); err_out (m,) X_d − X; ferr_out (m,) F_d − F_e on the force
-            axes (NaN on motion axes); gval_out (P,); eps_out, res_out (K,).
+        Outputs: tau_out (n,); into ``out`` (the step's diagnostics vector) at the offsets ``o`` (6,) int64:
+            err (m,) X_d − X, ferr (m,) F_d − F_e on the force axes (NaN on motion axes), gval (P,),
+            qdd (n,), eps and res (K,) (each level's damping and residual).
         cA, cU, cs, cV, meta: the SVD cache.
 
     Returns:
@@ -1137,6 +1138,10 @@ def ahic_step(
     """
     n = v.shape[0]
     m = rows.shape[0]
+    P = gkind.shape[0]
+    nlev = offs.shape[0] - 1
+    err_out, ferr_out, gval_out = out[o[0] : o[0] + m], out[o[1] : o[1] + m], out[o[2] : o[2] + P]
+    qdd_out, eps_out, res_out = out[o[3] : o[3] + n], out[o[4] : o[4] + nlev], out[o[5] : o[5] + nlev]
     T = main[:, :m]
     E = main[:, m : m + 3]
     sel = main[:, m + 3]

@@ -529,14 +529,7 @@ class PriorityQP:
         """The :class:`StackSolution` of a closed-form cascade: q̈ = x (n,) (made read-only), each
         level's ε and residual from the solver's buffers, ``share`` [s] as each level's time (its
         :class:`LevelResult` objects are built when ``levels`` is first read)."""
-        x.flags.writeable = False
-        sol = object.__new__(_ClosedFormSolution)  # the frozen dataclass without its __init__ (trusted fields)
-        d = sol.__dict__
-        d["x"] = x
-        d["feasible"] = True
-        d["best_effort"] = False
-        d["_cascade"] = (self._names, self._res_buf.tolist(), self._eps_buf.tolist(), share)
-        return sol
+        return closed_form_solution(self._names, x, self._res_buf.tolist(), self._eps_buf.tolist(), share)
 
     def _solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:
         """:meth:`solve` on trusted inputs (the controllers' hot path): stacked rows as for
@@ -880,6 +873,20 @@ def _vector(name: str, value: object, m: int, *, allow_inf: bool = False) -> np.
     if np.isnan(arr).any() if allow_inf else not np.isfinite(arr).all():
         raise NonFiniteError(name)
     return arr
+
+
+def closed_form_solution(names: list[str], x: np.ndarray, res: list[float], eps: list[float],
+                         share: float) -> StackSolution:
+    """The :class:`StackSolution` of a closed-form cascade of the levels ``names``: q̈ = x (n,) (made
+    read-only), each level's residual and damping ε, ``share`` [s] as each level's time."""
+    x.flags.writeable = False
+    sol = object.__new__(_ClosedFormSolution)  # the frozen dataclass without its __init__ (trusted fields)
+    d = sol.__dict__
+    d["x"] = x
+    d["feasible"] = True
+    d["best_effort"] = False
+    d["_cascade"] = (names, res, eps, share)
+    return sol
 
 
 class _ClosedFormSolution(StackSolution):

@@ -170,6 +170,7 @@ class LogRecorder:
         self._errors: dict[str, np.ndarray] = {}
         self._extras: dict[str, np.ndarray] = {}
         self._plans: dict[tuple[int, bool], tuple] = {}  # (id(store), numeric_only) → plan
+        self._blocks: dict[Any, tuple[np.ndarray, list[int]]] = {}  # packed steps' rows per layout
         self._alloc({name: np.full((self.capacity, *shape), np.nan) for name, shape in self._shapes.items()})
 
     def _alloc(self, core: dict[str, np.ndarray]) -> None:
@@ -179,6 +180,7 @@ class LogRecorder:
 
     def _grow(self) -> None:
         self._flush()
+        self._blocks.clear()  # empty after the flush: remade at the new capacity
         self.capacity *= 2
         for store in (self._core, self._errors, self._extras):
             for key, arr in store.items():
@@ -197,12 +199,20 @@ class LogRecorder:
     def record(self, t: float, q: Any, v: Any, tau: Any, tip_position: Any, tip_rotation: Any, force: Any,
                force_true: Any, force_desired: Any, step_time: float,
                errors: Mapping[str, Any] | None = None, extras: Mapping[str, Any] | None = None, *,
-               numeric_extras: bool = False) -> None:
+               numeric_extras: bool = False, packed: tuple | None = None) -> None:
         """Add a row (positional :meth:`append`); the values are written into the arrays directly.
-        ``numeric_extras``: skip ``extras`` that are not numbers or arrays (solver objects etc.)."""
+        ``numeric_extras``: skip ``extras`` that are not numbers or arrays (solver objects etc.).
+        ``packed``: the (layout, values) of a packed :class:`~hybrid_impedance.ControlStep` in place
+        of ``errors`` and ``extras`` (its non-numeric extras are not logged)."""
         if self.n == self.capacity:
             self._grow()
         i = self.n
+        if packed is not None:
+            block = self._blocks.get(packed[0])
+            if block is None:
+                block = self._blocks[packed[0]] = self._new_block(packed[0])
+            block[0][i] = packed[1]
+            block[1].append(i)
         self._t[i] = t
         self._q[i] = q
         self._v[i] = v
@@ -248,9 +258,33 @@ class LogRecorder:
         self._plans[slot] = _make_plan(store, values, numeric_only)
 
     def _flush(self) -> None:
-        """Write the Python numbers the plans hold back into their series."""
+        """Write the Python numbers the plans hold back, and the packed rows, into their series."""
         for plan in self._plans.values():
             _flush(plan)
+        for layout, (block, rows) in self._blocks.items():
+            if rows:
+                index = np.array(rows, dtype=np.intp)
+                for store, items in ((self._errors, layout.errors), (self._extras, layout.extras)):
+                    for key, start, shape, kind in items:
+                        if kind != "object":
+                            size = int(np.prod(shape, dtype=np.int64))
+                            store[key][index] = block[index, start : start + size].reshape(len(rows), *shape)
+                rows.clear()
+
+    def _new_block(self, layout: Any) -> tuple[np.ndarray, list[int]]:
+        """(rows (capacity, layout.size), indices of the rows not yet written to their series) for the
+        packed steps of ``layout``; its series are made here (NaN), in the layout's order, as
+        :meth:`put` would at their first sample."""
+        for store, items in ((self._errors, layout.errors), (self._extras, layout.extras)):
+            for key, _, shape, kind in items:
+                if kind == "object":
+                    continue
+                series = store.get(key)
+                if series is None:
+                    store[key] = np.full((self.capacity, *shape), np.nan)
+                elif series.shape[1:] != tuple(shape):
+                    raise ValueError(f"series {key!r} changed shape from {series.shape[1:]} to {tuple(shape)}")
+        return np.empty((self.capacity, layout.size)), []
 
     def put(self, store: dict[str, np.ndarray], values: Mapping[str, Any], i: int,
             numeric_only: bool = False) -> None:

@@ -584,16 +584,26 @@ class Simulator:
             last = getattr(controller, "last", None)
             force_desired = nan_fd
             errors = extras = None
+            packed = getattr(last, "_packed", None)
+            if packed is not None and not centers:  # the diagnostics as one vector (ControlStep.packed)
+                given = last.force_desired
+                if given is not None:
+                    force_desired = given if type(given) is np.ndarray and given.shape == fd_shape else _rows(
+                        fd, given, k)
+                if last.events:
+                    if events is None:
+                        events = rec.meta.setdefault("events", [])
+                    events.extend(last.events)
+                rec.record(t, q, v, tau, pose.translation, pose.rotation, f_meas, F, force_desired, step_time,
+                           packed=packed)
+                return
             if last is not None:
                 given = getattr(last, "force_desired", None)
                 if given is not None:
                     if type(given) is np.ndarray and given.shape == fd_shape:
                         force_desired = given  # copied into the log row as it is
                     else:
-                        given = np.asarray(given, dtype=float).reshape(-1, 3)
-                        fd.fill(np.nan)
-                        fd[: min(k, given.shape[0])] = given[:k]
-                        force_desired = fd
+                        force_desired = _rows(fd, given, k)
                 errors = getattr(last, "errors", None)
                 if errors and not isinstance(errors, dict):
                     errors = dict(errors)
@@ -610,6 +620,14 @@ class Simulator:
                        errors, extras, numeric_extras=True)
 
         return record
+
+
+def _rows(fd: np.ndarray, given: object, k: int) -> np.ndarray:
+    """``fd`` (k, 3) filled with the first k rows of the desired forces ``given`` (NaN beyond them)."""
+    given = np.asarray(given, dtype=float).reshape(-1, 3)
+    fd.fill(np.nan)
+    fd[: min(k, given.shape[0])] = given[:k]
+    return fd
 
 
 def _make_bar(total: int, initial: int = 0):
