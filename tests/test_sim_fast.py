@@ -553,3 +553,51 @@ def test_packed_diagnostics_log_as_their_dicts():
             if key not in timings:
                 np.testing.assert_array_equal(a[key], b[key])
     assert packed.extras["level1_qp"].shape == (50,) and not np.isnan(packed.extras["level0_residual"]).any()
+
+
+def _wipe_case():
+    sc = hi.scenarios.build("panda_wipe", duration=0.3)
+    return sc.simulator, sc.controller, sc.q0, sc.v0, 0.3
+
+
+def _drop_case():
+    """The planar arm pushed down onto a plane 3 mm under its tip: free, then in contact."""
+    robot = hi.load_robot("planar_3r")
+    q0 = np.deg2rad([60, -90, -30.0])
+    tip = robot.state(q0).tip_position
+    plane = hi.Plane(point=tip - [0, 0.003, 0], normal=(0, 1, 0), stiffness=2e4, damping=30.0, friction=0.3)
+    ctrl = hi.GravityCompensation(robot, force=(1.0, -8.0, 0), damping=2.0)
+    return (lambda: hi.Simulator(robot, [plane])), ctrl, q0, None, 0.4
+
+
+@pytest.mark.parametrize("case", [_wipe_case, _drop_case])
+@pytest.mark.parametrize("sensor", ["ideal", "noisy"])
+def test_tip_plane_stepper_equals_the_general_loop(case, sensor):
+    """The one-call-per-period physics (flat joints, planes on the tip, no damping) gives the general
+    loop's log bit for bit: in contact with friction (the wipe), and from free motion into contact;
+    with an ideal or a noisy, filtered sensor."""
+    make, ctrl, q0, v0, T = case()
+    logs = []
+    for fast in (True, False):
+        sim = make()
+        if sensor == "noisy":
+            sim.sensor = hi.ForceSensor(noise_std=0.5, cutoff_hz=200.0, seed=3)
+        assert sim._tip_plane_stepper(sim.dt, sim.substeps_per_control) is not None
+        if not fast:
+            sim._tip_plane_stepper = lambda dt, nsub: None
+        logs.append(sim.run(ctrl, q0, v0, duration=T, progress=False))
+    a, b = logs
+    for name in ("q", "v", "tau", "force", "force_true", "tip_position"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    touching = (a.force_true[:, 0] != 0).any(axis=1)
+    assert touching.any() and (case is _wipe_case or not touching.all())
+
+
+def test_tip_plane_stepper_applies_only_to_its_case(planar):
+    """Joint damping, a sphere or a second contact point takes the general loop."""
+    plane = hi.Plane(point=(0, -0.1, 0), normal=(0, 1, 0), stiffness=1e4, damping=10.0)
+    assert hi.Simulator(planar, [plane])._tip_plane_stepper(1e-3, 2) is not None
+    assert hi.Simulator(planar, [plane], joint_damping=0.1)._tip_plane_stepper(1e-3, 2) is None
+    assert hi.Simulator(planar, [plane, hi.Sphere(center=(0, 1, 0), radius=0.1)])._tip_plane_stepper(1e-3, 2) is None
+    two = [hi.ContactPoint(), hi.ContactPoint(frame=planar.model.frames[planar.tip_id].name, offset=(0.01, 0, 0))]
+    assert hi.Simulator(planar, [plane], contact_points=two)._tip_plane_stepper(1e-3, 2) is None

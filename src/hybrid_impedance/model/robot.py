@@ -71,6 +71,7 @@ class RobotModel:
                 "hybrid_impedance supports fixed-base arms with revolute or prismatic joints"
             )
         self.model = model
+        self._nq, self._nv = int(model.nq), int(model.nv)  # the model is constant
         self.name = name or model.name
         self.visual_model = visual_model
         self.collision_model = collision_model
@@ -95,12 +96,12 @@ class RobotModel:
     @property
     def nq(self) -> int:
         """Number of position coordinates."""
-        return int(self.model.nq)
+        return self._nq
 
     @property
     def nv(self) -> int:
         """Number of velocity coordinates (joints)."""
-        return int(self.model.nv)
+        return self._nv
 
     @property
     def frame_names(self) -> list[str]:

@@ -140,6 +140,23 @@ def _plane_point(M, J, off, has_off, v, N, P, prm, Fi, y):
     return 2
 
 
+@njit(cache=True, nogil=True)
+def _plane_substep(M, J, off, has_off, v, N, P, prm, tau, F_out, y, tau_out):
+    """:func:`_plane_point` for the tip alone, then the torque of the next physics step:
+    F_out (3,) the force (0 under no plane), y (nv,) = J_pᵀ F when a plane pushes, and
+    tau_out = τ − y (τ when none pushes; the same rounding as NumPy's ``tau - y``). Returns
+    :func:`_plane_point`'s code."""
+    code = _plane_point(M, J, off, has_off, v, N, P, prm, F_out, y)
+    if code == 0:
+        F_out[:] = 0.0
+    if code == 2:
+        for j in range(tau.shape[0]):
+            tau_out[j] = tau[j] - y[j]
+    else:
+        tau_out[:] = tau
+    return code
+
+
 @dataclass(frozen=True)
 class StepEstimate:
     """Largest stable physics step for one contact point against one surface."""
@@ -284,6 +301,13 @@ class Simulator:
         r = data.oMf[fid].rotation @ off
         return J[:3] - skew(r) @ J[3:]
 
+    def _make_plan(self) -> None:
+        """The contact plan of the current surfaces (:meth:`_contact_plan`, and the planes-only path)."""
+        self._plan = self._contact_plan()
+        self._plan_for = list(self.contacts)
+        planes = self._plane_plan(self._plan)
+        self._planes = None if planes is None else self._contact_planes(planes)
+
     def _contact_plan(self) -> list[tuple[int, int, np.ndarray | None, list[tuple]]]:
         """Per contact point that some surface acts on: (index, frame id, offset or ``None`` if
         zero, surfaces) with each surface as (kind, surface, normal, point, K, D, μ), kind 0: a
@@ -361,6 +385,45 @@ class Simulator:
 
         return points
 
+    def _tip_plane_stepper(self, dt: float, nsub: int) -> Callable | None:
+        """The physics steps of one control period in place, for the usual case: every joint flat
+        (``_FLAT_JOINTS``), planes only acting on the tip alone, no joint damping. Returns
+        ``advance(q, v, tau, pushing)``, which runs ``nsub`` steps of size dt from (q, v) under the
+        held torque τ and returns whether a plane pushes at the end (``pushing``: whether one
+        pushed at the start); its attributes ``F`` (1, 3) and ``y`` (nv,) hold the force and
+        J_pᵀ F of the current state (set them for the first call); or ``None``.
+        The same operations, in the same order, as the general loop of :meth:`run`."""
+        if self._plan_for != self.contacts:
+            self._make_plan()
+        planes = self._plane_plan(self._plan) if self._plan else None
+        if (not self._flat_q or self.joint_damping.any() or planes is None or self._k != 1 or len(planes) != 1
+                or planes[0][0] != 0):
+            return None
+        ((_, fid, off, has_off, N, P, prm),) = planes
+        model, data, nv = self._model, self.data, self._nv
+        aba, joints = pin.aba, pin.computeJointJacobians
+        placement, jacobian = pin.updateFramePlacement, pin.getFrameJacobian
+        euler, plane = _euler_flat, _plane_substep
+        F = np.zeros((1, 3))
+        Fi, y, tau_total = F[0], np.zeros(nv), np.empty(nv)
+        steps = range(nsub)
+
+        def advance(q: np.ndarray, v: np.ndarray, tau: np.ndarray, pushing: bool) -> bool:
+            if pushing:  # the contact torque of the state at the start
+                np.subtract(tau, y, out=tau_total)
+            else:
+                tau_total[:] = tau
+            code = 0
+            for _ in steps:
+                euler(v, aba(model, data, q, v, tau_total), dt, q, v, q)
+                joints(model, data, q)
+                code = plane(placement(model, data, fid).homogeneous, jacobian(model, data, fid, _LWA), off, has_off,
+                             v, N, P, prm, tau, Fi, y, tau_total)
+            return code == 2
+
+        advance.F, advance.y = F, y  # type: ignore[attr-defined]
+        return advance
+
     def contact_forces(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """True contact forces (k, 3) [N] (robot on environment, world) and their joint torque −Σ J_pᵀ F_p.
 
@@ -374,10 +437,7 @@ class Simulator:
         """:meth:`contact_forces` as (F, Σ J_pᵀ F_p), the sum ``None`` when no point pushes (the
         hot path: ``tau - JtF`` is bit for bit ``tau + (−JtF)``, one negation less per step)."""
         if self._plan_for != self.contacts:
-            self._plan = self._contact_plan()
-            self._plan_for = list(self.contacts)
-            planes = self._plane_plan(self._plan)
-            self._planes = None if planes is None else self._contact_planes(planes)
+            self._make_plan()
         model, data = self._model, self.data
         pin.computeJointJacobians(model, data, q)
         if self._planes is not None:
@@ -509,9 +569,16 @@ class Simulator:
             if progress:
                 bar = _make_bar(n_control)
             F, JtF = contact(q, v, t)  # the contact torque is −JtF
+            fast = None if fresh_v else self._tip_plane_stepper(dt, nsub)
+            if fast is not None:  # F and JtF live in its buffers
+                fast.F[:] = F
+                pushing = JtF is not None
+                if pushing:
+                    fast.y[:] = JtF
+                F = fast.F
             for step in range(n_control):
                 t = step * period
-                f_meas = F.copy() if ideal else sensor.sample(F, period)
+                f_meas = F.copy() if ideal else sensor.sample(F if fast is None else F.copy(), period)
                 c0 = perf_counter()
                 tau = asarray(controller.compute(t, q.copy(), v.copy(), f_meas), dtype=float)
                 c1 = perf_counter()
@@ -524,7 +591,10 @@ class Simulator:
                 record(t, q, v, tau, f_meas, F, c1 - c0)
                 if callback is not None:
                     callback(t, q, v)
-                for _ in range(nsub):
+                if fast is not None:
+                    pushing = fast(q, v, tau, pushing)
+                    t += period
+                for _ in range(nsub if fast is None else 0):
                     tau_total = tau if JtF is None else tau - JtF
                     if damping is not None:
                         tau_total = tau_total - damping * v
