@@ -68,6 +68,10 @@ def test_sim_step(benchmark, robot):
 # -- whole run: real-time factor --------------------------------------------------
 
 
+#: Timed whole runs of the real-time-factor benchmark (the RTF is of their median).
+RTF_ROUNDS = 5
+
+
 def test_wipe_rtf(benchmark):
     """A whole wipe run through ``Simulator.run``; RTF = simulated time / wall time.
 
@@ -84,7 +88,10 @@ def test_wipe_rtf(benchmark):
         return out
 
     benchmark.group = "run: real-time factor"
-    benchmark.pedantic(run, rounds=3, iterations=1, warmup_rounds=0)
+    # one untimed run first (as the step benchmarks are primed): a process's first run also loads
+    # numba's type system and the cached kernels, a one-off of ≈ 0.3 s
+    benchmark.pedantic(run, rounds=RTF_ROUNDS, iterations=1, warmup_rounds=1)
+    del walls[0]  # the warm-up's
     log = info.pop("log")
     sc = step.scenario
     criteria = sc.evaluate(log, sc, {}) if sc.evaluate else []
