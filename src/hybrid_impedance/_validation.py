@@ -38,6 +38,16 @@ def finite_vector(x: np.ndarray) -> bool:
 
 
 @njit(cache=True, nogil=True)
+def finite_matrix(x: np.ndarray) -> bool:
+    """``np.isfinite(x).all()`` for a 2-D float array (compiled)."""
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            if not math.isfinite(x[i, j]):
+                return False
+    return True
+
+
+@njit(cache=True, nogil=True)
 def finite_vectors(x: np.ndarray, y: np.ndarray) -> bool:
     """``finite_vector(x) and finite_vector(y)`` in one call."""
     for i in range(x.shape[0]):

@@ -15,11 +15,13 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from .._validation import finite_vector, state_vectors
+from .._validation import finite_matrix, finite_vector, state_vectors
 from ..errors import DimensionError, NonFiniteError
 from ..model import RobotModel, RobotState, Workspace
 
 __all__ = ["ControlStep", "Controller", "ControllerBase", "DiagnosticsLayout", "Safety", "as_force_array"]
+
+_F64 = np.dtype(np.float64)
 
 
 class DiagnosticsLayout:
@@ -323,13 +325,15 @@ class ControllerBase:
 
     def _clean(self, t: float, f_meas: object, events: list[str]) -> tuple[np.ndarray, bool]:
         """(forces (k, 3) with invalid rows replaced by the last valid ones, safe-mode flag)."""
-        if f_meas is None:
+        if type(f_meas) is np.ndarray and f_meas.dtype is _F64 and f_meas.ndim == 2 and f_meas.shape[1] == 3:
+            F = f_meas.copy()  # the simulator's (k, 3) readings
+        elif f_meas is None:
             F = np.full((1, 3), np.nan) if self.uses_force else np.zeros((1, 3))
         else:
             F = np.array(f_meas, dtype=float, ndmin=2)  # a copy; (1, 3) for a (3,) reading
             if F.ndim != 2 or F.shape[1] != 3:
                 F = as_force_array(f_meas).copy()  # planar (2,) readings; wrong shapes raise
-        if self.safety.tare <= 0 and finite_vector(F.reshape(-1)):  # the usual case: valid readings, no tare
+        if self.safety.tare <= 0 and finite_matrix(F):  # the usual case: valid readings, no tare
             self._valid_forces, self._valid_time = F, t
             if self.safe_mode:
                 events.append(f"force readings valid again at t = {t:.4f} s: leaving safe mode")
