@@ -601,3 +601,49 @@ def test_tip_plane_stepper_applies_only_to_its_case(planar):
     assert hi.Simulator(planar, [plane, hi.Sphere(center=(0, 1, 0), radius=0.1)])._tip_plane_stepper(1e-3, 2) is None
     two = [hi.ContactPoint(), hi.ContactPoint(frame=planar.model.frames[planar.tip_id].name, offset=(0.01, 0, 0))]
     assert hi.Simulator(planar, [plane], contact_points=two)._tip_plane_stepper(1e-3, 2) is None
+
+
+class Public:
+    """A plain object delegating to a library controller through its public ``compute``."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def reset(self):
+        self.inner.reset()
+
+    @property
+    def last(self):
+        return self.inner.last
+
+    def compute(self, t, q, v, f_meas):
+        return self.inner.compute(t, q, v, f_meas)
+
+
+@pytest.mark.parametrize("controller", ["ahic", "exhic"])
+def test_library_controller_step_skips_only_the_input_checks(controller):
+    """The loop calls a library controller's ``_compute_checked`` (its state is finite float64 already):
+    the run equals the one through ``compute`` bit for bit; a subclass with its own ``compute`` gets
+    its ``compute``."""
+    sc = hi.scenarios.build("panda_wipe", duration=0.1, controller=controller)
+    sim = sc.simulator()
+    direct = sim.run(sc.controller, sc.q0, sc.v0, duration=0.1, progress=False)
+    public = sim.run(Public(sc.controller), sc.q0, sc.v0, duration=0.1, progress=False)
+    for name in ("q", "v", "tau", "force_true"):
+        np.testing.assert_array_equal(getattr(direct, name), getattr(public, name))
+
+    calls = []
+
+    class Own(type(sc.controller)):
+        def compute(self, t, q, v, f_meas=None):
+            calls.append(t)
+            return super().compute(t, q, v, f_meas)
+
+    own = Own.__new__(Own)
+    own.__dict__.update(sc.controller.__dict__)
+    sim.run(own, sc.q0, sc.v0, duration=0.02, progress=False)
+    assert len(calls) == 10
+    patched = sc.controller  # an instance attribute counts too
+    patched.compute = lambda t, q, v, f_meas=None: calls.append(t) or np.zeros(sc.robot.nv)
+    sim.run(patched, sc.q0, sc.v0, duration=0.02, progress=False)
+    assert len(calls) == 20

@@ -278,6 +278,11 @@ class ControllerBase:
         if not math.isfinite(t):
             raise NonFiniteError("t", str(t))
         qv, vv = state_vectors(q, v, self.robot.nq, self.robot.nv)
+        return self._compute_checked(t, qv, vv, f_meas)
+
+    def _compute_checked(self, t: float, qv: np.ndarray, vv: np.ndarray, f_meas: object) -> np.ndarray:
+        """:meth:`compute` on checked inputs: t a finite float, qv (nq,) and vv (nv,) finite float64
+        arrays the controller may keep (the simulator's copies of its state). Returns τ (nv,) float64."""
         events: list[str] = []
         forces, fault = self._clean(t, f_meas, events)
         tau = None

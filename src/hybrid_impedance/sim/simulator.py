@@ -29,6 +29,7 @@ from .._validation import as_vector, positive
 from .._validation import finite_vector as _all_finite
 from .._validation import finite_vectors as _all_finite2
 from .._version import __version__
+from ..controllers.base import ControllerBase
 from ..errors import HybridImpedanceError, InvalidParameter, NonFiniteError, UnstableStepError
 from ..model import RobotModel, skew
 from .contacts import FRICTION_VELOCITY, ContactPoint, Plane, Surface, force_law
@@ -563,6 +564,9 @@ class Simulator:
         fresh_v = callback is not None
         empty, nv, nq, flat = np.empty, robot.nv, robot.nq, self._flat_q
         record = self._recorder(rec, controller)
+        # a library controller's own compute: its input checks are the loop's (finite float state)
+        checked = controller._compute_checked if (isinstance(controller, ControllerBase) and getattr(
+            controller.compute, "__func__", None) is ControllerBase.compute) else None
         blas = single_threaded_blas()
         blas.__enter__()
         try:
@@ -580,7 +584,10 @@ class Simulator:
                 t = step * period
                 f_meas = F.copy() if ideal else sensor.sample(F if fast is None else F.copy(), period)
                 c0 = perf_counter()
-                tau = asarray(controller.compute(t, q.copy(), v.copy(), f_meas), dtype=float)
+                if checked is not None:  # the state is finite (checked below) and float64
+                    tau = checked(t, q.copy(), v.copy(), f_meas)
+                else:
+                    tau = asarray(controller.compute(t, q.copy(), v.copy(), f_meas), dtype=float)
                 c1 = perf_counter()
                 if tau.shape != nv_shape:
                     from ..errors import DimensionError
