@@ -36,7 +36,7 @@ class DiagnosticsLayout:
     the constant entries: a step's vector starts as its copy (:meth:`new_values`).
 
     Every layout has the extras item ``safe_mode`` (``"float"``), which
-    :meth:`ControllerBase.compute` sets.
+    :meth:`ControllerBase.compute` sets (docs/theory.md §11, "Packed diagnostics").
     """
 
     __slots__ = ("errors", "extras", "objects", "safe_mode", "size", "template")

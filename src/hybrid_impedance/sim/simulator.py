@@ -393,7 +393,8 @@ class Simulator:
         held torque τ and returns whether a plane pushes at the end (``pushing``: whether one
         pushed at the start); its attributes ``F`` (1, 3) and ``y`` (nv,) hold the force and
         J_pᵀ F of the current state (set them for the first call); or ``None``.
-        The same operations, in the same order, as the general loop of :meth:`run`."""
+        The same operations, in the same order, as the general loop of :meth:`run` (docs/theory.md
+        §8.3, §11)."""
         if self._plan_for != self.contacts:
             self._make_plan()
         planes = self._plane_plan(self._plan) if self._plan else None
