@@ -514,9 +514,8 @@ def test_compute_completes_a_packed_step_in_place():
     np.testing.assert_array_equal(ctrl.last.errors["e"], first.errors["e"])
 
 
-class Unpacking:
-    """Wraps a controller and reads its ``last.errors`` after each step (a packed step becomes an
-    ordinary one, logged from its dicts)."""
+class Public:
+    """A plain object delegating to a library controller through its public ``compute``."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -527,6 +526,14 @@ class Unpacking:
     @property
     def last(self):
         return self.inner.last
+
+    def compute(self, t, q, v, f_meas):
+        return self.inner.compute(t, q, v, f_meas)
+
+
+class Unpacking(Public):
+    """:class:`Public`, reading ``last.errors`` after each step (a packed step becomes an ordinary one,
+    logged from its dicts)."""
 
     def compute(self, t, q, v, f_meas):
         tau = self.inner.compute(t, q, v, f_meas)
@@ -601,23 +608,6 @@ def test_tip_plane_stepper_applies_only_to_its_case(planar):
     assert hi.Simulator(planar, [plane, hi.Sphere(center=(0, 1, 0), radius=0.1)])._tip_plane_stepper(1e-3, 2) is None
     two = [hi.ContactPoint(), hi.ContactPoint(frame=planar.model.frames[planar.tip_id].name, offset=(0.01, 0, 0))]
     assert hi.Simulator(planar, [plane], contact_points=two)._tip_plane_stepper(1e-3, 2) is None
-
-
-class Public:
-    """A plain object delegating to a library controller through its public ``compute``."""
-
-    def __init__(self, inner):
-        self.inner = inner
-
-    def reset(self):
-        self.inner.reset()
-
-    @property
-    def last(self):
-        return self.inner.last
-
-    def compute(self, t, q, v, f_meas):
-        return self.inner.compute(t, q, v, f_meas)
 
 
 @pytest.mark.parametrize("controller", ["ahic", "exhic"])

@@ -242,6 +242,7 @@ class Simulator:
         self._plan_for: list[Surface] | None = None  # the surfaces ``_plan`` was made for
         self._plan: list = []
         self._planes: Callable | None = None  # the planes-only path, a function of v (None: general)
+        self._plane_points: list[tuple] | None = None  # its points (:meth:`_plane_plan`)
         self._model, self._k, self._nv = robot.model, len(self.contact_points), robot.nv
         model = robot.model
         #: q⁺ = q + Δt·v⁺ in one compiled call (else ``pinocchio.integrate``)
@@ -306,7 +307,7 @@ class Simulator:
         """The contact plan of the current surfaces (:meth:`_contact_plan`, and the planes-only path)."""
         self._plan = self._contact_plan()
         self._plan_for = list(self.contacts)
-        planes = self._plane_plan(self._plan)
+        planes = self._plane_points = self._plane_plan(self._plan)
         self._planes = None if planes is None else self._contact_planes(planes)
 
     def _contact_plan(self) -> list[tuple[int, int, np.ndarray | None, list[tuple]]]:
@@ -397,7 +398,7 @@ class Simulator:
         §8.3, §11)."""
         if self._plan_for != self.contacts:
             self._make_plan()
-        planes = self._plane_plan(self._plan) if self._plan else None
+        planes = self._plane_points if self._plan else None
         if (not self._flat_q or self.joint_damping.any() or planes is None or self._k != 1 or len(planes) != 1
                 or planes[0][0] != 0):
             return None
