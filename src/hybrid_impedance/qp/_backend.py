@@ -48,13 +48,55 @@ contract:
 
 from __future__ import annotations
 
+import importlib
+import sys
+import types
+import warnings
 from typing import Any
 
 import numpy as np
-import proxsuite
-from proxsuite import proxqp
+
+from ..errors import HybridImpedanceWarning
+
+
+def _import_portable_proxsuite() -> tuple[Any, bool]:
+    """``(proxsuite, deterministic)``: ProxSuite with its portable (SSE2) build, not AVX2/AVX-512.
+
+    ProxSuite's wheels carry three builds and ``import proxsuite`` loads the widest one the CPU
+    has. The AVX builds' vectorised reductions (Eigen) start with a scalar head whose length
+    depends on where the solver's work arrays land in memory, so one QP solved by two fresh
+    objects differs in the last bits (seen: 1.6e-16 in x on 7 variables), and a controller
+    that reaches ProxQP differs from instance to instance (a cascade amplified it to 40 N·m).
+    The portable build's 16-byte packets are always aligned, so its results depend on the
+    inputs only. The build is chosen when ``proxsuite`` is first imported: when another module
+    imported it before this one, that build is kept and ``deterministic`` is False (a warning).
+    """
+    if "proxsuite" in sys.modules:
+        mod = sys.modules["proxsuite"]
+    else:
+        stand_in = types.ModuleType("proxsuite.instructionset")  # ProxSuite asks it which build to load
+        stand_in.has_AVX512F = stand_in.has_AVX2 = lambda: False  # type: ignore[attr-defined]
+        sys.modules[stand_in.__name__] = stand_in
+        try:
+            mod = importlib.import_module("proxsuite")
+        finally:
+            del sys.modules[stand_in.__name__]
+        if getattr(mod, "instructionset", None) is stand_in:
+            del mod.instructionset  # the real module loads on its next import
+    portable = mod.proxqp.__name__.split(".")[1] == "proxsuite_pywrap"
+    if not portable:
+        warnings.warn(f"proxsuite was imported before hybrid_impedance and loaded {mod.proxqp.__name__}: "
+                      "its results depend on memory addresses in the last bits, so controller steps that "
+                      "use ProxQP are not bit-reproducible; import hybrid_impedance first", HybridImpedanceWarning,
+                      stacklevel=2)
+    return mod, portable
+
+
+proxsuite, DETERMINISTIC = _import_portable_proxsuite()
+proxqp = proxsuite.proxqp
 
 __all__ = [
+    "DETERMINISTIC",
     "EPS_ABS",
     "EPS_GAP_ABS",
     "EPS_GAP_REL",
