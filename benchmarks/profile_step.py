@@ -97,7 +97,7 @@ def _library_category(func: Func) -> str | None:
     path = path.replace("\\", "/")
     if "/hybrid_impedance/" not in path:
         return "benchmark harness" if "/benchmarks/" in path else None
-    if path.endswith(("_kernels.py", "_kernel.py")):  # numba dispatchers: the compiled code's own time
+    if path.endswith(("kernels.py", "_kernel.py", "/linalg.py")):  # numba dispatchers: the compiled code's own time
         return "compiled kernels (numba)"
     if name in _VALIDATION_NAMES or path.endswith("/_validation.py"):
         return "validation"

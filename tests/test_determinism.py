@@ -51,7 +51,6 @@ def _cases() -> dict[str, tuple]:
 def _make_cases() -> dict[str, tuple]:
     import test_kernels as tk
     import test_qp_kernels as tq
-
     from hybrid_impedance.trajectories import Circle
 
     cases: dict[str, tuple] = {}
@@ -83,7 +82,9 @@ def _make_cases() -> dict[str, tuple]:
         _, R, q0, main, extra = tq._panda_case() if robot == "panda" else tq._planar_square_case()
         F = np.array([0.0, 0.0, -10.0]) if robot == "panda" else np.array([0.0, -20.0, 0.0])
 
-        def staged(cls=getattr(hi, cls_name), R=R, main=main, extra=extra, kw=kw):
+        family = getattr(hi, cls_name)
+
+        def staged(cls=family, R=R, main=main, extra=extra, kw=kw):
             ctrl = cls(R, copy.deepcopy(main), copy.deepcopy(extra), **kw)
             ctrl._fused = False  # the compiled stages around the task rows
             return ctrl

@@ -1,4 +1,4 @@
-"""The compiled kernels (subspaces/_kernels.py, controllers/_exhic_kernel.py) against
+"""The compiled kernels (linalg.py, subspaces/kernels.py, controllers/_exhic_kernel.py) against
 independent references: LAPACK/NumPy factorisations, ``pinocchio.log3``, and the ExHIC
 law composed from the library's pure-Python building blocks
 (``compute_extended_task_space``, ``compute_drifts``; docs/theory.md §1–§4)."""
@@ -10,10 +10,11 @@ import pinocchio as pin
 import pytest
 
 import hybrid_impedance as hi
+from hybrid_impedance import linalg
 from hybrid_impedance.controllers._exhic_kernel import log3, task_error
 from hybrid_impedance.scenarios.seed001 import seed001_arm
 from hybrid_impedance.subspaces import Metric, compute_drifts, compute_extended_task_space
-from hybrid_impedance.subspaces import _kernels as K
+from hybrid_impedance.subspaces import kernels as K
 from hybrid_impedance.trajectories import Circle
 
 PANDA = hi.load_robot("panda")
@@ -28,7 +29,7 @@ PLANAR_Q0 = np.array([0.3, -1.2, -0.9])
 @pytest.mark.parametrize("shape", [(7, 6), (13, 6), (6, 6), (5, 1), (9, 4)])
 def test_householder_qr_matches_lapack(rng, shape):
     X = rng.normal(size=shape)
-    Q, R, R_inv, ok = K.qr_factor(X)
+    Q, R, R_inv, ok = linalg.qr_factor(X)
     Q_ref, R_ref = np.linalg.qr(X)  # LAPACK dgeqrf/dorgqr: same sign convention
     assert ok
     np.testing.assert_allclose(R, R_ref, atol=1e-12 * np.abs(R_ref).max())
@@ -40,23 +41,23 @@ def test_householder_qr_matches_lapack(rng, shape):
 def test_qr_factor_flags_rank_deficiency(rng):
     X = rng.normal(size=(7, 3))
     X[:, 2] = X[:, 0] - 2 * X[:, 1]
-    assert not K.qr_factor(X)[3]
-    assert not K.qr_factor(np.full((4, 2), np.nan))[3]
-    assert K.qr_factor(np.zeros((4, 0)))[3]  # no columns: trivially full rank
+    assert not linalg.qr_factor(X)[3]
+    assert not linalg.qr_factor(np.full((4, 2), np.nan))[3]
+    assert linalg.qr_factor(np.zeros((4, 0)))[3]  # no columns: trivially full rank
 
 
 def test_cholesky_and_solves(rng):
     A = rng.normal(size=(6, 6))
     S = A @ A.T + 0.1 * np.eye(6)
-    L, ok = K.cholesky_lower(S)
+    L, ok = linalg.cholesky_lower(S)
     assert ok
     np.testing.assert_allclose(L, np.linalg.cholesky(S), atol=1e-12)
     b = rng.normal(size=6)
-    np.testing.assert_allclose(K.spd_solve(S, b), np.linalg.solve(S, b), rtol=1e-10)
-    assert not K.cholesky_lower(-S)[1]
+    np.testing.assert_allclose(linalg.spd_solve(S, b), np.linalg.solve(S, b), rtol=1e-10)
+    assert not linalg.cholesky_lower(-S)[1]
     B = rng.normal(size=(6, 3))
-    np.testing.assert_allclose(K.solve_lower(L, B), np.linalg.solve(L, B), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(K.solve_lower_t(L, B), np.linalg.solve(L.T, B), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(linalg.solve_lower(L, B), np.linalg.solve(L, B), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(linalg.solve_lower_t(L, B), np.linalg.solve(L.T, B), rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("p, n", [(6, 7), (1, 6), (3, 7), (2, 3), (0, 4), (4, 4)])

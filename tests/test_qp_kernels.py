@@ -5,9 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from hybrid_impedance import linalg
+from hybrid_impedance.controllers import _adaptive_kernel, _ahic_kernel, _self_motion_kernel
 from hybrid_impedance.qp import AutoDamping, LevelSpec, PriorityQP, joint_acceleration_bounds
-from hybrid_impedance.qp import _kernels as kern
+from hybrid_impedance.qp import kernels as kern
 from hybrid_impedance.subspaces import factor_metric
+from hybrid_impedance.tasks import kernels as task_kernels
 
 
 def _random_stack(rng, n, sizes):
@@ -87,7 +90,7 @@ def test_jacobi_svd_matches_lapack(shape):
             A[-1] = 3.0 * A[0]  # rank deficient
         if trial % 4 == 2:
             A = A * np.logspace(0, -9, shape[1])  # graded columns
-        ok, U, s, V = kern._svd(A, 1e-11)
+        ok, U, s, V = linalg.svd(A, 1e-11)
         assert ok
         s_ref = np.linalg.svd(A, compute_uv=False)
         k = min(shape)
@@ -126,25 +129,25 @@ def test_svd_cache_returns_the_same_decomposition():
     rng = np.random.default_rng(9)
     cache = svd_cache(7)
     A = rng.standard_normal((6, 7))
-    first = kern._svd_cached(A, 1e-11, *cache)
+    first = linalg.svd_cached(A, 1e-11, *cache)
     assert cache[4][0] == 1
-    again = kern._svd_cached(A.copy(), 1e-11, *cache)  # a hit: equal bits
+    again = linalg.svd_cached(A.copy(), 1e-11, *cache)  # a hit: equal bits
     for x, y in zip(first[1:], again[1:], strict=True):
         np.testing.assert_array_equal(x, y)
     B = A.copy()
     B[2, 3] += 1e-15
     for _ in range(30):  # misses, each started from the last V (the next steps' rows): SVDs of B
         B = B + 1e-3 * rng.standard_normal(B.shape)
-        ok, U, s, V = kern._svd_cached(B, 1e-11, *cache)
+        ok, U, s, V = linalg.svd_cached(B, 1e-11, *cache)
         assert ok
         np.testing.assert_array_equal(cache[0][:6], B)  # stored
-        cold = kern._svd(B, 1e-11)
+        cold = linalg.svd(B, 1e-11)
         np.testing.assert_allclose(s, cold[2], rtol=1e-12, atol=1e-10 * s[0])
         np.testing.assert_allclose((U * s) @ V.T, B, atol=1e-13 * s[0])
         np.testing.assert_allclose(V.T @ V, np.eye(7), atol=1e-13)
         np.testing.assert_allclose(np.abs(U[:, :6].T @ cold[1][:, :6]), np.eye(6), atol=1e-9)  # up to sign
     big = rng.standard_normal((20, 7))  # larger than the buffers: computed, not stored
-    np.testing.assert_array_equal(kern._svd_cached(big, 1e-11, *cache)[2], kern._svd(big, 1e-11)[2])
+    np.testing.assert_array_equal(linalg.svd_cached(big, 1e-11, *cache)[2], linalg.svd(big, 1e-11)[2])
     np.testing.assert_array_equal(cache[0][:6], B)
 
 
@@ -244,7 +247,7 @@ def test_pseudo_inertia_kernel_matches_pinocchio():
     pi = rng.standard_normal(10 * 200)
     pi[::10] = np.abs(pi[::10]) + 0.1
     ok = np.empty(200, dtype=np.bool_)
-    kern.pseudo_inertia_above(pi, 1e-8, ok)
+    _adaptive_kernel.pseudo_inertia_above(pi, 1e-8, ok)
     for b in range(200):
         Jm = pin.PseudoInertia.FromDynamicParameters(pi[10 * b : 10 * b + 10]).toMatrix()
         assert ok[b] == (np.linalg.eigvalsh(Jm).min() > 1e-8)
@@ -486,21 +489,20 @@ _AHIC_VARIANTS = ["panda", "panda metric=I", "panda weighted", "panda no limits"
 
 @pytest.mark.parametrize("variant", _AHIC_VARIANTS)
 def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
-    """AHIC's compiled step (``_kernels.ahic_step``) gives the reference path's torques, q̈, level
+    """AHIC's compiled step (``controllers._ahic_kernel.ahic_step``) gives the reference path's torques, q̈, level
     results, errors and desired forces step after step; where the closed form declines (ProxQP)
     the reference path runs instead."""
     import copy
 
     import hybrid_impedance as hi
-    from hybrid_impedance.qp import _kernels as kern
 
     R, q0, main, levels, kw, F = _ahic_case(variant)
     fast = hi.AHIC(R, main, levels, **kw)
     ref = hi.AHIC(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
     ref._use_compiled = False
     statuses = []
-    original = kern.ahic_step
-    monkeypatch.setattr(kern, "ahic_step", lambda *a: statuses.append(original(*a)) or statuses[-1])
+    original = _ahic_kernel.ahic_step
+    monkeypatch.setattr(_ahic_kernel, "ahic_step", lambda *a: statuses.append(original(*a)) or statuses[-1])
     used_qp = []
     for t, q, v in _walk(q0, 5):
         tau_f = fast.compute(t, q, v, F)
@@ -564,14 +566,14 @@ _FUSED_VARIANTS = {
 
 @pytest.mark.parametrize("variant", sorted(_FUSED_VARIANTS))
 def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypatch):
-    """AHICSelfMotion's whole step in one compiled call (``_kernels.self_motion_task_step``: task rows,
-    integrated target, both stacks, law) gives the reference path's torques, references, level
-    results, errors and extras step after step, and declines exactly where that path leaves the
-    closed form (and on the first step, which has no self-motion basis to align to)."""
+    """AHICSelfMotion's whole step in one compiled call
+    (``controllers._self_motion_kernel.self_motion_task_step``: task rows, integrated target,
+    both stacks, law) gives the reference path's torques, references, level results, errors and
+    extras step after step, and declines exactly where that path leaves the closed form (and on
+    the first step, which has no self-motion basis to align to)."""
     import copy
 
     import hybrid_impedance as hi
-    from hybrid_impedance.qp import _kernels as kern
 
     adaptive = variant.startswith("adaptive ")
     R, q0, main, levels, kw, F = _ahic_case(variant.removeprefix("adaptive "))
@@ -585,8 +587,8 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
     ref._fused = False
     statuses = []
     name = "self_motion_task_front" if adaptive else "self_motion_task_step"  # (front: then the stage's status)
-    original = getattr(kern, name)
-    stage = kern.acceleration_stage
+    original = getattr(_self_motion_kernel, name)
+    stage = _self_motion_kernel.acceleration_stage
 
     def counted(*a):
         out = original(*a)
@@ -599,11 +601,11 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
             statuses[-1] = out
         return out
 
-    monkeypatch.setattr(kern, name, counted)
-    monkeypatch.setattr(kern, "acceleration_stage", counted_stage)
+    monkeypatch.setattr(_self_motion_kernel, name, counted)
+    monkeypatch.setattr(_self_motion_kernel, "acceleration_stage", counted_stage)
     staged, in_fast = [], [False]  # a step the whole call declined goes straight to the reference path
-    stages = kern.self_motion_step
-    monkeypatch.setattr(kern, "self_motion_step", lambda *a: staged.append(in_fast[0]) or stages(*a))
+    stages = _self_motion_kernel.self_motion_step
+    monkeypatch.setattr(_self_motion_kernel, "self_motion_step", lambda *a: staged.append(in_fast[0]) or stages(*a))
     n = R.nv
     used_qp = []
     for t, q, v in _walk(q0, 5):
@@ -691,9 +693,9 @@ def test_pose_error_kernel_matches_pinocchio_log3():
         Rf = pin.exp3(rng.standard_normal(3))
         T = np.kron(np.eye(2), Rf.T)
         want = np.concatenate([p - x, pin.log3(R_d @ R.T)])
-        kern.pose_error(p, x, R_d, R, T, False, out)
+        task_kernels.pose_error(p, x, R_d, R, T, False, out)
         np.testing.assert_allclose(out, T @ want, atol=1e-9)
-        kern.pose_error(p, x, R_d, R, np.eye(6), True, out)
+        task_kernels.pose_error(p, x, R_d, R, np.eye(6), True, out)
         np.testing.assert_allclose(out, want, atol=1e-9)
 
 

@@ -240,5 +240,6 @@ def test_figure_and_series(tmp_path):
     series = spatial_series(res.log, res.scenario)
     T = len(res.log)
     assert series["p_desired"].shape == (T, 3) and series["joint_margin"].shape == (T, 7)
-    out = plot_spatial(res, tmp_path / "wipe.png")
+    pl = res.scenario.params["_placement"]
+    out = plot_spatial(res.log, tmp_path / "wipe.png", series=series, origin=pl.tip, axes=pl.axes)
     assert out.stat().st_size > 10_000

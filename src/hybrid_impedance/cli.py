@@ -113,9 +113,9 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _default_plot(result: Any, path: Path) -> None:
-    from .viz.plots import plot_overview
+    from .viz.plots import plot_overview, run_title
 
-    plot_overview(result, path)
+    plot_overview(result.log, path, title=run_title(result.name, result.robot.name, result.passed))
 
 
 def _view(args: argparse.Namespace) -> int:

@@ -5,8 +5,9 @@ Protocol ``compute(t, q, v, f_meas) -> tau``, ``reset()``, ``last``; baselines
 ``docs/theory.md §4–§7``.
 """
 
+from ..tasks.stack import Limits, TaskStack
 from .adaptive import AdaptiveAHIC, project_consistent
-from .ahic import AHIC, Limits, TaskStack
+from .ahic import AHIC
 from .base import Controller, ControllerBase, ControlStep, DiagnosticsLayout, Safety, as_force_array
 from .baselines import GravityCompensation, JointPD
 from .exhic import ContactSwitch, ExHIC, ExHICGains

@@ -1,7 +1,7 @@
 r"""The compiled ExHIC step (private): decomposition, drifts and law in one call.
 
 The law of :meth:`ExHIC._compute` (docs/theory.md §1–§4) on the factorisations of
-:mod:`hybrid_impedance.subspaces._kernels` (the same Householder QRs), reduced to
+:mod:`hybrid_impedance.subspaces.kernels` (the same Householder QRs), reduced to
 the quantities the law reads and equal to the composition of the public
 functions up to round-off (``tests/test_kernels.py``); the controller gathers
 its inputs (state, geometry, targets) and unpacks the result.
@@ -12,8 +12,26 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..subspaces import _kernels as K
-from ..subspaces._kernels import log3
+from ..linalg import (
+    apply_reflectors,
+    cholesky_lower,
+    fro,
+    householder,
+    log3,
+    mm,
+    mtv,
+    mtv_to,
+    mv,
+    mv_to,
+    polar,
+    qr_factor,
+    solve_lower,
+    solve_lower_t,
+    spd_solve,
+    sym,
+    upper_inverse,
+)
+from ..subspaces import kernels as K
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
@@ -103,7 +121,7 @@ def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
 
 @njit(**_JIT)
 def _task_factor_R(At, lam):
-    """R (m, m), R⁻¹ and ok of the thin QR of [At; λI] (RᵀR = AtᵀAt + λ²I; ``_kernels.damped_right_inverse``)."""
+    """R (m, m), R⁻¹ and ok of the thin QR of [At; λI] (RᵀR = AtᵀAt + λ²I; ``K.damped_right_inverse``)."""
     n, m = At.shape
     if lam > 0.0:
         X = np.zeros((n + m, m))
@@ -112,12 +130,12 @@ def _task_factor_R(At, lam):
             X[n + i, i] = lam
     else:
         X = At
-    Fq, _ = K._householder(X)
+    Fq, _ = householder(X)
     R = np.zeros((m, m))
     for i in range(m):
         for j in range(i, m):
             R[i, j] = Fq[i, j]
-    R_inv, ok = K.upper_inverse(R)
+    R_inv, ok = upper_inverse(R)
     return R, R_inv, ok
 
 
@@ -144,15 +162,15 @@ def _gram_solve(R_inv, y):
 def _S_dot_times(z, Jd, B, C, metric_H):
     r"""Ṡ z with S = J W⁻¹ Jᵀ: J̇ B z + Bᵀ J̇ᵀ z − Bᵀ Ẇ B z, B = W⁻¹Jᵀ, Ẇ = C + Cᵀ (docs/theory.md §4.3)."""
     m, n = Jd.shape
-    Bz = K.mv(B, z)
-    u = K.mtv(Jd, z)  # J̇ᵀ z − Ẇ B z
+    Bz = mv(B, z)
+    u = mtv(Jd, z)  # J̇ᵀ z − Ẇ B z
     if metric_H:
         for i in range(n):
             s = 0.0
             for j in range(n):
                 s += (C[i, j] + C[j, i]) * Bz[j]
             u[i] -= s
-    out = K.mtv(B, u)
+    out = mtv(B, u)
     for i in range(m):
         s = 0.0
         for j in range(n):
@@ -182,9 +200,9 @@ def _E_P_dot(y, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N
         edy = ed @ y
         for i in range(m):
             T_dot_y[i] -= b * Sed[i] + E_Fs[i] * edy
-    rhs_P = K.mtv(N, T_dot_y)
+    rhs_P = mtv(N, T_dot_y)
     if has_Ed:
-        rhs_P -= K.mtv(N, K.mv(N_dot, K.mv(E_P, y)))
+        rhs_P -= mtv(N, mv(N_dot, mv(E_P, y)))
     return _gram_solve(R_N_inv, rhs_P)
 
 
@@ -208,7 +226,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     GP (3, m, m) = K_P, B_P, M_P and GN (2, r, r) = B_N, M_N in task space.
 
     The decomposition (docs/theory.md §1–§3) and drifts (§4.3) of
-    ``_kernels.extended_from_factor`` and ``_kernels.drifts``, restricted to what the
+    ``subspaces.kernels.extended_from_factor`` and ``subspaces.kernels.drifts``, restricted to what the
     law reads: no J⁺, M, J_E or their inverses; J's Householder QR serves both the
     null basis and, when λ = 0, the transport V̇ = −J⁺J̇V; E_F = n̂ᵀ is one row,
     so its QR is a norm; Ṡ and Ė_P enter as products with vectors only.
@@ -216,7 +234,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     Writes ``out`` (:func:`out_size`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
     λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
     motion), then λ, manipulability, tangential and orientation error norms. Returns
-    ``(status, V, N, E_F)``; status is a ``_kernels`` code (``OK`` = 0); N and E_F are
+    ``(status, V, N, E_F)``; status is a ``subspaces.kernels`` code (``OK`` = 0); N and E_F are
     N_prev and E_prev themselves while the force directions stay the same.
     """
     n = H.shape[0]
@@ -264,20 +282,20 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         p_d = project(surf, p_d)
     xe = task_error(kind, x, R, p_d, R_d, theta_d)
 
-    L, okH = K.cholesky_lower(H)
+    L, okH = cholesky_lower(H)
 
-    # J's QR: the null basis V (docs/theory.md §1.5; ``_kernels.null_basis_aligned``)
-    FJ, tauJ = K._householder(Jt)
+    # J's QR: the null basis V (docs/theory.md §1.5; ``subspaces.kernels.null_basis_aligned``)
+    FJ, tauJ = householder(Jt)
     RJ = np.zeros((m, m))
     for i in range(m):
         for j in range(i, m):
             RJ[i, j] = FJ[i, j]
-    RJ_inv, okJ = K.upper_inverse(RJ)
+    RJ_inv, okJ = upper_inverse(RJ)
     if r == 0:
         V = np.zeros((n, 0))
-    elif okJ and 1.0 / K.fro(RJ_inv) > par[P_RANK_TOL] * K.fro(RJ):
-        Q = K._complement(FJ, tauJ, m, n)
-        V = K.mm(Q, K.polar(K.mm(Q.T, V_prev)))
+    elif okJ and 1.0 / fro(RJ_inv) > par[P_RANK_TOL] * fro(RJ):
+        Q = K.complement(FJ, tauJ, m, n)
+        V = mm(Q, polar(mm(Q.T, V_prev)))
     else:
         V = K.null_basis_aligned(J, V_prev, par[P_RANK_TOL])
     same_E = E_prev.shape[0] == k and E_prev.shape[1] == m and (k == 0 or np.all(e == E_prev[0]))
@@ -287,20 +305,20 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         N = K.null_basis_aligned(e.reshape(k, m) if k else np.zeros((0, m)), N_prev, par[P_RANK_TOL])
 
     # task metric RᵀR = J W⁻¹ Jᵀ + λ²I, singularity-robust λ from σ_min(J L⁻ᵀ) (docs/theory.md §1.1, §1.3)
-    At = Jt if not metric_H else K.solve_lower(L, Jt)
+    At = Jt if not metric_H else solve_lower(L, Jt)
     if metric_H:
         R_, R_inv, ok = _task_factor_R(At, 0.0)
     else:
         R_, R_inv, ok = RJ, RJ_inv, okJ
     lam = 0.0
     if sigma0 > 0.0 and lam_max > 0.0:
-        if not (ok and 1.0 / K.fro(R_inv) >= sigma0):
+        if not (ok and 1.0 / fro(R_inv) >= sigma0):
             sigma = np.linalg.svd(At)[1][-1] if m <= n else 0.0
             lam = K.damping_from_sigma(sigma, sigma0, lam_max)
             if lam > 0.0:
                 R_, R_inv, ok = _task_factor_R(At, lam)
     status = K.OK if ok else K.ERR_DAMPING
-    B = Jt if not metric_H else K.solve_lower_t(L, At)  # W⁻¹ Jᵀ (n, m)
+    B = Jt if not metric_H else solve_lower_t(L, At)  # W⁻¹ Jᵀ (n, m)
     S = np.empty((m, m))  # J W⁻¹ Jᵀ + λ²I
     for i in range(m):
         for j in range(i, m):
@@ -315,68 +333,68 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     E_Fs = np.zeros(m)
     gF = 0.0
     if k > 0:
-        y = K.mv(R_, e)
+        y = mv(R_, e)
         yy = y @ y
         if status == K.OK and not yy > 0.0:
             status = K.ERR_FORCE
         gF = 1.0 / yy
-        E_Fs = K.mtv(R_, y) * gF
+        E_Fs = mtv(R_, y) * gF
 
     # motion coordinates (§2.2): E_P = N⁺ (I − E_F^# E_F)
-    Q_N, _R_N, R_N_inv, ok = K.qr_factor(N)
+    Q_N, _R_N, R_N_inv, ok = qr_factor(N)
     if status == K.OK and not ok:
         status = K.ERR_MOTION
-    N_pinv = K.mm(R_N_inv, Q_N.T)
+    N_pinv = mm(R_N_inv, Q_N.T)
     E_P = N_pinv.copy()
     if k > 0:
-        c_P = K.mv(N_pinv, E_Fs)
+        c_P = mv(N_pinv, E_Fs)
         for i in range(mk):
             for j in range(m):
                 E_P[i, j] -= c_P[i] * e[j]
 
     # null-space coordinates (§1.4): J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
-    Q_V, R_V, R_V_inv, ok = K.qr_factor(V.copy() if not metric_H else K.mm(L.T, V))
+    Q_V, R_V, R_V_inv, ok = qr_factor(V.copy() if not metric_H else mm(L.T, V))
     if status == K.OK and not ok:
         status = K.ERR_NULL
-    J_N = K.mm(R_V_inv, (Q_V if not metric_H else K.mm(L, Q_V)).T)
+    J_N = mm(R_V_inv, (Q_V if not metric_H else mm(L, Q_V)).T)
     if not okH:
         status = ERR_INERTIA
 
     # inertias (§3.2): Λ_P = (R⁻ᵀN)ᵀ(R⁻ᵀN), Λ_F = 1/|y|², Λ_N = R_Vᵀ R_V; with W = I (§3.3)
     # the blocks of J_E⁻ᵀ H J_E⁻¹: Λ_P = (J⁺N)ᵀ H J⁺N, Λ_F = (J⁺E_F^#)ᵀ H J⁺E_F^#, Λ_N = Vᵀ H V
     if metric_H:
-        RiN = K.mm(R_inv.T, N)
-        Lam_P = K.mm(RiN.T, RiN)
+        RiN = mm(R_inv.T, N)
+        Lam_P = mm(RiN.T, RiN)
         Lam_F = gF
-        Lam_N = K.mm(R_V.T, R_V)
+        Lam_N = mm(R_V.T, R_V)
     else:
         if lam == 0.0:  # J⁺ = Q R_J⁻ᵀ from J's QR
             J_pinv = np.zeros((n, m))
             J_pinv[:m] = RJ_inv.T
-            K._apply_reflectors(FJ, tauJ, J_pinv)
+            apply_reflectors(FJ, tauJ, J_pinv)
         else:
             J_pinv = K.damped_right_inverse(J, lam)[0]
-        JpN = K.mm(J_pinv, N)
-        Lam_P = K.sym(K.mm(JpN.T, K.mm(H, JpN)))
-        JpF = K.mv(J_pinv, E_Fs)
-        Lam_F = JpF @ K.mv(H, JpF)
-        Lam_N = K.sym(K.mm(V.T, K.mm(H, V)))
-    J_P = K.mm(E_P, J)
-    J_F = K.mtv(J, e)  # the row E_F J
+        JpN = mm(J_pinv, N)
+        Lam_P = sym(mm(JpN.T, mm(H, JpN)))
+        JpF = mv(J_pinv, E_Fs)
+        Lam_F = JpF @ mv(H, JpF)
+        Lam_N = sym(mm(V.T, mm(H, V)))
+    J_P = mm(E_P, J)
+    J_F = mtv(J, e)  # the row E_F J
 
     # desired motion: tangential part only in contact
     sc = np.empty(12 * m + 5 * n)  # scratch vectors of the drifts and targets (one allocation)
     if k > 0:
         t_mk = sc[:mk]
-        xd_dot = K.mv_to(N, K.mtv_to(N, xd_dot, t_mk), sc[m: 2 * m])
-        xd_ddot = K.mv_to(N, K.mtv_to(N, xd_ddot, t_mk), sc[2 * m: 3 * m])
+        xd_dot = mv_to(N, mtv_to(N, xd_dot, t_mk), sc[m: 2 * m])
+        xd_ddot = mv_to(N, mtv_to(N, xd_ddot, t_mk), sc[2 * m: 3 * m])
 
     # drifts (§4.3): V̇ = −J⁺_λ J̇ V, Ṅ = −E_F⁺ Ė_F N
-    x_dot = K.mv_to(J, v, sc[3 * m: 4 * m])
-    Jdv = K.mv_to(Jd, v, sc[4 * m: 5 * m])
+    x_dot = mv_to(J, v, sc[3 * m: 4 * m])
+    Jdv = mv_to(Jd, v, sc[4 * m: 5 * m])
     V_dot = np.zeros((n, r))
     if r > 0:
-        Z = K.mm(Jd, V)
+        Z = mm(Jd, V)
         if lam == 0.0:  # J⁺ = Q R_J⁻ᵀ from J's QR above
             for c in range(r):
                 for i in range(m):
@@ -384,11 +402,11 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
                     for j in range(i + 1):
                         s += RJ_inv[j, i] * Z[j, c]
                     V_dot[i, c] = -s
-            K._apply_reflectors(FJ, tauJ, V_dot)
+            apply_reflectors(FJ, tauJ, V_dot)
             okT = okJ
         else:
             J_pinv, _, _, okT = K.damped_right_inverse(J, lam)
-            V_dot = -K.mm(J_pinv, Z)
+            V_dot = -mm(J_pinv, Z)
         if status == K.OK and not okT:
             status = K.ERR_DAMPING
     N_dot = np.zeros((m, mk))
@@ -397,14 +415,14 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         ee = e @ e
         if status == K.OK and not ee > 0.0:
             status = K.ERR_FORCE
-        edN = K.mtv(N, ed)
+        edN = mtv(N, ed)
         for i in range(m):
             for j in range(mk):
                 N_dot[i, j] = -e[i] * edN[j] / ee
         h_F += ed @ x_dot
-    Se = K.mv_to(S, e, sc[5 * m: 6 * m]) if k > 0 else e
+    Se = mv_to(S, e, sc[5 * m: 6 * m]) if k > 0 else e
     Sde = _S_dot_times(e, Jd, B, C, metric_H) if k > 0 else Se
-    Sed = K.mv_to(S, ed, sc[6 * m: 7 * m]) if has_Ed else Se
+    Sed = mv_to(S, ed, sc[6 * m: 7 * m]) if has_Ed else Se
     cE = (ed @ Se + e @ Sed) if has_Ed else 0.0
     h_P = _E_P_dot(x_dot, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv)
     for i in range(mk):
@@ -414,11 +432,11 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         h_P[i] += s
     E_P_dot_xd = _E_P_dot(xd_dot, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv)
     # h_N = (R_VᵀR_V)⁻¹ (V̇ᵀ W w − Vᵀ W V̇ ẋ_N + Vᵀ Ẇ w), w = q̇ − V ẋ_N, Ẇ = C + Cᵀ
-    x_N_dot = K.mv(J_N, v)
-    w = K.mv_to(V, x_N_dot, sc[7 * m: 7 * m + n])
+    x_N_dot = mv(J_N, v)
+    w = mv_to(V, x_N_dot, sc[7 * m: 7 * m + n])
     for i in range(n):
         w[i] = v[i] - w[i]
-    Vdu = K.mv_to(V_dot, x_N_dot, sc[7 * m + n: 7 * m + 2 * n])
+    Vdu = mv_to(V_dot, x_N_dot, sc[7 * m + n: 7 * m + 2 * n])
     Ww = sc[7 * m + 2 * n: 7 * m + 3 * n]  # W w
     WVdu = sc[7 * m + 3 * n: 7 * m + 4 * n]  # W V̇ ẋ_N
     Wdw = sc[7 * m + 4 * n: 7 * m + 5 * n]  # Ẇ w
@@ -445,22 +463,22 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
 
     # motion target a_P (docs/theory.md §2.5, §4.1)
     o = 7 * m + 5 * n
-    e_P = K.mtv(N, xe)
+    e_P = mtv(N, xe)
     d_x = sc[o: o + m]
     for i in range(m):
         d_x[i] = xd_dot[i] - x_dot[i]
-    e_P_dot = K.mv_to(E_P, d_x, sc[o + m: o + m + mk])
-    u1 = K.mv_to(N, e_P_dot, sc[o + 2 * m: o + 3 * m])
-    u2 = K.mv_to(N, e_P, sc[o + 3 * m: o + 4 * m])
+    e_P_dot = mv_to(E_P, d_x, sc[o + m: o + m + mk])
+    u1 = mv_to(N, e_P_dot, sc[o + 2 * m: o + 3 * m])
+    u2 = mv_to(N, e_P, sc[o + 3 * m: o + 4 * m])
     z = sc[o + 4 * m: o + 5 * m]  # B_P N ė_P + K_P N e_P
     for i in range(m):
         s = 0.0
         for j in range(m):
             s += GP[1, i, j] * u1[j] + GP[0, i, j] * u2[j]
         z[i] = s
-    wrench_P = K.mtv(N, z)
-    M_Pp = K.mm(N.T, K.mm(GP[2], N)) if has_M_P else Lam_P
-    a_P = K.spd_solve(M_Pp, wrench_P)
+    wrench_P = mtv(N, z)
+    M_Pp = mm(N.T, mm(GP[2], N)) if has_M_P else Lam_P
+    a_P = spd_solve(M_Pp, wrench_P)
     for i in range(mk):
         s = E_P_dot_xd[i]
         for j in range(m):
@@ -476,20 +494,20 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
 
     # null-space target a_N (docs/theory.md §4.4)
     if r > 0 and has_grad:
-        x_Nd_dot = kappa * (_gram_solve(R_V_inv, K.mtv(V, grad)) if metric_H else K.spd_solve(Lam_N, K.mtv(V, grad)))
+        x_Nd_dot = kappa * (_gram_solve(R_V_inv, mtv(V, grad)) if metric_H else spd_solve(Lam_N, mtv(V, grad)))
     else:
         x_Nd_dot = np.zeros(r)
     e_N_dot = x_Nd_dot - x_N_dot
-    wrench_N = K.mv(GN[0], e_N_dot)
+    wrench_N = mv(GN[0], e_N_dot)
     if has_M_N or not metric_H:
-        a_N = K.spd_solve(GN[1] if has_M_N else Lam_N, wrench_N)
+        a_N = spd_solve(GN[1] if has_M_N else Lam_N, wrench_N)
     else:
         a_N = _gram_solve(R_V_inv, wrench_N)
 
     # τ = J_Eᵀ blockdiag(Λ_P, Λ_F, Λ_N)(a_E − h_E) + C q̇ + g + Jᵀ F (docs/theory.md §4.2)
-    f_P = K.mv(Lam_P, a_P - h_P)
+    f_P = mv(Lam_P, a_P - h_P)
     f_F = (a_F - h_F) * Lam_F
-    f_N = K.mv(Lam_N, a_N - h_N)
+    f_N = mv(Lam_N, a_N - h_N)
     tau = np.empty(n)
     for j in range(n):
         s = g[j] + J_F[j] * f_F + tipJ[0, j] * F[0] + tipJ[1, j] * F[1] + tipJ[2, j] * F[2]
@@ -511,7 +529,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
                 s += J[manip_rows[i], l] * J[manip_rows[j], l]
             G[i, j] = s
             G[j, i] = s
-    Lm, okm = K.cholesky_lower(G)
+    Lm, okm = cholesky_lower(G)
     manip = 0.0
     if okm:
         manip = 1.0

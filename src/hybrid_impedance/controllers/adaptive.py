@@ -19,9 +19,9 @@ import numpy as np
 import pinocchio as pin
 
 from .._validation import as_gain, positive
+from ..linalg import symmetrize_upper
 from ..model import RobotModel, RobotState
-from ..qp import _kernels
-from ..subspaces._kernels import symmetrize_upper
+from . import _adaptive_kernel
 from .self_motion import AHICSelfMotion, References
 
 __all__ = ["AdaptiveAHIC", "project_consistent"]
@@ -39,8 +39,8 @@ def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
     out = np.array(pi, dtype=float)
     nb = out.size // 10
     ok = np.empty(nb, dtype=np.bool_)
-    _kernels.pseudo_inertia_above(out, float(eps), ok)  # the bodies clearly inside the set stay as they are
-    _kernels.project_bodies(out, ok, float(eps))
+    _adaptive_kernel.pseudo_inertia_above(out, float(eps), ok)  # the bodies clearly inside the set stay as they are
+    _adaptive_kernel.project_bodies(out, ok, float(eps))
     return out
 
 
@@ -194,10 +194,11 @@ class AdaptiveAHIC(AHICSelfMotion):
         nb = self.a0.size
         if gd is not None and Y.flags.c_contiguous:
             new = np.empty(self._a0_full.size)
-            if not _kernels.adapt_estimates(self.estimates, Y, s, gd, float(self.sigma), self._a0_full, float(dt),
-                                            float(self.dead_zone), nb // 10, _EPS_CONSISTENT, new, self._ok_buf):
+            if not _adaptive_kernel.adapt_estimates(self.estimates, Y, s, gd, float(self.sigma), self._a0_full,
+                                                    float(dt), float(self.dead_zone), nb // 10, _EPS_CONSISTENT, new,
+                                                    self._ok_buf):
                 return  # never let one bad step poison the estimates
-            _kernels.project_bodies(new[:nb], self._ok_buf, _EPS_CONSISTENT)
+            _adaptive_kernel.project_bodies(new[:nb], self._ok_buf, _EPS_CONSISTENT)
             self.estimates = new
             return
 
@@ -231,7 +232,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         return not (self._own_model and self._gamma_diagonal() is not None)
 
     def _fused_stage(self, st, q, v, C, qd_r, front, stage):
-        """:meth:`_torque_affine` and the acceleration stage in one compiled call (``_kernels.adaptive_stage``):
+        """:meth:`_torque_affine` and the acceleration stage in one compiled call (``_adaptive_kernel.adaptive_stage``):
         G = H(â) by CRBA, c from S = Y_SL(q̇_r, 0) (two regressors, kept for :meth:`_fused_law`), τ."""
         if st is not None:
             return super()._fused_stage(st, q, v, C, qd_r, front, stage)
@@ -246,14 +247,14 @@ class AdaptiveAHIC(AHICSelfMotion):
         Y0 = reg(self._model_g0, self._data_g0, q, v - qd_r, zero)
         K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
         S, tau = self._S_buf, np.empty(self.robot.nv)
-        status = _kernels.adaptive_stage(
+        status = _adaptive_kernel.adaptive_stage(
             qd_r, A, ba, Dh, w, offs, J, Jd, L, has_L, C, prev, self._sm_params, acs._damping_pack, has_box, lb, ub,
             H_hat, Y4, Y0, self.estimates, v, H, K_D, kd, ff, self.estimate_friction, tau_hi, has_tau, qp,
             S, qdd_r, tau, acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
         return status, tau
 
     def _fused_law(self, st, q, v, qd_r, qdd_r, sol, s, tau):
-        """The adaptation after :meth:`_fused_stage` (``_kernels.adaptive_update``: :meth:`_adapt` with
+        """The adaptation after :meth:`_fused_stage` (``_adaptive_kernel.adaptive_update``: :meth:`_adapt` with
         Y = Y_0(0, q̈_r) + S and the friction columns, then the projection); τ as that stage gave it."""
         if st is not None:
             return super()._fused_law(st, q, v, qd_r, qdd_r, sol, s, tau)
@@ -262,7 +263,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._t_adapt = t
         Yq = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, q, self._zero, qdd_r)
         new = np.empty(self._a0_full.size)
-        if _kernels.adaptive_update(self.estimates, Yq, self._S_buf, v, s, self._gamma_diag, float(self.sigma),
+        if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, self._gamma_diag, float(self.sigma),
                                     self._a0_full, float(dt), float(self.dead_zone), self.estimate_friction,
                                     _EPS_CONSISTENT, new, self._ok_buf):
             self.estimates = new  # (never let one bad step poison the estimates)

@@ -20,24 +20,23 @@ import numpy as np
 from scipy.linalg import lapack
 
 from .._validation import all_finite, positive
-from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
-from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels, joint_acceleration_bounds, torque_limit_rows
+from ..qp import PriorityQP, StackSolution
+from ..qp import kernels as qp_kernels
 from ..qp.solver import closed_form_solution
-from ..subspaces import Metric
 from ..tasks import (
     CompatibilityTask,
     HybridTask,
     ManipulabilityTask,
     PostureTask,
     Task,
-    TaskContext,
-    TaskKinematics,
-    TaskRows,
+    trusted_context,
 )
-from ..tasks.base import _context
+from ..tasks.kernels import KIND_CODES
+from ..tasks.stack import DEFAULT_LIMITS, Limits, TaskStack
 from ..trajectories import Trajectory
+from . import _ahic_kernel
 from .base import ControllerBase, ControlStep, DiagnosticsLayout, Safety
 
 #: Logged "active:<task>" flags (shared, read-only 0-d arrays).
@@ -108,241 +107,8 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
     offs = np.array([at[k] for k in ("err", "ferr", "gval", "qdd", "eps", "res")], dtype=np.int64)
     return layout, offs, (at["time"], at["share"])
 
-__all__ = ["AHIC", "DEFAULT_LIMITS", "Limits", "TaskStack"]
 
-
-@dataclass(frozen=True)
-class Limits:
-    """Which limits become QP inequalities (docs/theory.md §9.2).
-
-    Attributes:
-        joints: joint position and velocity limits as bounds on q̈ over ``horizon`` [s].
-        torques: |τ| ≤ τ_max as rows linear in q̈.
-        horizon: look-ahead of the joint-limit bounds [s].
-        tau_scale: fraction of the URDF torque limits used (≤ 1).
-    """
-
-    joints: bool = True
-    torques: bool = True
-    horizon: float = 0.05
-    tau_scale: float = 1.0
-
-
-#: Joint and torque limits over a 50 ms horizon.
-DEFAULT_LIMITS = Limits()
-
-
-class TaskStack:
-    r"""Priority levels of tasks, resolved by one reusable :class:`PriorityQP`.
-
-    Level 0 is the highest priority. ``formulation="weighted"`` puts every task in
-    one level with its weight (Patel & Shadpey's weighted damped least squares,
-    docs/theory.md §5.3); ``"prioritized"`` keeps the levels.
-
-    Args:
-        robot: the arm. levels: list of levels, each a task or a list of tasks.
-        damping: ε per level (a number, ``"auto"``), one value for all levels or one per level.
-        metric: ``"H"`` (dynamically consistent) or ``"I"``.
-        limits: :class:`Limits` (``None``: none).
-        on_infeasible: ``"best_effort"`` or ``"raise"`` (see :class:`PriorityQP`).
-    """
-
-    def __init__(self, robot: RobotModel, levels: Sequence[Task | Sequence[Task]], *,
-                 damping: object = "auto", metric: str = "H", limits: Limits | None = DEFAULT_LIMITS,
-                 formulation: str = "prioritized", on_infeasible: str = "best_effort") -> None:
-        groups = [[lev] if isinstance(lev, Task) else list(lev) for lev in levels]
-        if not groups or any(not g for g in groups):
-            raise InvalidParameter("levels", levels, "a non-empty list of non-empty levels of tasks")
-        for g in groups:
-            for task in g:
-                if not isinstance(task, Task):
-                    raise TypeError(f"levels must hold hi.tasks.Task objects, got {type(task).__name__}")
-        if formulation not in ("prioritized", "weighted"):
-            raise InvalidParameter("formulation", formulation, "'prioritized' or 'weighted'")
-        if formulation == "weighted":
-            groups = [[t for g in groups for t in g]]
-        if metric not in ("H", "I"):
-            raise InvalidParameter("metric", metric, "'H' or 'I'")
-        names = [t.name for g in groups for t in g]
-        if len(set(names)) != len(names):
-            raise InvalidParameter("task names", names, "unique names")
-        self.robot = robot
-        self.levels = groups
-        self.metric = metric
-        self.limits = limits
-        self.formulation = formulation
-        damp = list(damping) if isinstance(damping, (list, tuple)) else [damping] * len(groups)
-        if len(damp) != len(groups):
-            raise InvalidParameter("damping", damping, f"one value or {len(groups)} values (one per level)")
-        specs = [LevelSpec(f"level{k}:" + "+".join(t.name for t in g), damping=d)
-                 for k, (g, d) in enumerate(zip(groups, damp, strict=True))]
-        self.solver = PriorityQP(robot.nv, specs, on_infeasible=on_infeasible)  # type: ignore[arg-type]
-        self._bounds_key: tuple | None = None
-        self._bounds_args: tuple = ()
-        self._bounds_pack = np.zeros((3, robot.nv))  # the same, (3, n)
-        self._tau_box: tuple = (None, None, None, None)  # (tau_max, tau_scale, −hi, hi)
-        self._inputs: tuple | None = None  # _limit_inputs' last answer and what it was for
-
-    @property
-    def tasks(self) -> list[Task]:
-        return [t for g in self.levels for t in g]
-
-    def reset(self) -> None:
-        for t in self.tasks:
-            t.reset()
-
-    def rows(self, ctx: TaskContext) -> list[list[tuple[Task, TaskRows | None, object]]]:
-        """Per level, per task: (task, rows or None if inactive, kinematics)."""
-        out = []
-        for g in self.levels:
-            level = []
-            for task in g:
-                kin = task.kinematics(ctx.state, ctx.t)
-                level.append((task, task.rows_from(kin, ctx), kin))
-            out.append(level)
-        return out
-
-    def solve(self, ctx: TaskContext, rows, *, extra_torque: np.ndarray) -> StackSolution:
-        """q̈ for this step: the levels' rows, the metric and the limits (docs/theory.md §9)."""
-        st, n = ctx.state, self.robot.nv
-        levels = []
-        for level in rows:
-            active = [r for _, r, _ in level if r is not None]
-            if active:
-                levels.append((np.vstack([r.A for r in active]), np.concatenate([r.b for r in active]),
-                               np.concatenate([r.weights for r in active])))
-            else:
-                levels.append((np.zeros((0, n)), np.zeros(0)))
-        W = Metric.from_cholesky(st.H_cho) if self.metric == "H" else None
-        kw: dict[str, object] = {}
-        lim = self.limits
-        if lim is not None and lim.joints:
-            b = joint_acceleration_bounds(st.q, st.v, self.robot.q_min, self.robot.q_max, self.robot.v_max,
-                                          horizon=lim.horizon)
-            kw.update(lb=b.lb, ub=b.ub)
-        if lim is not None and lim.torques:
-            tr = torque_limit_rows(st.H, st.nle + extra_torque, lim.tau_scale * self.robot.tau_max)
-            kw.update(G=tr.G, l=tr.l, u=tr.u)
-        return self.solver.solve(levels, W=W, **kw)  # type: ignore[arg-type]
-
-
-    # -- the controllers' hot path (trusted inputs) ---------------------------
-
-    def _rows_fast(self, ctx: TaskContext, L: np.ndarray, targets: bool = True
-                   ) -> list[list[tuple[Task, TaskRows | None, TaskKinematics]]]:
-        """:meth:`rows` given the lower Cholesky factor L of H (the gradient tasks' rows are Lᵀ);
-        ``targets=False``: the library's tasks without their targets (``Task._rows_fast``)."""
-        st, t = ctx.state, ctx.t
-        out = []
-        for g in self.levels:
-            level = []
-            for task in g:
-                kin = task._kinematics_chol(st, t, L)
-                level.append((task, task._rows_fast(kin, ctx, targets), kin))
-            out.append(level)
-        return out
-
-    def _stacked(self, levels) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Every level's (A, b, weights) stacked, with the (K+1,) row offsets.
-
-        ``levels``: per level a list of (A, b, weights) of its active tasks."""
-        As, bs, ws = [], [], []
-        offs = [0]
-        m = 0
-        for level in levels:
-            for A, b, w in level:
-                As.append(A)
-                bs.append(b)
-                ws.append(w)
-                m += A.shape[0]
-            offs.append(m)
-        if not As:
-            z = np.zeros(0)
-            return np.zeros((0, self.robot.nv)), z, z, np.array(offs, dtype=np.int64)
-        return np.concatenate(As), np.concatenate(bs), np.concatenate(ws), np.array(offs, dtype=np.int64)
-
-    def _joint_bounds(self, q: np.ndarray, v: np.ndarray, horizon: float) -> tuple[np.ndarray, np.ndarray]:
-        """(lb, ub) of :func:`joint_acceleration_bounds` for the robot's limits: validated by the
-        public function the first time (and whenever the limits change), then the compiled kernel."""
-        R = self.robot
-        old = self._bounds_key
-        if old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max or old[3] != horizon:
-            b = joint_acceleration_bounds(q, v, R.q_min, R.q_max, R.v_max, horizon=horizon)
-            c = np.ascontiguousarray
-            self._bounds_key = (R.q_min, R.q_max, R.v_max, horizon)
-            self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float))
-            self._bounds_pack = np.vstack(self._bounds_args)
-            return b.lb, b.ub
-        T = float(horizon)
-        n = self.robot.nv
-        lb, ub = np.empty(n), np.empty(n)
-        _kernels.joint_bounds(q, v, *self._bounds_args, T, T, lb, ub)  # type: ignore[call-arg]
-        return lb, ub
-
-    def _solve_fast(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:
-        """:meth:`solve` on the hot path: the rows of :meth:`_rows_fast`, the factor L of H."""
-        levels = [[(r.A, r.b, r.weights) for _, r, _ in level if r is not None] for level in rows]
-        return self._solve_levels(st, L, levels, st.H, st.nle + extra_torque)
-
-    def _solve_levels(self, st: RobotState, L: np.ndarray, levels, G: np.ndarray, c: np.ndarray,
-                      solver: PriorityQP | None = None) -> StackSolution:
-        """Solve stacked levels under the limits with torque rows τ = G q̈ + c (trusted inputs)."""
-        A, b, w, offs = self._stacked(levels)
-        return self._solve_stacked(st, L, A, b, w, offs, G, c, solver)
-
-    def _limit_args(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None,
-                                                                 np.ndarray | None]:
-        """(lb, ub, τ_hi) of this step's limits: the joint acceleration box (``None`` without joint
-        limits) and the torque bound τ_hi = tau_scale · τ_max (``None`` without torque limits)."""
-        lb = ub = None
-        lim = self.limits
-        if lim is not None and lim.joints:
-            lb, ub = self._joint_bounds(q, v, lim.horizon)
-        return lb, ub, self._tau_hi()
-
-    def _tau_hi(self) -> np.ndarray | None:
-        """τ_hi = tau_scale · τ_max (``None`` without torque limits), the same array while neither changes."""
-        lim = self.limits
-        if lim is None or not lim.torques:
-            return None
-        tau_max = self.robot.tau_max
-        box = self._tau_box
-        if box[0] is not tau_max or box[1] != lim.tau_scale:
-            hi = lim.tau_scale * tau_max
-            box = self._tau_box = (tau_max, lim.tau_scale, -hi, hi)
-        return box[3]
-
-    def _limit_inputs(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, float, np.ndarray | None]:
-        """What a compiled step needs to form :meth:`_limit_args` itself: ((3, n) rows q_min, q_max,
-        v_max or ``None`` without joint limits, the horizon [s], τ_hi or ``None``). The limits are
-        validated by the public function the first time and whenever they change (as
-        :meth:`_joint_bounds`)."""
-        lim, R = self.limits, self.robot
-        c = self._inputs
-        if (c is not None and c[0] is lim and c[1] is R.q_min and c[2] is R.q_max and c[3] is R.v_max
-                and c[4] is R.tau_max):
-            return c[5]
-        if lim is None or not lim.joints:
-            out = (None, 0.0, self._tau_hi())
-        else:
-            old = self._bounds_key
-            if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max
-                    or old[3] != lim.horizon):
-                self._joint_bounds(q, v, lim.horizon)
-            out = (self._bounds_pack, float(lim.horizon), self._tau_hi())
-        self._inputs = (lim, R.q_min, R.q_max, R.v_max, R.tau_max, out)  # Limits is frozen: its identity suffices
-        return out
-
-    def _solve_stacked(self, st: RobotState, L: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray,
-                       offs: np.ndarray, G: np.ndarray, c: np.ndarray, solver: PriorityQP | None = None
-                       ) -> StackSolution:
-        """:meth:`_solve_levels` on rows already stacked (A, b, w and the (K+1,) offsets)."""
-        lb, ub, hi = self._limit_args(st.q, st.v)
-        Gm = l = u = None
-        if hi is not None:
-            Gm, l, u = G, self._tau_box[2] - c, hi - c  # torque_limit_rows(G, c, hi): l = −hi − c, u = hi − c
-        solver = self.solver if solver is None else solver
-        return solver._solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u)
+__all__ = ["AHIC"]
 
 
 _POTRF = lapack.dpotrf
@@ -432,7 +198,7 @@ class AHIC(ControllerBase):
         st = self._state(q, v)
         L = cholesky_lower(st.H)
         self._forces = forces
-        ctx = _context(t, st, forces)
+        ctx = trusted_context(t, st, forces)
         rows = self.stack._rows_fast(ctx, L)
         ff = self._feedforward(rows)
         sol = self.stack._solve_fast(st, L, rows, ff)
@@ -480,13 +246,13 @@ class AHIC(ControllerBase):
         layout, out, slots = _stack_layout(m, n, keys, stack.solver._names)
         return _CompiledPlan(
             gradient=tuple(gradient), offs=np.array(offs, dtype=np.int64),
-            rows=np.array(main.task_rows, dtype=np.int64), kind=_kernels.KIND_CODES[main.kind], keys=keys,
+            rows=np.array(main.task_rows, dtype=np.int64), kind=KIND_CODES[main.kind], keys=keys,
             grad=np.zeros((P, n + 3)), gkind=np.array([k for _, k in gradient], dtype=np.int64),
             stateless=all(k == 0 for _, k in gradient), layout=layout, out=out, slots=slots)
 
     def _compute_compiled(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray, plan: _CompiledPlan,
                           t0: float) -> np.ndarray | None:
-        """:meth:`_compute` in one compiled call (``_kernels.ahic_step``): the same rows, stack and law
+        """:meth:`_compute` in one compiled call (``_ahic_kernel.ahic_step``): the same rows, stack and law
         as the reference path, which runs instead (``None`` returned) when the main task's M is not
         diagonal or the stack needs ProxQP (or H is not positive definite: it then raises there).
         Without gradient tasks that read a :class:`RobotState`, none is built after the first step
@@ -509,14 +275,14 @@ class AHIC(ControllerBase):
         theta_d = main._theta_d if main._theta_d is not None else 0.0
         f0 = forces[0] if forces.size else _NO_FORCE
         k0 = time.perf_counter()
-        status = _kernels.ahic_step(
+        status = _ahic_kernel.ahic_step(
             H, nle, J6, dJ6, q, v, x, R,
             plan.rows, plan.kind, main._pack, main._T_eye, pva, R_d, float(theta_d), main.B, main.K,
             main.desired_force(t), f0, float(main.weight), plan.gkind, grad, plan.offs,
             stack.metric == "H", solver._damping_pack, box is not None, stack._bounds_pack, horizon,
             hi is not None, no if hi is None else hi, solver._qp_params(),
             tau, values, plan.out, *solver._svd_cache)
-        if status != _kernels.OK:
+        if status != qp_kernels.OK:
             return None
         k1 = time.perf_counter()
         s_time, s_share = plan.slots

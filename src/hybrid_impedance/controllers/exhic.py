@@ -26,12 +26,12 @@ import numpy as np
 
 from .._validation import as_gain, as_vector, positive
 from ..errors import InvalidParameter
+from ..geometry import Plane, Sphere, Surface
+from ..linalg import symmetrize_upper
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics
-from ..sim.contacts import Plane, Sphere, Surface
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
-from ..subspaces import _kernels as _K
-from ..subspaces._kernels import symmetrize_upper
+from ..subspaces import kernels as _K
 from ..trajectories import Constant, Trajectory
 from ._exhic_kernel import (
     ERR_INERTIA,
@@ -62,11 +62,14 @@ class ExHICGains:
 
     Defaults are Oh, Chung & Youm's: B_P = 60, K_F = 0.8, B_F = 100, B_N = 0.03,
     κ = 1, M_P = Λ_P, M_F = Λ_F, M_N = Λ_N (``None`` = that inertia). K_P is not
-    legible in the source: the library's default K_P = 2500 N/m (per task axis)
-    with M_P = Λ_P gives a motion loop of natural frequency √(2500/Λ_P) — about
-    30 rad/s for the 0.5/0.4/0.3 m arm — and, with B_P = 60, a damping ratio of
-    about 0.6 at Λ_P ≈ 2.8 kg, stiff enough for the sub-millimetre tracking of the
-    source's figures.
+    legible in the source: the library's default K_P = 2500 N/m (per task axis).
+    With M_P = Λ_P and B_P = 60 the motion loop Λ_P ë_P + B_P ė_P + K_P e_P = 0
+    has, along an eigenvector of Λ_P with eigenvalue λ, ω = √(K_P/λ) = 50/√(λ/kg)
+    rad/s and ζ = B_P/(2√(K_P λ)) = 0.6/√(λ/kg): ζ = 0.6 only at λ = 1 kg (0.36 at
+    2.8 kg). On the source's 0.5/0.4/0.3 m arm Λ_P is 0.38–1.03 kg along
+    ``exhic_line`` (ζ 0.97–0.59, ω 81–49 rad/s), 1.1–2.1 kg in contact on
+    ``exhic_transition`` (ζ 0.58–0.41) and 0.30–5.1 kg before it (ζ 1.09–0.27):
+    stiff enough for the sub-millimetre tracking of the source's figures.
 
     Attributes:
         K_P: motion stiffness [N/m (N·m/rad for angular rows)].
@@ -77,8 +80,10 @@ class ExHICGains:
 
     With M = Λ the loop's bandwidth follows the arm's inertia: fine for the
     source's planar arm, too fast for a light wrist at 500 Hz (e.g. the Panda's
-    rotational Λ ~ 0.01 kg·m² gives Λ⁻¹B_P ~ 6000 s⁻¹). For such arms give M_P
-    explicitly (the Panda scenarios do).
+    rotational Λ ~ 0.01 kg·m² gives Λ⁻¹B_P ~ 6000 s⁻¹; the linear eigenvalues of
+    its pose-task Λ_P at the ``panda_wipe`` start, 4.6 and 10 kg, give ζ 0.28 and
+    0.19). For such arms give M_P explicitly (the Panda scenarios do: M_P = 2 kg /
+    0.2 kg·m², K_P = ω²M_P, B_P = 2ωM_P with ω = 25 rad/s, so ζ = 1 whatever Λ_P).
     """
 
     K_P: object = 2500.0

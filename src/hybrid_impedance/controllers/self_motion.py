@@ -27,7 +27,8 @@ from scipy.linalg import lapack
 
 from .._validation import as_gain, positive
 from ..model import RobotModel, RobotState
-from ..qp import LevelSpec, PriorityQP, StackSolution, _kernels
+from ..qp import LevelSpec, PriorityQP, StackSolution
+from ..qp import kernels as qp_kernels
 from ..qp.solver import svd_cache
 from ..subspaces import (
     Metric,
@@ -38,10 +39,11 @@ from ..subspaces import (
     damping_from_sigma,
     weighted_sigma_min,
 )
-from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics
-from ..tasks.base import _context, _kinematics
+from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics, trusted_context, trusted_kinematics
+from ..tasks.stack import DEFAULT_LIMITS, Limits
 from ..trajectories import Trajectory
-from .ahic import _EYE3, _NO_FORCE, AHIC, DEFAULT_LIMITS, Limits, cholesky_lower
+from . import _self_motion_kernel
+from .ahic import _EYE3, _NO_FORCE, AHIC, cholesky_lower
 from .base import ControlStep
 
 __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
@@ -122,10 +124,13 @@ class AHICSelfMotion(AHIC):
     only the main task active it is exact up to the damping — the acceleration
     level uses the drift at q̇_r, :math:`\dot J_e \dot q_r`, and a lowest level
     :math:`J_N \ddot q = -\dot J_N \dot q_r` with the analytic :math:`\dot J_N`. An
-    active additional task uses its drift at q̇ (:math:`\dot J_c\dot q`) instead of
-    at q̇_r, a mismatch :math:`\dot J_c s` that vanishes with s; active damping or
-    inequalities make the resolution map nonlinear, and the remaining mismatch
-    enters as a bounded disturbance of :math:`H\dot s + Cs + K_Ds = 0`.
+    active additional task other than a gradient task uses its drift at q̇
+    (:math:`\dot J_c\dot q`) instead of at q̇_r, a mismatch :math:`\dot J_c s` that
+    vanishes with s; active damping or inequalities make the resolution map
+    nonlinear, and the remaining mismatch enters as a bounded disturbance of
+    :math:`H\dot s + Cs + K_Ds = 0`. A gradient task (posture, manipulability) fills the
+    null space at both levels, so the mismatch on the self-motion part does not vanish
+    with s: s is then only ultimately bounded (a lag behind the gradient flow).
 
     ``last.extras`` holds :class:`AHIC`'s entries for the acceleration stack, and ``qd_r``,
     ``qdd_r`` (nv,) and ``velocity_qp`` (1.0 when the velocity stack needed ProxQP this step).
@@ -171,8 +176,8 @@ class AHICSelfMotion(AHIC):
             self._compiled = "step"
         else:
             self._compiled = "stages"
-        # the task rows compiled too (library tasks): in the whole step (_kernels.self_motion_task_step), or
-        # with the velocity stack before a torque model from Python (_kernels.self_motion_task_front)
+        # the task rows compiled too (library tasks): in the whole step (_self_motion_kernel.self_motion_task_step), or
+        # with the velocity stack before a torque model from Python (_self_motion_kernel.self_motion_task_front)
         own = ("_references", "_target_kin", "_step", "_main_rows", "_coordinate_rate", "_references_compiled")
         self._fused = self._compiled is not None and all(getattr(cls, k) is getattr(AHICSelfMotion, k) for k in own)
         self._friction_pack = np.zeros((2, robot.nv))
@@ -210,18 +215,18 @@ class AHICSelfMotion(AHIC):
             return self._target_kin_steps(task, kin, tgt, t, dt)
         elif dt > 0:
             return self._target_kin_steps(task, kin, tgt, t, dt)
-        at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)
+        at = trusted_kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)
         zdd = np.asarray(task.target(at, t, self._forces), float)
         return tgt, zdd
 
     def _target_kin_steps(self, task: Task, kin: TaskKinematics, tgt: TargetState, t: float,
                           dt: float) -> tuple[TargetState, np.ndarray]:
         """The target update of :meth:`_target_kin` by the task's own :meth:`~Task.target`."""
-        at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)  # kin at the target
+        at = trusted_kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)  # kin at the target
         zdd_prev = np.asarray(task.target(at, t - dt, self._forces), float)
         tgt.zdot = tgt.zdot + dt * zdd_prev  # semi-implicit Euler at the control rate
         tgt.z = tgt.z + dt * self._coordinate_rate(task, tgt.zdot, t)
-        at = _kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)
+        at = trusted_kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)
         zdd = np.asarray(task.target(at, t, self._forces), float)
         return tgt, zdd
 
@@ -238,7 +243,7 @@ class AHICSelfMotion(AHIC):
         Every active task contributes the same rows A to both stacks: at the velocity level
         A q̇ = Ż_r − (ż − A q̇) (the explicit time rate, e.g. a moving obstacle's, stays out),
         at the acceleration level A q̈ = Z̈_r − drift, the drift of the hybrid tasks taken at
-        q̇_r (J̇ q̇_r), of the others at q̇. The compiled stages (``_kernels.self_motion_step``,
+        q̇_r (J̇ q̇_r), of the others at q̇. The compiled stages (``_self_motion_kernel.self_motion_step``,
         or ``closed_form_stack`` and ``acceleration_stage`` around an overridden
         :meth:`_torque_affine`) solve both; :meth:`_references_reference` when they decline.
         """
@@ -334,28 +339,28 @@ class AHICSelfMotion(AHIC):
             tau = np.empty(n)
             K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
             fv, fc = self.friction if self.friction is not None else (self._no_vec, self._no_vec)
-            status = _kernels.self_motion_step(
+            status = _self_motion_kernel.self_motion_step(
                 A, bv, ba, Dh, w, offs, self._vmax(), vs._dkind, vs._dthr, vs._dmax, J, Jdot, Lm, H_metric,
                 H_metric, prev, self._sm_params, acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub,
                 st.H, st.C, st.g, st.v, K_D, kd, self._ff, fv, fc, self.friction is not None, hi, has_tau, qp,
                 qd_r, qdd_r, tau, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V, *cache, *self._svd_cache_J)
-            if status != _kernels.OK:
+            if status != qp_kernels.OK:
                 return None
             share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
         else:  # an overridden torque model (AdaptiveAHIC): G, c from Python between the stages
             vmax = self._vmax()
-            status = _kernels.closed_form_stack(
+            status = qp_kernels.closed_form_stack(
                 A, bv, w, offs, Lm, H_metric, vs._dkind, vs._dthr, vs._dmax, True, self._vbox[1], vmax,
                 self._no_rows, self._no_vec, self._no_vec, qp[0], qp[1], qp[2], qd_r, vs._eps_buf, vs._res_buf,
                 *cache)
-            if status != _kernels.OK:
+            if status != qp_kernels.OK:
                 return None
             G, c = self._torque_affine(st, qd_r)
-            status = _kernels.acceleration_stage(
+            status = _self_motion_kernel.acceleration_stage(
                 qd_r, A, ba, Dh, w, offs, J, Jdot, Lm, H_metric, st.C, H_metric, prev, self._sm_params,
                 acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub, G, c, hi, has_tau, qp, qdd_r, acs._eps_buf,
                 acs._res_buf, V, *cache, *self._svd_cache_J)
-            if status != _kernels.OK:
+            if status != qp_kernels.OK:
                 return None
             tau = None
             share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
@@ -406,7 +411,7 @@ class AHICSelfMotion(AHIC):
         r = n - m
         V, J_N, h_N = np.empty((n, r)), np.empty((r, n)), np.empty(r)
         H_metric = self.stack.metric == "H"
-        ok = _kernels.self_motion_level(J, Jdot, L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
+        ok = _self_motion_kernel.self_motion_level(J, Jdot, L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
                                         qd_r, prev, _SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY, V, J_N, h_N,
                                         *self._svd_cache, *self._svd_cache_J)
         if not ok:  # pragma: no cover - a non-converged Jacobi sweep
@@ -462,7 +467,7 @@ class AHICSelfMotion(AHIC):
         st = self._state(q, v)
         L = cholesky_lower(st.H)
         self._forces = forces
-        ctx = _context(t, st, forces)
+        ctx = trusted_context(t, st, forces)
         rows = self.stack._rows_fast(ctx, L, targets=False)  # the references set their own targets
         self._ff = self._feedforward(rows)
         ref = self.reference(t, st) if self.reference is not None else self._references(ctx, rows, L)
@@ -473,7 +478,7 @@ class AHICSelfMotion(AHIC):
 
     def _compute_fused(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray, plan, t0: float
                        ) -> np.ndarray | None:
-        """:meth:`_compute` in one compiled call (``_kernels.self_motion_task_step``) for the library's
+        """:meth:`_compute` in one compiled call (``_self_motion_kernel.self_motion_task_step``) for the library's
         own tasks (:meth:`AHIC._compiled_plan`): the rows, integrated target, both stacks and the law of
         the reference path, which runs instead (``None`` returned, nothing changed) on the first step
         after a reset, when the main task's M is not diagonal or a stack needs ProxQP."""
@@ -520,22 +525,22 @@ class AHICSelfMotion(AHIC):
         tau_hi, has_tau = (self._no_vec, False) if hi is None else (hi, True)
         k0 = time.perf_counter()
         if self._compiled == "step":
-            status = _kernels.self_motion_task_step(
+            status = _self_motion_kernel.self_motion_task_step(
                 *rows_args[:1], C, g, *rows_args[1:], prev, self._sm_params, acs._damping_pack,
                 box is not None, stack._bounds_pack, horizon, K_D, kd, fr, self.friction is not None,
                 tau_hi, has_tau, acs._qp_params(), qd_r, qdd_r, tau, err, ferr, gval, vs._eps_buf, vs._res_buf,
                 acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
         else:  # a torque model of its own (AdaptiveAHIC): from Python between the stages
             qp = acs._qp_params()
-            front = _kernels.self_motion_task_front(
+            front = _self_motion_kernel.self_motion_task_front(
                 *rows_args, box is not None, stack._bounds_pack, horizon, qp, qd_r, err, ferr, gval,
                 vs._eps_buf, vs._res_buf, *self._svd_cache)
             status = front[0]
-            if status == _kernels.OK:
+            if status == qp_kernels.OK:
                 self._forces = forces
                 status, tau = self._fused_stage(st, q, v, C, qd_r, front, (
                     plan.offs, rows_args[-1], prev, box is not None, tau_hi, has_tau, qp, qdd_r, V))
-        if status != _kernels.OK:
+        if status != qp_kernels.OK:
             self._declined = True  # the same stacks would decline in the compiled stages: skip them
             return None
         k1 = time.perf_counter()
@@ -567,17 +572,17 @@ class AHICSelfMotion(AHIC):
 
     def _fused_stage(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, C: np.ndarray, qd_r: np.ndarray,
                      front: tuple, stage: tuple) -> tuple[int, np.ndarray | None]:
-        """The acceleration stage of :meth:`_compute_fused` after ``_kernels.self_motion_task_front``
+        """The acceleration stage of :meth:`_compute_fused` after ``_self_motion_kernel.self_motion_task_front``
         (``front``: its answer) for a torque model of the controller's own: (G, c) of
         :meth:`_torque_affine` (``st`` a :class:`RobotState`), the stack by
-        ``_kernels.acceleration_stage``. ``stage``: (offs, has_L, previous basis, has_box, τ_hi,
+        ``_self_motion_kernel.acceleration_stage``. ``stage``: (offs, has_L, previous basis, has_box, τ_hi,
         has_tau, qp parameters, q̈_r out, basis out). Returns (status, τ or ``None``: by :meth:`_fused_law`)."""
         acs = self._acc_solver
         _, _, L, A, ba, Dh, w, J, Jd, ff, lb, ub = front
         offs, has_L, prev, has_box, tau_hi, has_tau, qp, qdd_r, V = stage
         self._ff = ff
         G, c = self._torque_affine(st, qd_r)
-        status = _kernels.acceleration_stage(
+        status = _self_motion_kernel.acceleration_stage(
             qd_r, A, ba, Dh, w, offs, J, Jd, L, has_L, C, has_L, prev, self._sm_params, acs._dkind, acs._dthr,
             acs._dmax, has_box, lb, ub, G, c, tau_hi, has_tau, qp, qdd_r, acs._eps_buf, acs._res_buf, V,
             *self._svd_cache, *self._svd_cache_J)

@@ -18,7 +18,7 @@ from scipy.linalg import cho_factor
 
 from .._validation import as_vector
 from ..errors import HybridImpedanceError
-from ..subspaces._kernels import symmetrize_upper
+from ..linalg import symmetrize_upper
 from .robot import RobotModel
 
 __all__ = ["PointKinematics", "RobotState", "Workspace", "skew"]

@@ -48,7 +48,7 @@ inequalities: Hessian :math:`B^TB + \varepsilon_kW`, :math:`B = S_rV_r^TZ^TL^T`,
 linear term :math:`-B^TU_r^T(\hat b_k - \hat A_ky_0)`.
 
 **Compiled hot path.** The all-closed-form case (the common one in a control loop) runs as one
-compiled routine (:mod:`hybrid_impedance.qp._kernels`, numba): the same cascade, with a
+compiled routine (:mod:`hybrid_impedance.qp.kernels`, numba): the same cascade, with a
 one-sided Jacobi SVD instead of LAPACK's gesdd (equal to rounding; several times faster at
 these sizes, where gesdd's set-up dominates). As soon as some point fails the feasibility
 check, the whole stack is solved again by the Python reference path described here, so
@@ -115,9 +115,9 @@ import numpy as np
 from scipy.linalg import blas, lapack
 
 from ..errors import DimensionError, InfeasibleLevel, InvalidParameter, NonFiniteError
-from ..subspaces._linalg import eye
+from ..linalg import eye
 from ..subspaces.weighted import Metric, factor_metric
-from . import _kernels as kern
+from . import kernels as kern
 from ._backend import EPS_ABS, MAX_ITER, QPCache
 from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, StackSolution
 
@@ -301,7 +301,7 @@ class PriorityQP:
         self.margin = float(margin)
         self.closed_form = bool(closed_form)
         self._cache = QPCache(eps_abs=float(eps_abs), max_iter=int(max_iter))
-        # The compiled closed-form cascade (``_kernels``); False runs the Python reference stack only.
+        # The compiled closed-form cascade (``kernels``); False runs the Python reference stack only.
         self._use_kernel = True
         K = len(specs)
         self._dkind = np.zeros(K, dtype=np.int64)
@@ -841,7 +841,7 @@ class PriorityQP:
 
 
 def svd_cache(n: int, rows: int | None = None) -> tuple[np.ndarray, ...]:
-    """Buffers of the compiled SVD cache (``_kernels._svd_cached``) for levels of up to ``rows``
+    """Buffers of the compiled SVD cache (``linalg.svd_cached``) for levels of up to ``rows``
     (default 2n) rows on n variables; solvers and kernels of one controller may share one."""
     p = 2 * n if rows is None else int(rows)
     return (np.zeros((p, n)), np.zeros((p, n)), np.zeros(n), np.zeros((n, n)), np.zeros(3, dtype=np.int64))

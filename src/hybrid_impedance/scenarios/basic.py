@@ -66,6 +66,6 @@ def static_push(robot=None, q0=None, controller=None, *, force: float = 20.0, st
 
 
 def _plot(result: ScenarioResult, path: Path) -> None:
-    from ..viz.plots import plot_overview
+    from ..viz.plots import plot_overview, run_title
 
-    plot_overview(result, path)
+    plot_overview(result.log, path, title=run_title(result.name, result.robot.name, result.passed))

@@ -126,9 +126,12 @@ def ahic_jla(robot=None, q0=None, controller=None, *, duration: float = 2.0, wit
 
 
 def _plot(result: ScenarioResult, path: Path) -> None:
-    from ..viz.plots import plot_ahic
+    from ..viz.plots import plot_ahic, run_title
 
-    plot_ahic(result, path)
+    sc = result.scenario
+    plot_ahic(result.log, path, robot=result.robot, contacts=sc.contacts, obstacles=sc.obstacles,
+              without=result.comparison_logs.get("without"),
+              title=run_title(result.name, result.robot.name, result.passed))
 
 
 def _lowest_joint(robot: RobotModel, log: Log) -> float:
@@ -382,10 +385,12 @@ def ahic_self_motion(robot=None, q0=None, controller=None, *, duration: float = 
 
 
 def _plot_self_motion(result: ScenarioResult, path: Path) -> None:
-    from ..viz.plots import plot_self_motion
+    from ..viz.plots import plot_self_motion, run_title
 
-    plot_self_motion(result, path, null_space_speed(result.robot, result.log),
-                     {k: null_space_speed(result.robot, v) for k, v in result.comparison_logs.items()})
+    plot_self_motion(result.log, path, null_space_speed(result.robot, result.log),
+                     {k: null_space_speed(result.robot, v) for k, v in result.comparison_logs.items()},
+                     comparisons=result.comparison_logs, label=result.name,
+                     title=run_title(result.name, result.robot.name, result.passed))
 
 
 @register("ahic_adaptive", family="seed000 (AHIC)",
@@ -477,6 +482,7 @@ def ahic_adaptive(robot=None, q0=None, controller=None, *, duration: float = 8.0
 
 
 def _plot_adaptive(result: ScenarioResult, path: Path) -> None:
-    from ..viz.plots import plot_adaptive
+    from ..viz.plots import plot_adaptive, run_title
 
-    plot_adaptive(result, path)
+    plot_adaptive(result.log, path, robot=result.robot, fixed=result.comparison_logs.get("fixed"),
+                  title=run_title(result.name, result.robot.name, result.passed))

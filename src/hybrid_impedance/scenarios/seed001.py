@@ -210,6 +210,8 @@ def transition_metrics(log: Log, circle: Sphere, force: float) -> dict[str, floa
 
 
 def _plot(result: ScenarioResult, path: Path) -> None:
-    from ..viz.plots import plot_exhic
+    from ..viz.plots import plot_exhic, run_title
 
-    plot_exhic(result, path)
+    plot_exhic(result.log, path, robot=result.robot, contacts=result.scenario.contacts,
+               comparisons=result.comparison_logs, label=result.scenario.name,
+               title=run_title(result.name, result.robot.name, result.passed))

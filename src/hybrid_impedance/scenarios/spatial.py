@@ -916,6 +916,15 @@ def panda_singular(robot=None, q0=None, controller=None, *, duration: float = 6.
 
 
 def _plot(result: ScenarioResult, path: Path) -> None:
-    from ..viz.plots import plot_spatial
+    from ..viz.plots import plot_spatial, run_title
 
-    plot_spatial(result, path, series=spatial_series(result.log, result.scenario))
+    sc = result.scenario
+    series = spatial_series(result.log, sc)
+    other = result.comparison_logs.get("without")
+    clearance_without = None
+    if "clearance" in series and other is not None:
+        clearance_without = (other.t, spatial_series(other, sc)["clearance"])
+    pl = sc.params["_placement"]
+    plot_spatial(result.log, path, series=series, origin=pl.tip, axes=pl.axes,
+                 clearance_without=clearance_without,
+                 title=run_title(result.name, result.robot.name, result.passed))

@@ -81,7 +81,7 @@ def _plane_point(M, J, off, has_off, v, N, P, prm, Fi, y):
     the point x = pos + Rf·off (``has_off``) of a frame at M = [Rf pos; 0 1] (4, 4) with LWA Jacobian J (6, nv),
     planes with outward normals N (S, 3) through points P (S, 3), ``prm`` (S, 3) = (K, D, μ) each.
 
-    Fills Fi (3,) with the sum of :func:`~hybrid_impedance.sim.contacts.force_law` over the planes
+    Fills Fi (3,) with the sum of :func:`~hybrid_impedance.geometry.force_law` over the planes
     the point is under, and y (nv,) = J_pᵀ Fi when some of them pushes (f_n > 0). Returns 0 (under
     no plane), 1 (forces, none pushing) or 2 (pushing).
     """

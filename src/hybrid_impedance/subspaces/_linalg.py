@@ -12,6 +12,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.linalg import lapack
 
+from ..linalg import eye
+
 __all__ = [
     "SingularMatrix",
     "chol",
@@ -35,14 +37,6 @@ _geqrf, _orgqr, _gesdd = lapack.dgeqrf, lapack.dorgqr, lapack.dgesdd
 _COND_MAX = 1e-2 / np.finfo(float).eps
 
 CholFactor = tuple[np.ndarray, bool]
-
-
-@lru_cache(maxsize=64)
-def eye(p: int) -> np.ndarray:
-    """A cached, read-only p×p identity (allocation is a visible cost at this size)."""
-    I = np.eye(p)
-    I.flags.writeable = False
-    return I
 
 
 @lru_cache(maxsize=64)

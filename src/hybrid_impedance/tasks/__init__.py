@@ -17,19 +17,22 @@ from .additional import (
     chain_segments,
     closest_point_on_segment,
 )
-from .base import Task, TaskContext, TaskKinematics, TaskRows
+from .base import Task, TaskContext, TaskKinematics, TaskRows, trusted_context, trusted_kinematics
 from .hybrid import TASK_ROWS, HybridTask
+from .stack import DEFAULT_LIMITS, Limits, TaskStack
 
 # the library's tasks whose kinematics and targets have the right shapes by construction
 Task._trusted_types = frozenset({HybridTask, JointLimitTask, PostureTask})
 
 __all__ = [
+    "DEFAULT_LIMITS",
     "TASK_ROWS",
     "CompatibilityTask",
     "ContactForceTask",
     "GradientTask",
     "HybridTask",
     "JointLimitTask",
+    "Limits",
     "ManipulabilityTask",
     "ObstacleTask",
     "PostureTask",
@@ -38,6 +41,9 @@ __all__ = [
     "TaskContext",
     "TaskKinematics",
     "TaskRows",
+    "TaskStack",
     "chain_segments",
     "closest_point_on_segment",
+    "trusted_context",
+    "trusted_kinematics",
 ]

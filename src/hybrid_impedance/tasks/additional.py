@@ -10,7 +10,7 @@ from its own impedance, and an activation rule:
 * :class:`GradientTask` and its subclasses :class:`ManipulabilityTask`,
   :class:`CompatibilityTask` (force transmission ratio β) and
   :class:`PostureTask` — objectives for the lowest level, rows
-  :math:`L^T` (H = L Lᵀ) and target :math:`\ddot q_0 = H^{-1}(\kappa\nabla w - D_0\dot q)`,
+  :math:`L^T` (H = L Lᵀ) and target :math:`L^T\ddot q_0`, :math:`\ddot q_0 = \kappa H^{-1}\nabla w - D_0\dot q`,
   so that the level minimises :math:`\|\ddot q - \ddot q_0\|_H^2`.
 """
 
@@ -25,10 +25,10 @@ from scipy.linalg import lapack
 
 from .._validation import as_vector, positive
 from ..errors import FrameNotFound, TaskDefinitionError
+from ..geometry import Plane, Sphere
 from ..model import RobotModel, RobotState
-from ..qp import _kernels
-from ..sim.contacts import Plane, Sphere
-from .base import Task, TaskKinematics, _kinematics
+from . import kernels
+from .base import Task, TaskKinematics, trusted_kinematics
 
 __all__ = [
     "CompatibilityTask",
@@ -248,7 +248,9 @@ class ContactForceTask(Task):
 
 class GradientTask(Task):
     r"""An objective w(q) for the lowest level: rows Lᵀ (H = L Lᵀ), target Lᵀ q̈₀,
-    :math:`\ddot q_0 = H^{-1}(\kappa \nabla w - D_0 \dot q)` (docs/theory.md §4.4, §5.5).
+    :math:`\ddot q_0 = \kappa H^{-1}\nabla w - D_0 \dot q` (D₀ in 1/s; docs/theory.md §4.4, §5.5).
+    ``AHICSelfMotion`` and ``AdaptiveAHIC`` use the rows with the velocity target Lᵀ q̇₀,
+    q̇₀ = κ H⁻¹∇w, and ignore D₀ (their K_D damps instead).
 
     The level then minimises :math:`\|\ddot q - \ddot q_0\|_H^2`: the
     dynamically consistent projection of the gradient step onto what the higher
@@ -286,7 +288,7 @@ class GradientTask(Task):
         if info != 0:  # pragma: no cover - L comes from a successful potrf
             raise np.linalg.LinAlgError(f"potrs failed (info {info})")
         qd0 = self.gain * x
-        return _kinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None,
+        return trusted_kinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None,
                            {"qdd0": qd0 - self.damping * state.v, "qd0": qd0})
 
 
@@ -354,5 +356,5 @@ class PostureTask(GradientTask):
             return super()._kinematics_chol(state, t, L)
         n = state.robot.nv
         qdd0, qd0 = np.empty(n), np.empty(n)
-        w = _kernels.posture_step(L, state.q, self.posture, state.v, self.gain, self.damping, qdd0, qd0)
-        return _kinematics(np.array([w]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0, "qd0": qd0})
+        w = kernels.posture_step(L, state.q, self.posture, state.v, self.gain, self.damping, qdd0, qd0)
+        return trusted_kinematics(np.array([w]), L.T, np.zeros(n), np.zeros(n), None, {"qdd0": qdd0, "qd0": qd0})

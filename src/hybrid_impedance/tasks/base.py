@@ -84,9 +84,12 @@ class TaskRows:
 _new = object.__new__
 
 
-def _kinematics(z, J, drift, zdot, force_jacobian=None, extras=None) -> TaskKinematics:
+def trusted_kinematics(z, J, drift, zdot, force_jacobian=None, extras=None) -> TaskKinematics:
     """A :class:`TaskKinematics` built without the frozen dataclass's ``__init__`` (the same
-    object, several times cheaper: the hot path builds a few per step); trusted fields."""
+    object, several times cheaper: the controllers' hot path builds a few per step).
+
+    For controllers and tasks that pass fields of the right shapes (z (m,), J (m, n), drift (m,),
+    zdot (m,)); nothing is checked. Use ``TaskKinematics(...)`` everywhere else."""
     k = _new(TaskKinematics)
     d = k.__dict__
     d["z"] = z
@@ -98,8 +101,8 @@ def _kinematics(z, J, drift, zdot, force_jacobian=None, extras=None) -> TaskKine
     return k
 
 
-def _context(t, state, forces) -> TaskContext:
-    """A :class:`TaskContext` built without the frozen dataclass's ``__init__`` (see :func:`_kinematics`)."""
+def trusted_context(t, state, forces) -> TaskContext:
+    """A :class:`TaskContext` built without the frozen dataclass's ``__init__`` (see :func:`trusted_kinematics`)."""
     c = _new(TaskContext)
     d = c.__dict__
     d["t"] = t
@@ -108,8 +111,8 @@ def _context(t, state, forces) -> TaskContext:
     return c
 
 
-def _task_rows(name, A, b, weights, kin, target, force) -> TaskRows:
-    """A :class:`TaskRows` built without the frozen dataclass's ``__init__`` (see :func:`_kinematics`)."""
+def trusted_rows(name, A, b, weights, kin, target, force) -> TaskRows:
+    """A :class:`TaskRows` built without the frozen dataclass's ``__init__`` (see :func:`trusted_kinematics`)."""
     r = _new(TaskRows)
     d = r.__dict__
     d["name"] = name
@@ -197,9 +200,9 @@ class Task:
             return None
         if not target:
             m = kin.J.shape[0]
-            return _task_rows(self.name, kin.J, None, self._weights(m), kin, None, self.force(kin, ctx.forces))
+            return trusted_rows(self.name, kin.J, None, self._weights(m), kin, None, self.force(kin, ctx.forces))
         zdd = self.target(kin, ctx.t, ctx.forces)
-        return _task_rows(self.name, kin.J, zdd - kin.drift, self._weights(zdd.shape[0]), kin, zdd,
+        return trusted_rows(self.name, kin.J, zdd - kin.drift, self._weights(zdd.shape[0]), kin, zdd,
                           self.force(kin, ctx.forces))
 
     def _weights(self, m: int) -> np.ndarray:

@@ -19,9 +19,9 @@ import numpy as np
 from .._validation import as_gain, as_matrix, as_vector
 from ..errors import TaskDefinitionError
 from ..model import RobotModel, RobotState
-from ..qp import _kernels
 from ..trajectories import Constant, Trajectory
-from .base import Task, TaskKinematics, _kinematics
+from . import kernels
+from .base import Task, TaskKinematics, trusted_kinematics
 
 __all__ = ["TASK_ROWS", "HybridTask"]
 
@@ -159,7 +159,7 @@ class HybridTask(Task):
         p, _, _ = self._traj(t)  # type: ignore[misc]
         if self.kind == "pose":  # compiled: T [p_d − x; log3(R_d Rᵀ)]
             out = np.empty(6)
-            _kernels.pose_error(p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float),
+            kernels.pose_error(p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float),
                                 state.tip_position, self._R_d, state.tip_rotation, self._T, self._T_eye, out)
             return out
         dp = p - state.tip_position
@@ -184,7 +184,7 @@ class HybridTask(Task):
             J, drift = self._T @ J, self._T @ drift
         zdot = state.tip_velocity if self._all_rows and self._T_eye else J @ state.v  # tip_velocity = J v
         # z = X − X_d: the task coordinate relative to its target
-        return _kinematics(-self.error(state, t), J, drift, zdot, Jtip[:3])
+        return trusted_kinematics(-self.error(state, t), J, drift, zdot, Jtip[:3])
 
     def measured_force(self, forces: np.ndarray) -> np.ndarray:
         """(m,) measured tip force in the constraint frame (zeros on orientation rows)."""
@@ -214,7 +214,7 @@ class HybridTask(Task):
         if self._Mdiag is not None:
             c = np.asarray
             out = np.empty(self.m)
-            _kernels.hybrid_target(self.B, self.K, sel, self._free, self._Mdiag, E, c(v, float), c(a, float),
+            kernels.hybrid_target(self.B, self.K, sel, self._free, self._Mdiag, E, c(v, float), c(a, float),
                                    c(kin.zdot, float), c(kin.z, float), self.desired_force(t),
                                    forces[0] if forces.size else _NO_FORCE, out)
             return out
@@ -237,7 +237,7 @@ class HybridTask(Task):
         _, v0, a0 = self._traj(t - dt)  # type: ignore[misc]
         _, v1, a1 = self._traj(t)  # type: ignore[misc]
         out = np.empty(self.m)
-        _kernels.hybrid_target_step(self.B, self.K, self._sel, self._free, self._Mdiag, self._E, c(v0, float),
+        kernels.hybrid_target_step(self.B, self.K, self._sel, self._free, self._Mdiag, self._E, c(v0, float),
                                     c(a0, float), self.desired_force(t - dt), c(v1, float), c(a1, float),
                                     self.desired_force(t), forces[0] if forces.size else _NO_FORCE, float(dt),
                                     z_t, zdot_t, out)

@@ -1,14 +1,22 @@
-"""Matplotlib figures of runs (Agg backend; nothing is shown on screen)."""
+"""Matplotlib figures of runs (Agg backend; nothing is shown on screen).
+
+Every function draws only what it is given (a :class:`~hybrid_impedance.sim.Log`,
+the robot, surfaces, series arrays); the caller (a scenario's ``plot``
+callback, the CLI, a notebook) picks and computes them, so this module
+imports nothing from a higher layer.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 if TYPE_CHECKING:
-    from ..scenarios.core import ScenarioResult
+    from ..model import RobotModel
+    from ..sim import Log, Surface
 
 __all__ = [
     "figure",
@@ -18,6 +26,7 @@ __all__ = [
     "plot_overview",
     "plot_self_motion",
     "plot_spatial",
+    "run_title",
     "save",
 ]
 
@@ -45,9 +54,27 @@ def save(fig, path: str | Path) -> Path:
     return path
 
 
-def plot_overview(result: ScenarioResult, path: str | Path) -> Path:
-    """Generic four-panel figure: contact force, tip position, joints, torques."""
-    log = result.log
+def run_title(name: str, robot_name: str, passed: bool) -> str:
+    """The figure title of a run: ``"<name> on <robot_name>: passed"`` (or ``FAILED``)."""
+    return f"{name} on {robot_name}: {'passed' if passed else 'FAILED'}"
+
+
+def _finish(fig, path: str | Path, title: str) -> Path:
+    if title:
+        fig.suptitle(title)
+    return save(fig, path)
+
+
+def plot_overview(log: Log, path: str | Path, *, title: str = "") -> Path:
+    """Generic four-panel figure of a run's log: contact force, tip position, joints, torques.
+
+    Args:
+        log: the run's log. path: the PNG to write.
+        title: figure title, e.g. :func:`run_title` of the run (none when empty).
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+    """
     fig, ax = figure(2, 2)
     t = log.t
     for i in range(log.force_true.shape[1]):
@@ -66,8 +93,7 @@ def plot_overview(result: ScenarioResult, path: str | Path) -> Path:
     ax[1, 0].set(xlabel="t [s]", ylabel="q [rad]", title="joint positions")
     ax[1, 1].plot(t, log.tau)
     ax[1, 1].set(xlabel="t [s]", ylabel="tau [Nm]", title="joint torques")
-    fig.suptitle(f"{result.name} on {result.robot.name}: {'passed' if result.passed else 'FAILED'}")
-    return save(fig, path)
+    return _finish(fig, path, title)
 
 
 def _arm_points(robot, q: np.ndarray) -> np.ndarray:
@@ -81,10 +107,21 @@ def _arm_points(robot, q: np.ndarray) -> np.ndarray:
     return np.array(pts)
 
 
-def plot_exhic(result: ScenarioResult, path: str | Path) -> Path:
+def plot_exhic(log: Log, path: str | Path, *, robot: RobotModel, contacts: Sequence[Surface] = (),
+               comparisons: Mapping[str, Log] | None = None, label: str = "", title: str = "") -> Path:
     """Six panels like Oh et al.'s Figs. 3–4: motion error, Cartesian velocity, null motion,
-    reaction force, manipulability, arm snapshots."""
-    log, sc = result.log, result.scenario
+    reaction force, manipulability, arm snapshots (a planar arm).
+
+    Args:
+        log: the run's log (``errors["tangential"]``, ``["x_N_dot"]``, ``["null_velocity"]`` and
+            ``extras["manipulability"]`` are drawn where present). path: the PNG to write.
+        robot: the planar arm of the run (for the snapshots).
+        contacts: the run's surfaces, drawn in the snapshots (a circle for a sphere, a line for a plane).
+        comparisons: label → log of comparison runs, drawn dashed in the manipulability panel.
+        label: legend label of this run in the manipulability panel (the scenario's name).
+        title: figure title, e.g. :func:`run_title` of the run (none when empty).
+    """
+    comparisons = comparisons or {}
     t = log.t
     fig, ax = figure(2, 3, size=(13, 6.5))
     tang = np.asarray(log.errors.get("tangential", np.zeros_like(t)), dtype=float)
@@ -108,34 +145,43 @@ def plot_exhic(result: ScenarioResult, path: str | Path) -> Path:
     ax[1, 0].set(xlabel="t [s]", ylabel="[N]", title="reaction force")
     ax[1, 0].legend(fontsize=7)
     if "manipulability" in log.extras:
-        ax[1, 1].plot(t, log.extras["manipulability"], label=sc.name)
-        for label, other in result.comparison_logs.items():
+        ax[1, 1].plot(t, log.extras["manipulability"], label=label)
+        for other_label, other in comparisons.items():
             if "manipulability" in other.extras:
-                ax[1, 1].plot(other.t, other.extras["manipulability"], "--", label=label)
+                ax[1, 1].plot(other.t, other.extras["manipulability"], "--", label=other_label)
         ax[1, 1].legend(fontsize=7)
     ax[1, 1].set(xlabel="t [s]", title="manipulability")
     a = ax[1, 2]
     for i in np.linspace(0, len(t) - 1, 8).astype(int):
-        pts = _arm_points(result.robot, log.q[i])
+        pts = _arm_points(robot, log.q[i])
         a.plot(pts[:, 0], pts[:, 1], "-o", color="0.3", alpha=0.3 + 0.7 * i / max(len(t) - 1, 1), ms=2)
     a.plot(log.tip_position[:, 0], log.tip_position[:, 1], "r", lw=1)
-    for s in sc.contacts:
+    for s in contacts:
         if hasattr(s, "radius"):
             th = np.linspace(0, 2 * np.pi, 200)
             a.plot(s.center[0] + s.radius * np.cos(th), s.center[1] + s.radius * np.sin(th), "k")
         else:
             a.axline(s.point[:2], s.point[:2] + np.array([-s.normal[1], s.normal[0]]), color="k")
     a.set(aspect="equal", title="arm snapshots", xlabel="x [m]", ylabel="y [m]")
-    fig.suptitle(f"{result.name} on {result.robot.name}: {'passed' if result.passed else 'FAILED'}")
-    return save(fig, path)
+    return _finish(fig, path, title)
 
 
-def plot_ahic(result: ScenarioResult, path: str | Path) -> Path:
+def plot_ahic(log: Log, path: str | Path, *, robot: RobotModel, contacts: Sequence[Surface] = (),
+              obstacles: Sequence[Surface] = (), without: Log | None = None, title: str = "") -> Path:
     """Panels like Patel & Shadpey's Figs. 4.8–4.13: joints, main-task errors, forces,
-    additional-task coordinates (with and without the task), torque norm, arm snapshots."""
-    log, sc = result.log, result.scenario
+    additional-task coordinates (with and without the task), torque norm, arm snapshots.
+
+    Args:
+        log: the run's log (``errors["main"]`` and every ``errors["task:<name>"]`` are drawn;
+            ``extras["obstacle<j>_center"]`` moves obstacle j in the snapshots). path: the PNG to write.
+        robot: the run's arm; the snapshots are drawn for a planar arm only.
+        contacts: the run's surfaces (planes are drawn in the snapshots).
+        obstacles: the run's obstacle spheres (drawn in the snapshots, at the start and the end).
+        without: log of the comparison run without the additional task, drawn dashed (none when ``None``).
+        title: figure title, e.g. :func:`run_title` of the run (none when empty).
+    """
     t = log.t
-    other = result.comparison_logs.get("without")
+    other = without
     fig, ax = figure(2, 3, size=(13, 6.5))
     ax[0, 0].plot(t, np.rad2deg(log.q))
     if other is not None:
@@ -165,50 +211,65 @@ def plot_ahic(result: ScenarioResult, path: str | Path) -> Path:
     ax[1, 1].set(xlabel="t [s]", ylabel="[Nm]", title="torque norm")
     ax[1, 1].legend(fontsize=7)
     a = ax[1, 2]
-    if result.robot.planar:
+    if robot.planar:
         for i in np.linspace(0, len(t) - 1, 6).astype(int):
-            pts = _arm_points(result.robot, log.q[i])
+            pts = _arm_points(robot, log.q[i])
             a.plot(pts[:, 0], pts[:, 1], "-o", color="0.3", alpha=0.3 + 0.7 * i / max(len(t) - 1, 1), ms=2)
-        for j, ob in enumerate(sc.obstacles):
+        for j, ob in enumerate(obstacles):
             c = log.extras.get(f"obstacle{j}_center")
             th = np.linspace(0, 2 * np.pi, 100)
             for i in ([0, len(t) - 1] if c is not None else [0]):
                 cc = c[i] if c is not None else ob.center
                 a.plot(cc[0] + ob.radius * np.cos(th), cc[1] + ob.radius * np.sin(th), "r", alpha=0.6)
-        for s in sc.contacts:
+        for s in contacts:
             if hasattr(s, "normal"):
                 a.axline(s.point[:2], s.point[:2] + np.array([-s.normal[1], s.normal[0]]), color="k")
         a.set(aspect="equal", title="arm snapshots", xlabel="x [m]", ylabel="y [m]")
-    fig.suptitle(f"{result.name} on {result.robot.name}: {'passed' if result.passed else 'FAILED'}")
-    return save(fig, path)
+    return _finish(fig, path, title)
 
 
-def plot_self_motion(result: ScenarioResult, path: str | Path, speed: np.ndarray,
-                     others: dict[str, np.ndarray]) -> Path:
-    """Like Patel & Shadpey's Figs. 4.15–4.16: self-motion speed (log scale), joints, forces."""
-    log = result.log
+def plot_self_motion(log: Log, path: str | Path, speed: np.ndarray, others: Mapping[str, np.ndarray], *,
+                     comparisons: Mapping[str, Log] | None = None, label: str = "", title: str = "") -> Path:
+    """Like Patel & Shadpey's Figs. 4.15–4.16: self-motion speed (log scale), joints, forces.
+
+    Args:
+        log: the run's log. path: the PNG to write.
+        speed: (T,) self-motion speed ‖(I − J⁺J) q̇‖ of the run [rad/s].
+        others: label → (T_label,) self-motion speed of the comparison run ``comparisons[label]``.
+        comparisons: label → log of the comparison runs (their joints are drawn dashed; every key of
+            ``others`` must be one).
+        label: legend label of this run's speed (the run's name).
+        title: figure title, e.g. :func:`run_title` of the run (none when empty).
+    """
+    comparisons = comparisons or {}
     fig, ax = figure(1, 3, size=(13, 3.6))
-    ax[0, 0].semilogy(log.t, np.maximum(speed, 1e-12), label=result.name)
-    for label, sp in others.items():
-        other = result.comparison_logs[label]
-        ax[0, 0].semilogy(other.t, np.maximum(sp, 1e-12), "--", label=label)
+    ax[0, 0].semilogy(log.t, np.maximum(speed, 1e-12), label=label)
+    for other_label, sp in others.items():
+        other = comparisons[other_label]
+        ax[0, 0].semilogy(other.t, np.maximum(sp, 1e-12), "--", label=other_label)
     ax[0, 0].axhline(1e-3, color="k", lw=0.5)
     ax[0, 0].set(xlabel="t [s]", ylabel="[rad/s]", title="self-motion speed ‖(I − J⁺J) q̇‖")
     ax[0, 0].legend(fontsize=7)
     ax[0, 1].plot(log.t, np.rad2deg(log.q))
-    for other in result.comparison_logs.values():
+    for other in comparisons.values():
         ax[0, 1].plot(other.t, np.rad2deg(other.q), "--", alpha=0.6)
     ax[0, 1].set(xlabel="t [s]", ylabel="[deg]", title="joints (dashed: comparison)")
     ax[0, 2].plot(log.t, np.linalg.norm(log.force_true[:, 0], axis=1))
     ax[0, 2].set(xlabel="t [s]", ylabel="[N]", title="tip force")
-    fig.suptitle(f"{result.name} on {result.robot.name}: {'passed' if result.passed else 'FAILED'}")
-    return save(fig, path)
+    return _finish(fig, path, title)
 
 
-def plot_adaptive(result: ScenarioResult, path: str | Path) -> Path:
-    """Tracking and force errors, adaptive vs fixed-model, and the mass estimates."""
-    log = result.log
-    fixed = result.comparison_logs.get("fixed")
+def plot_adaptive(log: Log, path: str | Path, *, robot: RobotModel, fixed: Log | None = None,
+                  title: str = "") -> Path:
+    """Tracking and force errors, adaptive vs fixed-model, and the mass estimates.
+
+    Args:
+        log: the adaptive run's log (``errors["main"]``; ``extras["masses"]`` where present).
+            path: the PNG to write.
+        robot: the true robot; its link masses (``dynamic_parameters()[::10]``) are drawn dotted.
+        fixed: log of the comparison run with the fixed wrong model, drawn dashed (none when ``None``).
+        title: figure title, e.g. :func:`run_title` of the run (none when empty).
+    """
     fig, ax = figure(1, 3, size=(13, 3.6))
     ax[0, 0].plot(log.t, 1e3 * log.errors["main"][:, 0], label="adaptive")
     if fixed is not None:
@@ -222,30 +283,33 @@ def plot_adaptive(result: ScenarioResult, path: str | Path) -> Path:
     ax[0, 1].legend(fontsize=7)
     if "masses" in log.extras:
         ax[0, 2].plot(log.t, log.extras["masses"])
-        true = result.robot.dynamic_parameters()[::10]
+        true = robot.dynamic_parameters()[::10]
         for m in true:
             ax[0, 2].axhline(m, color="k", lw=0.5, ls=":")
     ax[0, 2].set(xlabel="t [s]", ylabel="[kg]", title="mass estimates (dotted: true)")
-    fig.suptitle(f"{result.name} on {result.robot.name}: {'passed' if result.passed else 'FAILED'}")
-    return save(fig, path)
+    return _finish(fig, path, title)
 
 
-def plot_spatial(result: ScenarioResult, path: str | Path, *, series: dict[str, np.ndarray] | None = None) -> Path:
-    """Six panels of a run of the spatial-arm scenarios (``scenarios.spatial``: wipe, obstacle, singular):
+def plot_spatial(log: Log, path: str | Path, *, series: Mapping[str, np.ndarray], origin: np.ndarray,
+                 axes: np.ndarray, clearance_without: tuple[np.ndarray, np.ndarray] | None = None,
+                 title: str = "") -> Path:
+    """Six panels of a spatial-arm run (``panda_wipe``, ``panda_obstacle``, ``panda_singular``):
     normal force vs desired, the path in the table plane (desired vs actual), orientation error,
     joint margins (distance to the limits), torque margins, and clearance / σ_min / path error.
 
     Args:
-        series: the run's series from :func:`hybrid_impedance.scenarios.spatial.spatial_series`
-            (computed here when omitted).
+        log: the run's log. path: the PNG to write.
+        series: the run's (T, ...) series, keyed as ``spatial_series`` of the spatial runs returns
+            them: ``p_desired`` (T, 3) [m], ``orientation_error`` [rad], ``joint_margin`` (T, n) [rad],
+            ``torque_margin`` (T, n) [Nm], and ``normal_force`` + ``normal_force_desired`` [N] (a table
+            contact), ``clearance`` [m] (an obstacle) or ``sigma_min``, and ``path_error`` [m].
+        origin: (3,) world point the tip path is measured from (the start tip position) [m].
+        axes: (2, 3) unit axes (u, w) of the table plane, u pointing away from the base.
+        clearance_without: ``(t, clearance)`` of the comparison run without avoidance [s], [m], drawn
+            dashed in the clearance panel (none when ``None``).
+        title: figure title, e.g. :func:`run_title` of the run (none when empty).
     """
-    log, sc = result.log, result.scenario
-    if series is None:
-        from ..scenarios.spatial import spatial_series
-
-        series = spatial_series(log, sc)
     t = log.t
-    pl = sc.params["_placement"]
     fig, ax = figure(2, 3, size=(14, 7))
     a = ax[0, 0]
     if "normal_force" in series:
@@ -258,9 +322,9 @@ def plot_spatial(result: ScenarioResult, path: str | Path, *, series: dict[str, 
     a.set(xlabel="t [s]")
     a.legend(fontsize=7)
     a = ax[0, 1]
-    u, w = pl.axes
-    rel_d = series["p_desired"] - pl.tip
-    rel = log.tip_position - pl.tip
+    u, w = axes
+    rel_d = series["p_desired"] - origin
+    rel = log.tip_position - origin
     if "normal_force" in series:
         a.plot(1e3 * (rel_d @ u), 1e3 * (rel_d @ w), "--", color="0.4", label="desired")
         a.plot(1e3 * (rel @ u), 1e3 * (rel @ w), lw=1, label="actual")
@@ -288,11 +352,9 @@ def plot_spatial(result: ScenarioResult, path: str | Path, *, series: dict[str, 
     a = ax[1, 2]
     if "clearance" in series:
         a.plot(t, 1e3 * series["clearance"], label="with avoidance")
-        other = result.comparison_logs.get("without")
-        if other is not None:
-            from ..scenarios.spatial import spatial_series
-
-            a.plot(other.t, 1e3 * spatial_series(other, sc)["clearance"], "--", label="without")
+        if clearance_without is not None:
+            t_without, clearance = clearance_without
+            a.plot(t_without, 1e3 * np.asarray(clearance), "--", label="without")
         a.axhline(0.0, color="k", lw=0.5)
         a.set(ylabel="[mm]", title="arm–sphere clearance")
         a.legend(fontsize=7)
@@ -303,5 +365,4 @@ def plot_spatial(result: ScenarioResult, path: str | Path, *, series: dict[str, 
         a.plot(t, 1e3 * series["path_error"])
         a.set(ylabel="[mm]", title="in-plane path error")
     a.set(xlabel="t [s]")
-    fig.suptitle(f"{result.name} on {result.robot.name}: {'passed' if result.passed else 'FAILED'}")
-    return save(fig, path)
+    return _finish(fig, path, title)

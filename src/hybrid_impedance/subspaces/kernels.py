@@ -1,4 +1,4 @@
-r"""Compiled (numba) kernels of the extended-task-space decomposition and its drifts (private).
+r"""Compiled (numba) kernels of the extended-task-space decomposition and its drifts.
 
 These are the numerics of :func:`~hybrid_impedance.subspaces.extended.compute_extended_task_space`,
 :func:`~hybrid_impedance.subspaces.drifts.compute_drifts` and the null-space
@@ -12,13 +12,30 @@ a flag for W = I (then L and W are not read). Failures are returned as a status
 code instead of raised (numba): ``OK`` or one of the ``ERR_*`` values, which the
 callers turn into the library's exceptions.
 
-Every kernel accepts empty operands (k = 0, r = 0).
+Every kernel accepts empty operands (k = 0, r = 0). The products, factorisations and
+solves come from :mod:`hybrid_impedance.linalg`; the compiled controller steps call
+these kernels directly.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from ..linalg import (
+    apply_reflectors,
+    fro,
+    householder,
+    mm,
+    mtv,
+    mv,
+    polar,
+    qr_factor,
+    solve_lower,
+    solve_lower_t,
+    sym,
+    upper_inverse,
+)
 
 OK = 0
 #: λ = 0 with J W⁻¹ Jᵀ singular.
@@ -30,251 +47,8 @@ ERR_MOTION = 3
 #: V not of full column rank.
 ERR_NULL = 4
 
-#: A triangular factor whose Frobenius condition number exceeds this is singular
-#: (the same bound as ``_linalg._COND_MAX``).
-COND_MAX = 1e-2 / np.finfo(np.float64).eps
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
-
-
-@njit(**_JIT)
-def sym(A):
-    return 0.5 * (A + A.T)
-
-
-#: Below this many multiply–adds a product is a plain loop (BLAS's call overhead dominates).
-_SMALL_PRODUCT = 20000
-
-
-@njit(**_JIT)
-def mm(A, B):
-    """A @ B for any 2-D operands, empty ones included."""
-    p, q = A.shape
-    s = B.shape[1]
-    if p == 0 or s == 0 or q == 0:
-        return np.zeros((p, s))
-    if p * q * s > _SMALL_PRODUCT:
-        return np.ascontiguousarray(A) @ np.ascontiguousarray(B)
-    out = np.zeros((p, s))
-    for i in range(p):
-        for k in range(q):
-            a = A[i, k]
-            for j in range(s):
-                out[i, j] += a * B[k, j]
-    return out
-
-
-@njit(**_JIT)
-def mv_to(A, x, out):
-    """out ← A x (A (p, q), x (q,), out (p,)); returns out."""
-    for i in range(A.shape[0]):
-        s = 0.0
-        for j in range(A.shape[1]):
-            s += A[i, j] * x[j]
-        out[i] = s
-    return out
-
-
-@njit(**_JIT)
-def mtv_to(A, x, out):
-    """out ← Aᵀ x (A (p, q), x (p,), out (q,)); returns out."""
-    for j in range(A.shape[1]):
-        s = 0.0
-        for i in range(A.shape[0]):
-            s += A[i, j] * x[i]
-        out[j] = s
-    return out
-
-
-@njit(**_JIT)
-def mv(A, x):
-    """A @ x for a 2-D A and a 1-D x, empty ones included."""
-    return mv_to(A, x, np.empty(A.shape[0]))
-
-
-@njit(**_JIT)
-def mtv(A, x):
-    """Aᵀ @ x for a 2-D A and a 1-D x."""
-    return mtv_to(A, x, np.empty(A.shape[1]))
-
-
-@njit(**_JIT)
-def fro(A):
-    s = 0.0
-    for i in range(A.shape[0]):
-        for j in range(A.shape[1]):
-            s += A[i, j] * A[i, j]
-    return np.sqrt(s)
-
-
-@njit(**_JIT)
-def solve_lower(L, B):
-    """L⁻¹ B for lower-triangular L (n, n) and B (n, p)."""
-    n, p = B.shape
-    X = np.empty((n, p))
-    for j in range(p):
-        for i in range(n):
-            s = B[i, j]
-            for k in range(i):
-                s -= L[i, k] * X[k, j]
-            X[i, j] = s / L[i, i]
-    return X
-
-
-@njit(**_JIT)
-def solve_lower_t(L, B):
-    """L⁻ᵀ B for lower-triangular L (n, n) and B (n, p)."""
-    n, p = B.shape
-    X = np.empty((n, p))
-    for j in range(p):
-        for i in range(n - 1, -1, -1):
-            s = B[i, j]
-            for k in range(i + 1, n):
-                s -= L[k, i] * X[k, j]
-            X[i, j] = s / L[i, i]
-    return X
-
-
-@njit(**_JIT)
-def solve_lower_vec(L, b):
-    n = b.shape[0]
-    x = np.empty(n)
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * x[k]
-        x[i] = s / L[i, i]
-    return x
-
-
-@njit(**_JIT)
-def solve_lower_t_vec(L, b):
-    n = b.shape[0]
-    x = np.empty(n)
-    for i in range(n - 1, -1, -1):
-        s = b[i]
-        for k in range(i + 1, n):
-            s -= L[k, i] * x[k]
-        x[i] = s / L[i, i]
-    return x
-
-
-@njit(**_JIT)
-def cholesky_lower(A):
-    """Lower Cholesky factor of a symmetric positive definite A, and ok (False if not PD)."""
-    n = A.shape[0]
-    L = np.zeros((n, n))
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:
-            return L, False
-        d = np.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, n):
-            t = A[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-    return L, True
-
-
-@njit(**_JIT)
-def upper_inverse(R):
-    """R⁻¹ of an upper-triangular R (b, b), and ok (False: exactly or numerically singular)."""
-    b = R.shape[0]
-    X = np.zeros((b, b))
-    for i in range(b):
-        if R[i, i] == 0.0:
-            return X, False
-    for j in range(b):
-        X[j, j] = 1.0 / R[j, j]
-        for i in range(j - 1, -1, -1):
-            s = 0.0
-            for k in range(i + 1, j + 1):
-                s += R[i, k] * X[k, j]
-            X[i, j] = -s / R[i, i]
-    ok = fro(R) * fro(X) <= COND_MAX  # also False for NaN
-    return X, ok
-
-
-@njit(**_JIT)
-def _householder(X):
-    """Householder QR of X (a, b), a ≥ b, in LAPACK's convention (dgeqr2/dlarfg):
-    the reflectors below the diagonal of the returned copy, and their τ (b,)."""
-    a, b = X.shape
-    A = np.ascontiguousarray(X).copy()
-    tau = np.zeros(b)
-    for j in range(b):
-        alpha = A[j, j]
-        xnorm = 0.0
-        for i in range(j + 1, a):
-            xnorm += A[i, j] * A[i, j]
-        if xnorm == 0.0:
-            continue
-        beta = -np.copysign(np.sqrt(alpha * alpha + xnorm), alpha)
-        tau[j] = (beta - alpha) / beta
-        scale = 1.0 / (alpha - beta)
-        for i in range(j + 1, a):
-            A[i, j] *= scale
-        A[j, j] = beta
-        for c in range(j + 1, b):
-            s = A[j, c]
-            for i in range(j + 1, a):
-                s += A[i, j] * A[i, c]
-            s *= tau[j]
-            A[j, c] -= s
-            for i in range(j + 1, a):
-                A[i, c] -= s * A[i, j]
-    return A, tau
-
-
-@njit(**_JIT)
-def _apply_reflectors(A, tau, Q):
-    """Q ← H₀ H₁ ⋯ H_{b−1} Q in place, with the reflectors of :func:`_householder`."""
-    a = A.shape[0]
-    for j in range(tau.shape[0] - 1, -1, -1):
-        t = tau[j]
-        if t == 0.0:
-            continue
-        for c in range(Q.shape[1]):
-            s = Q[j, c]
-            for i in range(j + 1, a):
-                s += A[i, j] * Q[i, c]
-            s *= t
-            Q[j, c] -= s
-            for i in range(j + 1, a):
-                Q[i, c] -= s * A[i, j]
-
-
-@njit(**_JIT)
-def qr_thin(X):
-    """Thin QR of X (a, b), a ≥ b: Q (a, b) orthonormal, R (b, b) upper triangular."""
-    a, b = X.shape
-    A, tau = _householder(X)
-    R = np.zeros((b, b))
-    for i in range(b):
-        for j in range(i, b):
-            R[i, j] = A[i, j]
-    Q = np.zeros((a, b))
-    for i in range(b):
-        Q[i, i] = 1.0
-    _apply_reflectors(A, tau, Q)
-    return Q, R
-
-
-@njit(**_JIT)
-def qr_factor(X):
-    """X = Q R (thin), RᵀR = XᵀX, and R⁻¹: ``(Q (a, b), R (b, b), R_inv (b, b), ok)``."""
-    a, b = X.shape
-    if b == 0:
-        return np.zeros((a, 0)), np.zeros((0, 0)), np.zeros((0, 0)), True
-    if a < b:
-        return np.zeros((a, b)), np.zeros((b, b)), np.zeros((b, b)), False
-    Q, R = qr_thin(X)
-    R_inv, ok = upper_inverse(R)
-    return Q, R, R_inv, ok
 
 
 @njit(**_JIT)
@@ -488,27 +262,12 @@ def drifts(J, Jd, v, W, ident, Wd, has_Wd, Ed, has_Ed, extra, has_extra,
 
 
 @njit(**_JIT)
-def polar(S):
-    """Orthogonal polar factor U Wᵀ of a square S (0×0 allowed; 1×1: the sign)."""
-    r = S.shape[0]
-    if r == 0:
-        return np.zeros((0, 0))
-    if r == 1:
-        out = np.ones((1, 1))
-        if S[0, 0] < 0.0:
-            out[0, 0] = -1.0
-        return out
-    U, _, Wt = np.linalg.svd(np.ascontiguousarray(S))
-    return U @ Wt
-
-
-@njit(**_JIT)
-def _complement(F, tau, p, n):
-    """Columns p… of the full Q of a Householder QR (:func:`_householder` of Aᵀ): null(A)."""
+def complement(F, tau, p, n):
+    """Columns p… of the full Q of a Householder QR (:func:`householder` of Aᵀ): null(A)."""
     Q = np.zeros((n, n - p))
     for i in range(n - p):
         Q[p + i, i] = 1.0
-    _apply_reflectors(F, tau, Q)
+    apply_reflectors(F, tau, Q)
     return Q
 
 
@@ -525,10 +284,10 @@ def null_basis(A):
         return np.zeros((n, 0))
     if p == 0:
         return np.eye(n)
-    F, tau = _householder(np.ascontiguousarray(A.T))
+    F, tau = householder(np.ascontiguousarray(A.T))
     _, ok = upper_inverse(np.triu(F[:p]))
     if ok:
-        return _complement(F, tau, p, n)
+        return complement(F, tau, p, n)
     Vt = np.linalg.svd(np.ascontiguousarray(A))[2]
     return np.ascontiguousarray(Vt[p:].T)
 
@@ -550,11 +309,11 @@ def null_basis_aligned(A, previous, rank_tol):
     if p == 0:
         Q = np.eye(n)
         return mm(Q, polar(mm(Q.T, previous)))
-    F, tau = _householder(np.ascontiguousarray(A.T))
+    F, tau = householder(np.ascontiguousarray(A.T))
     R = np.triu(F[:p])
     R_inv, ok = upper_inverse(R)
     if ok and 1.0 / fro(R_inv) > rank_tol * fro(R):
-        Q = _complement(F, tau, p, n)
+        Q = complement(F, tau, p, n)
         return mm(Q, polar(mm(Q.T, previous)))
     _, s, Vt = np.linalg.svd(np.ascontiguousarray(A))
     d = p
@@ -570,56 +329,3 @@ def null_basis_aligned(A, previous, rank_tol):
     return mm(Q, mm(U, Wt))
 
 
-@njit(**_JIT)
-def spd_solve(A, b):
-    """A⁻¹ b for a symmetric positive definite A (Cholesky; LU if A is not numerically PD)."""
-    if b.shape[0] == 0:
-        return np.zeros(0)
-    L, ok = cholesky_lower(A)
-    if not ok:
-        return np.linalg.solve(np.ascontiguousarray(A), b)
-    return solve_lower_t_vec(L, solve_lower_vec(L, b))
-
-
-@njit(**_JIT)
-def symmetrize_upper(M):
-    """The symmetric matrix whose upper triangle is M's (``pin.crba`` fills only that one)."""
-    n = M.shape[0]
-    H = np.empty((n, n))
-    for i in range(n):
-        for j in range(i, n):
-            H[i, j] = M[i, j]
-            H[j, i] = M[i, j]
-    return H
-
-
-@njit(**_JIT)
-def log3(R):
-    r"""SO(3) logarithm ω (3,) with exp([ω]×) = R, |ω| ≤ π (as ``pinocchio.log3``)."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    c = min(max(0.5 * (tr - 1.0), -1.0), 1.0)
-    theta = np.arccos(c)
-    w = np.empty(3)
-    w[0] = R[2, 1] - R[1, 2]
-    w[1] = R[0, 2] - R[2, 0]
-    w[2] = R[1, 0] - R[0, 1]
-    if theta < 1e-4:  # Taylor expansion of θ / (2 sin θ)
-        return w * (0.5 + theta * theta / 12.0)
-    if theta > np.pi - 1e-3:  # axis from the symmetric part, sign from the skew part
-        out = np.empty(3)
-        for i in range(3):
-            out[i] = np.sqrt(max((R[i, i] - c) / (1.0 - c), 0.0))
-            if w[i] < 0.0:
-                out[i] = -out[i]
-        # fix the relative signs with the off-diagonal sums R_ij + R_ji = 2(1 − c) a_i a_j
-        i0 = 0
-        for i in range(3):
-            if out[i] * out[i] > out[i0] * out[i0]:
-                i0 = i
-        for j in range(3):
-            if j != i0:
-                sgn = R[i0, j] + R[j, i0]
-                a = abs(out[j])
-                out[j] = a if sgn * out[i0] >= 0.0 else -a
-        return theta * out
-    return w * (theta / (2.0 * np.sin(theta)))

@@ -1,0 +1,200 @@
+r"""The compiled adaptation of :class:`~hybrid_impedance.AdaptiveAHIC` (docs/theory.md §7, §11): the
+estimate update with σ-modification and dead zone, the projection onto physically consistent
+bodies, and the fused acceleration stage. Private to :mod:`hybrid_impedance.controllers`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ..linalg import mv, symmetrize_upper
+from ..qp.kernels import OK
+from ._ahic_kernel import damping_kinds
+from ._self_motion_kernel import acceleration_stage
+
+
+@njit(cache=True, nogil=True)
+def _pseudo_inertia(pi, o, J):
+    """Body parameters pi[o:o+10] = (m, h, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz) into their 4×4 pseudo-inertia
+    J = [[Σ, h], [hᵀ, m]], Σ = ½ tr(I) 𝟙 − I (docs/theory.md §7.4)."""
+    m, hx, hy, hz = pi[o], pi[o + 1], pi[o + 2], pi[o + 3]
+    ixx, ixy, iyy, ixz, iyz, izz = pi[o + 4], pi[o + 5], pi[o + 6], pi[o + 7], pi[o + 8], pi[o + 9]
+    half = 0.5 * (ixx + iyy + izz)
+    J[0, 0], J[0, 1], J[0, 2], J[0, 3] = half - ixx, -ixy, -ixz, hx
+    J[1, 0], J[1, 1], J[1, 2], J[1, 3] = -ixy, half - iyy, -iyz, hy
+    J[2, 0], J[2, 1], J[2, 2], J[2, 3] = -ixz, -iyz, half - izz, hz
+    J[3, 0], J[3, 1], J[3, 2], J[3, 3] = hx, hy, hz, m
+
+
+@njit(cache=True, nogil=True)
+def pseudo_inertia_above(pi, eps, ok):
+    r"""ok[b] = whether body b's pseudo-inertia 𝒥 − eps·I is positive definite (Cholesky of the 4×4).
+
+    𝒥 = [[Σ, h], [hᵀ, m]], Σ = ½ tr(I) 𝟙 − I, from the 10 parameters
+    (m, h_x, h_y, h_z, I_xx, I_xy, I_yy, I_xz, I_yz, I_zz) of each body
+    (``pinocchio.PseudoInertia.FromDynamicParameters``): the fast test of
+    :func:`~hybrid_impedance.controllers.project_consistent`, which projects only the
+    bodies that fail it.
+    """
+    nb = pi.shape[0] // 10
+    J = np.empty((4, 4))
+    C = np.empty((4, 4))
+    for b in range(nb):
+        o = 10 * b
+        _pseudo_inertia(pi, o, J)
+        good = True
+        for j in range(4):
+            acc = J[j, j] - eps
+            for k in range(j):
+                acc -= C[j, k] * C[j, k]
+            if not acc > 0.0:
+                good = False
+                break
+            C[j, j] = math.sqrt(acc)
+            for i in range(j + 1, 4):
+                acc = J[i, j]
+                for k in range(j):
+                    acc -= C[i, k] * C[j, k]
+                C[i, j] = acc / C[j, j]
+        ok[b] = good
+
+
+@njit(cache=True, nogil=True)
+def _adapt_from(est, Yts, move, gamma, sigma, a0, dt, out):
+    r"""â + dt (−Γ Yᵀs [when ``move``] − σΓ(â − a₀)) into out from Yts = Yᵀ s (p,); False when not finite."""
+    for j in range(est.shape[0]):
+        rate = -(gamma[j] * Yts[j]) if move else 0.0
+        if sigma != 0.0:
+            rate -= sigma * (gamma[j] * (est[j] - a0[j]))
+        x = est[j] + dt * rate
+        if not math.isfinite(x):
+            return False
+        out[j] = x
+    return True
+
+
+@njit(cache=True, nogil=True)
+def adapt_estimates(est, Y, s, gamma, sigma, a0, dt, dead_zone, nb, eps, out, ok):
+    r"""One explicit-Euler step of AdaptiveAHIC's law (docs/theory.md §7.3) with a diagonal Γ = diag(gamma):
+    :math:`\hat a \leftarrow \hat a + dt\,(-\Gamma Y^T s - \sigma\Gamma(\hat a - a_0))`, the first term
+    zero while ‖s‖ < dead_zone, into ``out`` (p,); then ``ok`` (nb,) says which of the first nb
+    bodies are inside the consistent set (:func:`pseudo_inertia_above` at ``eps``).
+
+    Y (n, p), s (n,), est, gamma, a0 (p,). Returns False (``out`` not to be used) when the new
+    estimates are not finite, else True.
+    """
+    n, p = Y.shape
+    norm = 0.0
+    for i in range(n):
+        norm += s[i] * s[i]
+    move = math.sqrt(norm) >= dead_zone
+    Yts = np.zeros(p)
+    if move:
+        for j in range(p):
+            acc = 0.0
+            for i in range(n):
+                acc += Y[i, j] * s[i]
+            Yts[j] = acc
+    if not _adapt_from(est, Yts, move, gamma, sigma, a0, dt, out):
+        return False
+    pseudo_inertia_above(out[: 10 * nb], eps, ok)
+    return True
+
+
+@njit(cache=True, nogil=True)
+def project_bodies(pi, ok, eps):
+    r"""In place: each body b of ``pi`` (10 nb,) whose ok[b] is False gets its pseudo-inertia's
+    eigenvalues clipped at ``eps`` [kg·m²] and its 10 parameters rebuilt (docs/theory.md §7.4):
+    :math:`\mathcal J = U\,\max(\Lambda, \epsilon)\,U^T`, then m = 𝒥₄₄, h = 𝒥₁:₃,₄,
+    I = tr(Σ) 𝟙 − Σ (``pinocchio.PseudoInertia.FromMatrix(...).toDynamicParameters()``).
+    A body whose eigenvalues are all ≥ eps stays as it is."""
+    J = np.empty((4, 4))
+    for b in range(ok.shape[0]):
+        if ok[b]:
+            continue
+        o = 10 * b
+        _pseudo_inertia(pi, o, J)
+        w, U = np.linalg.eigh(J)
+        if w.min() >= eps:
+            continue
+        Jc = np.zeros((4, 4))
+        for k in range(4):
+            lam = max(w[k], eps)
+            for r in range(4):
+                for c in range(4):
+                    Jc[r, c] += U[r, k] * lam * U[c, k]
+        tr = Jc[0, 0] + Jc[1, 1] + Jc[2, 2]
+        pi[o], pi[o + 1], pi[o + 2], pi[o + 3] = Jc[3, 3], Jc[0, 3], Jc[1, 3], Jc[2, 3]
+        pi[o + 4], pi[o + 5], pi[o + 6] = tr - Jc[0, 0], -Jc[0, 1], tr - Jc[1, 1]
+        pi[o + 7], pi[o + 8], pi[o + 9] = -Jc[0, 2], -Jc[1, 2], tr - Jc[2, 2]
+
+
+@njit(cache=True, nogil=True)
+def adaptive_stage(
+    qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, V_prev, sm, damping, has_box, lb, ub,
+    H_hat, Y4, Y0, est, v, H, KD, kd, ff, has_friction, tau_hi, has_tau, qp,
+    S_out, qdd_out, tau_out, eps_out, res_out, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
+):
+    r""":class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s acceleration stage and law given q̇_r
+    (docs/theory.md §7.2): S = Y_SL(q̇_r, 0) = ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)] into S_out
+    (n, p_b) from the two regressors Y4, Y0; c = S â_b [+ F_v q̇ + F_c sign q̇] − K_D s + J_eᵀF_e;
+    the stack of :func:`acceleration_stage` with the torque rows G = H(â) (``H_hat``, its upper
+    triangle read); τ = H(â) q̈_r + c (= Y_SL(q̇_r, q̈_r) â − K_D s + J_eᵀF_e).
+
+    est (p,) the estimates (body parameters first, p_b of them, then 2n friction ones when
+    ``has_friction``); H (n, n) the nominal inertia for K_D = kd H (kd > 0, else KD (n, n));
+    damping (3, K+1) the acceleration solver's; the rest as :func:`acceleration_stage`.
+    Returns :data:`OK` or what :func:`acceleration_stage` returns.
+    """
+    n, pb = Y4.shape
+    for i in range(n):
+        for j in range(pb):
+            S_out[i, j] = (Y4[i, j] - Y0[i, j]) * 0.25
+    c = mv(S_out, est[:pb])
+    if has_friction:
+        for i in range(n):
+            c[i] = c[i] + (est[pb + i] * v[i] + est[pb + n + i] * np.sign(v[i]))
+    s = v - qd_r
+    damp = kd * mv(H, s) if kd > 0.0 else mv(KD, s)
+    for i in range(n):
+        c[i] = c[i] - damp[i] + ff[i]
+    G = symmetrize_upper(H_hat)
+    st = acceleration_stage(qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_L, V_prev, sm,
+                            damping_kinds(damping), damping[1], damping[2], has_box, lb, ub, G, c, tau_hi, has_tau,
+                            qp, qdd_out, eps_out, res_out, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
+    if st != OK:
+        return st
+    tau_out[:] = mv(G, qdd_out) + c
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def adaptive_update(est, Yq, S, v, s, gamma, sigma, a0, dt, dead_zone, has_friction, eps, out, ok):
+    r""":func:`adapt_estimates` and the projection (:func:`project_bodies`) for the regressor
+    Y = [Y_0(0, q̈_r) + S | diag(q̇) | diag(sign q̇)] (the friction columns when ``has_friction``),
+    given Yq = Y_0(0, q̈_r) and S (n, p_b): into ``out`` (p,), ok (nb,) whether each body was
+    inside the consistent set before. Returns False (``out`` not to be used) when not finite."""
+    n, pb = S.shape
+    norm = 0.0
+    for i in range(n):
+        norm += s[i] * s[i]
+    move = math.sqrt(norm) >= dead_zone
+    Yts = np.zeros(est.shape[0])
+    if move:
+        for j in range(pb):
+            acc = 0.0
+            for i in range(n):
+                acc += (Yq[i, j] + S[i, j]) * s[i]
+            Yts[j] = acc
+        if has_friction:
+            for i in range(n):
+                Yts[pb + i] = v[i] * s[i]
+                Yts[pb + n + i] = np.sign(v[i]) * s[i]
+    if not _adapt_from(est, Yts, move, gamma, sigma, a0, dt, out):
+        return False
+    pseudo_inertia_above(out[:pb], eps, ok)
+    project_bodies(out[:pb], ok, eps)
+    return True

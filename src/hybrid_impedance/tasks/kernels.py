@@ -1,0 +1,206 @@
+r"""Compiled (numba) kernels of the library's tasks: the CTA target, the pose error, the posture
+and gradient tasks' rows, the main task's rows and force terms (docs/theory.md §5).
+
+:class:`~hybrid_impedance.tasks.HybridTask`, :class:`~hybrid_impedance.tasks.PostureTask` and the
+compiled controller steps call these; inputs are trusted (validated at the public boundary).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ..linalg import log3, mm, mv, solve_lower_t_vec, solve_lower_vec
+
+
+@njit(cache=True, nogil=True)
+def hybrid_target(B, K, sel, free, Mdiag, E, v, a, zdot, z, Fd, f, out):
+    r"""The CTA of :meth:`~hybrid_impedance.tasks.HybridTask.target` for a diagonal M, into out (m,).
+
+    :math:`\ddot X_t = S E a + M^{-1}[B(S E v - \dot z) + K S(-z) + (1 - S)(F_d - E f)]`
+    with S = diag(sel), free = 1 − sel, E (m, 3) the embedding of a world 3-vector in the
+    task rows, (v, a) the desired tip velocity and acceleration, f (3,) the measured tip
+    force (zeros when there is none), in the same order of operations as the NumPy form.
+    """
+    m = sel.shape[0]
+    t1 = np.empty(m)
+    t2 = np.empty(m)
+    fe = np.empty(m)
+    for i in range(m):
+        ev = 0.0
+        ea = 0.0
+        ef = 0.0
+        for k in range(3):
+            ev += E[i, k] * v[k]
+            ea += E[i, k] * a[k]
+            ef += E[i, k] * f[k]
+        t1[i] = sel[i] * ev - zdot[i]
+        t2[i] = sel[i] * -z[i]
+        fe[i] = ef
+        out[i] = sel[i] * ea
+    for i in range(m):
+        bt = 0.0
+        kt = 0.0
+        for j in range(m):
+            bt += B[i, j] * t1[j]
+            kt += K[i, j] * t2[j]
+        rhs = bt + kt + free[i] * (Fd[i] - fe[i])
+        out[i] = out[i] + rhs / Mdiag[i]
+
+
+@njit(cache=True, nogil=True)
+def posture_step(L, q, posture, v, gain, damping, qdd0, qd0):
+    r"""q̈₀ = κ H⁻¹(q_ref − q) − D₀ q̇ into qdd0 and q̇₀ = κ H⁻¹(q_ref − q) into qd0 (H = L Lᵀ, two
+    triangular solves); returns the value w = −½‖q − q_ref‖² (:class:`~hybrid_impedance.tasks.PostureTask`)."""
+    n = q.shape[0]
+    y = np.empty(n)
+    for j in range(n):  # L y = q_ref − q
+        acc = posture[j] - q[j]
+        for k in range(j):
+            acc -= L[j, k] * y[k]
+        y[j] = acc / L[j, j]
+    x = solve_lower_t_vec(L, y)
+    val = 0.0
+    for i in range(n):
+        qd0[i] = gain * x[i]
+        qdd0[i] = qd0[i] - damping * v[i]
+        d = q[i] - posture[i]
+        val += d * d
+    return -0.5 * val
+
+
+@njit(cache=True, nogil=True)
+def hybrid_target_step(
+    B, K, sel, free, Mdiag, E, v_prev, a_prev, Fd_prev, v_now, a_now, Fd_now, f, dt, z_t, zdot_t, zdd_out
+):
+    r"""One control period of a :class:`~hybrid_impedance.tasks.HybridTask`'s integrated target
+    (AHICSelfMotion's ACT, docs/theory.md §6.2), in place on (z_t, ż_t), and its CTA z̈_t at t:
+
+    ż_t ← ż_t + dt · CTA(z_t, ż_t; t − dt), z_t ← z_t + dt (ż_t − E v(t)), z̈_t = CTA(z_t, ż_t; t),
+
+    with :func:`hybrid_target` for the CTA (diagonal M) and the desired tip velocity and
+    acceleration (v, a) and force F_d at t − dt and t.
+    """
+    m = sel.shape[0]
+    zdd_prev = np.empty(m)
+    hybrid_target(B, K, sel, free, Mdiag, E, v_prev, a_prev, zdot_t, z_t, Fd_prev, f, zdd_prev)
+    for i in range(m):
+        zdot_t[i] = zdot_t[i] + dt * zdd_prev[i]
+    for i in range(m):
+        ev = 0.0
+        for k in range(3):
+            ev += E[i, k] * v_now[k]
+        z_t[i] = z_t[i] + dt * (zdot_t[i] - ev)
+    hybrid_target(B, K, sel, free, Mdiag, E, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)
+
+
+@njit(cache=True, nogil=True)
+def pose_error(p_d, x, R_d, R, T, T_eye, out):
+    r"""A pose task's error X_d − X (docs/theory.md §5.1) into ``out`` (6,): T [p_d − x; log(R_d Rᵀ)]
+    (``T_eye``: T = I), the SO(3) logarithm as ``pinocchio.log3``. p_d, x (3,) [m]; R_d, R (3, 3); T (6, 6)."""
+    Re = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Re[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
+    w = log3(Re)
+    e = np.empty(6)
+    for i in range(3):
+        e[i] = p_d[i] - x[i]
+        e[3 + i] = w[i]
+    if T_eye:
+        out[:] = e
+    else:
+        out[:] = mv(T, e)
+
+
+#: Main-task kinds of :func:`ahic_step` (``HybridTask.kind``).
+KIND_CODES = {"pose": 0, "position": 1, "xy": 2, "xytheta": 3}
+
+
+@njit(cache=True, nogil=True)
+def main_terms(J6, dJ6, v, x, R, rows, kind, T, T_eye, p_d, R_d, theta_d, err_out):
+    """A :class:`~hybrid_impedance.tasks.HybridTask`'s rows J = T J6[rows] (m, n), their derivative
+    T J̇6[rows] (m, n) and velocity J q̇ (m,); its error X_d − X into err_out (m,) (docs/theory.md §5.1)."""
+    m = rows.shape[0]
+    n = v.shape[0]
+    Jr = np.empty((m, n))
+    Jdr = np.empty((m, n))
+    for i in range(m):
+        Jr[i] = J6[rows[i]]
+        Jdr[i] = dJ6[rows[i]]
+    if T_eye:
+        J, Jd = Jr, Jdr
+    else:
+        J, Jd = mm(T, Jr), mm(T, Jdr)
+    if kind == 0:
+        pose_error(p_d, x, R_d, R, T, T_eye, err_out)
+    else:
+        e = np.empty(m)
+        e[0] = p_d[0] - x[0]
+        e[1] = p_d[1] - x[1]
+        if kind == 1:
+            e[2] = p_d[2] - x[2]
+        elif kind == 3:
+            d = theta_d - math.atan2(R[1, 0], R[0, 0])
+            e[2] = math.atan2(math.sin(d), math.cos(d))
+        err_out[:] = e if T_eye else mv(T, e)
+    return J, Jd, mv(J, v)
+
+
+@njit(cache=True, nogil=True)
+def force_terms(sel, E, Fd, f0, J6, ferr_out):
+    """The main task's force error F_d − E f₀ on the force axes (NaN on motion axes) into ferr_out (m,),
+    and its feed-forward J_eᵀ f₀ (n,) (zero when the reading f₀ (3,) is not finite)."""
+    finite = True
+    for k in range(3):
+        if not math.isfinite(f0[k]):
+            finite = False
+    for i in range(sel.shape[0]):
+        if sel[i] == 0.0:
+            fe = 0.0
+            for k in range(3):
+                fe += E[i, k] * f0[k]
+            ferr_out[i] = Fd[i] - fe
+        else:
+            ferr_out[i] = math.nan
+    n = J6.shape[1]
+    ff = np.zeros(n)
+    if finite:
+        for j in range(n):
+            ff[j] = J6[0, j] * f0[0] + J6[1, j] * f0[1] + J6[2, j] * f0[2]
+    return ff
+
+
+@njit(cache=True, nogil=True)
+def gradient_rows(L, q, v, gkind, grad, damped, r, A, b, w, gval_out):
+    r"""The gradient tasks' rows Lᵀ into A[r:], their targets Lᵀ q̈₀ (``damped``: q̈₀ = κ H⁻¹∇w − D₀ q̇)
+    or Lᵀ q̇₀ (q̇₀ = κ H⁻¹∇w) into b[r:] and weights into w[r:] (docs/theory.md §5.5); ``gkind``,
+    ``grad`` and gval_out as :func:`ahic_step`."""
+    n = v.shape[0]
+    for t in range(gkind.shape[0]):
+        g = np.empty(n)
+        if gkind[t] == 0:
+            val = 0.0
+            for j in range(n):
+                g[j] = grad[t, j] - q[j]
+                val += g[j] * g[j]
+            gval_out[t] = -0.5 * val
+        else:
+            for j in range(n):
+                g[j] = grad[t, j]
+        gain, damp, gw = grad[t, n], grad[t, n + 1], grad[t, n + 2]
+        xg = solve_lower_t_vec(L, solve_lower_vec(L, g))
+        for j in range(n):
+            xg[j] = gain * xg[j] - damp * v[j] if damped else gain * xg[j]
+        for i in range(n):
+            acc = 0.0
+            for k in range(i, n):  # Lᵀ is upper triangular
+                A[r + i, k] = L[k, i]
+                acc += L[k, i] * xg[k]
+            for k in range(i):
+                A[r + i, k] = 0.0
+            b[r + i] = acc
+            w[r + i] = gw
+        r += n

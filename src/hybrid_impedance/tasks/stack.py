@@ -1,0 +1,257 @@
+r"""Priority levels of tasks and the limits they are solved under (docs/theory.md §5.3, §9).
+
+:class:`TaskStack` turns levels of :class:`~hybrid_impedance.tasks.Task` into the rows of one
+reusable :class:`~hybrid_impedance.qp.PriorityQP`, with joint position/velocity limits as
+acceleration bounds and torque limits as rows (:class:`Limits`). The AHIC family of controllers
+solves its stacks through it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InvalidParameter
+from ..model import RobotModel, RobotState
+from ..qp import LevelSpec, PriorityQP, StackSolution, joint_acceleration_bounds, torque_limit_rows
+from ..qp import kernels as qp_kernels
+from ..subspaces import Metric
+from .base import Task, TaskContext, TaskKinematics, TaskRows
+
+__all__ = ["DEFAULT_LIMITS", "Limits", "TaskStack"]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Which limits become QP inequalities (docs/theory.md §9.2).
+
+    Attributes:
+        joints: joint position and velocity limits as bounds on q̈ over ``horizon`` [s].
+        torques: |τ| ≤ τ_max as rows linear in q̈.
+        horizon: look-ahead of the joint-limit bounds [s].
+        tau_scale: fraction of the URDF torque limits used (≤ 1).
+    """
+
+    joints: bool = True
+    torques: bool = True
+    horizon: float = 0.05
+    tau_scale: float = 1.0
+
+
+#: Joint and torque limits over a 50 ms horizon.
+DEFAULT_LIMITS = Limits()
+
+
+class TaskStack:
+    r"""Priority levels of tasks, resolved by one reusable :class:`PriorityQP`.
+
+    Level 0 is the highest priority. ``formulation="weighted"`` puts every task in
+    one level with its weight (Patel & Shadpey's weighted damped least squares,
+    docs/theory.md §5.3); ``"prioritized"`` keeps the levels.
+
+    Args:
+        robot: the arm. levels: list of levels, each a task or a list of tasks.
+        damping: ε per level (a number, ``"auto"``), one value for all levels or one per level.
+        metric: ``"H"`` (dynamically consistent) or ``"I"``.
+        limits: :class:`Limits` (``None``: none).
+        on_infeasible: ``"best_effort"`` or ``"raise"`` (see :class:`PriorityQP`).
+    """
+
+    def __init__(self, robot: RobotModel, levels: Sequence[Task | Sequence[Task]], *,
+                 damping: object = "auto", metric: str = "H", limits: Limits | None = DEFAULT_LIMITS,
+                 formulation: str = "prioritized", on_infeasible: str = "best_effort") -> None:
+        groups = [[lev] if isinstance(lev, Task) else list(lev) for lev in levels]
+        if not groups or any(not g for g in groups):
+            raise InvalidParameter("levels", levels, "a non-empty list of non-empty levels of tasks")
+        for g in groups:
+            for task in g:
+                if not isinstance(task, Task):
+                    raise TypeError(f"levels must hold hi.tasks.Task objects, got {type(task).__name__}")
+        if formulation not in ("prioritized", "weighted"):
+            raise InvalidParameter("formulation", formulation, "'prioritized' or 'weighted'")
+        if formulation == "weighted":
+            groups = [[t for g in groups for t in g]]
+        if metric not in ("H", "I"):
+            raise InvalidParameter("metric", metric, "'H' or 'I'")
+        names = [t.name for g in groups for t in g]
+        if len(set(names)) != len(names):
+            raise InvalidParameter("task names", names, "unique names")
+        self.robot = robot
+        self.levels = groups
+        self.metric = metric
+        self.limits = limits
+        self.formulation = formulation
+        damp = list(damping) if isinstance(damping, (list, tuple)) else [damping] * len(groups)
+        if len(damp) != len(groups):
+            raise InvalidParameter("damping", damping, f"one value or {len(groups)} values (one per level)")
+        specs = [LevelSpec(f"level{k}:" + "+".join(t.name for t in g), damping=d)
+                 for k, (g, d) in enumerate(zip(groups, damp, strict=True))]
+        self.solver = PriorityQP(robot.nv, specs, on_infeasible=on_infeasible)  # type: ignore[arg-type]
+        self._bounds_key: tuple | None = None
+        self._bounds_args: tuple = ()
+        self._bounds_pack = np.zeros((3, robot.nv))  # the same, (3, n)
+        self._tau_box: tuple = (None, None, None, None)  # (tau_max, tau_scale, −hi, hi)
+        self._inputs: tuple | None = None  # _limit_inputs' last answer and what it was for
+
+    @property
+    def tasks(self) -> list[Task]:
+        return [t for g in self.levels for t in g]
+
+    def reset(self) -> None:
+        for t in self.tasks:
+            t.reset()
+
+    def rows(self, ctx: TaskContext) -> list[list[tuple[Task, TaskRows | None, object]]]:
+        """Per level, per task: (task, rows or None if inactive, kinematics)."""
+        out = []
+        for g in self.levels:
+            level = []
+            for task in g:
+                kin = task.kinematics(ctx.state, ctx.t)
+                level.append((task, task.rows_from(kin, ctx), kin))
+            out.append(level)
+        return out
+
+    def solve(self, ctx: TaskContext, rows, *, extra_torque: np.ndarray) -> StackSolution:
+        """q̈ for this step: the levels' rows, the metric and the limits (docs/theory.md §9)."""
+        st, n = ctx.state, self.robot.nv
+        levels = []
+        for level in rows:
+            active = [r for _, r, _ in level if r is not None]
+            if active:
+                levels.append((np.vstack([r.A for r in active]), np.concatenate([r.b for r in active]),
+                               np.concatenate([r.weights for r in active])))
+            else:
+                levels.append((np.zeros((0, n)), np.zeros(0)))
+        W = Metric.from_cholesky(st.H_cho) if self.metric == "H" else None
+        kw: dict[str, object] = {}
+        lim = self.limits
+        if lim is not None and lim.joints:
+            b = joint_acceleration_bounds(st.q, st.v, self.robot.q_min, self.robot.q_max, self.robot.v_max,
+                                          horizon=lim.horizon)
+            kw.update(lb=b.lb, ub=b.ub)
+        if lim is not None and lim.torques:
+            tr = torque_limit_rows(st.H, st.nle + extra_torque, lim.tau_scale * self.robot.tau_max)
+            kw.update(G=tr.G, l=tr.l, u=tr.u)
+        return self.solver.solve(levels, W=W, **kw)  # type: ignore[arg-type]
+
+
+    # -- the controllers' hot path (trusted inputs) ---------------------------
+
+    def _rows_fast(self, ctx: TaskContext, L: np.ndarray, targets: bool = True
+                   ) -> list[list[tuple[Task, TaskRows | None, TaskKinematics]]]:
+        """:meth:`rows` given the lower Cholesky factor L of H (the gradient tasks' rows are Lᵀ);
+        ``targets=False``: the library's tasks without their targets (``Task._rows_fast``)."""
+        st, t = ctx.state, ctx.t
+        out = []
+        for g in self.levels:
+            level = []
+            for task in g:
+                kin = task._kinematics_chol(st, t, L)
+                level.append((task, task._rows_fast(kin, ctx, targets), kin))
+            out.append(level)
+        return out
+
+    def _stacked(self, levels) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every level's (A, b, weights) stacked, with the (K+1,) row offsets.
+
+        ``levels``: per level a list of (A, b, weights) of its active tasks."""
+        As, bs, ws = [], [], []
+        offs = [0]
+        m = 0
+        for level in levels:
+            for A, b, w in level:
+                As.append(A)
+                bs.append(b)
+                ws.append(w)
+                m += A.shape[0]
+            offs.append(m)
+        if not As:
+            z = np.zeros(0)
+            return np.zeros((0, self.robot.nv)), z, z, np.array(offs, dtype=np.int64)
+        return np.concatenate(As), np.concatenate(bs), np.concatenate(ws), np.array(offs, dtype=np.int64)
+
+    def _joint_bounds(self, q: np.ndarray, v: np.ndarray, horizon: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lb, ub) of :func:`joint_acceleration_bounds` for the robot's limits: validated by the
+        public function the first time (and whenever the limits change), then the compiled kernel."""
+        R = self.robot
+        old = self._bounds_key
+        if old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max or old[3] != horizon:
+            b = joint_acceleration_bounds(q, v, R.q_min, R.q_max, R.v_max, horizon=horizon)
+            c = np.ascontiguousarray
+            self._bounds_key = (R.q_min, R.q_max, R.v_max, horizon)
+            self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float))
+            self._bounds_pack = np.vstack(self._bounds_args)
+            return b.lb, b.ub
+        T = float(horizon)
+        n = self.robot.nv
+        lb, ub = np.empty(n), np.empty(n)
+        qp_kernels.joint_bounds(q, v, *self._bounds_args, T, T, lb, ub)  # type: ignore[call-arg]
+        return lb, ub
+
+    def _solve_fast(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:
+        """:meth:`solve` on the hot path: the rows of :meth:`_rows_fast`, the factor L of H."""
+        levels = [[(r.A, r.b, r.weights) for _, r, _ in level if r is not None] for level in rows]
+        return self._solve_levels(st, L, levels, st.H, st.nle + extra_torque)
+
+    def _solve_levels(self, st: RobotState, L: np.ndarray, levels, G: np.ndarray, c: np.ndarray,
+                      solver: PriorityQP | None = None) -> StackSolution:
+        """Solve stacked levels under the limits with torque rows τ = G q̈ + c (trusted inputs)."""
+        A, b, w, offs = self._stacked(levels)
+        return self._solve_stacked(st, L, A, b, w, offs, G, c, solver)
+
+    def _limit_args(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None,
+                                                                 np.ndarray | None]:
+        """(lb, ub, τ_hi) of this step's limits: the joint acceleration box (``None`` without joint
+        limits) and the torque bound τ_hi = tau_scale · τ_max (``None`` without torque limits)."""
+        lb = ub = None
+        lim = self.limits
+        if lim is not None and lim.joints:
+            lb, ub = self._joint_bounds(q, v, lim.horizon)
+        return lb, ub, self._tau_hi()
+
+    def _tau_hi(self) -> np.ndarray | None:
+        """τ_hi = tau_scale · τ_max (``None`` without torque limits), the same array while neither changes."""
+        lim = self.limits
+        if lim is None or not lim.torques:
+            return None
+        tau_max = self.robot.tau_max
+        box = self._tau_box
+        if box[0] is not tau_max or box[1] != lim.tau_scale:
+            hi = lim.tau_scale * tau_max
+            box = self._tau_box = (tau_max, lim.tau_scale, -hi, hi)
+        return box[3]
+
+    def _limit_inputs(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, float, np.ndarray | None]:
+        """What a compiled step needs to form :meth:`_limit_args` itself: ((3, n) rows q_min, q_max,
+        v_max or ``None`` without joint limits, the horizon [s], τ_hi or ``None``). The limits are
+        validated by the public function the first time and whenever they change (as
+        :meth:`_joint_bounds`)."""
+        lim, R = self.limits, self.robot
+        c = self._inputs
+        if (c is not None and c[0] is lim and c[1] is R.q_min and c[2] is R.q_max and c[3] is R.v_max
+                and c[4] is R.tau_max):
+            return c[5]
+        if lim is None or not lim.joints:
+            out = (None, 0.0, self._tau_hi())
+        else:
+            old = self._bounds_key
+            if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max
+                    or old[3] != lim.horizon):
+                self._joint_bounds(q, v, lim.horizon)
+            out = (self._bounds_pack, float(lim.horizon), self._tau_hi())
+        self._inputs = (lim, R.q_min, R.q_max, R.v_max, R.tau_max, out)  # Limits is frozen: its identity suffices
+        return out
+
+    def _solve_stacked(self, st: RobotState, L: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray,
+                       offs: np.ndarray, G: np.ndarray, c: np.ndarray, solver: PriorityQP | None = None
+                       ) -> StackSolution:
+        """:meth:`_solve_levels` on rows already stacked (A, b, w and the (K+1,) offsets)."""
+        lb, ub, hi = self._limit_args(st.q, st.v)
+        Gm = l = u = None
+        if hi is not None:
+            Gm, l, u = G, self._tau_box[2] - c, hi - c  # torque_limit_rows(G, c, hi): l = −hi − c, u = hi − c
+        solver = self.solver if solver is None else solver
+        return solver._solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u)
