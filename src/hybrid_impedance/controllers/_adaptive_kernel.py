@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit
 
 from ..linalg import mv, symmetrize_upper
-from ..qp.kernels import OK
+from ..status import OK
 from ._ahic_kernel import damping_kinds
 from ._self_motion_kernel import acceleration_stage
 

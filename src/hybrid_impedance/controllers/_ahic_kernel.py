@@ -9,11 +9,9 @@ import numpy as np
 from numba import njit
 
 from ..linalg import cholesky_lower, mv, symmetrize_upper
-from ..qp.kernels import OK, closed_form_stack, joint_bounds, torque_rows
+from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
+from ..status import NOT_POSITIVE_DEFINITE, OK
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, main_terms
-
-#: Status of :func:`ahic_step` when H is not positive definite (the reference path then raises).
-NOT_POSITIVE_DEFINITE = 4
 
 
 @njit(cache=True, nogil=True)

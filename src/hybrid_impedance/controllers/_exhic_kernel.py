@@ -9,6 +9,8 @@ its inputs (state, geometry, targets) and unpacks the result.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -31,12 +33,11 @@ from ..linalg import (
     sym,
     upper_inverse,
 )
+from ..status import ERR_DAMPING, ERR_FORCE, ERR_MOTION, ERR_NULL, NOT_POSITIVE_DEFINITE, OK
 from ..subspaces import kernels as K
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
-#: H not numerically positive definite (raised as ``numpy.linalg.LinAlgError``).
-ERR_INERTIA = 5
 
 
 #: Task kinds (``ExHIC.task.kind``) as the kernel's integer codes.
@@ -71,13 +72,35 @@ def task_error(kind, x, R, p_d, R_d, theta_d):
     return out
 
 
-#: Layout of the packed scalar outputs at the end of ``out`` (after the vectors).
-N_SCALARS = 4  # damping λ, manipulability, tangential error, orientation error
+class OutLayout(NamedTuple):
+    """Where each result of :func:`exhic_step` lies in its ``out`` vector (n joints, m task rows,
+    k force rows): slices of the vectors, indices of the scalars, and the length."""
+
+    tau: slice  # (n,) joint torque [N·m]
+    a_E: slice  # (n,) extended target a_P, a_F, a_N
+    h_E: slice  # (n,) extended drift h_P, h_F, h_N
+    e_P: slice  # (m − k,) motion error
+    e_F: slice  # (k,) force error
+    lam_F: slice  # (k,) measured force parameter λ_F
+    e_N_dot: slice  # (n − m,) null-space velocity error
+    x_N_dot: slice  # (n − m,) null-space velocity
+    x_error: slice  # (m,) x_d − x
+    force_desired: slice  # (3,) desired force on the surface (NaN in free motion)
+    damping: int  # λ
+    manipulability: int  # w
+    tangential: int  # ‖e_P‖ of the position rows [m]
+    orientation: int  # orientation error [rad]
+    size: int
 
 
-def out_size(n: int, m: int, k: int) -> int:
-    """Length of the ``out`` buffer of :func:`exhic_step` for n joints, m task rows, k force rows."""
-    return 3 * n + 2 * m + k + 2 * (n - m) + 3 + N_SCALARS
+def out_layout(n: int, m: int, k: int) -> OutLayout:
+    """The :class:`OutLayout` of :func:`exhic_step` for n joints, m task rows and k force rows."""
+    sizes = (n, n, n, m - k, k, k, n - m, n - m, m, 3)
+    slices, end = [], 0
+    for size in sizes:
+        slices.append(slice(end, end + size))
+        end += size
+    return OutLayout(*slices, end, end + 1, end + 2, end + 3, end + 4)
 
 
 #: Surface codes of ``surf[0]``.
@@ -231,10 +254,10 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     null basis and, when λ = 0, the transport V̇ = −J⁺J̇V; E_F = n̂ᵀ is one row,
     so its QR is a norm; Ṡ and Ė_P enter as products with vectors only.
 
-    Writes ``out`` (:func:`out_size`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
+    Writes ``out`` (:func:`out_layout`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
     λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
     motion), then λ, manipulability, tangential and orientation error norms. Returns
-    ``(status, V, N, E_F)``; status is a ``subspaces.kernels`` code (``OK`` = 0); N and E_F are
+    ``(status, V, N, E_F)``; status is a :mod:`hybrid_impedance.status` code (``OK`` = 0); N and E_F are
     N_prev and E_prev themselves while the force directions stay the same.
     """
     n = H.shape[0]
@@ -317,7 +340,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
             lam = K.damping_from_sigma(sigma, sigma0, lam_max)
             if lam > 0.0:
                 R_, R_inv, ok = _task_factor_R(At, lam)
-    status = K.OK if ok else K.ERR_DAMPING
+    status = OK if ok else ERR_DAMPING
     B = Jt if not metric_H else solve_lower_t(L, At)  # W⁻¹ Jᵀ (n, m)
     S = np.empty((m, m))  # J W⁻¹ Jᵀ + λ²I
     for i in range(m):
@@ -335,15 +358,15 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     if k > 0:
         y = mv(R_, e)
         yy = y @ y
-        if status == K.OK and not yy > 0.0:
-            status = K.ERR_FORCE
+        if status == OK and not yy > 0.0:
+            status = ERR_FORCE
         gF = 1.0 / yy
         E_Fs = mtv(R_, y) * gF
 
     # motion coordinates (§2.2): E_P = N⁺ (I − E_F^# E_F)
     Q_N, _R_N, R_N_inv, ok = qr_factor(N)
-    if status == K.OK and not ok:
-        status = K.ERR_MOTION
+    if status == OK and not ok:
+        status = ERR_MOTION
     N_pinv = mm(R_N_inv, Q_N.T)
     E_P = N_pinv.copy()
     if k > 0:
@@ -354,11 +377,11 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
 
     # null-space coordinates (§1.4): J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
     Q_V, R_V, R_V_inv, ok = qr_factor(V.copy() if not metric_H else mm(L.T, V))
-    if status == K.OK and not ok:
-        status = K.ERR_NULL
+    if status == OK and not ok:
+        status = ERR_NULL
     J_N = mm(R_V_inv, (Q_V if not metric_H else mm(L, Q_V)).T)
     if not okH:
-        status = ERR_INERTIA
+        status = NOT_POSITIVE_DEFINITE
 
     # inertias (§3.2): Λ_P = (R⁻ᵀN)ᵀ(R⁻ᵀN), Λ_F = 1/|y|², Λ_N = R_Vᵀ R_V; with W = I (§3.3)
     # the blocks of J_E⁻ᵀ H J_E⁻¹: Λ_P = (J⁺N)ᵀ H J⁺N, Λ_F = (J⁺E_F^#)ᵀ H J⁺E_F^#, Λ_N = Vᵀ H V
@@ -407,14 +430,14 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         else:
             J_pinv, _, _, okT = K.damped_right_inverse(J, lam)
             V_dot = -mm(J_pinv, Z)
-        if status == K.OK and not okT:
-            status = K.ERR_DAMPING
+        if status == OK and not okT:
+            status = ERR_DAMPING
     N_dot = np.zeros((m, mk))
     h_F = e @ Jdv
     if has_Ed:
         ee = e @ e
-        if status == K.OK and not ee > 0.0:
-            status = K.ERR_FORCE
+        if status == OK and not ee > 0.0:
+            status = ERR_FORCE
         edN = mtv(N, ed)
         for i in range(m):
             for j in range(mk):

@@ -11,9 +11,10 @@ import numpy as np
 from numba import njit
 
 from ..linalg import cholesky_lower, cholesky_solve, mm, mtv, mv, svd, svd_cached, symmetrize_upper, whiten
-from ..qp.kernels import OK, closed_form_stack, joint_bounds, torque_rows
+from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
+from ..status import ACCELERATION_DECLINED, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, hybrid_target_step, main_terms
-from ._ahic_kernel import NOT_POSITIVE_DEFINITE, damping_kinds
+from ._ahic_kernel import damping_kinds
 
 
 @njit(cache=True, nogil=True)
@@ -136,9 +137,6 @@ def self_motion_level(
     return True
 
 
-#: Status of :func:`acceleration_stage` / :func:`self_motion_step` when the self-motion
-#: level's SVD or polar factor failed (the caller then runs the reference path).
-SELF_MOTION_FAILED = 3
 
 
 @njit(cache=True, nogil=True)
@@ -216,8 +214,8 @@ def self_motion_step(
     Outputs qd_out, qdd_out, tau_out (n,).
 
     Returns:
-        0 when both stacks took the closed form, 1 when the velocity stage declined
-        (nothing valid), 2 when the acceleration stage declined (q̇_r valid).
+        :data:`OK` when both stacks took the closed form, :data:`VELOCITY_DECLINED` (nothing
+        valid) or :data:`ACCELERATION_DECLINED` (q̇_r valid).
     """
     n = v.shape[0]
     lo = np.empty(n)
@@ -226,7 +224,7 @@ def self_motion_step(
     st = closed_form_stack(A, bv, w, offs, L, has_L, dkv, dtv, dmv, True, lo, vmax, np.zeros((0, n)), np.zeros(0),
                            np.zeros(0), qp[0], qp[1], qp[2], qd_out, eps_v, res_v, cA, cU, cs, cV, meta)
     if st != OK:
-        return 1
+        return VELOCITY_DECLINED
     return _self_motion_law(A, b0, Dh, w, offs, J, Jdot, L, has_L, has_Wdot, V_prev, sm, dka, dta, dma, has_box,
                             lb, ub, H, C, g, v, KD, kd, ff, fv, fc, has_friction, tau_hi, has_tau, qp,
                             qd_out, qdd_out, tau_out, eps_a, res_a, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
@@ -239,7 +237,7 @@ def _self_motion_law(
     cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
 ):
     """:func:`self_motion_step` after the velocity stack (q̇_r given): the acceleration stage with
-    G = H and its c, then the law. Returns :data:`OK` or 2 (the acceleration stage declined)."""
+    G = H and its c, then the law. Returns :data:`OK` or :data:`ACCELERATION_DECLINED`."""
     n = v.shape[0]
     s = v - qd_r
     damp = kd * mv(H, s) if kd > 0.0 else mv(KD, s)
@@ -255,7 +253,7 @@ def _self_motion_law(
                             dta, dma, has_box, lb, ub, H, c, tau_hi, has_tau, qp, qdd_out, eps_a, res_a, V_out,
                             cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
     if st != OK:
-        return 2
+        return ACCELERATION_DECLINED
     tau = mv(H, qdd_out) + Cq + g
     if has_friction:
         tau = tau + fric
@@ -329,8 +327,8 @@ def self_motion_task_front(
     :class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s): the task rows and the velocity stack.
 
     Returns (status, H symmetrised, L, A, ba, D_h, w, J, J̇, J_eᵀ f₀, lb, ub): the acceleration stage's inputs
-    (:func:`acceleration_stage`, with the joint box lb ≤ q̈ ≤ ub); status :data:`OK`, 1 (the
-    velocity stack declined) or :data:`NOT_POSITIVE_DEFINITE`.
+    (:func:`acceleration_stage`, with the joint box lb ≤ q̈ ≤ ub); status :data:`OK`, :data:`VELOCITY_DECLINED` or
+    :data:`NOT_POSITIVE_DEFINITE`.
     """
     ok, H, L, A, bv, ba, Dh, w, J, Jd, ff = _self_motion_rows(
         H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0,
@@ -378,7 +376,7 @@ def self_motion_task_step(
             :func:`ahic_step`; eps_v, res_v (K,), eps_a, res_a (K+1,); V_out (n, r).
 
     Returns:
-        :data:`OK`, 1 or 2 (a stack declined, as :func:`self_motion_step`) or
+        :data:`OK`, :data:`VELOCITY_DECLINED` or :data:`ACCELERATION_DECLINED` (as :func:`self_motion_step`) or
         :data:`NOT_POSITIVE_DEFINITE`.
     """
     st, H, L, A, ba, Dh, w, J, Jd, ff, lb, ub = self_motion_task_front(

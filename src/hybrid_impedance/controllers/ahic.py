@@ -23,8 +23,8 @@ from .._validation import all_finite, positive
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
 from ..qp import PriorityQP, StackSolution
-from ..qp import kernels as qp_kernels
 from ..qp.solver import closed_form_solution
+from ..status import OK
 from ..tasks import (
     CompatibilityTask,
     HybridTask,
@@ -282,7 +282,7 @@ class AHIC(ControllerBase):
             stack.metric == "H", solver._damping_pack, box is not None, stack._bounds_pack, horizon,
             hi is not None, no if hi is None else hi, solver._qp_params(),
             tau, values, plan.out, *solver._svd_cache)
-        if status != qp_kernels.OK:
+        if status != OK:
             return None
         k1 = time.perf_counter()
         s_time, s_share = plan.slots

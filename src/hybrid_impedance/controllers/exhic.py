@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import status as status_codes
 from .._validation import as_gain, as_vector, positive
 from ..errors import InvalidParameter
 from ..geometry import Plane, Sphere, Surface
@@ -31,16 +32,14 @@ from ..linalg import symmetrize_upper
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
-from ..subspaces import kernels as _K
 from ..trajectories import Constant, Trajectory
 from ._exhic_kernel import (
-    ERR_INERTIA,
     KIND_CODES,
     P_THETA_D,
     SURF_PLANE,
     SURF_SPHERE,
     exhic_step,
-    out_size,
+    out_layout,
     pack_constants,
 )
 from .base import ControllerBase, ControlStep, Safety
@@ -255,9 +254,7 @@ class ExHIC(ControllerBase):
             self._surf[0], self._surf[1:4], self._surf[4] = SURF_SPHERE, surface.center, surface.radius
         self._kind = KIND_CODES[kind]
         self._metric_H = metric == "H"
-        self._out_size = (out_size(n, m, 0), out_size(n, m, 1))
-        # out of exhic_step per k: τ, a_E, h_E, e_P, e_F, λ_F, ė_N, ẋ_N, x_d − x, desired force
-        self._slices = tuple(_out_slices(n, m, k) for k in (0, 1))
+        self._layouts = (out_layout(n, m, 0), out_layout(n, m, 1))  # where exhic_step puts what, per k
         has_M = tuple(self._M[b] is not None for b in "PFN")
         self._idx = pack_constants(self.task.rows, self._pos_index, self._pos_src, self._manip_index, self._kind,
                                    self._metric_H, has_M)
@@ -415,41 +412,40 @@ class ExHIC(ControllerBase):
             grad = self._objective_gradient(st, t)
         f = self.force
         f_d = float(f(t)) if callable(f) else float(f)
-        out = np.empty(self._out_size[k])
+        lay = self._layouts[k]
+        out = np.empty(lay.size)
         status, V, N, E_F = exhic_step(
             H, C, g, v, tip_J, tip_dJ, F, V_basis._V, N_basis._V, self._E_prev,
             k, self._sphere, n_hat, n_dot, x, R, _f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr,
             grad, has_grad, f_d, self._surface_now(t) if self._sphere else self._surf, self._idx, self._par,
             self._GP, self._GN, out)
-        lam = float(out[-4])
+        lam = float(out[lay.damping])
         if status:
             raise _kernel_error(status, lam)
         V_basis._V, N_basis._V = V, N  # the transported bases (NullSpaceBasis state)
         self._E_prev = E_F
         self._inputs = (tip_J, H, V, E_F, N, lam)
 
-        s_tau, s_aE, s_hE, _, s_eF, s_lamF, s_eN, s_xN, s_xe, s_fd = self._slices[k]
-        tau = out[s_tau]
+        tau = out[lay.tau]
         extras: dict[str, object] = {
-            "mode": float(k), "damping": lam, "lambda_F": float(out[s_lamF.start]) if k else 0.0,
-            "manipulability": float(out[-3]), "a_E": out[s_aE], "h_E": out[s_hE],
+            "mode": float(k), "damping": lam, "lambda_F": float(out[lay.lam_F.start]) if k else 0.0,
+            "manipulability": float(out[lay.manipulability]), "a_E": out[lay.a_E], "h_E": out[lay.h_E],
             "solve_time": time.perf_counter() - t0,
         }
         if self.diagnostics:
             ets = self.decomposition()
             extras["ets"] = ets
             extras["coupling"] = ets.coupling()
-        n_out = out.shape[0]
         errors = {  # 0-d entries: views of out (or constants)
-            "position": out[s_xe.start: s_xe.start + self._n_pos],
-            "tangential": out[n_out - 2, ...] if surface is not None else np.array(0.0),
-            "force": out[s_eF.start, ...] if k else np.array(np.nan),
-            "null_velocity": out[s_eN],
-            "x_N_dot": out[s_xN],
+            "position": out[lay.x_error.start: lay.x_error.start + self._n_pos],
+            "tangential": out[lay.tangential, ...] if surface is not None else np.array(0.0),
+            "force": out[lay.e_F.start, ...] if k else np.array(np.nan),
+            "null_velocity": out[lay.e_N_dot],
+            "x_N_dot": out[lay.x_N_dot],
         }
         if self._kind == 3:
-            errors["orientation"] = out[n_out - 1, ...]
-        self._last = ControlStep(t, tau, errors, out[s_fd].reshape(1, 3), extras, events)
+            errors["orientation"] = out[lay.orientation, ...]
+        self._last = ControlStep(t, tau, errors, out[lay.force_desired].reshape(1, 3), extras, events)
         return tau
 
     def _gain_or_zero(self, block: str) -> np.ndarray:
@@ -482,13 +478,6 @@ class ExHIC(ControllerBase):
         return compute_extended_task_space(J, metric, metric if self.metric == "H" else H, V, E_F, N, damping=lam)
 
 
-def _out_slices(n: int, m: int, k: int) -> tuple[slice, ...]:
-    """Slices of ``exhic_step``'s ``out``: τ, a_E, h_E, e_P, e_F, λ_F, ė_N, ẋ_N, x_d − x, desired force."""
-    sizes = (n, n, n, m - k, k, k, n - m, n - m, m, 3)
-    ends = np.cumsum(sizes).tolist()
-    return tuple(slice(e - s, e) for s, e in zip(sizes, ends, strict=True))
-
-
 def _f3(p: object) -> np.ndarray:
     """A trajectory's (3,) output as a float array (no copy when it already is one)."""
     return p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float)  # type: ignore[return-value]
@@ -498,12 +487,12 @@ def _kernel_error(status: int, lam: float) -> Exception:
     """The library's exception for a kernel status code."""
     from ..errors import TaskDefinitionError
 
-    if status == ERR_INERTIA:
+    if status == status_codes.NOT_POSITIVE_DEFINITE:
         return np.linalg.LinAlgError("H is not positive definite")
-    if status == _K.ERR_DAMPING:
+    if status == status_codes.ERR_DAMPING:
         return InvalidParameter("damping", lam, "> 0: J W⁻¹ Jᵀ is singular (J has rank < m), "
                                 "the undamped inverse does not exist")
-    what = {_K.ERR_FORCE: "E_F must have full row rank (E_F M⁻¹ E_Fᵀ is singular)",
-            _K.ERR_MOTION: "N must have full column rank",
-            _K.ERR_NULL: "V must have full column rank (Vᵀ W V is singular) and H positive definite"}
-    return TaskDefinitionError(what.get(status, f"decomposition failed (status {status})"))
+    what = {status_codes.ERR_FORCE: "E_F must have full row rank (E_F M⁻¹ E_Fᵀ is singular)",
+            status_codes.ERR_MOTION: "N must have full column rank",
+            status_codes.ERR_NULL: "V must have full column rank (Vᵀ W V is singular) and H positive definite"}
+    return TaskDefinitionError(what.get(status, f"decomposition failed ({status_codes.describe(status)})"))

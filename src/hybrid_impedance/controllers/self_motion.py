@@ -30,6 +30,7 @@ from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution
 from ..qp import kernels as qp_kernels
 from ..qp.solver import svd_cache
+from ..status import OK
 from ..subspaces import (
     Metric,
     NullSpaceBasis,
@@ -344,7 +345,7 @@ class AHICSelfMotion(AHIC):
                 H_metric, prev, self._sm_params, acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub,
                 st.H, st.C, st.g, st.v, K_D, kd, self._ff, fv, fc, self.friction is not None, hi, has_tau, qp,
                 qd_r, qdd_r, tau, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V, *cache, *self._svd_cache_J)
-            if status != qp_kernels.OK:
+            if status != OK:
                 return None
             share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
         else:  # an overridden torque model (AdaptiveAHIC): G, c from Python between the stages
@@ -353,14 +354,14 @@ class AHICSelfMotion(AHIC):
                 A, bv, w, offs, Lm, H_metric, vs._dkind, vs._dthr, vs._dmax, True, self._vbox[1], vmax,
                 self._no_rows, self._no_vec, self._no_vec, qp[0], qp[1], qp[2], qd_r, vs._eps_buf, vs._res_buf,
                 *cache)
-            if status != qp_kernels.OK:
+            if status != OK:
                 return None
             G, c = self._torque_affine(st, qd_r)
             status = _self_motion_kernel.acceleration_stage(
                 qd_r, A, ba, Dh, w, offs, J, Jdot, Lm, H_metric, st.C, H_metric, prev, self._sm_params,
                 acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub, G, c, hi, has_tau, qp, qdd_r, acs._eps_buf,
                 acs._res_buf, V, *cache, *self._svd_cache_J)
-            if status != qp_kernels.OK:
+            if status != OK:
                 return None
             tau = None
             share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
@@ -536,11 +537,11 @@ class AHICSelfMotion(AHIC):
                 *rows_args, box is not None, stack._bounds_pack, horizon, qp, qd_r, err, ferr, gval,
                 vs._eps_buf, vs._res_buf, *self._svd_cache)
             status = front[0]
-            if status == qp_kernels.OK:
+            if status == OK:
                 self._forces = forces
                 status, tau = self._fused_stage(st, q, v, C, qd_r, front, (
                     plan.offs, rows_args[-1], prev, box is not None, tau_hi, has_tau, qp, qdd_r, V))
-        if status != qp_kernels.OK:
+        if status != OK:
             self._declined = True  # the same stacks would decline in the compiled stages: skip them
             return None
         k1 = time.perf_counter()

@@ -30,11 +30,10 @@ import numpy as np
 from numba import njit
 
 from ..linalg import mm, mtv, mv, solve_lower_t_vec, svd, svd_cached, whiten
+from ..status import FALLBACK, INCONSISTENT, OK
 
 __all__ = ["FALLBACK", "INCONSISTENT", "OK", "closed_form_stack", "joint_bounds", "torque_rows"]
 
-#: Status codes of :func:`closed_form_stack`.
-OK, FALLBACK, INCONSISTENT = 0, 1, 2
 
 _BIG = np.finfo(np.float64).max
 

@@ -116,6 +116,7 @@ from scipy.linalg import blas, lapack
 
 from ..errors import DimensionError, InfeasibleLevel, InvalidParameter, NonFiniteError
 from ..linalg import eye
+from ..status import OK
 from ..subspaces.weighted import Metric, factor_metric
 from . import kernels as kern
 from ._backend import EPS_ABS, MAX_ITER, QPCache
@@ -513,7 +514,7 @@ class PriorityQP:
             res,
             *self._svd_cache,
         )
-        if status != kern.OK:
+        if status != OK:
             return None
         return self._closed_form_solution(x, (time.perf_counter() - t0) / K)
 

@@ -9,7 +9,7 @@ their input and then call these; nothing here checks shapes.
 
 A metric W enters as ``(L, W, ident)``: its lower Cholesky factor, W itself, and
 a flag for W = I (then L and W are not read). Failures are returned as a status
-code instead of raised (numba): ``OK`` or one of the ``ERR_*`` values, which the
+code of :mod:`hybrid_impedance.status` instead of raised (numba): ``OK`` or an ``ERR_*`` value, which the
 callers turn into the library's exceptions.
 
 Every kernel accepts empty operands (k = 0, r = 0). The products, factorisations and
@@ -36,17 +36,7 @@ from ..linalg import (
     sym,
     upper_inverse,
 )
-
-OK = 0
-#: λ = 0 with J W⁻¹ Jᵀ singular.
-ERR_DAMPING = 1
-#: E_F not of full row rank.
-ERR_FORCE = 2
-#: N not of full column rank.
-ERR_MOTION = 3
-#: V not of full column rank.
-ERR_NULL = 4
-
+from ..status import ERR_DAMPING, ERR_FORCE, ERR_MOTION, ERR_NULL, OK
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
