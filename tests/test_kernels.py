@@ -10,6 +10,7 @@ import pinocchio as pin
 import pytest
 
 import hybrid_impedance as hi
+import oracles
 from hybrid_impedance import linalg
 from hybrid_impedance.controllers._exhic_kernel import log3, task_error
 from hybrid_impedance.scenarios.seed001 import seed001_arm
@@ -60,24 +61,6 @@ def test_cholesky_and_solves(rng):
     np.testing.assert_allclose(linalg.solve_lower_t(L, B), np.linalg.solve(L.T, B), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("p, n", [(6, 7), (1, 6), (3, 7), (2, 3), (0, 4), (4, 4)])
-def test_null_basis(rng, p, n):
-    A = rng.normal(size=(p, n))
-    V = K.null_basis(A)
-    assert V.shape == (n, n - p)
-    np.testing.assert_allclose(A @ V, 0.0, atol=1e-12)
-    np.testing.assert_allclose(V.T @ V, np.eye(n - p), atol=1e-12)
-
-
-def test_null_basis_of_a_rank_deficient_matrix_is_the_least_amplified_directions(rng):
-    A = rng.normal(size=(3, 6))
-    A[2] = A[0] + A[1]  # rank 2: the SVD's three least significant directions
-    V = K.null_basis(A)
-    Vt = np.linalg.svd(A)[2]
-    P_ref = Vt[3:].T @ Vt[3:]
-    np.testing.assert_allclose(V @ V.T, P_ref, atol=1e-10)
-
-
 def test_aligned_null_basis_is_the_procrustes_transport(rng):
     J = rng.normal(size=(6, 7))
     prev = hi.subspaces.canonical_null_space_basis(J)
@@ -91,26 +74,30 @@ def test_aligned_null_basis_is_the_procrustes_transport(rng):
                                hi.subspaces.compute_null_space_basis(J4, prev3), atol=1e-12)
 
 
-def test_extended_task_space_kernel_equals_the_python_decomposition(rng):
-    st = PANDA.state(PANDA_Q0, rng.normal(size=7) * 0.3)
-    J, H = st.tip_jacobian, st.H
-    Hm = Metric.from_cholesky(st.H_cho)
+@pytest.mark.parametrize("robot", ["panda", "planar"])
+@pytest.mark.parametrize("metric", ["H", "I"])
+@pytest.mark.parametrize("k", [0, 1, 2])
+@pytest.mark.parametrize("lam", [0.0, 0.05])
+def test_extended_task_space_equals_the_dense_formulas(rng, robot, metric, k, lam):
+    """``compute_extended_task_space`` (the kernel behind it) against the textbook formulas of
+    docs/theory.md §1–§3 (``tests/oracles.py``), for W = H and W = I, k force rows, with and
+    without damping."""
+    R, q0 = (PANDA, PANDA_Q0) if robot == "panda" else (PLANAR, PLANAR_Q0)
+    st = R.state(q0 + 0.1 * rng.normal(size=R.nq), rng.normal(size=R.nv) * 0.3)
+    J = st.tip_jacobian[:2] if robot == "planar" else st.tip_jacobian  # planar: the xy rows (n − m = 1)
+    m = J.shape[0]
+    H = st.H
+    W = Metric.from_cholesky(st.H_cho) if metric == "H" else Metric.identity(R.nv)
     V = hi.subspaces.canonical_null_space_basis(J)
-    E = np.zeros((1, 6))
-    E[0, :3] = [0.0, 0.6, 0.8]
-    N = hi.subspaces.canonical_null_space_basis(E)
-    for lam in (0.0, 0.05):
-        ref = compute_extended_task_space(J, Hm, Hm, V, E, N, damping=lam)
-        out = K.extended_task_space(J, Hm.L, Hm.W, False, H, V, E, N, lam, True)
-        names = ("status J_pinv M M_inv W_inv_Jt J_N WV E_P E_F_sharp J_P J_F J_E J_E_inv "
-                 "Lam_P Lam_F Lam_N R R_inv R_F_inv R_N_inv R_V_inv").split()
-        assert out[0] == K.OK
-        for name, value in zip(names, out, strict=True):
-            if name in ("status", "R", "R_inv"):
-                continue
-            expected = getattr(ref, name)
-            np.testing.assert_allclose(value, expected, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(expected).max()),
-                                       err_msg=name)
+    E = rng.normal(size=(k, m))
+    N = hi.subspaces.canonical_null_space_basis(E) if k else np.eye(m)
+    got = compute_extended_task_space(J, W, W if metric == "H" else H, V, E, N, damping=lam)
+    ref = oracles.extended_task_space(J, W.W, H, V, E, N, damping=lam, consistent=metric == "H")
+    assert got.dynamically_consistent == (metric == "H")
+    for name in ("J_pinv M M_inv W_inv_Jt J_N WV E_P E_F_sharp J_P J_F J_E J_E_inv Lam_P Lam_F Lam_N").split():
+        expected = getattr(ref, name)
+        np.testing.assert_allclose(getattr(got, name), expected, rtol=1e-9,
+                                   atol=1e-9 * max(1.0, np.abs(expected).max(initial=0.0)), err_msg=name)
 
 
 # -- SO(3) log and task errors --------------------------------------------------

@@ -23,8 +23,13 @@ import numpy as np
 
 from .._validation import as_matrix, as_vector
 from ..errors import InvalidParameter
+from ..status import ERR_DAMPING, OK
+from . import kernels
 from .extended import ExtendedTaskSpace
-from .nullspace import transport_derivative
+
+#: Kernel arguments in place of an absent Ẇ, Ė_F or extra vector (not read).
+_NO_MATRIX = np.zeros((0, 0))
+_NO_VECTOR = np.zeros(0)
 
 __all__ = ["Drifts", "compute_drifts"]
 
@@ -105,6 +110,9 @@ def compute_drifts(
     is used in V̇ and λ is taken as constant (exact where λ = 0, i.e. away from
     singularities).
 
+    Validates its input, then runs :func:`hybrid_impedance.subspaces.kernels.drifts` (the one
+    definition).
+
     Args:
         ets: the decomposition at (q, q̇), from :func:`compute_extended_task_space`.
         Jdot: (m, n) the true time derivative of J at (q, q̇) (Pinocchio's
@@ -141,63 +149,26 @@ def compute_drifts(
         Wd = as_matrix("Wdot", Wdot, (n, n))
     Ed = None if E_Fdot is None else as_matrix("E_Fdot", E_Fdot, (k, m))
 
-    N, V, E_P, B, S = ets.N, ets.V, ets.E_P, ets.W_inv_Jt, ets.M_inv
-    E_F, E_Fs = ets.E_F, ets.E_F_sharp
-    x = J @ q_dot
-    Jdot_v = Jd @ q_dot
-
-    # S = M⁻¹ = J W⁻¹ Jᵀ + λ²I and Ṡ, using d(W⁻¹)/dt = −W⁻¹ Ẇ W⁻¹.
-    JdB = Jd @ B
-    S_dot = JdB + JdB.T
-    if Wd is not None:
-        S_dot = S_dot - B.T @ (Wd @ B)
-
-    V_dot = transport_derivative(J, Jd, V, ets.damping)
-    N_dot = np.zeros(N.shape) if Ed is None else transport_derivative(E_F, Ed, N, 0.0)
-
-    # h_F = Ė_F x + E_F J̇ q̇.
-    h_F = E_F @ Jdot_v
-    if Ed is not None:
-        h_F = h_F + Ed @ x
-
-    # h_P = Ė_P x + E_P J̇ q̇ with E_P = G⁻¹Nᵀ(I − E_F^# E_F), G = NᵀN.
-    def E_P_dot_times(y: np.ndarray) -> np.ndarray:
-        a = E_F @ y
-        b = _gram_inv(ets.R_F_inv, a)  # Φ a, Φ = (E_F S E_Fᵀ)⁻¹
-        Et_b = E_F.T @ b
-        c = E_F @ (S_dot @ Et_b)  # (d/dt Φ⁻¹) b
-        Ed_t_b = None
-        if Ed is not None:
-            Ed_t_b = Ed.T @ b
-            c = c + Ed @ (S @ Et_b) + E_F @ (S @ Ed_t_b)
-        EFs_dot_a = S_dot @ Et_b - S @ (E_F.T @ _gram_inv(ets.R_F_inv, c))  # (d/dt E_F^#) a
-        if Ed_t_b is not None:
-            EFs_dot_a = EFs_dot_a + S @ Ed_t_b
-        T_dot_y = -EFs_dot_a
-        if Ed is not None:
-            T_dot_y = T_dot_y - E_Fs @ (Ed @ y)
-        rhs_P = N.T @ T_dot_y
-        if Ed is not None:
-            rhs_P = rhs_P - N.T @ (N_dot @ (E_P @ y))
-        return _gram_inv(ets.R_N_inv, rhs_P)
-
-    h_P = E_P_dot_times(x) + E_P @ Jdot_v
-    E_P_dot_y = None if extra is None else E_P_dot_times(as_vector("extra", extra, m))
-
-    # h_N = J̇_N q̇ with J_N = D⁻¹VᵀW, D = VᵀWV.
-    u = ets.J_N @ q_dot
-    w = q_dot - V @ u
-    rhs_N = V_dot.T @ ets.metric.apply(w) - ets.WV.T @ (V_dot @ u)
-    if Wd is not None:
-        rhs_N = rhs_N + V.T @ (Wd @ w)
-    h_N = _gram_inv(ets.R_V_inv, rhs_N)
+    c = np.ascontiguousarray
+    met = ets.metric
+    y = None if extra is None else as_vector("extra", extra, m)
+    status, h_P, h_F, h_N, Jdot_v, V_dot, N_dot, S_dot, E_P_dot_y = kernels.drifts(
+        c(J, dtype=float), c(Jd, dtype=float), c(q_dot, dtype=float), c(met.W, dtype=float), met.is_identity,
+        _NO_MATRIX if Wd is None else c(Wd, dtype=float), Wd is not None,
+        _NO_MATRIX if Ed is None else c(Ed, dtype=float), Ed is not None,
+        _NO_VECTOR if y is None else c(y, dtype=float), y is not None,
+        c(ets.N, dtype=float), c(ets.V, dtype=float), c(ets.E_P, dtype=float), c(ets.W_inv_Jt, dtype=float),
+        c(ets.M_inv, dtype=float), c(ets.E_F, dtype=float), c(ets.E_F_sharp, dtype=float),
+        c(ets.R_F_inv, dtype=float), c(ets.R_N_inv, dtype=float), c(ets.R_V_inv, dtype=float),
+        c(ets.J_N, dtype=float), c(ets.WV, dtype=float), float(ets.damping))
+    if status != OK:
+        lam = float(ets.damping) if status == ERR_DAMPING else 0.0
+        raise InvalidParameter("damping", lam,
+                               "> 0: the matrix is rank deficient, its Moore–Penrose inverse is ill-posed")
+    if y is None:
+        E_P_dot_y = None
 
     return Drifts(
         h_P=h_P, h_F=h_F, h_N=h_N, Jdot_v=Jdot_v, V_dot=V_dot, N_dot=N_dot, M_inv_dot=S_dot,
         E_P_dot_extra=E_P_dot_y,
     )
-
-
-def _gram_inv(R_inv: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y from the inverse triangular factor R⁻¹."""
-    return R_inv @ (R_inv.T @ y)

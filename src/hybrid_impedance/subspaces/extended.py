@@ -21,9 +21,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .._validation import as_matrix, positive
-from ..errors import DimensionError, TaskDefinitionError
-from ._linalg import SingularMatrix, qr_factor, sym
-from .weighted import Metric, as_metric, task_metric
+from ..errors import DimensionError, InvalidParameter, TaskDefinitionError
+from ..status import ERR_DAMPING, ERR_FORCE, ERR_MOTION, ERR_NULL
+from . import kernels
+from ._linalg import sym
+from .weighted import Metric, as_metric
+
+#: The factor argument of the kernels for W = I (not read).
+_NO_FACTOR = np.zeros((0, 0))
 
 __all__ = ["ExtendedTaskSpace", "compute_extended_task_space"]
 
@@ -171,8 +176,9 @@ def compute_extended_task_space(
     r"""Decompose the joint space into motion, force and null-space coordinates.
 
     docs/theory.md §1–§3 (Oh, Chung & Youm, eqs. (2)–(7), (13)–(14), (19)–(21)).
-    Every Gram matrix is factored by a QR of its square root, never formed and
-    inverted: M⁻¹ = J W⁻¹ Jᵀ + λ²I from [L⁻¹Jᵀ; λI] (see
+    Validates its input, then runs :func:`hybrid_impedance.subspaces.kernels.extended_task_space`
+    (the one definition, which the compiled controller steps share). Every Gram matrix is
+    factored by a QR of its square root, never formed and inverted: M⁻¹ = J W⁻¹ Jᵀ + λ²I from [L⁻¹Jᵀ; λI] (see
     :func:`~hybrid_impedance.subspaces.weighted.weighted_pinv`), E_F M⁻¹ E_Fᵀ from
     R E_Fᵀ (RᵀR = M⁻¹), Vᵀ W V from Lᵀ V, and NᵀN from N. E_P is evaluated as
     N⁺(I − E_F^# E_F), equal to (NᵀMN)⁻¹NᵀM but free of solves with M, so the
@@ -230,55 +236,21 @@ def compute_extended_task_space(
     Nm = as_matrix("N", N, (m, m - k))
     lam = positive("damping", damping, allow_zero=True)
 
-    tm = task_metric(Jm, met, lam)
-    M, M_inv, J_pinv = tm.M, tm.M_inv, tm.J_pinv
-
-    # Force coordinates: E_F^# = M⁻¹E_Fᵀ(E_F M⁻¹ E_Fᵀ)⁻¹. With M⁻¹ = RᵀR and
-    # R E_Fᵀ = Q_F R_F: E_F M⁻¹ E_Fᵀ = R_Fᵀ R_F and E_F^# = Rᵀ Q_F R_F⁻ᵀ, which stays
-    # accurate when M⁻¹ is nearly singular (near a singularity of J).
-    try:
-        Q_F, _, R_F_inv = qr_factor(tm.R @ Em.T)
-    except SingularMatrix as err:
-        raise TaskDefinitionError(
-            f"E_F must have full row rank k = {k} (E_F M⁻¹ E_Fᵀ is singular)"
-        ) from err
-    E_F_sharp = tm.R.T @ (Q_F @ R_F_inv.T)
-
-    # Motion coordinates: E_P = (NᵀMN)⁻¹NᵀM, evaluated as the equal
-    # N⁺(I − E_F^# E_F) (both are the unique E_P with E_P N = I, E_P E_F^# = 0),
-    # which needs no solve with M.
-    try:
-        Q_N, _, R_N_inv = qr_factor(Nm)
-    except SingularMatrix as err:
-        raise TaskDefinitionError("N must have full column rank") from err
-    N_pinv = R_N_inv @ Q_N.T
-    E_P = N_pinv - (N_pinv @ E_F_sharp) @ Em
-
-    # Null-space coordinates: J_N = (VᵀWV)⁻¹VᵀW. With LᵀV = Q_V R_V:
-    # VᵀWV = R_Vᵀ R_V and J_N = R_V⁻¹ (L Q_V)ᵀ.
-    try:
-        Q_V, R_V, R_V_inv = qr_factor(met.apply_lower_t(Vm))
-    except SingularMatrix as err:
-        raise TaskDefinitionError("V must have full column rank (Vᵀ W V is singular)") from err
-    J_N = R_V_inv @ met.apply_lower(Q_V).T
-    WV = met.apply(Vm)
-
-    J_P = E_P @ Jm
-    J_F = Em @ Jm
-    JpN = J_pinv @ Nm
-    JpF = J_pinv @ E_F_sharp
-    J_E = np.vstack([J_P, J_F, J_N])
-    J_E_inv = np.hstack([JpN, JpF, Vm])
-
-    if consistent:
-        RiN = tm.R_inv.T @ Nm  # NᵀMN = (R⁻ᵀN)ᵀ(R⁻ᵀN)
-        Lam_P = sym(RiN.T @ RiN)
-        Lam_F = sym(R_F_inv @ R_F_inv.T)
-        Lam_N = sym(R_V.T @ R_V)
-    else:
-        Lam_P = sym(JpN.T @ (Hm @ JpN))
-        Lam_F = sym(JpF.T @ (Hm @ JpF))
-        Lam_N = sym(Vm.T @ (Hm @ Vm))
+    c = np.ascontiguousarray
+    ident = met.is_identity
+    (status, J_pinv, M, M_inv, W_inv_Jt, J_N, WV, E_P, E_F_sharp, J_P, J_F, J_E, J_E_inv, Lam_P, Lam_F, Lam_N,
+     _, _, R_F_inv, R_N_inv, R_V_inv) = kernels.extended_task_space(
+        c(Jm, dtype=float), _NO_FACTOR if ident else c(met.L, dtype=float), c(met.W, dtype=float), ident,
+        c(Hm, dtype=float), c(Vm, dtype=float), c(Em, dtype=float), c(Nm, dtype=float), lam, bool(consistent))
+    if status == ERR_DAMPING:
+        raise InvalidParameter("damping", damping,
+                               "> 0: J W⁻¹ Jᵀ is singular (J has rank < m), the undamped inverse does not exist")
+    if status == ERR_FORCE:
+        raise TaskDefinitionError(f"E_F must have full row rank k = {k} (E_F M⁻¹ E_Fᵀ is singular)")
+    if status == ERR_MOTION:
+        raise TaskDefinitionError("N must have full column rank")
+    if status == ERR_NULL:
+        raise TaskDefinitionError("V must have full column rank (Vᵀ W V is singular)")
 
     return ExtendedTaskSpace(
         J_pinv=J_pinv,
@@ -302,7 +274,7 @@ def compute_extended_task_space(
         J=Jm,
         H=Hm,
         metric=met,
-        W_inv_Jt=tm.W_inv_Jt,
+        W_inv_Jt=W_inv_Jt,
         WV=WV,
         R_F_inv=R_F_inv,
         R_N_inv=R_N_inv,

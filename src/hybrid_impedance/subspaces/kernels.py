@@ -1,20 +1,21 @@
 r"""Compiled (numba) kernels of the extended-task-space decomposition and its drifts.
 
-These are the numerics of :func:`~hybrid_impedance.subspaces.extended.compute_extended_task_space`,
-:func:`~hybrid_impedance.subspaces.drifts.compute_drifts` and the null-space
-transport, operation for operation (same QR factorisations of square roots, same
-order of products; docs/theory.md §1–§4), compiled so that a control step spends
-its time in arithmetic rather than in Python calls. The public functions validate
-their input and then call these; nothing here checks shapes.
+:func:`extended_task_space` and :func:`drifts` are the one definition of docs/theory.md §1–§4:
+:func:`~hybrid_impedance.subspaces.compute_extended_task_space` and
+:func:`~hybrid_impedance.subspaces.compute_drifts` validate their input and call them, and the
+compiled controller steps call them (or :func:`extended_from_factor`) directly; nothing here checks
+shapes. ``tests/oracles.py`` holds the dense textbook formulas they are tested against, and the
+drifts are tested against central differences. The null-space basis kernels
+(:func:`null_basis_aligned`) serve the compiled steps; :class:`~hybrid_impedance.subspaces.NullSpaceBasis`
+keeps its NumPy form (with the rank-drop search of §1.5).
 
 A metric W enters as ``(L, W, ident)``: its lower Cholesky factor, W itself, and
 a flag for W = I (then L and W are not read). Failures are returned as a status
-code of :mod:`hybrid_impedance.status` instead of raised (numba): ``OK`` or an ``ERR_*`` value, which the
-callers turn into the library's exceptions.
+code of :mod:`hybrid_impedance.status` instead of raised (numba): ``OK`` or an ``ERR_*``
+value, which the callers turn into the library's exceptions.
 
 Every kernel accepts empty operands (k = 0, r = 0). The products, factorisations and
-solves come from :mod:`hybrid_impedance.linalg`; the compiled controller steps call
-these kernels directly.
+solves come from :mod:`hybrid_impedance.linalg`.
 """
 
 from __future__ import annotations
@@ -56,17 +57,6 @@ def damped_right_inverse(A, lam):
         stacked = np.ascontiguousarray(A.T)
     Q, R, R_inv, ok = qr_factor(stacked)
     return mm(Q[:n], R_inv.T), R, R_inv, ok
-
-
-@njit(**_JIT)
-def weighted_sigma_min(J, L, ident):
-    """Smallest singular value of J L⁻ᵀ (0.0 when m > n or J is empty)."""
-    m, n = J.shape
-    if m > n or m == 0 or n == 0:
-        return 0.0
-    At = np.ascontiguousarray(J.T) if ident else solve_lower(L, np.ascontiguousarray(J.T))
-    s = np.linalg.svd(At)[1]
-    return s[-1]
 
 
 @njit(**_JIT)
@@ -262,27 +252,6 @@ def complement(F, tau, p, n):
 
 
 @njit(**_JIT)
-def null_basis(A):
-    """An orthonormal basis (n, n − p) of the null space of A (p, n), p ≤ n.
-
-    The complement of Aᵀ's column space from a full Householder QR of Aᵀ (backward
-    stable) while A has full row rank; for a numerically rank-deficient A the n − p
-    least significant right singular vectors (SVD), as ``nullspace._any_null_basis``.
-    """
-    p, n = A.shape
-    if n == p:
-        return np.zeros((n, 0))
-    if p == 0:
-        return np.eye(n)
-    F, tau = householder(np.ascontiguousarray(A.T))
-    _, ok = upper_inverse(np.triu(F[:p]))
-    if ok:
-        return complement(F, tau, p, n)
-    Vt = np.linalg.svd(np.ascontiguousarray(A))[2]
-    return np.ascontiguousarray(Vt[p:].T)
-
-
-@njit(**_JIT)
 def null_basis_aligned(A, previous, rank_tol):
     r"""The null-space basis of A (p, n) closest to ``previous`` (n, n − p): orthogonal Procrustes,
     continuous through a rank drop (``nullspace.NullSpaceBasis``, docs/theory.md §1.5).
@@ -317,5 +286,3 @@ def null_basis_aligned(A, previous, rank_tol):
         return mm(Q, polar(mm(Q.T, previous)))
     U, _, Wt = np.linalg.svd(mm(Q.T, previous), full_matrices=False)
     return mm(Q, mm(U, Wt))
-
-
