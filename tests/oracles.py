@@ -38,3 +38,15 @@ def extended_task_space(J, W, H, V, E_F, N, damping=0.0, consistent=True):
         E_F_sharp=E_F_sharp, J_P=E_P @ J, J_F=E_F @ J, J_E=np.vstack([E_P @ J, E_F @ J, J_N]),
         J_E_inv=np.hstack([JpN, JpF, V]), Lam_P=Lam_P, Lam_F=Lam_F, Lam_N=Lam_N,
     )
+
+
+def cartesian_target_acceleration(M, B, K, S, X_err, Xdot, Xdot_d, Xddot_d, F_d, F_e):
+    r"""The CTA of docs/theory.md §5.2, written out:
+
+    .. math::
+        \ddot X_t = S\ddot X_d + M^{-1}\big[B(S\dot X_d - \dot X) + KS(X_d - X) + (I - S)(F_d - F_e)\big]
+
+    with every quantity in the task's (constraint-frame) coordinates; ``X_err`` = X_d − X.
+    """
+    I = np.eye(S.shape[0])
+    return S @ Xddot_d + np.linalg.solve(M, B @ (S @ Xdot_d - Xdot) + K @ S @ X_err + (I - S) @ (F_d - F_e))

@@ -12,10 +12,11 @@ import pytest
 import hybrid_impedance as hi
 import oracles
 from hybrid_impedance import linalg
-from hybrid_impedance.controllers._exhic_kernel import log3, task_error
+from hybrid_impedance.linalg import log3
 from hybrid_impedance.scenarios.seed001 import seed001_arm
 from hybrid_impedance.subspaces import Metric, compute_drifts, compute_extended_task_space
 from hybrid_impedance.subspaces import kernels as K
+from hybrid_impedance.tasks.kernels import KIND_CODES, task_error
 from hybrid_impedance.trajectories import Circle
 
 PANDA = hi.load_robot("panda")
@@ -122,11 +123,11 @@ def test_task_error_kinds():
     R = pin.exp3(np.array([0.0, 0.0, 0.3]))
     x, p_d = np.array([0.1, 0.2, 0.3]), np.array([0.15, 0.1, 0.2])
     R_d = pin.exp3(np.array([0.1, -0.2, 0.4]))
-    np.testing.assert_allclose(task_error(0, x, R, p_d, R_d, 0.0), (p_d - x)[:2])
-    e1 = task_error(1, x, R, p_d, R_d, 0.3 + 2 * np.pi - 0.1)  # wrapped angle
+    np.testing.assert_allclose(task_error(KIND_CODES["xy"], p_d, x, R_d, R, 0.0), (p_d - x)[:2])
+    e1 = task_error(KIND_CODES["xytheta"], p_d, x, R_d, R, 0.3 + 2 * np.pi - 0.1)  # wrapped angle
     np.testing.assert_allclose(e1, [*(p_d - x)[:2], -0.1], atol=1e-12)
-    np.testing.assert_allclose(task_error(2, x, R, p_d, R_d, 0.0), p_d - x)
-    np.testing.assert_allclose(task_error(3, x, R, p_d, R_d, 0.0)[3:], pin.log3(R_d @ R.T), atol=1e-12)
+    np.testing.assert_allclose(task_error(KIND_CODES["position"], p_d, x, R_d, R, 0.0), p_d - x)
+    np.testing.assert_allclose(task_error(KIND_CODES["pose"], p_d, x, R_d, R, 0.0)[3:], pin.log3(R_d @ R.T), atol=1e-12)
 
 
 # -- the compiled ExHIC step against the law composed in Python ---------------------

@@ -487,6 +487,29 @@ _AHIC_VARIANTS = ["panda", "panda metric=I", "panda weighted", "panda no limits"
                   "panda manipulability", "panda position frame", "planar xytheta", "planar xy frame"]
 
 
+class _KernelSpy:
+    """A kernel module as one controller module sees it, with some of its functions replaced."""
+
+    def __init__(self, module, **spies):
+        self._module = module
+        self.__dict__.update(spies)
+
+    def __getattr__(self, name):
+        return getattr(self._module, name)
+
+
+def _spy_on_kernels(monkeypatch, controller, kernels, **spies):
+    """Replace functions of ``controllers.<kernels>`` for the calls ``controllers.<controller>`` makes.
+
+    Only the controller module's reference is replaced, never the kernel module's globals: the
+    other kernels of that module call these functions too, and one compiled while a spy sat in
+    the module would try to compile the spy (the result would depend on the compile order)."""
+    import importlib
+
+    module = importlib.import_module(f"hybrid_impedance.controllers.{controller}")
+    monkeypatch.setattr(module, kernels, _KernelSpy(getattr(module, kernels), **spies))
+
+
 @pytest.mark.parametrize("variant", _AHIC_VARIANTS)
 def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
     """AHIC's compiled step (``controllers._ahic_kernel.ahic_step``) gives the reference path's torques, q̈, level
@@ -502,7 +525,8 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
     ref._use_compiled = False
     statuses = []
     original = _ahic_kernel.ahic_step
-    monkeypatch.setattr(_ahic_kernel, "ahic_step", lambda *a: statuses.append(original(*a)) or statuses[-1])
+    _spy_on_kernels(monkeypatch, "ahic", "_ahic_kernel",
+                    ahic_step=lambda *a: statuses.append(original(*a)) or statuses[-1])
     used_qp = []
     for t, q, v in _walk(q0, 5):
         tau_f = fast.compute(t, q, v, F)
@@ -601,11 +625,11 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
             statuses[-1] = out
         return out
 
-    monkeypatch.setattr(_self_motion_kernel, name, counted)
-    monkeypatch.setattr(_self_motion_kernel, "acceleration_stage", counted_stage)
     staged, in_fast = [], [False]  # a step the whole call declined goes straight to the reference path
     stages = _self_motion_kernel.self_motion_step
-    monkeypatch.setattr(_self_motion_kernel, "self_motion_step", lambda *a: staged.append(in_fast[0]) or stages(*a))
+    _spy_on_kernels(monkeypatch, "self_motion", "_self_motion_kernel", **{
+        name: counted, "acceleration_stage": counted_stage,
+        "self_motion_step": lambda *a: staged.append(in_fast[0]) or stages(*a)})
     n = R.nv
     used_qp = []
     for t, q, v in _walk(q0, 5):

@@ -139,3 +139,36 @@ def test_task_errors(planar):
         T.HybridTask(planar, kind="pose")
     with pytest.raises(hi.FrameNotFound, match="jointX"):
         T.JointLimitTask(planar, "jointX")
+
+
+@pytest.mark.parametrize("mass", ["diagonal", "full"])
+def test_cartesian_target_acceleration_equals_the_formula(panda, rng, mass):
+    """``HybridTask.target`` (the compiled CTA for a diagonal M_x, NumPy for a full one) against
+    the written-out §5.2 formula (``tests/oracles.py``), in a rotated constraint frame with a
+    force-controlled axis, full B_x and K_x, a moving target and a measured force."""
+    import pinocchio as pin
+
+    import oracles
+
+    q = rng.uniform(panda.q_min + 0.3, panda.q_max - 0.3)
+    v = rng.uniform(-0.5, 0.5, panda.nv)
+    Rc = pin.exp3(rng.normal(size=3))  # world ← constraint frame
+    sel = np.array([1.0, 1.0, 0.0, 1.0, 1.0, 1.0])
+    A = rng.normal(size=(6, 6))
+    M = np.diag(rng.uniform(1.0, 3.0, 6)) if mass == "diagonal" else A @ A.T + np.eye(6)
+    Bn, Kn = rng.normal(size=(2, 6, 6))
+    B = 20.0 * np.eye(6) + Bn + Bn.T  # symmetric, as the task requires
+    K = 300.0 * np.eye(6) + 5.0 * (Kn + Kn.T)
+    F_d = rng.normal(size=6) * 5.0
+    p_d, v_d, a_d = rng.normal(size=(3, 3))
+    task = T.HybridTask(panda, kind="pose", frame=Rc, selection=sel, force=F_d, mass=M, damping=B, stiffness=K,
+                        trajectory=lambda t: (p_d, v_d, a_d))
+    st = panda.state(q, v)
+    kin = task.kinematics(st, 0.0)
+    f = rng.normal(size=3) * 10.0  # the force the tip exerts (world)
+    got = task.target(kin, 0.0, f[None, :])
+    T6 = np.kron(np.eye(2), Rc.T)  # world → constraint rows
+    E = np.vstack([Rc.T, np.zeros((3, 3))])  # a world linear vector in the task rows
+    ref = oracles.cartesian_target_acceleration(M, B, K, np.diag(sel), -kin.z, T6 @ st.tip_jacobian @ v,
+                                                E @ v_d, E @ a_d, F_d, E @ f)
+    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-10)

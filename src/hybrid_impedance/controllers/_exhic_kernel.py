@@ -19,7 +19,6 @@ from ..linalg import (
     cholesky_lower,
     fro,
     householder,
-    log3,
     mm,
     mtv,
     mtv_to,
@@ -35,41 +34,10 @@ from ..linalg import (
 )
 from ..status import ERR_DAMPING, ERR_FORCE, ERR_MOTION, ERR_NULL, NOT_POSITIVE_DEFINITE, OK
 from ..subspaces import kernels as K
+from ..tasks.kernels import KIND_POSE, task_error
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
-
-
-#: Task kinds (``ExHIC.task.kind``) as the kernel's integer codes.
-KIND_CODES = {"xy": 0, "xytheta": 1, "position": 2, "pose": 3}
-
-
-@njit(**_JIT)
-def task_error(kind, x, R, p_d, R_d, theta_d):
-    """(m,) task error x_d − x: position rows, then orientation (SO(3) log R_d Rᵀ, or the angle)."""
-    if kind == 0:
-        out = np.empty(2)
-        out[0] = p_d[0] - x[0]
-        out[1] = p_d[1] - x[1]
-        return out
-    if kind == 1:
-        out = np.empty(3)
-        out[0] = p_d[0] - x[0]
-        out[1] = p_d[1] - x[1]
-        d = theta_d - np.arctan2(R[1, 0], R[0, 0])
-        out[2] = np.arctan2(np.sin(d), np.cos(d))
-        return out
-    if kind == 2:
-        return p_d - x
-    out = np.empty(6)
-    for i in range(3):
-        out[i] = p_d[i] - x[i]
-    Re = np.empty((3, 3))  # R_d Rᵀ
-    for i in range(3):
-        for j in range(3):
-            Re[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
-    out[3:] = log3(Re)
-    return out
 
 
 class OutLayout(NamedTuple):
@@ -303,7 +271,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
             ed[a] = n_dot[s]
     if k > 0:
         p_d = project(surf, p_d)
-    xe = task_error(kind, x, R, p_d, R_d, theta_d)
+    xe = task_error(kind, p_d, x, R_d, R, theta_d)
 
     L, okH = cholesky_lower(H)
 
@@ -562,7 +530,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     for i in range(npos - k):
         tangential += e_P[i] * e_P[i]
     orientation = 0.0
-    if kind == 3:
+    if kind == KIND_POSE:
         orientation = np.sqrt(xe[3] ** 2 + xe[4] ** 2 + xe[5] ** 2)
 
     i = 0

@@ -5,14 +5,13 @@ Private to :mod:`hybrid_impedance.controllers`.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
 from ..linalg import cholesky_lower, cholesky_solve, mm, mtv, mv, svd, svd_cached, symmetrize_upper, whiten
 from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
 from ..status import ACCELERATION_DECLINED, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
+from ..subspaces.kernels import damping_from_sigma
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, hybrid_target_step, main_terms
 from ._ahic_kernel import damping_kinds
 
@@ -91,9 +90,7 @@ def self_motion_level(
     if not okw:
         return False
     sigma = sw[m - 1]
-    lam = 0.0
-    if sigma < threshold:
-        lam = lambda_max * math.sqrt(1.0 - (sigma / threshold) ** 2)
+    lam = damping_from_sigma(sigma, threshold, lambda_max)
     lam2 = lam * lam
     # W V, D, J_N
     if has_L:

@@ -32,9 +32,9 @@ from ..linalg import symmetrize_upper
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
+from ..tasks.kernels import KIND_CODES, KIND_POSE
 from ..trajectories import Constant, Trajectory
 from ._exhic_kernel import (
-    KIND_CODES,
     P_THETA_D,
     SURF_PLANE,
     SURF_SPHERE,
@@ -443,7 +443,7 @@ class ExHIC(ControllerBase):
             "null_velocity": out[lay.e_N_dot],
             "x_N_dot": out[lay.x_N_dot],
         }
-        if self._kind == 3:
+        if self._kind == KIND_POSE:
             errors["orientation"] = out[lay.orientation, ...]
         self._last = ControlStep(t, tau, errors, out[lay.force_desired].reshape(1, 3), extras, events)
         return tau

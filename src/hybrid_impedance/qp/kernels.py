@@ -32,10 +32,20 @@ from numba import njit
 from ..linalg import mm, mtv, mv, solve_lower_t_vec, svd, svd_cached, whiten
 from ..status import FALLBACK, INCONSISTENT, OK
 
-__all__ = ["FALLBACK", "INCONSISTENT", "OK", "closed_form_stack", "joint_bounds", "torque_rows"]
+__all__ = ["FALLBACK", "INCONSISTENT", "OK", "auto_damping", "closed_form_stack", "joint_bounds", "torque_rows"]
 
 
 _BIG = np.finfo(np.float64).max
+
+
+@njit(cache=True, nogil=True)
+def auto_damping(sigma, threshold, eps_max):
+    r"""ε = ε_max (1 − (σ/σ₀)²) below σ₀ = ``threshold``, 0 above: the damping law of docs/theory.md
+    §1.3 in the ε = λ² form of a level's damped least squares (§5.3, §9.1). The one definition:
+    :meth:`~hybrid_impedance.qp.AutoDamping.damping` and :func:`closed_form_stack` use it."""
+    if sigma >= threshold:
+        return 0.0
+    return eps_max * (1.0 - (sigma / threshold) ** 2)
 
 
 @njit(cache=True, nogil=True)
@@ -160,8 +170,7 @@ def closed_form_stack(
             eps = 0.0
             if rank:
                 sig = s[rank - 1]
-                if sig < dthr[k]:
-                    eps = dmax[k] * (1.0 - (sig / dthr[k]) ** 2)
+                eps = auto_damping(sig, dthr[k], dmax[k])
         else:
             eps = dthr[k]
         eps_out[k] = eps

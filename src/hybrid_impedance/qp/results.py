@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import InvalidParameter
+from .kernels import auto_damping
 
 __all__ = [
     "AutoDamping",
@@ -62,9 +63,7 @@ class AutoDamping:
 
     def damping(self, sigma: float) -> float:
         """ε for the smallest singular value ``sigma`` ≥ 0 (continuous, non-increasing)."""
-        if sigma >= self.threshold:
-            return 0.0
-        return self.damping_max * (1.0 - (sigma / self.threshold) ** 2)
+        return float(auto_damping(sigma, self.threshold, self.damping_max))
 
 
 Damping = float | Literal["auto"] | AutoDamping

@@ -25,6 +25,7 @@ import numpy as np
 
 from .._validation import as_matrix, positive
 from ..errors import DimensionError, InvalidParameter
+from . import kernels
 from ._linalg import SingularMatrix, chol, damped_right_inverse, eye, sym, tri_solve
 
 __all__ = [
@@ -377,6 +378,4 @@ def damping_from_sigma(sigma_min: float, *, threshold: float, lambda_max: float)
     sigma = positive("sigma_min", sigma_min, allow_zero=True)
     s0 = positive("threshold", threshold)
     lam_max = positive("lambda_max", lambda_max, allow_zero=True)
-    if sigma >= s0:
-        return 0.0
-    return float(lam_max * np.sqrt(1.0 - (sigma / s0) ** 2))
+    return float(kernels.damping_from_sigma(sigma, s0, lam_max))

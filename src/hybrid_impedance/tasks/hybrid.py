@@ -26,6 +26,7 @@ from .base import Task, TaskKinematics, trusted_kinematics
 __all__ = ["TASK_ROWS", "HybridTask"]
 
 _NO_FORCE = np.zeros(3)
+_EYE3 = np.eye(3)  # the orientation target of the kinds without one (not read)
 
 #: Task kinds → rows of the 6-row LOCAL_WORLD_ALIGNED tip quantities.
 TASK_ROWS = {"xy": (0, 1), "xytheta": (0, 1, 5), "position": (0, 1, 2), "pose": (0, 1, 2, 3, 4, 5)}
@@ -74,6 +75,7 @@ class HybridTask(Task):
             raise TaskDefinitionError(f"task kind {kind!r} does not fit {arm} arm")
         self.robot = robot
         self.kind = kind
+        self._kind_code = kernels.KIND_CODES[kind]
         self.task_rows = TASK_ROWS[kind]
         m = len(self.task_rows)
         self.m = m
@@ -157,19 +159,14 @@ class HybridTask(Task):
         """(m,) X_d − X in the constraint frame (orientation: SO(3) log of R_d Rᵀ, or the angle)."""
         self._init(state)
         p, _, _ = self._traj(t)  # type: ignore[misc]
-        if self.kind == "pose":  # compiled: T [p_d − x; log3(R_d Rᵀ)]
+        p = p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float)
+        R = state.tip_rotation
+        if self.kind == "pose":  # T [p_d − x; log3(R_d Rᵀ)]
             out = np.empty(6)
-            kernels.pose_error(p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float),
-                                state.tip_position, self._R_d, state.tip_rotation, self._T, self._T_eye, out)
+            kernels.pose_error(p, state.tip_position, self._R_d, R, self._T, self._T_eye, out)
             return out
-        dp = p - state.tip_position
-        if self.kind == "xy":
-            e = dp[:2]
-        elif self.kind == "xytheta":
-            d = self._theta_d - state.tip_angle  # type: ignore[operator]
-            e = np.array([dp[0], dp[1], np.arctan2(np.sin(d), np.cos(d))])
-        else:
-            e = dp
+        e = kernels.task_error(self._kind_code, p, state.tip_position, _EYE3, R,
+                               0.0 if self._theta_d is None else float(self._theta_d))
         return e if self._T_eye else self._T @ e
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:

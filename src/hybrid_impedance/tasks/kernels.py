@@ -96,27 +96,46 @@ def hybrid_target_step(
     hybrid_target(B, K, sel, free, Mdiag, E, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)
 
 
+#: Task kinds (``HybridTask.kind``, ``ExHIC``'s ``task``) as the kernels' integer codes.
+KIND_POSE, KIND_POSITION, KIND_XY, KIND_XYTHETA = 0, 1, 2, 3
+KIND_CODES = {"pose": KIND_POSE, "position": KIND_POSITION, "xy": KIND_XY, "xytheta": KIND_XYTHETA}
+
+
 @njit(cache=True, nogil=True)
-def pose_error(p_d, x, R_d, R, T, T_eye, out):
-    r"""A pose task's error X_d − X (docs/theory.md §5.1) into ``out`` (6,): T [p_d − x; log(R_d Rᵀ)]
-    (``T_eye``: T = I), the SO(3) logarithm as ``pinocchio.log3``. p_d, x (3,) [m]; R_d, R (3, 3); T (6, 6)."""
-    Re = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            Re[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
-    w = log3(Re)
-    e = np.empty(6)
+def task_error(kind, p_d, x, R_d, R, theta_d):
+    r"""The task error X_d − X (docs/theory.md §2.5, §5.1) in world axes, (m,) for a kind of
+    :data:`KIND_CODES`: the position rows p_d − x (x, y only for the planar kinds), then the
+    orientation: log(R_d Rᵀ) (as ``pinocchio.log3``) for a pose, the wrapped angle θ_d − θ for
+    ``xytheta``. p_d, x (3,) [m]; R_d, R (3, 3); theta_d [rad]."""
+    if kind == KIND_XY or kind == KIND_XYTHETA:
+        e = np.empty(2 if kind == KIND_XY else 3)
+        e[0] = p_d[0] - x[0]
+        e[1] = p_d[1] - x[1]
+        if kind == KIND_XYTHETA:
+            d = theta_d - math.atan2(R[1, 0], R[0, 0])
+            e[2] = math.atan2(math.sin(d), math.cos(d))
+        return e
+    e = np.empty(3 if kind == KIND_POSITION else 6)
     for i in range(3):
         e[i] = p_d[i] - x[i]
-        e[3 + i] = w[i]
+    if kind == KIND_POSE:
+        Re = np.empty((3, 3))  # R_d Rᵀ
+        for i in range(3):
+            for j in range(3):
+                Re[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
+        e[3:] = log3(Re)
+    return e
+
+
+@njit(cache=True, nogil=True)
+def pose_error(p_d, x, R_d, R, T, T_eye, out):
+    r"""A pose task's error in its rows into ``out`` (6,): T :func:`task_error` (``T_eye``: T = I).
+    p_d, x (3,) [m]; R_d, R (3, 3); T (6, 6)."""
+    e = task_error(KIND_POSE, p_d, x, R_d, R, 0.0)
     if T_eye:
         out[:] = e
     else:
         out[:] = mv(T, e)
-
-
-#: Main-task kinds of :func:`ahic_step` (``HybridTask.kind``).
-KIND_CODES = {"pose": 0, "position": 1, "xy": 2, "xytheta": 3}
 
 
 @njit(cache=True, nogil=True)
@@ -134,18 +153,8 @@ def main_terms(J6, dJ6, v, x, R, rows, kind, T, T_eye, p_d, R_d, theta_d, err_ou
         J, Jd = Jr, Jdr
     else:
         J, Jd = mm(T, Jr), mm(T, Jdr)
-    if kind == 0:
-        pose_error(p_d, x, R_d, R, T, T_eye, err_out)
-    else:
-        e = np.empty(m)
-        e[0] = p_d[0] - x[0]
-        e[1] = p_d[1] - x[1]
-        if kind == 1:
-            e[2] = p_d[2] - x[2]
-        elif kind == 3:
-            d = theta_d - math.atan2(R[1, 0], R[0, 0])
-            e[2] = math.atan2(math.sin(d), math.cos(d))
-        err_out[:] = e if T_eye else mv(T, e)
+    e = task_error(kind, p_d, x, R_d, R, theta_d)
+    err_out[:] = e if T_eye else mv(T, e)
     return J, Jd, mv(J, v)
 
 
