@@ -770,3 +770,26 @@ def test_priority_qp_reset_forgets_the_warm_starts():
     # the warm-started answer is the same up to rounding, but not bit for bit: the reset is what makes it so
     np.testing.assert_allclose(warm.x, new.x, rtol=1e-8, atol=1e-10)
     assert not np.array_equal(warm.x, new.x)
+
+
+@pytest.mark.parametrize("sigma_ratio", [1e-1, 1e-5])
+def test_self_motion_level_kernel_keeps_the_basis_through_a_rank_drop(sigma_ratio):
+    """The compiled self-motion level's basis V is ``compute_null_space_basis``'s (the reference
+    path's ``NullSpaceBasis``) also where J drops rank: with σ_m ≤ RANK_TOL σ_1 the lost row's
+    direction joins the candidates and the previous basis is projected onto them (§1.5)."""
+    from hybrid_impedance.controllers import _self_motion_kernel
+    from hybrid_impedance.qp.solver import svd_cache
+    from hybrid_impedance.subspaces import compute_null_space_basis
+
+    rng = np.random.default_rng(11)
+    m, n = 3, 7
+    U, _ = np.linalg.qr(rng.normal(size=(m, m)))
+    W, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    J = U @ np.diag([2.0, 1.0, 2.0 * sigma_ratio]) @ W[:, :m].T  # σ_3 / σ_1 = sigma_ratio
+    V_prev = compute_null_space_basis(J + 0.05 * rng.normal(size=(m, n)))  # a nearby earlier basis
+    V, J_N, h_N = np.empty((n, n - m)), np.empty((n - m, n)), np.empty(n - m)
+    ok = _self_motion_kernel.self_motion_level(
+        J, np.zeros((m, n)), np.zeros((0, 0)), False, np.zeros((0, 0)), False, np.zeros(n), V_prev,
+        0.04, 0.05, 1e-12, V, J_N, h_N, *svd_cache(n), *svd_cache(n))
+    assert ok
+    np.testing.assert_allclose(V, compute_null_space_basis(J, V_prev), atol=1e-9)

@@ -12,6 +12,7 @@ from ..linalg import cholesky_lower, cholesky_solve, mm, mtv, mv, svd, svd_cache
 from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
 from ..status import ACCELERATION_DECLINED, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
 from ..subspaces.kernels import damping_from_sigma
+from ..subspaces.nullspace import RANK_TOL
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, hybrid_target_step, main_terms
 from ._ahic_kernel import damping_kinds
 
@@ -50,8 +51,8 @@ def self_motion_level(
     (J_N) and ``compute_drifts`` (h_N) for free motion (no force directions), without
     the rest of the extended task space:
 
-    * V (n, r): the least significant right singular vectors of J, rotated by the
-      polar factor of Vᵀ V_prev;
+    * V (n, r): the least significant right singular vectors of J (with, at a rank drop, those
+      of σ_i ≤ ``RANK_TOL`` σ_1), rotated onto V_prev by orthogonal Procrustes;
     * λ from the smallest singular value σ of J L⁻ᵀ: λ_max √(1 − (σ/σ₀)²) below σ₀;
     * D = Vᵀ W V, J_N = D⁻¹ (W V)ᵀ;
     * V̇ = −J⁺_λ J̇ V (damped Moore–Penrose), u = J_N q̇_r, w = q̇_r − V u,
@@ -74,10 +75,19 @@ def self_motion_level(
     ok, Uj, sj, Vj = svd_cached(J, tiny, jA, jU, js, jV, jmeta)
     if not ok:
         return False
-    Q = np.ascontiguousarray(Vj[:, m:])
-    # Procrustes: V = Q polar(Qᵀ V_prev)
+    # the candidates: the null space of J and, at a rank drop, its d right singular directions with
+    # σ_i ≤ RANK_TOL σ_1 (NullSpaceBasis, docs/theory.md §1.5)
+    d = 0
+    if sj[0] > 0.0:
+        for i in range(m):
+            if sj[i] <= RANK_TOL * sj[0]:
+                d += 1
+    else:
+        d = m
+    Q = np.ascontiguousarray(Vj[:, m - d:])
+    # Procrustes: V = Q U Wᵀ with Qᵀ V_prev = U Σ Wᵀ (the polar factor when d = 0)
     P = mm(np.ascontiguousarray(Q.T), V_prev)
-    if r == 1:
+    if r == 1 and d == 0:
         V = Q * (1.0 if P[0, 0] >= 0.0 else -1.0)
     else:
         okp, Up, sp, Vp = svd(P, tiny)
