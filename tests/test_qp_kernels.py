@@ -67,13 +67,14 @@ def test_kernel_reports_fallback_and_inconsistency():
     n = 3
     A, b, w = np.eye(n), np.array([10.0, 0.0, 0.0]), np.ones(n)
     offs = np.array([0, n], dtype=np.int64)
-    args = (np.zeros((1, 1)), False, np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
-    tail = (np.zeros((0, n)), np.zeros(0), np.zeros(0), 1e-9, 1e-8, 1e-8)
+    metric, damping = (np.zeros((1, 1)), False), (np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
+    rows = (np.zeros((0, n)), np.zeros(0), np.zeros(0))
     from hybrid_impedance.qp.solver import svd_cache
 
     def run(lb, ub):
         x, eps, res = np.empty(n), np.empty(1), np.empty(1)
-        return kern.closed_form_stack(A, b, w, offs, *args, True, lb, ub, *tail, x, eps, res, *svd_cache(n)), x, res
+        return kern.closed_form_stack((A, b, w, offs), metric, damping, (True, lb, ub, *rows),
+                                      np.array([1e-9, 1e-8, 1e-8]), (x, eps, res), svd_cache(n)), x, res
 
     assert run(-np.ones(n), np.ones(n))[0] == kern.FALLBACK  # x = 10 leaves the box: ProxQP's job
     assert run(np.ones(n), -np.ones(n))[0] == kern.INCONSISTENT

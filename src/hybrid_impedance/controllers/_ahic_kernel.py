@@ -99,8 +99,8 @@ def ahic_step(
     if has_box:
         joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
     G, lo, up = torque_rows(H, c, tau_hi, has_tau)
-    st = closed_form_stack(A, b, w, offs, L, has_L, damping_kinds(damping), damping[1], damping[2], has_box, lb, ub,
-                           G, lo, up, qp[0], qp[1], qp[2], qdd_out, eps_out, res_out, cA, cU, cs, cV, meta)
+    st = closed_form_stack((A, b, w, offs), (L, has_L), (damping_kinds(damping), damping[1], damping[2]),
+                           (has_box, lb, ub, G, lo, up), qp, (qdd_out, eps_out, res_out), (cA, cU, cs, cV, meta))
     if st != OK:
         return st
     tau_out[:] = mv(H, qdd_out) + nle + ff

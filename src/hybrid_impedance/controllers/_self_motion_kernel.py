@@ -200,8 +200,8 @@ def acceleration_stage(
     of[:K] = offs
     of[K] = m + r
     Gm, lo, up = torque_rows(G, c, tau_hi, has_tau)
-    return closed_form_stack(Af, bf, wf, of, L, has_L, dkind, dthr, dmax, has_box, lb, ub, Gm, lo, up,
-                             qp[0], qp[1], qp[2], x_out, eps_out, res_out, cA, cU, cs, cV, meta)
+    return closed_form_stack((Af, bf, wf, of), (L, has_L), (dkind, dthr, dmax), (has_box, lb, ub, Gm, lo, up), qp,
+                             (x_out, eps_out, res_out), (cA, cU, cs, cV, meta))
 
 
 @njit(cache=True, nogil=True)
@@ -228,8 +228,9 @@ def self_motion_step(
     lo = np.empty(n)
     for i in range(n):
         lo[i] = -vmax[i]
-    st = closed_form_stack(A, bv, w, offs, L, has_L, dkv, dtv, dmv, True, lo, vmax, np.zeros((0, n)), np.zeros(0),
-                           np.zeros(0), qp[0], qp[1], qp[2], qd_out, eps_v, res_v, cA, cU, cs, cV, meta)
+    st = closed_form_stack((A, bv, w, offs), (L, has_L), (dkv, dtv, dmv),
+                           (True, lo, vmax, np.zeros((0, n)), np.zeros(0), np.zeros(0)), qp, (qd_out, eps_v, res_v),
+                           (cA, cU, cs, cV, meta))
     if st != OK:
         return VELOCITY_DECLINED
     return _self_motion_law(A, b0, Dh, w, offs, J, Jdot, L, has_L, has_Wdot, V_prev, sm, dka, dta, dma, has_box,
@@ -351,9 +352,10 @@ def self_motion_task_front(
     lo = np.empty(n)
     for i in range(n):
         lo[i] = -vmax[i]
-    st = closed_form_stack(A, bv, w, offs, L, has_L, dkv, damp_v[1], damp_v[2], True, lo, vmax, np.zeros((0, n)),
-                           np.zeros(0), np.zeros(0), qp[0], qp[1], qp[2], qd_out, eps_v, res_v, cA, cU, cs, cV, meta)
-    return (OK if st == OK else 1), H, L, A, ba, Dh, w, J, Jd, ff, lb, ub
+    st = closed_form_stack((A, bv, w, offs), (L, has_L), (dkv, damp_v[1], damp_v[2]),
+                           (True, lo, vmax, np.zeros((0, n)), np.zeros(0), np.zeros(0)), qp, (qd_out, eps_v, res_v),
+                           (cA, cU, cs, cV, meta))
+    return (OK if st == OK else VELOCITY_DECLINED), H, L, A, ba, Dh, w, J, Jd, ff, lb, ub
 
 
 @njit(cache=True, nogil=True)

@@ -351,9 +351,9 @@ class AHICSelfMotion(AHIC):
         else:  # an overridden torque model (AdaptiveAHIC): G, c from Python between the stages
             vmax = self._vmax()
             status = qp_kernels.closed_form_stack(
-                A, bv, w, offs, Lm, H_metric, vs._dkind, vs._dthr, vs._dmax, True, self._vbox[1], vmax,
-                self._no_rows, self._no_vec, self._no_vec, qp[0], qp[1], qp[2], qd_r, vs._eps_buf, vs._res_buf,
-                *cache)
+                (A, bv, w, offs), (Lm, H_metric), (vs._dkind, vs._dthr, vs._dmax),
+                (True, self._vbox[1], vmax, self._no_rows, self._no_vec, self._no_vec), qp,
+                (qd_r, vs._eps_buf, vs._res_buf), cache)
             if status != OK:
                 return None
             G, c = self._torque_affine(st, qd_r)

@@ -77,53 +77,32 @@ def _violation(x, has_box, lb, ub, G, l, u):
 
 
 @njit(cache=True, nogil=True)
-def closed_form_stack(
-    A,
-    b,
-    w,
-    offs,
-    L,
-    has_L,
-    dkind,
-    dthr,
-    dmax,
-    has_box,
-    lb,
-    ub,
-    G,
-    l,
-    u,
-    rank_tol,
-    margin,
-    feas_tol,
-    x_out,
-    eps_out,
-    res,
-    cA,
-    cU,
-    cs,
-    cV,
-    meta,
-):
+def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
     """The closed-form cascade (see the module docstring).
 
     Args:
-        A: (m, n) every level's rows stacked (unweighted); b: (m,); w: (m,) row weights > 0.
-        offs: (K+1,) int64 row offsets of the levels.
-        L: (n, n) lower Cholesky factor of the metric (ignored unless ``has_L``).
-        dkind: (K,) int64, 0 fixed damping ``dthr[k]``, 1 auto (threshold ``dthr[k]``,
-            maximum ``dmax[k]``).
-        has_box, lb, ub: the box; G (p, n), l, u (p,): the inequality rows (p may be 0).
-        rank_tol, margin, feas_tol: as ``PriorityQP``.
-
-        x_out (n,), eps_out (K,), res (K,): filled with q̈, each level's ε and its
+        rows: (A, b, w, offs): A (m, n) every level's rows stacked (unweighted); b (m,); w (m,)
+            row weights > 0; offs (K+1,) int64 row offsets of the levels.
+        metric: (L, has_L): L (n, n) lower Cholesky factor of the metric (ignored unless ``has_L``).
+        damping: (dkind, dthr, dmax): dkind (K,) int64, 0 fixed damping ``dthr[k]``, 1 auto
+            (threshold ``dthr[k]``, maximum ``dmax[k]``, :func:`auto_damping`).
+        limits: (has_box, lb, ub, G, l, u): the box; G (p, n), l, u (p,) the inequality rows (p may be 0).
+        settings: (3,) rank_tol, margin, feas_tol as ``PriorityQP`` (``PriorityQP._qp_params``).
+        out: (x_out (n,), eps_out (K,), res (K,)): filled with q̈, each level's ε and its
             unweighted residual ‖A_k q̈ − b_k‖ (valid when the status is :data:`OK`).
-        cA, cU, cs, cV, meta: the SVD cache of :func:`~hybrid_impedance.linalg.svd_cached` (first level).
+        cache: (cA, cU, cs, cV, meta) the SVD cache of :func:`~hybrid_impedance.linalg.svd_cached` (first level).
 
     Returns:
         status: :data:`OK`, :data:`FALLBACK` (some point needs ProxQP) or
         :data:`INCONSISTENT` (crossed bounds).
     """
+    A, b, w, offs = rows
+    L, has_L = metric
+    dkind, dthr, dmax = damping
+    has_box, lb, ub, G, l, u = limits
+    rank_tol, margin, feas_tol = settings[0], settings[1], settings[2]
+    x_out, eps_out, res = out
+    cA, cU, cs, cV, meta = cache
     n = A.shape[1]
     K = offs.shape[0] - 1
     eps_out[:] = 0.0
