@@ -77,11 +77,11 @@ def ahic_step(
     L, ok = cholesky_lower(H)
     if not ok:
         return NOT_POSITIVE_DEFINITE
-    J, Jd, zdot = main_terms(J6, dJ6, v, x, R, rows, kind, T, T_eye, pva[0], R_d, theta_d, err_out)
+    J, Jd, zdot = main_terms(J6, dJ6, v, x, R, (rows, kind, T, T_eye), (pva[0], R_d, theta_d), err_out)
     drift = mv(Jd, v)
     z = -err_out
     cta = np.empty(m)
-    hybrid_target(B, K, sel, free, Mdiag, E, v_d, a_d, zdot, z, Fd, f0, cta)
+    hybrid_target((B, K, sel, free, Mdiag, E), v_d, a_d, zdot, z, Fd, f0, cta)
     ff = force_terms(sel, E, Fd, f0, J6, ferr_out)
     # the stacked rows
     M = offs[offs.shape[0] - 1]

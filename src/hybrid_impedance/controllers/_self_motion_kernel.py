@@ -299,7 +299,7 @@ def _self_motion_rows(
     ba = np.zeros(M)
     Dh = np.zeros((M, n))
     w = np.empty(M)
-    J, Jd, zdot = main_terms(J6, dJ6, v, x, R, rows, kind, main[:, :m], T_eye, pva[0], R_d, theta_d, err_out)
+    J, Jd, zdot = main_terms(J6, dJ6, v, x, R, (rows, kind, main[:, :m], T_eye), (pva[0], R_d, theta_d), err_out)
     ff = force_terms(sel, E, Fd, f0, J6, ferr_out)
     if not ok:
         return False, H, L, A, bv, ba, Dh, w, J, Jd, ff
@@ -309,10 +309,10 @@ def _self_motion_rows(
             zt[i] = -err_out[i]
             zdt[i] = zdot[i]
     if mode == 2:
-        hybrid_target_step(B, K, sel, free, Mdiag, E, pva_prev[1], pva_prev[2], Fd_prev, pva[1], pva[2], Fd, f0, dt,
-                           zt, zdt, zdd)
+        hybrid_target_step((B, K, sel, free, Mdiag, E), (pva_prev[1], pva_prev[2], Fd_prev), (pva[1], pva[2], Fd),
+                           f0, dt, zt, zdt, zdd)
     else:
-        hybrid_target(B, K, sel, free, Mdiag, E, pva[1], pva[2], zdt, zt, Fd, f0, zdd)
+        hybrid_target((B, K, sel, free, Mdiag, E), pva[1], pva[2], zdt, zt, Fd, f0, zdd)
     Jv = mv(J, v)
     for i in range(m):
         A[i] = J[i]

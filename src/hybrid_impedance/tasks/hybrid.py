@@ -208,18 +208,31 @@ class HybridTask(Task):
         sel = self._sel  # S = diag(sel): S x = sel * x exactly
         _, v, a = self._traj(t)  # type: ignore[misc]
         E = self._E
-        if self._Mdiag is not None:
+        params = self.cta_params()
+        if params is not None:
             c = np.asarray
             out = np.empty(self.m)
-            kernels.hybrid_target(self.B, self.K, sel, self._free, self._Mdiag, E, c(v, float), c(a, float),
-                                   c(kin.zdot, float), c(kin.z, float), self.desired_force(t),
-                                   forces[0] if forces.size else _NO_FORCE, out)
+            kernels.hybrid_target(params, c(v, float), c(a, float), c(kin.zdot, float), c(kin.z, float),
+                                  self.desired_force(t), forces[0] if forces.size else _NO_FORCE, out)
             return out
         F_e = E @ forces[0] if forces.size else np.zeros(self.m)
         rhs = (self.B @ (sel * (E @ v) - kin.zdot) + self.K @ (sel * -kin.z)
                + self._free * (self.desired_force(t) - F_e))
-        acc = rhs / self._Mdiag if self._Mdiag is not None else np.linalg.solve(self.M, rhs)
-        return sel * (E @ a) + acc
+        return sel * (E @ a) + np.linalg.solve(self.M, rhs)
+
+    def cta_params(self) -> tuple | None:
+        """The CTA's constants as :func:`hybrid_impedance.tasks.kernels.hybrid_target` takes them:
+        (B (m, m), K (m, m), sel (m,) = diag S, free (m,) = 1 − sel, Mdiag (m,), E (m, 3) the
+        embedding of a world 3-vector in the task rows); ``None`` when M is not diagonal. The same
+        tuple while S, M, B and K stay."""
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        if self._Mdiag is None:
+            return None
+        p = self.__dict__.get("_cta_params")
+        if p is None or p[0] is not self.B or p[1] is not self.K or p[2] is not self._sel or p[5] is not self._E:
+            p = self._cta_params = (self.B, self.K, self._sel, self._free, self._Mdiag, self._E)
+        return p
 
     def _advance_target(self, z_t: np.ndarray, zdot_t: np.ndarray, t: float, dt: float,
                         forces: np.ndarray) -> np.ndarray | None:
@@ -234,10 +247,9 @@ class HybridTask(Task):
         _, v0, a0 = self._traj(t - dt)  # type: ignore[misc]
         _, v1, a1 = self._traj(t)  # type: ignore[misc]
         out = np.empty(self.m)
-        kernels.hybrid_target_step(self.B, self.K, self._sel, self._free, self._Mdiag, self._E, c(v0, float),
-                                    c(a0, float), self.desired_force(t - dt), c(v1, float), c(a1, float),
-                                    self.desired_force(t), forces[0] if forces.size else _NO_FORCE, float(dt),
-                                    z_t, zdot_t, out)
+        kernels.hybrid_target_step(self.cta_params(), (c(v0, float), c(a0, float), self.desired_force(t - dt)),
+                                   (c(v1, float), c(a1, float), self.desired_force(t)),
+                                   forces[0] if forces.size else _NO_FORCE, float(dt), z_t, zdot_t, out)
         return out
 
     def force(self, kin: TaskKinematics, forces: np.ndarray) -> np.ndarray | None:

@@ -16,14 +16,16 @@ from ..linalg import log3, mm, mv, solve_lower_t_vec, solve_lower_vec
 
 
 @njit(cache=True, nogil=True)
-def hybrid_target(B, K, sel, free, Mdiag, E, v, a, zdot, z, Fd, f, out):
+def hybrid_target(task, v, a, zdot, z, Fd, f, out):
     r"""The CTA of :meth:`~hybrid_impedance.tasks.HybridTask.target` for a diagonal M, into out (m,).
 
     :math:`\ddot X_t = S E a + M^{-1}[B(S E v - \dot z) + K S(-z) + (1 - S)(F_d - E f)]`
     with S = diag(sel), free = 1 − sel, E (m, 3) the embedding of a world 3-vector in the
     task rows, (v, a) the desired tip velocity and acceleration, f (3,) the measured tip
     force (zeros when there is none), in the same order of operations as the NumPy form.
+    ``task`` = (B, K, sel, free, Mdiag, E): :meth:`~hybrid_impedance.tasks.HybridTask.cta_params`.
     """
+    B, K, sel, free, Mdiag, E = task
     m = sel.shape[0]
     t1 = np.empty(m)
     t2 = np.empty(m)
@@ -72,20 +74,21 @@ def posture_step(L, q, posture, v, gain, damping, qdd0, qd0):
 
 
 @njit(cache=True, nogil=True)
-def hybrid_target_step(
-    B, K, sel, free, Mdiag, E, v_prev, a_prev, Fd_prev, v_now, a_now, Fd_now, f, dt, z_t, zdot_t, zdd_out
-):
+def hybrid_target_step(task, desired_prev, desired_now, f, dt, z_t, zdot_t, zdd_out):
     r"""One control period of a :class:`~hybrid_impedance.tasks.HybridTask`'s integrated target
     (AHICSelfMotion's ACT, docs/theory.md §6.2), in place on (z_t, ż_t), and its CTA z̈_t at t:
 
     ż_t ← ż_t + dt · CTA(z_t, ż_t; t − dt), z_t ← z_t + dt (ż_t − E v(t)), z̈_t = CTA(z_t, ż_t; t),
 
-    with :func:`hybrid_target` for the CTA (diagonal M) and the desired tip velocity and
-    acceleration (v, a) and force F_d at t − dt and t.
+    with :func:`hybrid_target` for the CTA (diagonal M; ``task`` as there) and the desired tip
+    velocity, acceleration and force ``desired_prev`` = (v, a, F_d) at t − dt, ``desired_now`` at t.
     """
+    E, sel = task[5], task[2]
+    v_prev, a_prev, Fd_prev = desired_prev
+    v_now, a_now, Fd_now = desired_now
     m = sel.shape[0]
     zdd_prev = np.empty(m)
-    hybrid_target(B, K, sel, free, Mdiag, E, v_prev, a_prev, zdot_t, z_t, Fd_prev, f, zdd_prev)
+    hybrid_target(task, v_prev, a_prev, zdot_t, z_t, Fd_prev, f, zdd_prev)
     for i in range(m):
         zdot_t[i] = zdot_t[i] + dt * zdd_prev[i]
     for i in range(m):
@@ -93,7 +96,7 @@ def hybrid_target_step(
         for k in range(3):
             ev += E[i, k] * v_now[k]
         z_t[i] = z_t[i] + dt * (zdot_t[i] - ev)
-    hybrid_target(B, K, sel, free, Mdiag, E, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)
+    hybrid_target(task, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)
 
 
 #: Task kinds (``HybridTask.kind``, ``ExHIC``'s ``task``) as the kernels' integer codes.
@@ -139,9 +142,13 @@ def pose_error(p_d, x, R_d, R, T, T_eye, out):
 
 
 @njit(cache=True, nogil=True)
-def main_terms(J6, dJ6, v, x, R, rows, kind, T, T_eye, p_d, R_d, theta_d, err_out):
+def main_terms(J6, dJ6, v, x, R, frame, target, err_out):
     """A :class:`~hybrid_impedance.tasks.HybridTask`'s rows J = T J6[rows] (m, n), their derivative
-    T J̇6[rows] (m, n) and velocity J q̇ (m,); its error X_d − X into err_out (m,) (docs/theory.md §5.1)."""
+    T J̇6[rows] (m, n) and velocity J q̇ (m,); its error X_d − X into err_out (m,) (docs/theory.md §5.1).
+    ``frame`` = (rows (m,) int64 of the 6 tip rows, kind of :data:`KIND_CODES`, T (m, m), T_eye);
+    ``target`` = (p_d (3,), R_d (3, 3), theta_d)."""
+    rows, kind, T, T_eye = frame
+    p_d, R_d, theta_d = target
     m = rows.shape[0]
     n = v.shape[0]
     Jr = np.empty((m, n))
