@@ -172,11 +172,13 @@ def adaptive_stage(
 
 
 @njit(cache=True, nogil=True)
-def adaptive_update(est, Yq, S, v, s, gamma, sigma, a0, dt, dead_zone, has_friction, eps, out, ok):
+def adaptive_update(est, Yq, S, v, s, law, has_friction, out, ok):
     r""":func:`adapt_estimates` and the projection (:func:`project_bodies`) for the regressor
     Y = [Y_0(0, q̈_r) + S | diag(q̇) | diag(sign q̇)] (the friction columns when ``has_friction``),
     given Yq = Y_0(0, q̈_r) and S (n, p_b): into ``out`` (p,), ok (nb,) whether each body was
-    inside the consistent set before. Returns False (``out`` not to be used) when not finite."""
+    inside the consistent set before. Returns False (``out`` not to be used) when not finite.
+    ``law`` = (gamma (p,) the diagonal Γ, σ, a0 (p,), dt [s], dead zone, ε of the consistency test)."""
+    gamma, sigma, a0, dt, dead_zone, eps = law
     n, pb = S.shape
     norm = 0.0
     for i in range(n):

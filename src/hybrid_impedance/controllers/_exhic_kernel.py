@@ -171,13 +171,16 @@ def _S_dot_times(z, Jd, B, C, metric_H):
 
 
 @njit(**_JIT)
-def _E_P_dot(y, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv):
+def _E_P_dot(y, force, motion):
     r"""Ė_P y (``drifts.compute_drifts``, docs/theory.md §4.3) for E_F = eᵀ (k = 1); zero for k = 0.
 
     With b = g_F eᵀy, g_F = (e S eᵀ)⁻¹, S = J W⁻¹ Jᵀ + λ²I: Ė_F^# a = b Ṡe − g_F c Se (+ b S ė),
     c = b (eᵀṠe + ėᵀSe + eᵀSė); Ė_P y = (NᵀN)⁻¹ Nᵀ (−Ė_F^# a − E_F^# ėᵀy − Ṅ E_P y).
     Se = S e, Sde = Ṡ e, Sed = S ė and cE = ėᵀSe + eᵀSė (0 without Ė_F) are y-independent.
+    ``force`` = (k, e, ė, has_Ed, g_F, Se, Sde, Sed, cE), ``motion`` = (E_F^#, N, Ṅ, E_P, R_N⁻¹).
     """
+    k, e, ed, has_Ed, gF, Se, Sde, Sed, cE = force
+    E_Fs, N, N_dot, E_P, R_N_inv = motion
     mk = N.shape[1]
     if k == 0:
         return np.zeros(mk)
@@ -217,7 +220,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     GP (3, m, m) = K_P, B_P, M_P and GN (2, r, r) = B_N, M_N in task space.
 
     The decomposition (docs/theory.md §1–§3) and drifts (§4.3) of
-    ``subspaces.kernels.extended_from_factor`` and ``subspaces.kernels.drifts``, restricted to what the
+    ``subspaces.kernels.extended_task_space`` and ``subspaces.kernels.drifts``, restricted to what the
     law reads: no J⁺, M, J_E or their inverses; J's Householder QR serves both the
     null basis and, when λ = 0, the transport V̇ = −J⁺J̇V; E_F = n̂ᵀ is one row,
     so its QR is a norm; Ṡ and Ė_P enter as products with vectors only.
@@ -415,13 +418,14 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     Sde = _S_dot_times(e, Jd, B, C, metric_H) if k > 0 else Se
     Sed = mv_to(S, ed, sc[6 * m: 7 * m]) if has_Ed else Se
     cE = (ed @ Se + e @ Sed) if has_Ed else 0.0
-    h_P = _E_P_dot(x_dot, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv)
+    force, motion = (k, e, ed, has_Ed, gF, Se, Sde, Sed, cE), (E_Fs, N, N_dot, E_P, R_N_inv)
+    h_P = _E_P_dot(x_dot, force, motion)
     for i in range(mk):
         s = 0.0
         for j in range(m):
             s += E_P[i, j] * Jdv[j]
         h_P[i] += s
-    E_P_dot_xd = _E_P_dot(xd_dot, k, e, ed, has_Ed, gF, Se, Sde, Sed, cE, E_Fs, N, N_dot, E_P, R_N_inv)
+    E_P_dot_xd = _E_P_dot(xd_dot, force, motion)
     # h_N = (R_VᵀR_V)⁻¹ (V̇ᵀ W w − Vᵀ W V̇ ẋ_N + Vᵀ Ẇ w), w = q̇ − V ẋ_N, Ẇ = C + Cᵀ
     x_N_dot = mv(J_N, v)
     w = mv_to(V, x_N_dot, sc[7 * m: 7 * m + n])

@@ -263,9 +263,9 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._t_adapt = t
         Yq = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, q, self._zero, qdd_r)
         new = np.empty(self._a0_full.size)
-        if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, self._gamma_diag, float(self.sigma),
-                                    self._a0_full, float(dt), float(self.dead_zone), self.estimate_friction,
-                                    _EPS_CONSISTENT, new, self._ok_buf):
+        law = (self._gamma_diag, float(self.sigma), self._a0_full, float(dt), float(self.dead_zone), _EPS_CONSISTENT)
+        if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, law, self.estimate_friction, new,
+                                            self._ok_buf):
             self.estimates = new  # (never let one bad step poison the estimates)
         return tau
 

@@ -153,14 +153,14 @@ def compute_drifts(
     met = ets.metric
     y = None if extra is None else as_vector("extra", extra, m)
     status, h_P, h_F, h_N, Jdot_v, V_dot, N_dot, S_dot, E_P_dot_y = kernels.drifts(
-        c(J, dtype=float), c(Jd, dtype=float), c(q_dot, dtype=float), c(met.W, dtype=float), met.is_identity,
-        _NO_MATRIX if Wd is None else c(Wd, dtype=float), Wd is not None,
-        _NO_MATRIX if Ed is None else c(Ed, dtype=float), Ed is not None,
-        _NO_VECTOR if y is None else c(y, dtype=float), y is not None,
-        c(ets.N, dtype=float), c(ets.V, dtype=float), c(ets.E_P, dtype=float), c(ets.W_inv_Jt, dtype=float),
-        c(ets.M_inv, dtype=float), c(ets.E_F, dtype=float), c(ets.E_F_sharp, dtype=float),
-        c(ets.R_F_inv, dtype=float), c(ets.R_N_inv, dtype=float), c(ets.R_V_inv, dtype=float),
-        c(ets.J_N, dtype=float), c(ets.WV, dtype=float), float(ets.damping))
+        c(J, dtype=float), c(Jd, dtype=float), c(q_dot, dtype=float),
+        (c(met.W, dtype=float), met.is_identity, _NO_MATRIX if Wd is None else c(Wd, dtype=float), Wd is not None),
+        (_NO_MATRIX if Ed is None else c(Ed, dtype=float), Ed is not None),
+        (_NO_VECTOR if y is None else c(y, dtype=float), y is not None),
+        (c(ets.N, dtype=float), c(ets.V, dtype=float), c(ets.E_P, dtype=float), c(ets.W_inv_Jt, dtype=float),
+         c(ets.M_inv, dtype=float), c(ets.E_F, dtype=float), c(ets.E_F_sharp, dtype=float),
+         c(ets.R_F_inv, dtype=float), c(ets.R_N_inv, dtype=float), c(ets.R_V_inv, dtype=float),
+         c(ets.J_N, dtype=float), c(ets.WV, dtype=float), float(ets.damping)))
     if status != OK:
         lam = float(ets.damping) if status == ERR_DAMPING else 0.0
         raise InvalidParameter("damping", lam,

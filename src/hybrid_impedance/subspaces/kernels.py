@@ -3,7 +3,7 @@ r"""Compiled (numba) kernels of the extended-task-space decomposition and its dr
 :func:`extended_task_space` and :func:`drifts` are the one definition of docs/theory.md §1–§4:
 :func:`~hybrid_impedance.subspaces.compute_extended_task_space` and
 :func:`~hybrid_impedance.subspaces.compute_drifts` validate their input and call them, and the
-compiled controller steps call them (or :func:`extended_from_factor`) directly; nothing here checks
+compiled controller steps call their pieces directly; nothing here checks
 shapes. ``tests/oracles.py`` holds the dense textbook formulas they are tested against, and the
 drifts are tested against central differences. The null-space basis kernels
 (:func:`null_basis_aligned`) serve the compiled steps; :class:`~hybrid_impedance.subspaces.NullSpaceBasis`
@@ -84,16 +84,6 @@ def extended_task_space(J, L, W, ident, H, V, E, N, lam, consistent):
     J_E, J_E_inv, Lam_P, Lam_F, Lam_N, R, R_inv, R_F_inv, R_N_inv, R_V_inv)``.
     """
     At, A_pinv, R, R_inv, ok = task_factor(J, L, ident, lam)
-    return extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv, R, R_inv, ok, True)
-
-
-@njit(**_JIT)
-def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv, R, R_inv, ok, full):
-    """:func:`extended_task_space` from the factorisation of :func:`task_factor`.
-
-    With ``full`` False, M, J_E and J_E_inv (not needed by the control law) come back
-    empty (0×0).
-    """
     m, n = J.shape
     k = E.shape[0]
     status = OK if ok else ERR_DAMPING
@@ -109,7 +99,7 @@ def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv
         for i in range(m):
             M_inv[i, i] += lam * lam
     M_inv = sym(M_inv)
-    M = sym(mm(R_inv, R_inv.T)) if full else np.zeros((0, 0))
+    M = sym(mm(R_inv, R_inv.T))
 
     # force coordinates: E_F^# = Rᵀ Q_F R_F⁻ᵀ with R E_Fᵀ = Q_F R_F
     Q_F, _R_F, R_F_inv, ok = qr_factor(mm(R, E.T))
@@ -135,22 +125,16 @@ def extended_from_factor(J, L, W, ident, H, V, E, N, lam, consistent, At, A_pinv
 
     J_P = mm(E_P, J)
     J_F = mm(E, J)
-    if full or not consistent:
-        JpN = mm(J_pinv, N)
-        JpF = mm(J_pinv, E_F_sharp)
-    else:
-        JpN = JpF = np.zeros((0, 0))
-    if full:
-        J_E = np.empty((n, n))
-        J_E[: m - k] = J_P
-        J_E[m - k: m] = J_F
-        J_E[m:] = J_N
-        J_E_inv = np.empty((n, n))
-        J_E_inv[:, : m - k] = JpN
-        J_E_inv[:, m - k: m] = JpF
-        J_E_inv[:, m:] = V
-    else:
-        J_E = J_E_inv = np.zeros((0, 0))
+    JpN = mm(J_pinv, N)
+    JpF = mm(J_pinv, E_F_sharp)
+    J_E = np.empty((n, n))
+    J_E[: m - k] = J_P
+    J_E[m - k: m] = J_F
+    J_E[m:] = J_N
+    J_E_inv = np.empty((n, n))
+    J_E_inv[:, : m - k] = JpN
+    J_E_inv[:, m - k: m] = JpF
+    J_E_inv[:, m:] = V
     if consistent:
         RiN = mm(R_inv.T, N)
         Lam_P = sym(mm(RiN.T, RiN))
@@ -203,13 +187,20 @@ def _E_P_dot_times(y, E_F, R_F_inv, S, S_dot, E_Fs, N, N_dot, E_P, R_N_inv, Ed, 
 
 
 @njit(**_JIT)
-def drifts(J, Jd, v, W, ident, Wd, has_Wd, Ed, has_Ed, extra, has_extra,
-           N, V, E_P, B, S, E_F, E_Fs, R_F_inv, R_N_inv, R_V_inv, J_N, WV, lam):
+def drifts(J, Jd, v, metric, E_Fdot, extra, ets):
     r"""The drifts of ``compute_drifts`` (docs/theory.md §4).
 
     Returns ``(status, h_P, h_F, h_N, Jdot_v, V_dot, N_dot, S_dot, E_P_dot_extra)``;
     ``E_P_dot_extra`` is empty unless ``has_extra``.
+
+    J, Jd (m, n), v (n,); ``metric`` = (W, ident, Ẇ, has_Wd); ``E_Fdot`` = (Ė_F, has_Ed);
+    ``extra`` = (y, has_extra); ``ets`` = (N, V, E_P, B = W⁻¹Jᵀ, S = M⁻¹, E_F, E_F^#, R_F⁻¹, R_N⁻¹, R_V⁻¹,
+    J_N, W V, λ) from :func:`extended_task_space`.
     """
+    W, ident, Wd, has_Wd = metric
+    Ed, has_Ed = E_Fdot
+    extra, has_extra = extra
+    N, V, E_P, B, S, E_F, E_Fs, R_F_inv, R_N_inv, R_V_inv, J_N, WV, lam = ets
     x = mv(J, v)
     Jdot_v = mv(Jd, v)
     JdB = mm(Jd, B)
