@@ -264,3 +264,23 @@ def test_exhic_builds_a_state_only_where_a_step_reads_one(rng, objective, states
     for i in range(6):
         ctrl.compute(0.01 * i, PANDA_Q0 + 0.01 * rng.normal(size=7), 0.1 * rng.normal(size=7), np.array([0, 0, -5.0]))
     assert len(built) == states
+
+
+def test_status_codes_are_one_set_of_distinct_named_values():
+    """Every kernel status code means one thing: the values of ``hybrid_impedance.status`` are
+    distinct, ``describe`` names each, and no kernel module defines codes of its own."""
+    import ast
+    from pathlib import Path
+
+    from hybrid_impedance import status
+
+    codes = {name: getattr(status, name) for name in status.__all__ if name.isupper()}
+    assert len(set(codes.values())) == len(codes), codes
+    assert all(status.describe(code) == name for name, code in codes.items())
+    assert status.describe(99) == "unknown status 99"
+    package = Path(hi.__file__).resolve().parent
+    for path in package.rglob("*kernel*.py"):
+        for node in ast.parse(path.read_text(encoding="utf-8")).body:
+            if isinstance(node, ast.Assign):
+                names = {t.id for t in node.targets if isinstance(t, ast.Name)}
+                assert not names & set(codes), f"{path.name} defines status codes {names & set(codes)}"
