@@ -308,7 +308,7 @@ def test_fast_task_rows_equal_validated_rows():
         q = q0 + 0.01 * rng.standard_normal(7)
         st = hi.RobotState(R, q, 0.1 * rng.standard_normal(7))
         ctx = TaskContext(0.01 * k, st, np.array([[0.0, 0.0, -9.0]]))
-        slow, fast = ctrl.stack.rows(ctx), ctrl.stack._rows_fast(ctx, cholesky_lower(st.H))
+        slow, fast = ctrl.stack.rows(ctx), ctrl.stack.rows_trusted(ctx, cholesky_lower(st.H))
         for ls, lf in zip(slow, fast, strict=True):
             for (ts, rs, ks), (tf, rf, kf) in zip(ls, lf, strict=True):
                 assert ts is tf and (rs is None) == (rf is None)
@@ -790,7 +790,7 @@ def test_self_motion_level_kernel_keeps_the_basis_through_a_rank_drop(sigma_rati
     V_prev = compute_null_space_basis(J + 0.05 * rng.normal(size=(m, n)))  # a nearby earlier basis
     V, J_N, h_N = np.empty((n, n - m)), np.empty((n - m, n)), np.empty(n - m)
     ok = _self_motion_kernel.self_motion_level(
-        J, np.zeros((m, n)), np.zeros((0, 0)), False, np.zeros((0, 0)), False, np.zeros(n), V_prev,
-        0.04, 0.05, 1e-12, V, J_N, h_N, *svd_cache(n), *svd_cache(n))
+        J, np.zeros((m, n)), (np.zeros((0, 0)), False, np.zeros((0, 0)), False), np.zeros(n), V_prev,
+        np.array([0.04, 0.05, 1e-12]), (V, J_N, h_N), (svd_cache(n), svd_cache(n)), None)
     assert ok
     np.testing.assert_allclose(V, compute_null_space_basis(J, V_prev), atol=1e-9)

@@ -8,6 +8,14 @@ SO(3) logarithm from here, so each is written once. Every function but :func:`ey
 ``njit(cache=True)``, takes contiguous float64 arrays, accepts empty operands
 where it says so, and checks nothing: the callers validate at the public boundary.
 Failures are returned as flags (``ok``), not raised.
+
+**Arenas.** A controller's compiled step allocates nothing once warm (docs/theory.md §11): every
+function here that returns a new array takes an optional last argument ``ar``, an *arena*
+(:func:`new_arena`): one float64 buffer whose first two entries hold the next free index and
+the most that was ever asked of it. :func:`take` and :func:`take2` hand out views of it, bump
+by bump; the step that owns the arena rewinds it (:func:`arena_reset`) when it starts, so a
+view lives until the owner's next step. Without an arena (``ar`` omitted or ``None``), or
+when it is full, the functions allocate as NumPy does, with the same results.
 """
 
 from __future__ import annotations
@@ -19,11 +27,15 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "ARENA_HEAD",
     "COND_MAX",
     "apply_reflectors",
+    "arena_reset",
     "cholesky_lower",
     "cholesky_solve",
+    "eigh_jacobi",
     "eye",
+    "fit_arena",
     "fro",
     "householder",
     "log3",
@@ -32,6 +44,7 @@ __all__ = [
     "mtv_to",
     "mv",
     "mv_to",
+    "new_arena",
     "polar",
     "qr_factor",
     "qr_thin",
@@ -45,8 +58,12 @@ __all__ = [
     "svd_from",
     "sym",
     "symmetrize_upper",
+    "take",
+    "take2",
     "upper_inverse",
     "whiten",
+    "zeros",
+    "zeros2",
 ]
 
 #: A triangular factor whose Frobenius condition number exceeds this is singular
@@ -54,6 +71,67 @@ __all__ = [
 COND_MAX = 1e-2 / np.finfo(np.float64).eps
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+#: Entries at the head of an arena: [next free index, the largest end ever asked for].
+ARENA_HEAD = 2
+
+
+def new_arena(size: int = 0) -> np.ndarray:
+    """An empty arena with room for ``size`` float64 entries (0: every :func:`take` allocates)."""
+    ar = np.zeros(ARENA_HEAD + max(int(size), 0))
+    ar[0] = ar[1] = ARENA_HEAD
+    return ar
+
+
+def fit_arena(ar: np.ndarray) -> np.ndarray:
+    """``ar``, or a larger empty arena when its last use asked for more than it holds (then every
+    :func:`take` beyond its end allocated; the next use does not)."""
+    need = int(ar[1])
+    return ar if need <= ar.shape[0] else new_arena(need + max(need // 2, 1024))  # room for rarer branches
+
+
+@njit(**_JIT)
+def arena_reset(ar):
+    """Rewind the arena ``ar``: every view it handed out may be handed out again."""
+    ar[0] = ARENA_HEAD
+
+
+@njit(**_JIT)
+def take(ar, n):
+    """An uninitialised (n,) float64 array: a view of the arena ``ar`` (``None``, or full: a new array).
+    ar[1] records the largest end asked for, so the owner can grow a full arena between steps."""
+    if ar is None:
+        return np.empty(n)
+    p = int(ar[0])
+    e = p + n
+    if e > ar[1]:
+        ar[1] = e
+    if e > ar.shape[0]:
+        return np.empty(n)
+    ar[0] = e
+    return ar[p:e]
+
+
+@njit(**_JIT)
+def take2(ar, m, n):
+    """An uninitialised (m, n) float64 array from the arena ``ar`` (as :func:`take`)."""
+    return take(ar, m * n).reshape((m, n))
+
+
+@njit(**_JIT)
+def zeros(ar, n):
+    """:func:`take`, filled with zeros."""
+    out = take(ar, n)
+    out[:] = 0.0
+    return out
+
+
+@njit(**_JIT)
+def zeros2(ar, m, n):
+    """:func:`take2`, filled with zeros."""
+    out = take2(ar, m, n)
+    out[:] = 0.0
+    return out
 
 
 @lru_cache(maxsize=64)
@@ -65,8 +143,14 @@ def eye(p: int) -> np.ndarray:
 
 
 @njit(**_JIT)
-def sym(A):
-    return 0.5 * (A + A.T)
+def sym(A, ar=None):
+    """½ (A + Aᵀ) of a square A."""
+    n = A.shape[0]
+    out = take2(ar, n, n)
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.5 * (A[i, j] + A[j, i])
+    return out
 
 
 #: Below this many multiply–adds a product is a plain loop (BLAS's call overhead dominates).
@@ -74,15 +158,16 @@ _SMALL_PRODUCT = 20000
 
 
 @njit(**_JIT)
-def mm(A, B):
-    """A @ B for any 2-D operands, empty ones included."""
+def mm(A, B, ar=None):
+    """A @ B for any 2-D operands, empty ones included (products above ``_SMALL_PRODUCT``
+    multiply–adds go to BLAS and allocate)."""
     p, q = A.shape
     s = B.shape[1]
     if p == 0 or s == 0 or q == 0:
-        return np.zeros((p, s))
+        return zeros2(ar, p, s)
     if p * q * s > _SMALL_PRODUCT:
         return np.ascontiguousarray(A) @ np.ascontiguousarray(B)
-    out = np.zeros((p, s))
+    out = zeros2(ar, p, s)
     for i in range(p):
         for k in range(q):
             a = A[i, k]
@@ -114,15 +199,15 @@ def mtv_to(A, x, out):
 
 
 @njit(**_JIT)
-def mv(A, x):
+def mv(A, x, ar=None):
     """A @ x for a 2-D A and a 1-D x, empty ones included."""
-    return mv_to(A, x, np.empty(A.shape[0]))
+    return mv_to(A, x, take(ar, A.shape[0]))
 
 
 @njit(**_JIT)
-def mtv(A, x):
+def mtv(A, x, ar=None):
     """Aᵀ @ x for a 2-D A and a 1-D x."""
-    return mtv_to(A, x, np.empty(A.shape[1]))
+    return mtv_to(A, x, take(ar, A.shape[1]))
 
 
 @njit(**_JIT)
@@ -135,10 +220,10 @@ def fro(A):
 
 
 @njit(**_JIT)
-def solve_lower(L, B):
+def solve_lower(L, B, ar=None):
     """L⁻¹ B for lower-triangular L (n, n) and B (n, p)."""
     n, p = B.shape
-    X = np.empty((n, p))
+    X = take2(ar, n, p)
     for j in range(p):
         for i in range(n):
             s = B[i, j]
@@ -149,10 +234,10 @@ def solve_lower(L, B):
 
 
 @njit(**_JIT)
-def solve_lower_t(L, B):
+def solve_lower_t(L, B, ar=None):
     """L⁻ᵀ B for lower-triangular L (n, n) and B (n, p)."""
     n, p = B.shape
-    X = np.empty((n, p))
+    X = take2(ar, n, p)
     for j in range(p):
         for i in range(n - 1, -1, -1):
             s = B[i, j]
@@ -163,9 +248,10 @@ def solve_lower_t(L, B):
 
 
 @njit(**_JIT)
-def solve_lower_vec(L, b):
+def solve_lower_vec(L, b, ar=None):
+    """L⁻¹ b for lower-triangular L (n, n) and b (n,)."""
     n = b.shape[0]
-    x = np.empty(n)
+    x = take(ar, n)
     for i in range(n):
         s = b[i]
         for k in range(i):
@@ -175,9 +261,10 @@ def solve_lower_vec(L, b):
 
 
 @njit(**_JIT)
-def solve_lower_t_vec(L, b):
+def solve_lower_t_vec(L, b, ar=None):
+    """L⁻ᵀ b for lower-triangular L (n, n) and b (n,)."""
     n = b.shape[0]
-    x = np.empty(n)
+    x = take(ar, n)
     for i in range(n - 1, -1, -1):
         s = b[i]
         for k in range(i + 1, n):
@@ -187,10 +274,10 @@ def solve_lower_t_vec(L, b):
 
 
 @njit(**_JIT)
-def cholesky_lower(A):
+def cholesky_lower(A, ar=None):
     """Lower Cholesky factor of a symmetric positive definite A, and ok (False if not PD)."""
     n = A.shape[0]
-    L = np.zeros((n, n))
+    L = zeros2(ar, n, n)
     for j in range(n):
         s = A[j, j]
         for k in range(j):
@@ -208,18 +295,18 @@ def cholesky_lower(A):
 
 
 @njit(**_JIT)
-def cholesky_solve(D, B):
+def cholesky_solve(D, B, ar=None):
     """D⁻¹ B for a symmetric positive definite D (r, r) and B (r, p): :func:`cholesky_lower`, then
     :func:`solve_lower` and :func:`solve_lower_t` (D must be PD; nothing is checked)."""
-    L, _ = cholesky_lower(D)
-    return solve_lower_t(L, solve_lower(L, B))
+    L, _ = cholesky_lower(D, ar)
+    return solve_lower_t(L, solve_lower(L, B, ar), ar)
 
 
 @njit(**_JIT)
-def upper_inverse(R):
+def upper_inverse(R, ar=None):
     """R⁻¹ of an upper-triangular R (b, b), and ok (False: exactly or numerically singular)."""
     b = R.shape[0]
-    X = np.zeros((b, b))
+    X = zeros2(ar, b, b)
     for i in range(b):
         if R[i, i] == 0.0:
             return X, False
@@ -235,12 +322,13 @@ def upper_inverse(R):
 
 
 @njit(**_JIT)
-def householder(X):
+def householder(X, ar=None):
     """Householder QR of X (a, b), a ≥ b, in LAPACK's convention (dgeqr2/dlarfg):
     the reflectors below the diagonal of the returned copy, and their τ (b,)."""
     a, b = X.shape
-    A = np.ascontiguousarray(X).copy()
-    tau = np.zeros(b)
+    A = take2(ar, a, b)
+    A[:] = X
+    tau = zeros(ar, b)
     for j in range(b):
         alpha = A[j, j]
         xnorm = 0.0
@@ -284,15 +372,15 @@ def apply_reflectors(A, tau, Q):
 
 
 @njit(**_JIT)
-def qr_thin(X):
+def qr_thin(X, ar=None):
     """Thin QR of X (a, b), a ≥ b: Q (a, b) orthonormal, R (b, b) upper triangular."""
     a, b = X.shape
-    A, tau = householder(X)
-    R = np.zeros((b, b))
+    A, tau = householder(X, ar)
+    R = zeros2(ar, b, b)
     for i in range(b):
         for j in range(i, b):
             R[i, j] = A[i, j]
-    Q = np.zeros((a, b))
+    Q = zeros2(ar, a, b)
     for i in range(b):
         Q[i, i] = 1.0
     apply_reflectors(A, tau, Q)
@@ -300,49 +388,104 @@ def qr_thin(X):
 
 
 @njit(**_JIT)
-def qr_factor(X):
+def qr_factor(X, ar=None):
     """X = Q R (thin), RᵀR = XᵀX, and R⁻¹: ``(Q (a, b), R (b, b), R_inv (b, b), ok)``."""
     a, b = X.shape
     if b == 0:
-        return np.zeros((a, 0)), np.zeros((0, 0)), np.zeros((0, 0)), True
+        return zeros2(ar, a, 0), zeros2(ar, 0, 0), zeros2(ar, 0, 0), True
     if a < b:
-        return np.zeros((a, b)), np.zeros((b, b)), np.zeros((b, b)), False
-    Q, R = qr_thin(X)
-    R_inv, ok = upper_inverse(R)
+        return zeros2(ar, a, b), zeros2(ar, b, b), zeros2(ar, b, b), False
+    Q, R = qr_thin(X, ar)
+    R_inv, ok = upper_inverse(R, ar)
     return Q, R, R_inv, ok
 
 
 @njit(**_JIT)
-def polar(S):
-    """Orthogonal polar factor U Wᵀ of a square S (0×0 allowed; 1×1: the sign)."""
+def polar(S, ar=None):
+    """Orthogonal polar factor U Vᵀ of a square S = U Σ Vᵀ (0×0 allowed; 1×1: the sign), from the
+    Jacobi :func:`svd`; LAPACK's (which allocates) when S is numerically singular or the sweeps fail."""
     r = S.shape[0]
     if r == 0:
-        return np.zeros((0, 0))
+        return zeros2(ar, 0, 0)
     if r == 1:
-        out = np.ones((1, 1))
-        if S[0, 0] < 0.0:
-            out[0, 0] = -1.0
+        out = take2(ar, 1, 1)
+        out[0, 0] = -1.0 if S[0, 0] < 0.0 else 1.0
         return out
+    ok, U, s, V = svd(S, 1e-14, ar)
+    if ok and s[r - 1] > 1e-8 * s[0]:
+        return mm(U, V.T, ar)
     U, _, Wt = np.linalg.svd(np.ascontiguousarray(S))
     return U @ Wt
 
 
 @njit(**_JIT)
-def spd_solve(A, b):
-    """A⁻¹ b for a symmetric positive definite A (Cholesky; LU if A is not numerically PD)."""
-    if b.shape[0] == 0:
-        return np.zeros(0)
-    L, ok = cholesky_lower(A)
-    if not ok:
-        return np.linalg.solve(np.ascontiguousarray(A), b)
-    return solve_lower_t_vec(L, solve_lower_vec(L, b))
+def eigh_jacobi(S, ar=None):
+    """Eigen-decomposition of a small symmetric S (n, n) by cyclic Jacobi rotations: ``(w (n,), U (n, n),
+    ok)`` with S = U diag(w) Uᵀ, U orthogonal, w in no particular order; ok False if the sweeps did
+    not converge."""
+    n = S.shape[0]
+    A = take2(ar, n, n)
+    A[:] = S
+    U = zeros2(ar, n, n)
+    for i in range(n):
+        U[i, i] = 1.0
+    ok = False
+    for _sweep in range(60):
+        off = 0.0
+        total = 0.0
+        for i in range(n):
+            total += A[i, i] * A[i, i]
+            for j in range(i + 1, n):
+                off += A[i, j] * A[i, j]
+        if off <= 1e-32 * (total + 2.0 * off):
+            ok = True
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = A[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (A[q, q] - A[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):  # A ← A J, then Jᵀ A (J the rotation in the (p, q) plane)
+                    akp, akq = A[k, p], A[k, q]
+                    A[k, p] = c * akp - s * akq
+                    A[k, q] = s * akp + c * akq
+                for k in range(n):
+                    apk, aqk = A[p, k], A[q, k]
+                    A[p, k] = c * apk - s * aqk
+                    A[q, k] = s * apk + c * aqk
+                for k in range(n):
+                    ukp, ukq = U[k, p], U[k, q]
+                    U[k, p] = c * ukp - s * ukq
+                    U[k, q] = s * ukp + c * ukq
+    w = take(ar, n)
+    for i in range(n):
+        w[i] = A[i, i]
+    return w, U, ok
 
 
 @njit(**_JIT)
-def symmetrize_upper(M):
+def spd_solve(A, b, ar=None):
+    """A⁻¹ b for a symmetric positive definite A (Cholesky; LU, which allocates, if A is not
+    numerically PD)."""
+    if b.shape[0] == 0:
+        return zeros(ar, 0)
+    L, ok = cholesky_lower(A, ar)
+    if not ok:
+        return np.linalg.solve(np.ascontiguousarray(A), b)
+    return solve_lower_t_vec(L, solve_lower_vec(L, b, ar), ar)
+
+
+@njit(**_JIT)
+def symmetrize_upper(M, ar=None):
     """The symmetric matrix whose upper triangle is M's (``pin.crba`` fills only that one)."""
     n = M.shape[0]
-    H = np.empty((n, n))
+    H = take2(ar, n, n)
     for i in range(n):
         for j in range(i, n):
             H[i, j] = M[i, j]
@@ -351,42 +494,44 @@ def symmetrize_upper(M):
 
 
 @njit(**_JIT)
-def log3(R):
+def log3(R, ar=None):
     r"""SO(3) logarithm ω (3,) with exp([ω]×) = R, |ω| ≤ π (as ``pinocchio.log3``)."""
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     c = min(max(0.5 * (tr - 1.0), -1.0), 1.0)
     theta = np.arccos(c)
-    w = np.empty(3)
+    w = take(ar, 3)
     w[0] = R[2, 1] - R[1, 2]
     w[1] = R[0, 2] - R[2, 0]
     w[2] = R[1, 0] - R[0, 1]
     if theta < 1e-4:  # Taylor expansion of θ / (2 sin θ)
-        return w * (0.5 + theta * theta / 12.0)
-    if theta > np.pi - 1e-3:  # axis from the symmetric part, sign from the skew part
-        out = np.empty(3)
+        scale = 0.5 + theta * theta / 12.0
+    elif theta > np.pi - 1e-3:  # axis from the symmetric part, sign from the skew part
         for i in range(3):
-            out[i] = np.sqrt(max((R[i, i] - c) / (1.0 - c), 0.0))
-            if w[i] < 0.0:
-                out[i] = -out[i]
+            a = np.sqrt(max((R[i, i] - c) / (1.0 - c), 0.0))
+            w[i] = -a if w[i] < 0.0 else a
         # fix the relative signs with the off-diagonal sums R_ij + R_ji = 2(1 − c) a_i a_j
         i0 = 0
         for i in range(3):
-            if out[i] * out[i] > out[i0] * out[i0]:
+            if w[i] * w[i] > w[i0] * w[i0]:
                 i0 = i
         for j in range(3):
             if j != i0:
                 sgn = R[i0, j] + R[j, i0]
-                a = abs(out[j])
-                out[j] = a if sgn * out[i0] >= 0.0 else -a
-        return theta * out
-    return w * (theta / (2.0 * np.sin(theta)))
+                a = abs(w[j])
+                w[j] = a if sgn * w[i0] >= 0.0 else -a
+        scale = theta
+    else:
+        scale = theta / (2.0 * np.sin(theta))
+    for i in range(3):
+        w[i] *= scale
+    return w
 
 
 @njit(cache=True, nogil=True)
-def whiten(A, L):
+def whiten(A, L, ar=None):
     """A L⁻ᵀ (each row r ↦ L⁻¹ r by forward substitution)."""
     m, n = A.shape
-    out = np.empty((m, n))
+    out = take2(ar, m, n)
     for i in range(m):
         for j in range(n):
             acc = A[i, j]
@@ -397,13 +542,13 @@ def whiten(A, L):
 
 
 @njit(cache=True, nogil=True)
-def svd(A, tiny):
+def svd(A, tiny, ar=None):
     """:func:`svd_from` the identity (A's own columns)."""
-    return svd_from(A, tiny, np.zeros((0, 0)), False)
+    return svd_from(A, tiny, zeros2(ar, 0, 0), False, ar)
 
 
 @njit(cache=True, nogil=True)
-def svd_from(A, tiny, V0, warm):
+def svd_from(A, tiny, V0, warm, ar=None):
     """Thin SVD of a small matrix by one-sided (Hestenes) Jacobi rotations.
 
     Returns ``(ok, U, s, V)``: s (d,) the column norms of A V in descending order (the
@@ -431,11 +576,15 @@ def svd_from(A, tiny, V0, warm):
     """
     m, d = A.shape
     if warm:
-        W = mm(A, V0)
-        V = V0.copy()
+        W = mm(A, V0, ar)
+        V = take2(ar, d, d)
+        V[:] = V0
     else:
-        W = A.copy()
-        V = np.eye(d)
+        W = take2(ar, m, d)
+        W[:] = A
+        V = zeros2(ar, d, d)
+        for i in range(d):
+            V[i, i] = 1.0
     total = 0.0
     for k in range(m):
         for i in range(d):
@@ -443,7 +592,7 @@ def svd_from(A, tiny, V0, warm):
     floor = tiny * tiny * total
     tol = max(m, 1) * 2.220446049250313e-16
     ok = False
-    sq = np.empty(d)  # squared column norms: exact at the start of a sweep, updated by each rotation
+    sq = take(ar, d)  # squared column norms: exact at the start of a sweep, updated by each rotation
     for _sweep in range(60):
         rotated = False
         for i in range(d):
@@ -484,18 +633,24 @@ def svd_from(A, tiny, V0, warm):
         if not rotated:
             ok = True
             break
-    norms = np.empty(d)
+    norms = take(ar, d)
     for i in range(d):
         acc = 0.0
         for k in range(m):
             acc += W[k, i] * W[k, i]
         norms[i] = math.sqrt(acc)
-    order = np.argsort(-norms, kind="mergesort")
-    s = np.empty(d)
-    U = np.zeros((m, d))
-    Vs = np.empty((d, d))
+    order = take(ar, d)  # a stable sort of the columns by decreasing norm (argsort(-norms, "mergesort"))
+    for i in range(d):
+        j = i
+        while j > 0 and -norms[int(order[j - 1])] > -norms[i]:
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = i
+    s = take(ar, d)
+    U = zeros2(ar, m, d)
+    Vs = take2(ar, d, d)
     for jj in range(d):
-        i = order[jj]
+        i = int(order[jj])
         s[jj] = norms[i]
         for k in range(d):
             Vs[k, jj] = V[k, i]
@@ -506,7 +661,7 @@ def svd_from(A, tiny, V0, warm):
 
 
 @njit(cache=True, nogil=True)
-def svd_cached(A, tiny, cA, cU, cs, cV, meta):
+def svd_cached(A, tiny, cA, cU, cs, cV, meta, ar=None):
     """:func:`svd` of A, reusing the last result when A is bit for bit the matrix it was computed
     for (the velocity and acceleration stacks and the self-motion level of one step whiten the
     same task rows), else started from the last V when A has its shape (the next control step's
@@ -528,9 +683,15 @@ def svd_cached(A, tiny, cA, cU, cs, cV, meta):
             if not same:
                 break
         if same:
-            return True, cU[:m, :d].copy(), cs[:d].copy(), cV[:d, :d].copy()
+            U = take2(ar, m, d)
+            s = take(ar, d)
+            V = take2(ar, d, d)
+            U[:] = cU[:m, :d]
+            s[:] = cs[:d]
+            V[:] = cV[:d, :d]
+            return True, U, s, V
         warm = True
-    ok, U, s, V = svd_from(A, tiny, cV[:d, :d], warm)
+    ok, U, s, V = svd_from(A, tiny, cV[:d, :d], warm, ar)
     if fits and ok:
         cA[:m, :d] = A
         cU[:m, :d] = U

@@ -47,7 +47,7 @@ class Trajectory:
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    def _pva(self, t: float) -> np.ndarray:
+    def pva(self, t: float) -> np.ndarray:
         """(3, 3) rows p, ṗ, p̈ of ``self(t)`` (the compiled control steps read them so)."""
         return np.array(self(t), dtype=float)
 
@@ -145,8 +145,8 @@ class Circle(Trajectory):
             return out[0], out[1], out[2]
         return self._python_call(t)
 
-    def _pva(self, t: float) -> np.ndarray:
-        return _circle(float(t), self._params) if self._fast else super()._pva(t)
+    def pva(self, t: float) -> np.ndarray:
+        return _circle(float(t), self._params) if self._fast else super().pva(t)
 
     def _python_call(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`__call__` in Python (subclasses that change :meth:`_angle` get it)."""

@@ -10,9 +10,8 @@ import math
 import numpy as np
 from numba import njit
 
-from ..linalg import mv, symmetrize_upper
+from ..linalg import eigh_jacobi, mv, mv_to, symmetrize_upper, take, take2, zeros, zeros2
 from ..status import OK
-from ._ahic_kernel import damping_kinds
 from ._self_motion_kernel import acceleration_stage
 
 
@@ -30,7 +29,7 @@ def _pseudo_inertia(pi, o, J):
 
 
 @njit(cache=True, nogil=True)
-def pseudo_inertia_above(pi, eps, ok):
+def pseudo_inertia_above(pi, eps, ok, ar=None):
     r"""ok[b] = whether body b's pseudo-inertia 𝒥 − eps·I is positive definite (Cholesky of the 4×4).
 
     𝒥 = [[Σ, h], [hᵀ, m]], Σ = ½ tr(I) 𝟙 − I, from the 10 parameters
@@ -40,8 +39,8 @@ def pseudo_inertia_above(pi, eps, ok):
     bodies that fail it.
     """
     nb = pi.shape[0] // 10
-    J = np.empty((4, 4))
-    C = np.empty((4, 4))
+    J = take2(ar, 4, 4)
+    C = take2(ar, 4, 4)
     for b in range(nb):
         o = 10 * b
         _pseudo_inertia(pi, o, J)
@@ -77,15 +76,17 @@ def _adapt_from(est, Yts, move, gamma, sigma, a0, dt, out):
 
 
 @njit(cache=True, nogil=True)
-def adapt_estimates(est, Y, s, gamma, sigma, a0, dt, dead_zone, nb, eps, out, ok):
+def adapt_estimates(est, Y, s, law, nb, out, ok):
     r"""One explicit-Euler step of AdaptiveAHIC's law (docs/theory.md §7.3) with a diagonal Γ = diag(gamma):
     :math:`\hat a \leftarrow \hat a + dt\,(-\Gamma Y^T s - \sigma\Gamma(\hat a - a_0))`, the first term
     zero while ‖s‖ < dead_zone, into ``out`` (p,); then ``ok`` (nb,) says which of the first nb
     bodies are inside the consistent set (:func:`pseudo_inertia_above` at ``eps``).
 
-    Y (n, p), s (n,), est, gamma, a0 (p,). Returns False (``out`` not to be used) when the new
-    estimates are not finite, else True.
+    Y (n, p), s (n,), est (p,); ``law`` = (gamma (p,), σ, a0 (p,), dt [s], dead_zone, eps) as
+    :func:`adaptive_update`. Returns False (``out`` not to be used) when the new estimates are not
+    finite, else True.
     """
+    gamma, sigma, a0, dt, dead_zone, eps = law
     n, p = Y.shape
     norm = 0.0
     for i in range(n):
@@ -105,22 +106,25 @@ def adapt_estimates(est, Y, s, gamma, sigma, a0, dt, dead_zone, nb, eps, out, ok
 
 
 @njit(cache=True, nogil=True)
-def project_bodies(pi, ok, eps):
+def project_bodies(pi, ok, eps, ar=None):
     r"""In place: each body b of ``pi`` (10 nb,) whose ok[b] is False gets its pseudo-inertia's
     eigenvalues clipped at ``eps`` [kg·m²] and its 10 parameters rebuilt (docs/theory.md §7.4):
     :math:`\mathcal J = U\,\max(\Lambda, \epsilon)\,U^T`, then m = 𝒥₄₄, h = 𝒥₁:₃,₄,
     I = tr(Σ) 𝟙 − Σ (``pinocchio.PseudoInertia.FromMatrix(...).toDynamicParameters()``).
-    A body whose eigenvalues are all ≥ eps stays as it is."""
-    J = np.empty((4, 4))
+    A body whose eigenvalues are all ≥ eps stays as it is. The eigenvalues by Jacobi rotations
+    (:func:`~hybrid_impedance.linalg.eigh_jacobi`; LAPACK's, which allocates, if they do not converge)."""
+    J = take2(ar, 4, 4)
     for b in range(ok.shape[0]):
         if ok[b]:
             continue
         o = 10 * b
         _pseudo_inertia(pi, o, J)
-        w, U = np.linalg.eigh(J)
+        w, U, conv = eigh_jacobi(J, ar)
+        if not conv:
+            w, U = np.linalg.eigh(J)
         if w.min() >= eps:
             continue
-        Jc = np.zeros((4, 4))
+        Jc = zeros2(ar, 4, 4)
         for k in range(4):
             lam = max(w[k], eps)
             for r in range(4):
@@ -133,58 +137,72 @@ def project_bodies(pi, ok, eps):
 
 
 @njit(cache=True, nogil=True)
-def adaptive_stage(
-    qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, V_prev, sm, damping, has_box, lb, ub,
-    H_hat, Y4, Y0, est, v, H, KD, kd, ff, has_friction, tau_hi, has_tau, qp,
-    S_out, qdd_out, tau_out, eps_out, res_out, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
-):
+def adaptive_stage(qd_r, rows, level, sm, solver, box, model, law, torque, outs, caches, ar):
     r""":class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s acceleration stage and law given q̇_r
     (docs/theory.md §7.2): S = Y_SL(q̇_r, 0) = ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)] into S_out
     (n, p_b) from the two regressors Y4, Y0; c = S â_b [+ F_v q̇ + F_c sign q̇] − K_D s + J_eᵀF_e;
     the stack of :func:`acceleration_stage` with the torque rows G = H(â) (``H_hat``, its upper
     triangle read); τ = H(â) q̈_r + c (= Y_SL(q̇_r, q̈_r) â − K_D s + J_eᵀF_e).
 
-    est (p,) the estimates (body parameters first, p_b of them, then 2n friction ones when
-    ``has_friction``); H (n, n) the nominal inertia for K_D = kd H (kd > 0, else KD (n, n));
-    damping (3, K+1) the acceleration solver's; the rest as :func:`acceleration_stage`.
+    Args:
+        qd_r, rows, level, sm, solver, box, caches, ar: as :func:`acceleration_stage`.
+        model = (H_hat (n, n), Y4, Y0 (n, p_b), est (p,) the estimates (body parameters first, p_b of
+            them, then 2n friction ones when ``has_friction``), has_friction).
+        law = (v (n,), H (n, n) the nominal inertia for K_D = kd H (kd > 0, else KD (n, n)), KD, kd,
+            ff (n,) J_eᵀF_e).
+        torque = (tau_hi (n,), has_tau); outs = (S_out (n, p_b), qdd_out, tau_out (n,), V_out (n, r)).
+
     Returns :data:`OK` or what :func:`acceleration_stage` returns.
     """
+    H_hat, Y4, Y0, est, has_friction = model
+    v, H, KD, kd, ff = law
+    S_out, qdd_out, tau_out, V_out = outs
     n, pb = Y4.shape
     for i in range(n):
         for j in range(pb):
             S_out[i, j] = (Y4[i, j] - Y0[i, j]) * 0.25
-    c = mv(S_out, est[:pb])
+    c = mv(S_out, est[:pb], ar)
     if has_friction:
         for i in range(n):
             c[i] = c[i] + (est[pb + i] * v[i] + est[pb + n + i] * np.sign(v[i]))
-    s = v - qd_r
-    damp = kd * mv(H, s) if kd > 0.0 else mv(KD, s)
+    s = take(ar, n)
+    for i in range(n):
+        s[i] = v[i] - qd_r[i]
+    if kd > 0.0:
+        damp = mv(H, s, ar)
+        for i in range(n):
+            damp[i] = kd * damp[i]
+    else:
+        damp = mv(KD, s, ar)
     for i in range(n):
         c[i] = c[i] - damp[i] + ff[i]
-    G = symmetrize_upper(H_hat)
-    st = acceleration_stage(qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_L, V_prev, sm,
-                            damping_kinds(damping), damping[1], damping[2], has_box, lb, ub, G, c, tau_hi, has_tau,
-                            qp, qdd_out, eps_out, res_out, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
+    G = symmetrize_upper(H_hat, ar)
+    st = acceleration_stage(qd_r, rows, level, sm, solver, box, (G, c, torque[0], torque[1]), (qdd_out, V_out),
+                            caches, ar)
     if st != OK:
         return st
-    tau_out[:] = mv(G, qdd_out) + c
+    mv_to(G, qdd_out, tau_out)
+    for i in range(n):
+        tau_out[i] = tau_out[i] + c[i]
     return OK
 
 
 @njit(cache=True, nogil=True)
-def adaptive_update(est, Yq, S, v, s, law, has_friction, out, ok):
+def adaptive_update(est, Yq, S, v, s, law, has_friction, outs, ar):
     r""":func:`adapt_estimates` and the projection (:func:`project_bodies`) for the regressor
     Y = [Y_0(0, q̈_r) + S | diag(q̇) | diag(sign q̇)] (the friction columns when ``has_friction``),
-    given Yq = Y_0(0, q̈_r) and S (n, p_b): into ``out`` (p,), ok (nb,) whether each body was
-    inside the consistent set before. Returns False (``out`` not to be used) when not finite.
-    ``law`` = (gamma (p,) the diagonal Γ, σ, a0 (p,), dt [s], dead zone, ε of the consistency test)."""
+    given Yq = Y_0(0, q̈_r) and S (n, p_b): outs = (out (p,) the new estimates, ok (nb,) whether each
+    body was inside the consistent set before). Returns False (``out`` not to be used) when not finite.
+    ``law`` = (gamma (p,) the diagonal Γ, σ, a0 (p,), dt [s], dead zone, ε of the consistency test).
+    Continues on the arena ``ar`` of the step's stage kernels."""
     gamma, sigma, a0, dt, dead_zone, eps = law
+    out, ok = outs
     n, pb = S.shape
     norm = 0.0
     for i in range(n):
         norm += s[i] * s[i]
     move = math.sqrt(norm) >= dead_zone
-    Yts = np.zeros(est.shape[0])
+    Yts = zeros(ar, est.shape[0])
     if move:
         for j in range(pb):
             acc = 0.0
@@ -197,6 +215,6 @@ def adaptive_update(est, Yq, S, v, s, law, has_friction, out, ok):
                 Yts[pb + n + i] = np.sign(v[i]) * s[i]
     if not _adapt_from(est, Yts, move, gamma, sigma, a0, dt, out):
         return False
-    pseudo_inertia_above(out[:pb], eps, ok)
-    project_bodies(out[:pb], ok, eps)
+    pseudo_inertia_above(out[:pb], eps, ok, ar)
+    project_bodies(out[:pb], ok, eps, ar)
     return True

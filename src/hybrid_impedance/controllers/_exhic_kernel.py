@@ -16,6 +16,7 @@ from numba import njit
 
 from ..linalg import (
     apply_reflectors,
+    arena_reset,
     cholesky_lower,
     fro,
     householder,
@@ -29,8 +30,13 @@ from ..linalg import (
     solve_lower,
     solve_lower_t,
     spd_solve,
+    svd,
     sym,
+    take,
+    take2,
     upper_inverse,
+    zeros,
+    zeros2,
 )
 from ..status import ERR_DAMPING, ERR_FORCE, ERR_MOTION, ERR_NULL, NOT_POSITIVE_DEFINITE, OK
 from ..subspaces import kernels as K
@@ -54,6 +60,9 @@ class OutLayout(NamedTuple):
     x_N_dot: slice  # (n − m,) null-space velocity
     x_error: slice  # (m,) x_d − x
     force_desired: slice  # (3,) desired force on the surface (NaN in free motion)
+    V: slice  # (n·r,) the transported null-space basis V (n, r), row-major
+    N: slice  # (m·(m − k),) the motion basis N (m, m − k), row-major
+    E_F: slice  # (k·m,) the force directions E_F (k, m) N belongs to
     damping: int  # λ
     manipulability: int  # w
     tangential: int  # ‖e_P‖ of the position rows [m]
@@ -63,7 +72,7 @@ class OutLayout(NamedTuple):
 
 def out_layout(n: int, m: int, k: int) -> OutLayout:
     """The :class:`OutLayout` of :func:`exhic_step` for n joints, m task rows and k force rows."""
-    sizes = (n, n, n, m - k, k, k, n - m, n - m, m, 3)
+    sizes = (n, n, n, m - k, k, k, n - m, n - m, m, 3, n * (n - m), m * (m - k), k * m)
     slices, end = [], 0
     for size in sizes:
         slices.append(slice(end, end + size))
@@ -76,13 +85,13 @@ SURF_NONE, SURF_PLANE, SURF_SPHERE = 0.0, 1.0, 2.0
 
 
 @njit(**_JIT)
-def project(surf, p):
+def project(surf, p, ar=None):
     """The point of the surface ``surf`` closest to p (3,): plane (point, normal) or sphere (centre, radius)."""
     if surf[0] == SURF_PLANE:
         d = 0.0
         for i in range(3):
             d += surf[4 + i] * (p[i] - surf[1 + i])
-        out = np.empty(3)
+        out = take(ar, 3)
         for i in range(3):
             out[i] = p[i] - d * surf[4 + i]
         return out
@@ -91,11 +100,13 @@ def project(surf, p):
         for i in range(3):
             dist += (p[i] - surf[1 + i]) ** 2
         dist = np.sqrt(dist)
-        out = np.empty(3)
+        out = take(ar, 3)
         for i in range(3):
             out[i] = surf[1 + i] + surf[4] * (p[i] - surf[1 + i]) / dist
         return out
-    return p.copy()
+    out = take(ar, 3)
+    out[:] = p
+    return out
 
 
 #: Layout of the integer constants ``idx`` of :func:`exhic_step` (then the index lists).
@@ -111,36 +122,36 @@ def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
 
 
 @njit(**_JIT)
-def _task_factor_R(At, lam):
+def _task_factor_R(At, lam, ar):
     """R (m, m), R⁻¹ and ok of the thin QR of [At; λI] (RᵀR = AtᵀAt + λ²I; ``K.damped_right_inverse``)."""
     n, m = At.shape
     if lam > 0.0:
-        X = np.zeros((n + m, m))
+        X = zeros2(ar, n + m, m)
         X[:n] = At
         for i in range(m):
             X[n + i, i] = lam
     else:
         X = At
-    Fq, _ = householder(X)
-    R = np.zeros((m, m))
+    Fq, _ = householder(X, ar)
+    R = zeros2(ar, m, m)
     for i in range(m):
         for j in range(i, m):
             R[i, j] = Fq[i, j]
-    R_inv, ok = upper_inverse(R)
+    R_inv, ok = upper_inverse(R, ar)
     return R, R_inv, ok
 
 
 @njit(**_JIT)
-def _gram_solve(R_inv, y):
+def _gram_solve(R_inv, y, ar):
     """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y for upper-triangular R⁻¹ (b, b)."""
     b = y.shape[0]
-    z = np.empty(b)
+    z = take(ar, b)
     for i in range(b):  # z = R⁻ᵀ y
         s = 0.0
         for j in range(i + 1):
             s += R_inv[j, i] * y[j]
         z[i] = s
-    out = np.empty(b)
+    out = take(ar, b)
     for i in range(b):  # R⁻¹ z
         s = 0.0
         for j in range(i, b):
@@ -150,18 +161,18 @@ def _gram_solve(R_inv, y):
 
 
 @njit(**_JIT)
-def _S_dot_times(z, Jd, B, C, metric_H):
+def _S_dot_times(z, Jd, B, C, metric_H, ar):
     r"""Ṡ z with S = J W⁻¹ Jᵀ: J̇ B z + Bᵀ J̇ᵀ z − Bᵀ Ẇ B z, B = W⁻¹Jᵀ, Ẇ = C + Cᵀ (docs/theory.md §4.3)."""
     m, n = Jd.shape
-    Bz = mv(B, z)
-    u = mtv(Jd, z)  # J̇ᵀ z − Ẇ B z
+    Bz = mv(B, z, ar)
+    u = mtv(Jd, z, ar)  # J̇ᵀ z − Ẇ B z
     if metric_H:
         for i in range(n):
             s = 0.0
             for j in range(n):
                 s += (C[i, j] + C[j, i]) * Bz[j]
             u[i] -= s
-    out = mtv(B, u)
+    out = mtv(B, u, ar)
     for i in range(m):
         s = 0.0
         for j in range(n):
@@ -171,7 +182,7 @@ def _S_dot_times(z, Jd, B, C, metric_H):
 
 
 @njit(**_JIT)
-def _E_P_dot(y, force, motion):
+def _E_P_dot(y, force, motion, ar):
     r"""Ė_P y (``drifts.compute_drifts``, docs/theory.md §4.3) for E_F = eᵀ (k = 1); zero for k = 0.
 
     With b = g_F eᵀy, g_F = (e S eᵀ)⁻¹, S = J W⁻¹ Jᵀ + λ²I: Ė_F^# a = b Ṡe − g_F c Se (+ b S ė),
@@ -183,41 +194,50 @@ def _E_P_dot(y, force, motion):
     E_Fs, N, N_dot, E_P, R_N_inv = motion
     mk = N.shape[1]
     if k == 0:
-        return np.zeros(mk)
+        return zeros(ar, mk)
     m = e.shape[0]
     b = gF * (e @ y)
     gc = gF * b * ((e @ Sde) + cE)
-    T_dot_y = np.empty(m)
+    T_dot_y = take(ar, m)
     for i in range(m):
         T_dot_y[i] = Se[i] * gc - b * Sde[i]
     if has_Ed:
         edy = ed @ y
         for i in range(m):
             T_dot_y[i] -= b * Sed[i] + E_Fs[i] * edy
-    rhs_P = mtv(N, T_dot_y)
+    rhs_P = mtv(N, T_dot_y, ar)
     if has_Ed:
-        rhs_P -= mtv(N, mv(N_dot, mv(E_P, y)))
-    return _gram_solve(R_N_inv, rhs_P)
+        corr = mtv(N, mv(N_dot, mv(E_P, y, ar), ar), ar)
+        for i in range(mk):
+            rhs_P[i] -= corr[i]
+    return _gram_solve(R_N_inv, rhs_P, ar)
 
 
 @njit(**_JIT)
-def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_hat, n_dot,
-               x, R, p_d, pd_dot, pd_ddot, R_d, grad, has_grad, f_d, surf, idx, par, GP, GN, out):
+def exhic_step(state, bases, contact, target, consts, ws):
     r"""One ExHIC torque (docs/theory.md §4.2) and what the controller reports.
 
     Shapes: n joints, m task rows, k ∈ {0, 1} force rows, r = n − m.
-    H, C (n, n); g, v, grad (n,); tipJ, tipJd (6, n) the tip's LWA Jacobian and its
-    derivative; F (3,) the measured tip force [N]; V_prev (n, r), N_prev (m, m − k)
-    the previous bases, E_prev the force directions N_prev belongs to; n_hat, n_dot
-    (3,) the surface normal and its rate (read when k = 1; Ė_F ≠ 0 if ``has_Ed``);
-    x (3,), R (3, 3) the tip pose; p_d, pd_dot, pd_ddot (3,) the desired point
-    (projected here on the surface in contact); R_d (3, 3) the orientation
-    target; f_d the desired push [N]; surf (8,) the surface model: ``SURF_*`` code,
-    then a point of the plane and its normal, or the sphere's centre now and its
-    radius. Constants: ``idx`` (:func:`pack_constants`:
-    task rows, task rows ← linear rows, manipulability rows, task kind
-    ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀, λ_max, κ, θ_d, K_F, B_F, M_F, rank tolerance of the basis),
-    GP (3, m, m) = K_P, B_P, M_P and GN (2, r, r) = B_N, M_N in task space.
+
+    Args:
+        state: (H, C, g, v, tipJ, tipJd, x, R, F): H, C (n, n); g, v (n,); tipJ, tipJd (6, n) the
+            tip's LWA Jacobian and its derivative; x (3,), R (3, 3) the tip pose; F (3,) the
+            measured tip force [N].
+        bases: (V_prev (n, r), N_prev (m, m − k), E_prev): the previous bases, E_prev the force
+            directions N_prev belongs to.
+        contact: (k, has_Ed, n_hat, n_dot, surf, f_d): n_hat, n_dot (3,) the surface normal and its
+            rate (read when k = 1; Ė_F ≠ 0 if ``has_Ed``); surf (8,) the surface model: ``SURF_*``
+            code, then a point of the plane and its normal, or the sphere's centre now and its
+            radius; f_d the desired push [N].
+        target: (p_d, pd_dot, pd_ddot, R_d, grad, has_grad): p_d, pd_dot, pd_ddot (3,) the desired
+            point (projected here on the surface in contact); R_d (3, 3) the orientation target;
+            grad (n,) the null-space objective's gradient (read if ``has_grad``).
+        consts: (idx, par, GP, GN): ``idx`` (:func:`pack_constants`: task rows, task rows ← linear
+            rows, manipulability rows, task kind ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀,
+            λ_max, κ, θ_d, K_F, B_F, M_F, rank tolerance of the basis), GP (3, m, m) = K_P, B_P,
+            M_P and GN (2, r, r) = B_N, M_N in task space.
+        ws: (out, ar): the result vector (:func:`out_layout`) and the arena
+            (:mod:`hybrid_impedance.linalg`) of every intermediate array.
 
     The decomposition (docs/theory.md §1–§3) and drifts (§4.3) of
     ``subspaces.kernels.extended_task_space`` and ``subspaces.kernels.drifts``, restricted to what the
@@ -227,10 +247,16 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
 
     Writes ``out`` (:func:`out_layout`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
     λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
-    motion), then λ, manipulability, tangential and orientation error norms. Returns
-    ``(status, V, N, E_F)``; status is a :mod:`hybrid_impedance.status` code (``OK`` = 0); N and E_F are
-    N_prev and E_prev themselves while the force directions stay the same.
+    motion), the bases V, N and E_F of this step, then λ, manipulability, tangential and
+    orientation error norms. Returns a :mod:`hybrid_impedance.status` code (``OK`` = 0).
     """
+    H, C, g, v, tipJ, tipJd, x, R, F = state
+    V_prev, N_prev, E_prev = bases
+    k, has_Ed, n_hat, n_dot, surf, f_d = contact
+    p_d, pd_dot, pd_ddot, R_d, grad, has_grad = target
+    idx, par, GP, GN = consts
+    out, ar = ws
+    arena_reset(ar)
     n = H.shape[0]
     m = idx[I_M]
     npos = idx[I_NPOS]
@@ -247,7 +273,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     has_Ed = has_Ed and k > 0
 
     # task rows, and the linear quantities in them (E_F = eᵀ, docs/theory.md §2.1)
-    buf = np.empty(3 * m * n + 5 * m)  # one allocation for the inputs in task rows
+    buf = take(ar, 3 * m * n + 5 * m)  # the inputs in task rows
     J = buf[: m * n].reshape((m, n))
     Jd = buf[m * n: 2 * m * n].reshape((m, n))
     Jt = buf[2 * m * n: 3 * m * n].reshape((n, m))
@@ -273,47 +299,54 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         if has_Ed:
             ed[a] = n_dot[s]
     if k > 0:
-        p_d = project(surf, p_d)
-    xe = task_error(kind, p_d, x, R_d, R, theta_d)
+        p_d = project(surf, p_d, ar)
+    xe = task_error(kind, p_d, x, R_d, R, theta_d, ar)
 
-    L, okH = cholesky_lower(H)
+    L, okH = cholesky_lower(H, ar)
 
     # J's QR: the null basis V (docs/theory.md §1.5; ``subspaces.kernels.null_basis_aligned``)
-    FJ, tauJ = householder(Jt)
-    RJ = np.zeros((m, m))
+    FJ, tauJ = householder(Jt, ar)
+    RJ = zeros2(ar, m, m)
     for i in range(m):
         for j in range(i, m):
             RJ[i, j] = FJ[i, j]
-    RJ_inv, okJ = upper_inverse(RJ)
+    RJ_inv, okJ = upper_inverse(RJ, ar)
     if r == 0:
-        V = np.zeros((n, 0))
+        V = zeros2(ar, n, 0)
     elif okJ and 1.0 / fro(RJ_inv) > par[P_RANK_TOL] * fro(RJ):
-        Q = K.complement(FJ, tauJ, m, n)
-        V = mm(Q, polar(mm(Q.T, V_prev)))
+        Q = K.complement(FJ, tauJ, m, n, ar)
+        V = mm(Q, polar(mm(Q.T, V_prev, ar), ar), ar)
     else:
-        V = K.null_basis_aligned(J, V_prev, par[P_RANK_TOL])
-    same_E = E_prev.shape[0] == k and E_prev.shape[1] == m and (k == 0 or np.all(e == E_prev[0]))
+        V = K.null_basis_aligned(J, V_prev, par[P_RANK_TOL], ar)
+    same_E = E_prev.shape[0] == k and E_prev.shape[1] == m
+    if same_E and k > 0:
+        for j in range(m):
+            if e[j] != E_prev[0, j]:
+                same_E = False
     if same_E:
-        N = N_prev  # same force directions: the aligned basis is N_prev itself (returned as it is)
+        N = N_prev  # same force directions: the aligned basis is N_prev itself
     else:
-        N = K.null_basis_aligned(e.reshape(k, m) if k else np.zeros((0, m)), N_prev, par[P_RANK_TOL])
+        N = K.null_basis_aligned(e.reshape(k, m) if k else zeros2(ar, 0, m), N_prev, par[P_RANK_TOL], ar)
 
     # task metric RᵀR = J W⁻¹ Jᵀ + λ²I, singularity-robust λ from σ_min(J L⁻ᵀ) (docs/theory.md §1.1, §1.3)
-    At = Jt if not metric_H else solve_lower(L, Jt)
+    At = Jt if not metric_H else solve_lower(L, Jt, ar)
     if metric_H:
-        R_, R_inv, ok = _task_factor_R(At, 0.0)
+        R_, R_inv, ok = _task_factor_R(At, 0.0, ar)
     else:
         R_, R_inv, ok = RJ, RJ_inv, okJ
     lam = 0.0
     if sigma0 > 0.0 and lam_max > 0.0:
         if not (ok and 1.0 / fro(R_inv) >= sigma0):
-            sigma = np.linalg.svd(At)[1][-1] if m <= n else 0.0
+            sigma = 0.0
+            if m <= n:
+                okS, _, sv, _ = svd(At, 1e-14, ar)
+                sigma = sv[m - 1] if okS else np.linalg.svd(At)[1][-1]
             lam = K.damping_from_sigma(sigma, sigma0, lam_max)
             if lam > 0.0:
-                R_, R_inv, ok = _task_factor_R(At, lam)
+                R_, R_inv, ok = _task_factor_R(At, lam, ar)
     status = OK if ok else ERR_DAMPING
-    B = Jt if not metric_H else solve_lower_t(L, At)  # W⁻¹ Jᵀ (n, m)
-    S = np.empty((m, m))  # J W⁻¹ Jᵀ + λ²I
+    B = Jt if not metric_H else solve_lower_t(L, At, ar)  # W⁻¹ Jᵀ (n, m)
+    S = take2(ar, m, m)  # J W⁻¹ Jᵀ + λ²I
     for i in range(m):
         for j in range(i, m):
             s = 0.0
@@ -324,60 +357,63 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         S[i, i] += lam * lam
 
     # force coordinates (§2.3): with y = R e, E_F^# = Rᵀ y / |y|², Λ_F = 1/|y|²
-    E_Fs = np.zeros(m)
+    E_Fs = zeros(ar, m)
     gF = 0.0
     if k > 0:
-        y = mv(R_, e)
+        y = mv(R_, e, ar)
         yy = y @ y
         if status == OK and not yy > 0.0:
             status = ERR_FORCE
         gF = 1.0 / yy
-        E_Fs = mtv(R_, y) * gF
+        mtv_to(R_, y, E_Fs)
+        for i in range(m):
+            E_Fs[i] *= gF
 
     # motion coordinates (§2.2): E_P = N⁺ (I − E_F^# E_F)
-    Q_N, _R_N, R_N_inv, ok = qr_factor(N)
+    Q_N, _R_N, R_N_inv, ok = qr_factor(N, ar)
     if status == OK and not ok:
         status = ERR_MOTION
-    N_pinv = mm(R_N_inv, Q_N.T)
-    E_P = N_pinv.copy()
+    N_pinv = mm(R_N_inv, Q_N.T, ar)
+    E_P = take2(ar, mk, m)
+    E_P[:] = N_pinv
     if k > 0:
-        c_P = mv(N_pinv, E_Fs)
+        c_P = mv(N_pinv, E_Fs, ar)
         for i in range(mk):
             for j in range(m):
                 E_P[i, j] -= c_P[i] * e[j]
 
     # null-space coordinates (§1.4): J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
-    Q_V, R_V, R_V_inv, ok = qr_factor(V.copy() if not metric_H else mm(L.T, V))
+    Q_V, R_V, R_V_inv, ok = qr_factor(V if not metric_H else mm(L.T, V, ar), ar)
     if status == OK and not ok:
         status = ERR_NULL
-    J_N = mm(R_V_inv, (Q_V if not metric_H else mm(L, Q_V)).T)
+    J_N = mm(R_V_inv, (Q_V if not metric_H else mm(L, Q_V, ar)).T, ar)
     if not okH:
         status = NOT_POSITIVE_DEFINITE
 
     # inertias (§3.2): Λ_P = (R⁻ᵀN)ᵀ(R⁻ᵀN), Λ_F = 1/|y|², Λ_N = R_Vᵀ R_V; with W = I (§3.3)
     # the blocks of J_E⁻ᵀ H J_E⁻¹: Λ_P = (J⁺N)ᵀ H J⁺N, Λ_F = (J⁺E_F^#)ᵀ H J⁺E_F^#, Λ_N = Vᵀ H V
     if metric_H:
-        RiN = mm(R_inv.T, N)
-        Lam_P = mm(RiN.T, RiN)
+        RiN = mm(R_inv.T, N, ar)
+        Lam_P = mm(RiN.T, RiN, ar)
         Lam_F = gF
-        Lam_N = mm(R_V.T, R_V)
+        Lam_N = mm(R_V.T, R_V, ar)
     else:
         if lam == 0.0:  # J⁺ = Q R_J⁻ᵀ from J's QR
-            J_pinv = np.zeros((n, m))
+            J_pinv = zeros2(ar, n, m)
             J_pinv[:m] = RJ_inv.T
             apply_reflectors(FJ, tauJ, J_pinv)
         else:
-            J_pinv = K.damped_right_inverse(J, lam)[0]
-        JpN = mm(J_pinv, N)
-        Lam_P = sym(mm(JpN.T, mm(H, JpN)))
-        JpF = mv(J_pinv, E_Fs)
-        Lam_F = JpF @ mv(H, JpF)
-        Lam_N = sym(mm(V.T, mm(H, V)))
-    J_P = mm(E_P, J)
-    J_F = mtv(J, e)  # the row E_F J
+            J_pinv = K.damped_right_inverse(J, lam, ar)[0]
+        JpN = mm(J_pinv, N, ar)
+        Lam_P = sym(mm(JpN.T, mm(H, JpN, ar), ar), ar)
+        JpF = mv(J_pinv, E_Fs, ar)
+        Lam_F = JpF @ mv(H, JpF, ar)
+        Lam_N = sym(mm(V.T, mm(H, V, ar), ar), ar)
+    J_P = mm(E_P, J, ar)
+    J_F = mtv(J, e, ar)  # the row E_F J
 
     # desired motion: tangential part only in contact
-    sc = np.empty(12 * m + 5 * n)  # scratch vectors of the drifts and targets (one allocation)
+    sc = take(ar, 12 * m + 5 * n)  # scratch vectors of the drifts and targets
     if k > 0:
         t_mk = sc[:mk]
         xd_dot = mv_to(N, mtv_to(N, xd_dot, t_mk), sc[m: 2 * m])
@@ -386,9 +422,9 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     # drifts (§4.3): V̇ = −J⁺_λ J̇ V, Ṅ = −E_F⁺ Ė_F N
     x_dot = mv_to(J, v, sc[3 * m: 4 * m])
     Jdv = mv_to(Jd, v, sc[4 * m: 5 * m])
-    V_dot = np.zeros((n, r))
+    V_dot = zeros2(ar, n, r)
     if r > 0:
-        Z = mm(Jd, V)
+        Z = mm(Jd, V, ar)
         if lam == 0.0:  # J⁺ = Q R_J⁻ᵀ from J's QR above
             for c in range(r):
                 for i in range(m):
@@ -399,35 +435,38 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
             apply_reflectors(FJ, tauJ, V_dot)
             okT = okJ
         else:
-            J_pinv, _, _, okT = K.damped_right_inverse(J, lam)
-            V_dot = -mm(J_pinv, Z)
+            J_pinv, _, _, okT = K.damped_right_inverse(J, lam, ar)
+            V_dot = mm(J_pinv, Z, ar)
+            for i in range(n):
+                for c in range(r):
+                    V_dot[i, c] = -V_dot[i, c]
         if status == OK and not okT:
             status = ERR_DAMPING
-    N_dot = np.zeros((m, mk))
+    N_dot = zeros2(ar, m, mk)
     h_F = e @ Jdv
     if has_Ed:
         ee = e @ e
         if status == OK and not ee > 0.0:
             status = ERR_FORCE
-        edN = mtv(N, ed)
+        edN = mtv(N, ed, ar)
         for i in range(m):
             for j in range(mk):
                 N_dot[i, j] = -e[i] * edN[j] / ee
         h_F += ed @ x_dot
     Se = mv_to(S, e, sc[5 * m: 6 * m]) if k > 0 else e
-    Sde = _S_dot_times(e, Jd, B, C, metric_H) if k > 0 else Se
+    Sde = _S_dot_times(e, Jd, B, C, metric_H, ar) if k > 0 else Se
     Sed = mv_to(S, ed, sc[6 * m: 7 * m]) if has_Ed else Se
     cE = (ed @ Se + e @ Sed) if has_Ed else 0.0
     force, motion = (k, e, ed, has_Ed, gF, Se, Sde, Sed, cE), (E_Fs, N, N_dot, E_P, R_N_inv)
-    h_P = _E_P_dot(x_dot, force, motion)
+    h_P = _E_P_dot(x_dot, force, motion, ar)
     for i in range(mk):
         s = 0.0
         for j in range(m):
             s += E_P[i, j] * Jdv[j]
         h_P[i] += s
-    E_P_dot_xd = _E_P_dot(xd_dot, force, motion)
+    E_P_dot_xd = _E_P_dot(xd_dot, force, motion, ar)
     # h_N = (R_VᵀR_V)⁻¹ (V̇ᵀ W w − Vᵀ W V̇ ẋ_N + Vᵀ Ẇ w), w = q̇ − V ẋ_N, Ẇ = C + Cᵀ
-    x_N_dot = mv(J_N, v)
+    x_N_dot = mv(J_N, v, ar)
     w = mv_to(V, x_N_dot, sc[7 * m: 7 * m + n])
     for i in range(n):
         w[i] = v[i] - w[i]
@@ -448,17 +487,17 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
             Ww[i], WVdu[i], Wdw[i] = s1, s2, s3
         else:
             Ww[i], WVdu[i] = w[i], Vdu[i]
-    rhs_N = np.empty(r)
+    rhs_N = take(ar, r)
     for c in range(r):
         s1 = 0.0
         for i in range(n):
             s1 += V_dot[i, c] * Ww[i] + V[i, c] * (Wdw[i] - WVdu[i])
         rhs_N[c] = s1
-    h_N = _gram_solve(R_V_inv, rhs_N)
+    h_N = _gram_solve(R_V_inv, rhs_N, ar)
 
     # motion target a_P (docs/theory.md §2.5, §4.1)
     o = 7 * m + 5 * n
-    e_P = mtv(N, xe)
+    e_P = mtv(N, xe, ar)
     d_x = sc[o: o + m]
     for i in range(m):
         d_x[i] = xd_dot[i] - x_dot[i]
@@ -471,9 +510,9 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
         for j in range(m):
             s += GP[1, i, j] * u1[j] + GP[0, i, j] * u2[j]
         z[i] = s
-    wrench_P = mtv(N, z)
-    M_Pp = mm(N.T, mm(GP[2], N)) if has_M_P else Lam_P
-    a_P = spd_solve(M_Pp, wrench_P)
+    wrench_P = mtv(N, z, ar)
+    M_Pp = mm(N.T, mm(GP[2], N, ar), ar) if has_M_P else Lam_P
+    a_P = spd_solve(M_Pp, wrench_P, ar)
     for i in range(mk):
         s = E_P_dot_xd[i]
         for j in range(m):
@@ -489,21 +528,32 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
 
     # null-space target a_N (docs/theory.md §4.4)
     if r > 0 and has_grad:
-        x_Nd_dot = kappa * (_gram_solve(R_V_inv, mtv(V, grad)) if metric_H else spd_solve(Lam_N, mtv(V, grad)))
+        Vg = mtv(V, grad, ar)
+        x_Nd_dot = _gram_solve(R_V_inv, Vg, ar) if metric_H else spd_solve(Lam_N, Vg, ar)
+        for i in range(r):
+            x_Nd_dot[i] = kappa * x_Nd_dot[i]
     else:
-        x_Nd_dot = np.zeros(r)
-    e_N_dot = x_Nd_dot - x_N_dot
-    wrench_N = mv(GN[0], e_N_dot)
+        x_Nd_dot = zeros(ar, r)
+    e_N_dot = take(ar, r)
+    for i in range(r):
+        e_N_dot[i] = x_Nd_dot[i] - x_N_dot[i]
+    wrench_N = mv(GN[0], e_N_dot, ar)
     if has_M_N or not metric_H:
-        a_N = spd_solve(GN[1] if has_M_N else Lam_N, wrench_N)
+        a_N = spd_solve(GN[1] if has_M_N else Lam_N, wrench_N, ar)
     else:
-        a_N = _gram_solve(R_V_inv, wrench_N)
+        a_N = _gram_solve(R_V_inv, wrench_N, ar)
 
     # τ = J_Eᵀ blockdiag(Λ_P, Λ_F, Λ_N)(a_E − h_E) + C q̇ + g + Jᵀ F (docs/theory.md §4.2)
-    f_P = mv(Lam_P, a_P - h_P)
+    d_P = take(ar, mk)
+    for i in range(mk):
+        d_P[i] = a_P[i] - h_P[i]
+    f_P = mv(Lam_P, d_P, ar)
     f_F = (a_F - h_F) * Lam_F
-    f_N = mv(Lam_N, a_N - h_N)
-    tau = np.empty(n)
+    d_N = take(ar, r)
+    for i in range(r):
+        d_N[i] = a_N[i] - h_N[i]
+    f_N = mv(Lam_N, d_N, ar)
+    tau = take(ar, n)
     for j in range(n):
         s = g[j] + J_F[j] * f_F + tipJ[0, j] * F[0] + tipJ[1, j] * F[1] + tipJ[2, j] * F[2]
         for i in range(n):
@@ -516,7 +566,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
 
     # manipulability √det(J_m J_mᵀ) = ∏ diag(chol(J_m J_mᵀ)); 0 at a singularity
     nm = manip_rows.shape[0]
-    G = np.empty((nm, nm))
+    G = take2(ar, nm, nm)
     for i in range(nm):
         for j in range(i, nm):
             s = 0.0
@@ -524,7 +574,7 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
                 s += J[manip_rows[i], l] * J[manip_rows[j], l]
             G[i, j] = s
             G[j, i] = s
-    Lm, okm = cholesky_lower(G)
+    Lm, okm = cholesky_lower(G, ar)
     manip = 0.0
     if okm:
         manip = 1.0
@@ -563,13 +613,19 @@ def exhic_step(H, C, g, v, tipJ, tipJd, F, V_prev, N_prev, E_prev, k, has_Ed, n_
     for j in range(3):
         out[i + j] = -f_d * n_hat[j] if k > 0 else np.nan
     i += 3
+    for a in range(n):  # the bases of this step, row-major
+        for c in range(r):
+            out[i + a * r + c] = V[a, c]
+    i += n * r
+    for a in range(m):
+        for c in range(mk):
+            out[i + a * mk + c] = N[a, c]
+    i += m * mk
+    if k > 0:
+        out[i : i + m] = e
+        i += m
     out[i] = lam
     out[i + 1] = manip
     out[i + 2] = np.sqrt(tangential)
     out[i + 3] = orientation
-    if same_E:
-        return status, V, N, E_prev
-    E_out = np.empty((k, m))
-    if k > 0:
-        E_out[0] = e  # a copy: e lives in the scratch buffer
-    return status, V, N, E_out
+    return status

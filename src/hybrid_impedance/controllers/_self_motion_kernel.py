@@ -1,6 +1,21 @@
 r"""The compiled steps of :class:`~hybrid_impedance.AHICSelfMotion` (docs/theory.md §6, §11): the
 velocity (self-motion) level, the acceleration stage and the Slotine–Li law, staged or in one call.
 Private to :mod:`hybrid_impedance.controllers`.
+
+The kernels share named bundles (tuples) of their inputs:
+
+* ``rows`` = (A (M, n), bv (M,), ba (M,), Dh (M, n), w (M,), offs (K+1,) int64): the task levels'
+  rows stacked, their velocity and acceleration targets, the derivative rows (the hybrid tasks' J̇,
+  whose drift is taken at q̇_r) and the row weights;
+* ``level`` = (J, Jdot (m_e, n), L (n, n), has_L, C (n, n), has_Wdot): the main task's rows, the
+  metric's lower factor and the Christoffel C (Ẇ = Ḣ = C + Cᵀ when ``has_Wdot``, W = H);
+* ``sm`` = (V_prev (n, r), params (3,) = σ₀, λ_max, SVD tolerance): the self-motion level;
+* ``solver`` = :meth:`~hybrid_impedance.qp.PriorityQP.kernel_params` of a stack (damping, settings, SVD
+  cache, (eps (K,), res (K,), offs (K+1,) int64): the buffers each level's ε and residual go to and
+  a scratch for the row offsets);
+* ``caches`` = (the stacks' SVD cache, the SVD cache of J), as :func:`~hybrid_impedance.linalg.svd_cached`;
+* ``ar``: the arena (:mod:`hybrid_impedance.linalg`). The kernels that start a step rewind it; the
+  stage kernels (:func:`self_motion_level`, :func:`acceleration_stage`) continue on it.
 """
 
 from __future__ import annotations
@@ -8,42 +23,32 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..linalg import cholesky_lower, cholesky_solve, mm, mtv, mv, svd, svd_cached, symmetrize_upper, whiten
+from ..linalg import (
+    arena_reset,
+    cholesky_lower,
+    cholesky_solve,
+    mm,
+    mtv,
+    mv,
+    mv_to,
+    svd,
+    svd_cached,
+    symmetrize_upper,
+    take,
+    take2,
+    whiten,
+    zeros,
+    zeros2,
+)
 from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
 from ..status import ACCELERATION_DECLINED, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
 from ..subspaces.kernels import damping_from_sigma
 from ..subspaces.nullspace import RANK_TOL
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, hybrid_target_step, main_terms
-from ._ahic_kernel import damping_kinds
 
 
 @njit(cache=True, nogil=True)
-def self_motion_level(
-    J,
-    Jdot,
-    L,
-    has_L,
-    Wdot,
-    has_Wdot,
-    qd_r,
-    V_prev,
-    threshold,
-    lambda_max,
-    tiny,
-    V_out,
-    JN_out,
-    hN_out,
-    cA,
-    cU,
-    cs,
-    cV,
-    meta,
-    jA,
-    jU,
-    js,
-    jV,
-    jmeta,
-):
+def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
     r"""The self-motion level :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task (docs/theory.md §6.6).
 
     The same quantities as ``NullSpaceBasis.compute`` (Procrustes-aligned to ``V_prev``),
@@ -59,20 +64,23 @@ def self_motion_level(
       h_N = D⁻¹[V̇ᵀ W w − (W V)ᵀ V̇ u + Vᵀ Ẇ w].
 
     Args:
-        J, Jdot: (m, n), m < n; L (n, n) the metric's lower factor (``has_L``), Wdot (n, n)
-        Ẇ (``has_Wdot``); qd_r (n,); V_prev (n, r) the previous basis; threshold σ₀,
-        lambda_max; tiny as :func:`~hybrid_impedance.linalg.svd`. Outputs: V_out (n, r), JN_out (r, n), hN_out (r,).
-        cA, cU, cs, cV, meta: the SVD cache of :func:`~hybrid_impedance.linalg.svd_cached` (J L⁻ᵀ is the whitened
-        main-task level the stacks of the same step have just decomposed); jA, jU, js, jV, jmeta:
-        the SVD cache of J itself (the last step's J: the sweeps start from its V).
+        J, Jdot: (m, n), m < n; metric = (L (n, n) the metric's lower factor, has_L, Wdot (n, n) Ẇ,
+        has_Wdot); qd_r (n,); V_prev (n, r) the previous basis; sm (3,) σ₀, λ_max and ``tiny`` as
+        :func:`~hybrid_impedance.linalg.svd`. outs = (V_out (n, r), JN_out (r, n), hN_out (r,)).
+        caches: the stacks' SVD cache (J L⁻ᵀ is the whitened main-task level the stacks of the same
+        step have just decomposed) and that of J itself (the last step's J: the sweeps start from its V).
 
     Returns:
         True, or False if an SVD did not converge or the polar factor is degenerate
         (the caller then uses the reference subspace functions).
     """
+    L, has_L, Wdot, has_Wdot = metric
+    threshold, lambda_max, tiny = sm[0], sm[1], sm[2]
+    V_out, JN_out, hN_out = outs
+    (cA, cU, cs, cV, meta), (jA, jU, js, jV, jmeta) = caches
     m, n = J.shape
     r = n - m
-    ok, Uj, sj, Vj = svd_cached(J, tiny, jA, jU, js, jV, jmeta)
+    ok, Uj, sj, Vj = svd_cached(J, tiny, jA, jU, js, jV, jmeta, ar)
     if not ok:
         return False
     # the candidates: the null space of J and, at a rank drop, its d right singular directions with
@@ -84,19 +92,23 @@ def self_motion_level(
                 d += 1
     else:
         d = m
-    Q = np.ascontiguousarray(Vj[:, m - d:])
+    Q = take2(ar, n, r + d)
+    Q[:] = Vj[:, m - d:]
     # Procrustes: V = Q U Wᵀ with Qᵀ V_prev = U Σ Wᵀ (the polar factor when d = 0)
-    P = mm(np.ascontiguousarray(Q.T), V_prev)
+    P = mm(Q.T, V_prev, ar)
     if r == 1 and d == 0:
-        V = Q * (1.0 if P[0, 0] >= 0.0 else -1.0)
+        V = take2(ar, n, 1)
+        sgn = 1.0 if P[0, 0] >= 0.0 else -1.0
+        for i in range(n):
+            V[i, 0] = Q[i, 0] * sgn
     else:
-        okp, Up, sp, Vp = svd(P, tiny)
+        okp, Up, sp, Vp = svd(P, tiny, ar)
         if not okp or sp[r - 1] <= 0.0:
             return False
-        V = mm(Q, mm(Up, np.ascontiguousarray(Vp.T)))
+        V = mm(Q, mm(Up, Vp.T, ar), ar)
     # λ from the weighted σ_min
-    A = whiten(J, L) if has_L else J
-    okw, _, sw, _ = svd_cached(A, tiny, cA, cU, cs, cV, meta)
+    A = whiten(J, L, ar) if has_L else J
+    okw, _, sw, _ = svd_cached(A, tiny, cA, cU, cs, cV, meta, ar)
     if not okw:
         return False
     sigma = sw[m - 1]
@@ -104,21 +116,24 @@ def self_motion_level(
     lam2 = lam * lam
     # W V, D, J_N
     if has_L:
-        W = mm(L, np.ascontiguousarray(L.T))
+        W = mm(L, L.T, ar)
         for i in range(n):
             for j in range(i + 1, n):
                 a = 0.5 * (W[i, j] + W[j, i])
                 W[i, j] = a
                 W[j, i] = a
-        WV = mm(W, V)
+        WV = mm(W, V, ar)
     else:
-        W = np.eye(n)
-        WV = V.copy()
-    D = mm(np.ascontiguousarray(V.T), WV)
-    JN = cholesky_solve(D, np.ascontiguousarray(WV.T))
+        W = zeros2(ar, n, n)
+        for i in range(n):
+            W[i, i] = 1.0
+        WV = take2(ar, n, r)
+        WV[:] = V
+    D = mm(V.T, WV, ar)
+    JN = cholesky_solve(D, WV.T, ar)
     # V̇ = −J⁺_λ (J̇ V), J⁺_λ = V_j diag(s / (s² + λ²)) U_jᵀ
-    JdV = mm(Jdot, V)
-    Vdot = np.zeros((n, r))
+    JdV = mm(Jdot, V, ar)
+    Vdot = zeros2(ar, n, r)
     for i in range(m):
         s = sj[i]
         if s <= 0.0 or (lam2 == 0.0 and s <= tiny * sj[0]):
@@ -131,12 +146,19 @@ def self_motion_level(
             acc *= g
             for j in range(n):
                 Vdot[j, c] -= Vj[j, i] * acc
-    u = mv(JN, qd_r)
-    w = qd_r - mv(V, u)
-    rhs = mtv(Vdot, mv(W, w)) - mtv(WV, mv(Vdot, u))
+    u = mv(JN, qd_r, ar)
+    w = mv(V, u, ar)
+    for i in range(n):
+        w[i] = qd_r[i] - w[i]
+    rhs = mtv(Vdot, mv(W, w, ar), ar)
+    rhs2 = mtv(WV, mv(Vdot, u, ar), ar)
+    for i in range(r):
+        rhs[i] = rhs[i] - rhs2[i]
     if has_Wdot:
-        rhs = rhs + mtv(V, mv(Wdot, w))
-    h = cholesky_solve(D, rhs.reshape((r, 1)))
+        rhs3 = mtv(V, mv(Wdot, w, ar), ar)
+        for i in range(r):
+            rhs[i] = rhs[i] + rhs3[i]
+    h = cholesky_solve(D, rhs.reshape((r, 1)), ar)
     V_out[:, :] = V
     JN_out[:, :] = JN
     for i in range(r):
@@ -144,136 +166,147 @@ def self_motion_level(
     return True
 
 
-
-
 @njit(cache=True, nogil=True)
-def acceleration_stage(
-    qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_Wdot, V_prev, sm, dkind, dthr, dmax,
-    has_box, lb, ub, G, c, tau_hi, has_tau, qp, x_out, eps_out, res_out, V_out, cA, cU, cs, cV, meta,
-    jA, jU, js, jV, jmeta,
-):
+def acceleration_stage(qd_r, rows, level, sm, solver, box, torque, outs, caches, ar):
     r"""The acceleration stack of :class:`~hybrid_impedance.controllers.AHICSelfMotion` (docs/theory.md §6.6)
-    given q̇_r: the levels' rows with b = b₀ − D_h q̇_r (D_h: the hybrid tasks' J̇ rows, zero
+    given q̇_r: the levels' rows with b = ba − D_h q̇_r (D_h: the hybrid tasks' J̇ rows, zero
     elsewhere, so their drift is taken at q̇_r), the self-motion level
     :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task appended as the last level
     (:func:`self_motion_level`), the box lb ≤ q̈ ≤ ub and the torque rows
     −τ_hi − c ≤ G q̈ ≤ τ_hi − c, solved by :func:`closed_form_stack`.
 
     Args:
-        qd_r (n,); A (m, n), b0 (m,), Dh (m, n), w (m,), offs (K+1,) int64: the stacked rows
-        of the task levels; J, Jdot (m_e, n): the main task's rows and their derivative;
-        L, has_L: the metric's lower factor; C (n, n) the Christoffel Coriolis matrix, read when
-        ``has_Wdot`` (W = H, so Ẇ = Ḣ = C + Cᵀ, docs/theory.md §0.4); V_prev (n, r): the
-        previous self-motion basis (r = n − m_e, may be 0); sm (3,): σ₀, λ_max and the SVD
-        tolerance of the self-motion level; dkind, dthr, dmax (K+1,): the damping of the
-        acceleration solver's levels; G (n, n), c (n,), tau_hi (n,): the torque rows
-        (``has_tau``); qp (3,): rank_tol, margin, feas_tol of the solver.
-        Outputs: x_out (n,) q̈_r, eps_out, res_out (K+1,), V_out (n, r) the new basis.
-        cA, cU, cs, cV, meta: the SVD cache; jA, jU, js, jV, jmeta: that of J (:func:`self_motion_level`).
+        qd_r (n,); rows, level, sm, solver (the acceleration stack's, K+1 levels), caches, ar: the
+        bundles of the module docstring (r = n − m_e may be 0); box = (has_box, lb (n,), ub (n,));
+        torque = (G (n, n), c (n,), tau_hi (n,), has_tau). outs = (x_out (n,) q̈_r, V_out (n, r)
+        the new basis); each level's ε and residual go to the solver's buffers.
 
     Returns:
         :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT` or :data:`SELF_MOTION_FAILED`.
     """
+    A, _, ba, Dh, w, offs = rows
+    J, Jdot, L, has_L, C, has_Wdot = level
+    V_prev = sm[0]
+    damping, settings, _, bufs = solver
+    G, c, tau_hi, has_tau = torque
+    x_out, V_out = outs
     m, n = A.shape
     r = V_prev.shape[1]
-    JN = np.empty((r, n))
-    hN = np.empty(r)
+    JN = take2(ar, r, n)
+    hN = take(ar, r)
     if r > 0:
-        Wdot = C + C.T if has_Wdot else C
-        if not self_motion_level(J, Jdot, L, has_L, Wdot, has_Wdot, qd_r, V_prev, sm[0], sm[1], sm[2],
-                                 V_out, JN, hN, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta):
+        if has_Wdot:
+            Wdot = take2(ar, n, n)
+            for i in range(n):
+                for j in range(n):
+                    Wdot[i, j] = C[i, j] + C[j, i]
+        else:
+            Wdot = C
+        if not self_motion_level(J, Jdot, (L, has_L, Wdot, has_Wdot), qd_r, V_prev, sm[1], (V_out, JN, hN),
+                                 caches, ar):
             return SELF_MOTION_FAILED
-    Af = np.empty((m + r, n))
-    bf = np.empty(m + r)
-    wf = np.empty(m + r)
+    Af = take2(ar, m + r, n)
+    bf = take(ar, m + r)
+    wf = take(ar, m + r)
     Af[:m] = A
     Af[m:] = JN
-    drift = mv(Dh, qd_r)
+    drift = mv(Dh, qd_r, ar)
     for i in range(m):
-        bf[i] = b0[i] - drift[i]
+        bf[i] = ba[i] - drift[i]
         wf[i] = w[i]
     for i in range(r):
         bf[m + i] = -hN[i]
         wf[m + i] = 1.0
     K = offs.shape[0]
-    of = np.empty(K + 1, dtype=np.int64)
-    of[:K] = offs
+    of = bufs[2]  # the offsets with the self-motion level's: the solver's (K+2,) buffer
+    for k in range(K):
+        of[k] = offs[k]
     of[K] = m + r
-    Gm, lo, up = torque_rows(G, c, tau_hi, has_tau)
-    return closed_form_stack((Af, bf, wf, of), (L, has_L), (dkind, dthr, dmax), (has_box, lb, ub, Gm, lo, up), qp,
-                             (x_out, eps_out, res_out), (cA, cU, cs, cV, meta))
+    Gm, lo, up = torque_rows(G, c, tau_hi, has_tau, ar)
+    return closed_form_stack((Af, bf, wf, of), (L, has_L), damping, (box[0], box[1], box[2], Gm, lo, up), settings,
+                             (x_out, bufs[0], bufs[1]), caches[0], ar)
 
 
 @njit(cache=True, nogil=True)
-def self_motion_step(
-    A, bv, b0, Dh, w, offs, vmax, dkv, dtv, dmv, J, Jdot, L, has_L, has_Wdot, V_prev, sm,
-    dka, dta, dma, has_box, lb, ub, H, C, g, v, KD, kd, ff, fv, fc, has_friction, tau_hi, has_tau, qp,
-    qd_out, qdd_out, tau_out, eps_v, res_v, eps_a, res_a, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
-):
+def self_motion_step(rows, dyn, level, sm, vel, acc, box, law, torque, outs, caches, ar):
     r"""One :class:`~hybrid_impedance.controllers.AHICSelfMotion` step after its task rows (docs/theory.md §6):
     the velocity stack (rows A with b = bv under |q̇_r| ≤ v_max), then with
     c = C q̇_r + g − K_D (q̇ − q̇_r) + J_eᵀF_e [+ f(q̇)] the acceleration stack of
     :func:`acceleration_stage` with G = H, and the law τ = H q̈_r + C q̇_r + g [+ f(q̇)] − K_D s + J_eᵀF_e.
 
-    K_D s is ``kd`` · H s when kd > 0, else KD s (KD (n, n)); f(q̇) = fv q̇ + fc sign(q̇).
-    Velocity-stage solver: dkv, dtv, dmv (K,), outputs eps_v, res_v; acceleration stage:
-    dka, dta, dma, eps_a, res_a (K+1,). Other arguments as :func:`acceleration_stage`.
-    Outputs qd_out, qdd_out, tau_out (n,).
+    Args:
+        rows, level, sm, caches, ar: the bundles of the module docstring; dyn = (H, C (n, n), g, v (n,));
+        vel = (v_max (n,), the velocity stack's ``solver`` bundle, the settings (3,) it is solved with:
+        the acceleration stack's); acc: the acceleration stack's (K+1 levels); box = (has_box, lb, ub) the joint box;
+        law = (KD (n, n), kd, ff (n,) J_eᵀF_e, friction (2, n) viscous and Coulomb, has_friction): K_D s
+        is kd · H s when kd > 0, else KD s, f(q̇) = fv q̇ + fc sign(q̇); torque = (tau_hi (n,), has_tau);
+        outs = (qd_out, qdd_out, tau_out (n,), V_out (n, r)).
 
     Returns:
         :data:`OK` when both stacks took the closed form, :data:`VELOCITY_DECLINED` (nothing
         valid) or :data:`ACCELERATION_DECLINED` (q̇_r valid).
     """
-    n = v.shape[0]
-    lo = np.empty(n)
+    arena_reset(ar)
+    A, bv, _, _, w, offs = rows
+    vmax, vsolver, settings = vel
+    qd_out = outs[0]
+    L, has_L = level[2], level[3]
+    n = vmax.shape[0]
+    lo = take(ar, n)
     for i in range(n):
         lo[i] = -vmax[i]
-    st = closed_form_stack((A, bv, w, offs), (L, has_L), (dkv, dtv, dmv),
-                           (True, lo, vmax, np.zeros((0, n)), np.zeros(0), np.zeros(0)), qp, (qd_out, eps_v, res_v),
-                           (cA, cU, cs, cV, meta))
+    vbufs = vsolver[3]
+    st = closed_form_stack((A, bv, w, offs), (L, has_L), vsolver[0],
+                           (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)), settings,
+                           (qd_out, vbufs[0], vbufs[1]), caches[0], ar)
     if st != OK:
         return VELOCITY_DECLINED
-    return _self_motion_law(A, b0, Dh, w, offs, J, Jdot, L, has_L, has_Wdot, V_prev, sm, dka, dta, dma, has_box,
-                            lb, ub, H, C, g, v, KD, kd, ff, fv, fc, has_friction, tau_hi, has_tau, qp,
-                            qd_out, qdd_out, tau_out, eps_a, res_a, V_out, cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
+    return _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, ar)
 
 
 @njit(cache=True, nogil=True)
-def _self_motion_law(
-    A, b0, Dh, w, offs, J, Jdot, L, has_L, has_Wdot, V_prev, sm, dka, dta, dma, has_box, lb, ub, H, C, g, v, KD, kd,
-    ff, fv, fc, has_friction, tau_hi, has_tau, qp, qd_r, qdd_out, tau_out, eps_a, res_a, V_out,
-    cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
-):
-    """:func:`self_motion_step` after the velocity stack (q̇_r given): the acceleration stage with
+def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, ar):
+    """:func:`self_motion_step` after the velocity stack (q̇_r in outs[0]): the acceleration stage with
     G = H and its c, then the law. Returns :data:`OK` or :data:`ACCELERATION_DECLINED`."""
+    H, C, g, v = dyn
+    KD, kd, ff, friction, has_friction = law
+    tau_hi, has_tau = torque
+    qd_r, qdd_out, tau_out, V_out = outs
+    fv, fc = friction[0], friction[1]
     n = v.shape[0]
-    s = v - qd_r
-    damp = kd * mv(H, s) if kd > 0.0 else mv(KD, s)
-    Cq = mv(C, qd_r)
-    fric = np.zeros(n)
+    s = take(ar, n)
+    for i in range(n):
+        s[i] = v[i] - qd_r[i]
+    if kd > 0.0:
+        damp = mv(H, s, ar)
+        for i in range(n):
+            damp[i] = kd * damp[i]
+    else:
+        damp = mv(KD, s, ar)
+    Cq = mv(C, qd_r, ar)
+    fric = zeros(ar, n)
     if has_friction:
         for i in range(n):
             fric[i] = fv[i] * v[i] + fc[i] * np.sign(v[i])
-    c = Cq + g - damp + ff
-    if has_friction:
-        c = c + fric
-    st = acceleration_stage(qd_r, A, b0, Dh, w, offs, J, Jdot, L, has_L, C, has_Wdot, V_prev, sm, dka,
-                            dta, dma, has_box, lb, ub, H, c, tau_hi, has_tau, qp, qdd_out, eps_a, res_a, V_out,
-                            cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
+    c = take(ar, n)
+    for i in range(n):
+        c[i] = Cq[i] + g[i] - damp[i] + ff[i]
+        if has_friction:
+            c[i] = c[i] + fric[i]
+    st = acceleration_stage(qd_r, rows, level, sm, acc, box, (H, c, tau_hi, has_tau), (qdd_out, V_out), caches, ar)
     if st != OK:
         return ACCELERATION_DECLINED
-    tau = mv(H, qdd_out) + Cq + g
-    if has_friction:
-        tau = tau + fric
-    tau_out[:] = tau - damp + ff
+    mv_to(H, qdd_out, tau_out)
+    for i in range(n):
+        t = tau_out[i] + Cq[i] + g[i]
+        if has_friction:
+            t = t + fric[i]
+        tau_out[i] = t - damp[i] + ff[i]
     return OK
 
 
 @njit(cache=True, nogil=True)
-def _self_motion_rows(
-    H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main,
-    mode, dt, lam, zt, zdt, gkind, grad, offs, err_out, ferr_out, gval_out,
-):
+def _self_motion_rows(state, main, target, grads, errs, ar):
     r"""The task rows of :class:`~hybrid_impedance.controllers.AHICSelfMotion` for the library's own tasks
     (docs/theory.md §6.2–§6.3, §11): the main task's rows A = J, velocity targets
     Ż_r − (ż − J q̇) with Ż_r = ż_t − Λ(z − z_t), acceleration targets Z̈_r = z̈_t − Λ(ż − ż_t) and
@@ -282,120 +315,121 @@ def _self_motion_rows(
     dt (2: :func:`hybrid_target_step`; pva_prev, Fd_prev: the desired motion and force at t − dt);
     then the gradient tasks' rows Lᵀ with targets Lᵀ q̇₀ (acceleration target 0).
 
-    Other arguments as :func:`ahic_step`. Returns (ok, H symmetrised, L, A, bv, ba, D_h, w, J, J̇,
-    J_eᵀ f₀); ok is False when H is not positive definite.
+    Args: as :func:`self_motion_task_step` (errs = (err_out, ferr_out, gval_out)).
+    Returns (ok, H symmetrised, L, rows, J, J̇, J_eᵀ f₀); ok is False when H is not positive definite.
     """
+    H, _, _, J6, dJ6, q, v, x, R, f0 = state
+    rows, kind, pack, T_eye, B, K, w_main = main
+    pva, pva_prev, R_d, theta_d, Fd, Fd_prev, mode, dt, lam, zt, zdt = target
+    gkind, grad, offs = grads
+    err_out, ferr_out, gval_out = errs
     n = v.shape[0]
     m = rows.shape[0]
-    E = main[:, m : m + 3]
-    sel = main[:, m + 3]
-    free = main[:, m + 4]
-    Mdiag = main[:, m + 5]
-    H = symmetrize_upper(H)
-    L, ok = cholesky_lower(H)
+    E = pack[:, m : m + 3]
+    sel = pack[:, m + 3]
+    free = pack[:, m + 4]
+    Mdiag = pack[:, m + 5]
+    H = symmetrize_upper(H, ar)
+    L, ok = cholesky_lower(H, ar)
     M = offs[offs.shape[0] - 1]
-    A = np.zeros((M, n))
-    bv = np.zeros(M)
-    ba = np.zeros(M)
-    Dh = np.zeros((M, n))
-    w = np.empty(M)
-    J, Jd, zdot = main_terms(J6, dJ6, v, x, R, (rows, kind, main[:, :m], T_eye), (pva[0], R_d, theta_d), err_out)
-    ff = force_terms(sel, E, Fd, f0, J6, ferr_out)
+    A = zeros2(ar, M, n)
+    bv = zeros(ar, M)
+    ba = zeros(ar, M)
+    Dh = zeros2(ar, M, n)
+    w = take(ar, M)
+    J, Jd, zdot = main_terms(J6, dJ6, v, x, R, (rows, kind, pack[:, :m], T_eye), (pva[0], R_d, theta_d), err_out,
+                             ar)
+    ff = force_terms(sel, E, Fd, f0, J6, ferr_out, ar)
     if not ok:
-        return False, H, L, A, bv, ba, Dh, w, J, Jd, ff
-    zdd = np.empty(m)
+        return False, H, L, (A, bv, ba, Dh, w, offs), J, Jd, ff
+    zdd = take(ar, m)
     if mode == 0:
         for i in range(m):
             zt[i] = -err_out[i]
             zdt[i] = zdot[i]
     if mode == 2:
         hybrid_target_step((B, K, sel, free, Mdiag, E), (pva_prev[1], pva_prev[2], Fd_prev), (pva[1], pva[2], Fd),
-                           f0, dt, zt, zdt, zdd)
+                           f0, dt, zt, zdt, zdd, ar)
     else:
-        hybrid_target((B, K, sel, free, Mdiag, E), pva[1], pva[2], zdt, zt, Fd, f0, zdd)
-    Jv = mv(J, v)
+        hybrid_target((B, K, sel, free, Mdiag, E), pva[1], pva[2], zdt, zt, Fd, f0, zdd, ar)
+    Jv = mv(J, v, ar)
     for i in range(m):
         A[i] = J[i]
         Dh[i] = Jd[i]
         bv[i] = zdt[i] - lam * (-err_out[i] - zt[i]) - (zdot[i] - Jv[i])
         ba[i] = zdd[i] - lam * (zdot[i] - zdt[i])
         w[i] = w_main
-    gradient_rows(L, q, v, gkind, grad, False, m, A, bv, w, gval_out)
-    return True, H, L, A, bv, ba, Dh, w, J, Jd, ff
+    gradient_rows(L, q, v, gkind, grad, False, m, A, bv, w, gval_out, ar)
+    return True, H, L, (A, bv, ba, Dh, w, offs), J, Jd, ff
 
 
 @njit(cache=True, nogil=True)
-def self_motion_task_front(
-    H, J6, dJ6, q, v, x, R,
-    rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main, mode, dt, lam, zt, zdt,
-    gkind, grad, offs, vmax, damp_v, has_L, has_box, bounds, horizon, qp,
-    qd_out, err_out, ferr_out, gval_out, eps_v, res_v, cA, cU, cs, cV, meta,
-):
+def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar):
     r""":func:`self_motion_task_step` up to q̇_r, for a torque model computed between the stages (as
-    :class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s): the task rows and the velocity stack.
+    :class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s): the task rows and the velocity stack; the
+    arguments as there (outs = (qd_out, err_out, ferr_out, gval_out)). Rewinds the arena: the
+    acceleration stage that follows (:func:`acceleration_stage`) continues on it.
 
-    Returns (status, H symmetrised, L, A, ba, D_h, w, J, J̇, J_eᵀ f₀, lb, ub): the acceleration stage's inputs
-    (:func:`acceleration_stage`, with the joint box lb ≤ q̈ ≤ ub); status :data:`OK`, :data:`VELOCITY_DECLINED` or
-    :data:`NOT_POSITIVE_DEFINITE`.
+    Returns (status, H symmetrised, L, rows, J, J̇, J_eᵀ f₀, lb, ub): the acceleration stage's inputs
+    (with the joint box lb ≤ q̈ ≤ ub; all views of the arena); status :data:`OK`,
+    :data:`VELOCITY_DECLINED` or :data:`NOT_POSITIVE_DEFINITE`.
     """
-    ok, H, L, A, bv, ba, Dh, w, J, Jd, ff = _self_motion_rows(
-        H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0,
-        w_main, mode, dt, lam, zt, zdt, gkind, grad, offs, err_out, ferr_out, gval_out)
+    arena_reset(ar)
+    q, v = state[5], state[6]
+    qd_out = outs[0]
+    vmax, vsolver, settings = vel
+    has_box, bounds, horizon, _, _ = limits
+    ok, H, L, rows, J, Jd, ff = _self_motion_rows(state, main, target, grads, (outs[1], outs[2], outs[3]), ar)
     n = v.shape[0]
-    lb = np.empty(n)
-    ub = np.empty(n)
+    lb = take(ar, n)
+    ub = take(ar, n)
     if not ok:
-        return NOT_POSITIVE_DEFINITE, H, L, A, ba, Dh, w, J, Jd, ff, lb, ub
+        return NOT_POSITIVE_DEFINITE, H, L, rows, J, Jd, ff, lb, ub
     if has_box:
         joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
-    dkv = damping_kinds(damp_v)
-    lo = np.empty(n)
+    lo = take(ar, n)
     for i in range(n):
         lo[i] = -vmax[i]
-    st = closed_form_stack((A, bv, w, offs), (L, has_L), (dkv, damp_v[1], damp_v[2]),
-                           (True, lo, vmax, np.zeros((0, n)), np.zeros(0), np.zeros(0)), qp, (qd_out, eps_v, res_v),
-                           (cA, cU, cs, cV, meta))
-    return (OK if st == OK else VELOCITY_DECLINED), H, L, A, ba, Dh, w, J, Jd, ff, lb, ub
+    A, bv, _, _, w, offs = rows
+    vbufs = vsolver[3]
+    st = closed_form_stack((A, bv, w, offs), (L, has_L), vsolver[0],
+                           (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)), settings,
+                           (qd_out, vbufs[0], vbufs[1]), caches[0], ar)
+    return (OK if st == OK else VELOCITY_DECLINED), H, L, rows, J, Jd, ff, lb, ub
 
 
 @njit(cache=True, nogil=True)
-def self_motion_task_step(
-    H, C, g, J6, dJ6, q, v, x, R,
-    rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main, mode, dt, lam, zt, zdt,
-    gkind, grad, offs,
-    vmax, damp_v, has_L, V_prev, sm, damp_a, has_box, bounds, horizon, KD, kd, friction, has_friction,
-    tau_hi, has_tau, qp,
-    qd_out, qdd_out, tau_out, err_out, ferr_out, gval_out, eps_v, res_v, eps_a, res_a, V_out,
-    cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta,
-):
+def self_motion_task_step(state, main, target, grads, vel, acc, limits, law, sm, outs, caches, ar):
     r"""One :class:`~hybrid_impedance.controllers.AHICSelfMotion` step for the library's own tasks
-    (docs/theory.md §6, §11): the rows of :func:`_self_motion_rows`, then :func:`self_motion_step`.
+    (docs/theory.md §6, §11): the rows of :func:`_self_motion_rows`, then :func:`self_motion_step`'s stacks and law.
 
     Args:
-        H (n, n) (its upper triangle is read), C (n, n) the Christoffel Coriolis matrix, g (n,);
-            J6, dJ6, q, v, x, R as :func:`ahic_step`.
-        Main task and gradient tasks: as :func:`ahic_step`, with the integrated target (zt, zdt)
-            (m,) in place, ``mode``, dt [s], pva_prev, Fd_prev as :func:`_self_motion_rows`, and
-            ``lam`` the reference gain Λ [1/s].
-        vmax (n,): the velocity stack's box; damp_v (3, K), damp_a (3, K+1): the damping (kind,
-            threshold, maximum) of the velocity and acceleration stacks' levels; has_box, bounds,
-            horizon: the joint box as :func:`ahic_step`; friction (2, n): viscous and Coulomb
-            coefficients (``has_friction``). Others as :func:`self_motion_step`.
-        Outputs: qd_out, qdd_out, tau_out (n,); err_out, ferr_out (m,), gval_out (P,) as
-            :func:`ahic_step`; eps_v, res_v (K,), eps_a, res_a (K+1,); V_out (n, r).
+        state: (H, C, g, J6, dJ6, q, v, x, R, f0): H (n, n) (its upper triangle is read), C (n, n) the
+            Christoffel Coriolis matrix, g (n,); the rest as ``_ahic_kernel.ahic_step``.
+        main: the main task's :meth:`~hybrid_impedance.tasks.HybridTask.kernel_params`.
+        target: (pva, pva_prev, R_d, theta_d, Fd, Fd_prev, mode, dt, lam, zt, zdt): the desired motion
+            (3, 3) and force at t and t − dt, the orientation target, ``mode`` (0 start, 1 hold, 2
+            advance), dt [s], the reference gain Λ [1/s] and the integrated target (zt, zdt) (m,), in place.
+        grads: (gkind, grad, offs) as ``ahic_step``.
+        vel, acc: the velocity stack (v_max, solver, settings) and the acceleration stack's solver bundle.
+        limits: :meth:`~hybrid_impedance.tasks.TaskStack.kernel_limits` (has_box, bounds, horizon, has_tau, τ_hi).
+        law: (KD, kd, friction, has_friction) as :func:`self_motion_step` (without ff).
+        sm: (has_L, V_prev, params) the metric and the self-motion level.
+        outs: (qd_out, qdd_out, tau_out (n,), err_out, ferr_out (m,), gval_out (P,), V_out (n, r)).
+        caches, ar: as the module docstring.
 
     Returns:
         :data:`OK`, :data:`VELOCITY_DECLINED` or :data:`ACCELERATION_DECLINED` (as :func:`self_motion_step`) or
         :data:`NOT_POSITIVE_DEFINITE`.
     """
-    st, H, L, A, ba, Dh, w, J, Jd, ff, lb, ub = self_motion_task_front(
-        H, J6, dJ6, q, v, x, R, rows, kind, main, T_eye, pva, pva_prev, R_d, theta_d, B, K, Fd, Fd_prev, f0, w_main,
-        mode, dt, lam, zt, zdt, gkind, grad, offs, vmax, damp_v, has_L, has_box, bounds, horizon, qp,
-        qd_out, err_out, ferr_out, gval_out, eps_v, res_v, cA, cU, cs, cV, meta)
+    has_L, V_prev, params = sm
+    qd_out, qdd_out, tau_out, err_out, ferr_out, gval_out, V_out = outs
+    st, H, L, rows, J, Jd, ff, lb, ub = self_motion_task_front(
+        state, main, target, grads, vel, limits, has_L, (qd_out, err_out, ferr_out, gval_out), caches, ar)
     if st != OK:
         return st
-    dka = damping_kinds(damp_a)
-    return _self_motion_law(A, ba, Dh, w, offs, J, Jd, L, has_L, has_L, V_prev, sm, dka, damp_a[1], damp_a[2],
-                            has_box, lb, ub, H, C, g, v, KD, kd, ff, friction[0], friction[1],
-                            has_friction, tau_hi, has_tau, qp, qd_out, qdd_out, tau_out, eps_a, res_a, V_out,
-                            cA, cU, cs, cV, meta, jA, jU, js, jV, jmeta)
+    KD, kd, friction, has_friction = law
+    C, g, v = state[1], state[2], state[6]
+    return _self_motion_law(rows, (H, C, g, v), (J, Jd, L, has_L, C, has_L), (V_prev, params), acc,
+                            (limits[0], lb, ub), (KD, kd, ff, friction, has_friction), (limits[4], limits[3]),
+                            (qd_out, qdd_out, tau_out, V_out), caches, ar)

@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from .._validation import as_gain, positive
-from ..linalg import symmetrize_upper
+from ..linalg import fit_arena, symmetrize_upper
 from ..model import RobotModel, RobotState
 from . import _adaptive_kernel
 from .self_motion import AHICSelfMotion, References
@@ -194,9 +194,8 @@ class AdaptiveAHIC(AHICSelfMotion):
         nb = self.a0.size
         if gd is not None and Y.flags.c_contiguous:
             new = np.empty(self._a0_full.size)
-            if not _adaptive_kernel.adapt_estimates(self.estimates, Y, s, gd, float(self.sigma), self._a0_full,
-                                                    float(dt), float(self.dead_zone), nb // 10, _EPS_CONSISTENT, new,
-                                                    self._ok_buf):
+            law = (gd, float(self.sigma), self._a0_full, float(dt), float(self.dead_zone), _EPS_CONSISTENT)
+            if not _adaptive_kernel.adapt_estimates(self.estimates, Y, s, law, nb // 10, new, self._ok_buf):
                 return  # never let one bad step poison the estimates
             _adaptive_kernel.project_bodies(new[:nb], self._ok_buf, _EPS_CONSISTENT)
             self.estimates = new
@@ -236,9 +235,8 @@ class AdaptiveAHIC(AHICSelfMotion):
         G = H(â) by CRBA, c from S = Y_SL(q̇_r, 0) (two regressors, kept for :meth:`_fused_law`), τ."""
         if st is not None:
             return super()._fused_stage(st, q, v, C, qd_r, front, stage)
-        acs = self._acc_solver
-        _, H, L, A, ba, Dh, w, J, Jd, ff, lb, ub = front
-        offs, has_L, prev, has_box, tau_hi, has_tau, qp, qdd_r, V = stage
+        _, H, L, rows, J, Jd, ff, lb, ub = front
+        has_L, prev, has_box, tau_hi, has_tau, qdd_r, V = stage
         model, data = self._hat()
         H_hat = pin.crba(model, data, q)
         reg = pin.computeJointTorqueRegressor
@@ -248,9 +246,9 @@ class AdaptiveAHIC(AHICSelfMotion):
         K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
         S, tau = self._S_buf, np.empty(self.robot.nv)
         status = _adaptive_kernel.adaptive_stage(
-            qd_r, A, ba, Dh, w, offs, J, Jd, L, has_L, C, prev, self._sm_params, acs._damping_pack, has_box, lb, ub,
-            H_hat, Y4, Y0, self.estimates, v, H, K_D, kd, ff, self.estimate_friction, tau_hi, has_tau, qp,
-            S, qdd_r, tau, acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
+            qd_r, rows, (J, Jd, L, has_L, C, has_L), (prev, self._sm_params), self._acc_solver.kernel_params(),
+            (has_box, lb, ub), (H_hat, Y4, Y0, self.estimates, self.estimate_friction), (v, H, K_D, kd, ff),
+            (tau_hi, has_tau), (S, qdd_r, tau, V), self._caches, self._arena)
         return status, tau
 
     def _fused_law(self, st, q, v, qd_r, qdd_r, sol, s, tau):
@@ -264,9 +262,11 @@ class AdaptiveAHIC(AHICSelfMotion):
         Yq = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, q, self._zero, qdd_r)
         new = np.empty(self._a0_full.size)
         law = (self._gamma_diag, float(self.sigma), self._a0_full, float(dt), float(self.dead_zone), _EPS_CONSISTENT)
-        if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, law, self.estimate_friction, new,
-                                            self._ok_buf):
+        if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, law, self.estimate_friction,
+                                            (new, self._ok_buf), self._arena):
             self.estimates = new  # (never let one bad step poison the estimates)
+        if self._arena[1] > self._arena.shape[0]:
+            self._arena = fit_arena(self._arena)
         return tau
 
     def _extend_extras(self, extras: dict) -> None:

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from .._validation import all_finite, positive
+from ..linalg import fit_arena, new_arena
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
 from ..qp import PriorityQP, StackSolution
@@ -35,7 +36,6 @@ from ..tasks import (
 )
 from ..tasks.kernels import KIND_CODES
 from ..tasks.stack import DEFAULT_LIMITS, Limits, TaskStack
-from ..trajectories import Trajectory
 from . import _ahic_kernel
 from .base import ControllerBase, ControlStep, DiagnosticsLayout, Safety
 
@@ -160,6 +160,7 @@ class AHIC(ControllerBase):
         self._fd_cache: tuple | None = None
         self._plan_cache: tuple | None = None
         self._use_compiled = True  # False: the reference path only (tests compare the two)
+        self._arena = new_arena()  # the compiled step's intermediate arrays (grown to fit by its first step)
         self._extras_template: tuple | None = None
 
     def reset(self) -> None:
@@ -199,9 +200,9 @@ class AHIC(ControllerBase):
         L = cholesky_lower(st.H)
         self._forces = forces
         ctx = trusted_context(t, st, forces)
-        rows = self.stack._rows_fast(ctx, L)
+        rows = self.stack.rows_trusted(ctx, L)
         ff = self._feedforward(rows)
-        sol = self.stack._solve_fast(st, L, rows, ff)
+        sol = self.stack.solve_trusted(st, L, rows, ff)
         tau = st.H @ sol.x + st.nle + ff
         self._last = self._diagnostics(t, st, rows, sol, tau, time.perf_counter() - t0)
         return tau
@@ -243,7 +244,7 @@ class AHIC(ControllerBase):
             offs.append(offs[-1] + rows)
         P = len(gradient)
         keys = tuple((f"task:{t.name}", f"active:{t.name}") for t, _ in gradient)
-        layout, out, slots = _stack_layout(m, n, keys, stack.solver._names)
+        layout, out, slots = _stack_layout(m, n, keys, stack.solver.names)
         return _CompiledPlan(
             gradient=tuple(gradient), offs=np.array(offs, dtype=np.int64),
             rows=np.array(main.task_rows, dtype=np.int64), kind=KIND_CODES[main.kind], keys=keys,
@@ -259,34 +260,28 @@ class AHIC(ControllerBase):
         (:func:`~hybrid_impedance.model.state.tip_terms`)."""
         main, stack = self.main, self.stack
         solver = stack.solver
-        if not (solver.closed_form and solver._use_kernel):
+        if not solver.compiled:
             return None
         terms = self._compiled_terms(q, v, plan, dynamics=False)
         if terms is None:
             return None
         st, (x, R, J6, dJ6, H, nle) = terms
-        traj = main._traj
-        pva = traj._pva(t) if isinstance(traj, Trajectory) else np.array(traj(t), dtype=float)  # rows p, ṗ, p̈
         grad = self._gradient_inputs(plan, st)
-        box, horizon, hi = stack._limit_inputs(q, v)
-        no = solver._no_box
-        tau, values = np.empty(self.robot.nv), plan.layout.new_values()
-        R_d = main._R_d if main._R_d is not None else _EYE3
-        theta_d = main._theta_d if main._theta_d is not None else 0.0
+        R_d, theta_d = main.orientation_target()
         f0 = forces[0] if forces.size else _NO_FORCE
+        tau, values, ar = np.empty(self.robot.nv), plan.layout.new_values(), self._arena
         k0 = time.perf_counter()
         status = _ahic_kernel.ahic_step(
-            H, nle, J6, dJ6, q, v, x, R,
-            plan.rows, plan.kind, main._pack, main._T_eye, pva, R_d, float(theta_d), main.B, main.K,
-            main.desired_force(t), f0, float(main.weight), plan.gkind, grad, plan.offs,
-            stack.metric == "H", solver._damping_pack, box is not None, stack._bounds_pack, horizon,
-            hi is not None, no if hi is None else hi, solver._qp_params(),
-            tau, values, plan.out, *solver._svd_cache)
+            (H, nle, J6, dJ6, q, v, x, R, f0), (main.desired_pva(t), R_d, theta_d, main.desired_force(t), grad),
+            (main.kernel_params(), plan.gkind), (plan.offs, stack.metric == "H", stack.kernel_limits(q, v),
+                                                 solver.kernel_params()), (tau, values, plan.out, ar))
+        k1 = time.perf_counter()
+        if ar[1] > ar.shape[0]:
+            self._arena = fit_arena(ar)
         if status != OK:
             return None
-        k1 = time.perf_counter()
         s_time, s_share = plan.slots
-        values[s_share] = (k1 - k0) / len(solver._names)
+        values[s_share] = (k1 - k0) / len(solver.names)
         values[s_time] = k1 - t0
         g0 = plan.out[2]
         for i, (task, kind) in enumerate(plan.gradient):
@@ -303,17 +298,13 @@ class AHIC(ControllerBase):
         then declines). Unless ``state``, without gradient tasks that read a :class:`RobotState` and
         once the main task has its targets, no state is built (:func:`~hybrid_impedance.model.state.tip_terms`)."""
         main = self.main
-        if main.S is not main._S_src or main.M is not main._M_src:
-            main._derive()
-        if main._pack is None:  # M not diagonal
+        if main.kernel_params() is None:  # M not diagonal
             return None
-        targets_set = main._traj is not None and (main._R_d is not None or main.kind != "pose") and (
-            main._theta_d is not None or main.kind != "xytheta")
-        if not state and plan.stateless and targets_set:
+        if not state and plan.stateless and main.targets_ready:
             fn = tip_dynamics if dynamics else tip_terms
             return None, fn(self.robot, self.workspace, q, v)
         st = self._state(q, v)
-        main._init(st)
+        main.start(st)
         tip = (st.tip_position, st.tip_rotation, st.tip_jacobian, st.tip_jacobian_dot, st.H)
         return st, (*tip, st.C, st.g) if dynamics else (*tip, st.nle)
 
@@ -336,7 +327,7 @@ class AHIC(ControllerBase):
 
     def _compiled_extras(self, sol: StackSolution, qdd: np.ndarray, share: float, elapsed: float) -> dict:
         """The extras of :meth:`_step_record` for a closed-form solution, from a template."""
-        keys = self._level_keys_for(len(sol.__dict__["_cascade"][1]))
+        keys = self._level_keys_for(len(sol.closed_form[1]))
         template = self._extras_template
         if template is None or template[0] is not keys:
             ex = {"qp_feasible": 1.0, "qp_best_effort": 0.0, "solve_time": 0.0, "qdd": None, "solution": None}
@@ -345,7 +336,7 @@ class AHIC(ControllerBase):
             template = self._extras_template = (keys, ex)
         extras = template[1].copy()
         extras["solve_time"], extras["qdd"], extras["solution"] = elapsed, qdd.copy(), sol
-        for (k_res, k_time, _, _), r in zip(keys, sol.__dict__["_cascade"][1], strict=True):
+        for (k_res, k_time, _, _), r in zip(keys, sol.closed_form[1], strict=True):
             extras[k_res] = r
             extras[k_time] = share
         return extras
@@ -365,7 +356,7 @@ class AHIC(ControllerBase):
             "qp_feasible": float(sol.feasible), "qp_best_effort": float(sol.best_effort), "solve_time": elapsed,
             "qdd": sol.x.copy(), "solution": sol,
         }
-        cascade = sol.__dict__.get("_cascade")  # a closed-form solution: its levels without building them
+        cascade = sol.closed_form  # a closed-form solution: its levels without building them
         keys = self._level_keys_for(len(cascade[0]) if cascade is not None else len(sol.levels))
         if cascade is not None:
             share = cascade[3]
@@ -390,18 +381,18 @@ class AHIC(ControllerBase):
         f = main.force_desired
         constant = not fd_rows and not callable(f)
         cache = self._fd_cache
-        if (constant and cache is not None and cache[0] == k and cache[1] is main._E and cache[2] is main._sel
-                and cache[3] is f):
-            return cache[4]
+        axes = main.force_axes  # (a new array whenever S or M is replaced)
+        if constant and cache is not None and cache[0] == k and cache[1] is axes and cache[2] is f:
+            return cache[3]
         fd = np.full((max(k, 1), 3), np.nan)
-        if main._any_force:
+        if axes.any():
             fd[0] = main.desired_force_world(t)
         for idx, task in fd_rows:
             if idx < fd.shape[0]:
                 fd[idx] = -task.f_d * task.surface.normal
         if constant:
             fd.flags.writeable = False
-            self._fd_cache = (k, main._E, main._sel, f, fd)
+            self._fd_cache = (k, axes, f, fd)
         return fd
 
     def _diagnostics(self, t: float, st: RobotState, rows, sol: StackSolution, tau: np.ndarray,
@@ -427,9 +418,7 @@ class AHIC(ControllerBase):
                     fd_rows.append((idx, task))
         if err is None:  # pragma: no cover - the main task is always in the stack
             err = main.error(st, t)
-        if main.S is not main._S_src or main.M is not main._M_src:
-            main._derive()
         force_err = main.desired_force(t) - main.measured_force(forces)
-        force_err[main._motion_axes] = np.nan  # np.where(S == 0, F_d − F_e, nan)
+        force_err[main.motion_axes] = np.nan  # np.where(S == 0, F_d − F_e, nan)
         errors = {"main": err, "main_force": force_err, **errors}
         return self._step_record(t, errors, sol, tau, elapsed, self._force_desired_rows(t, forces.shape[0], fd_rows))

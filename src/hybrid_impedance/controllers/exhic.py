@@ -28,7 +28,7 @@ from .. import status as status_codes
 from .._validation import as_gain, as_vector, positive
 from ..errors import InvalidParameter
 from ..geometry import Plane, Sphere, Surface
-from ..linalg import symmetrize_upper
+from ..linalg import fit_arena, new_arena, symmetrize_upper
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
@@ -255,6 +255,7 @@ class ExHIC(ControllerBase):
         self._kind = KIND_CODES[kind]
         self._metric_H = metric == "H"
         self._layouts = (out_layout(n, m, 0), out_layout(n, m, 1))  # where exhic_step puts what, per k
+        self._arena = new_arena()  # the compiled step's intermediate arrays (grown to fit by its first step)
         has_M = tuple(self._M[b] is not None for b in "PFN")
         self._idx = pack_constants(self.task.rows, self._pos_index, self._pos_src, self._manip_index, self._kind,
                                    self._metric_H, has_M)
@@ -395,9 +396,9 @@ class ExHIC(ControllerBase):
             self._N.reset()
             self._mode_k = k
         V_basis, N_basis = self._V, self._N
-        if V_basis._V is None:
+        if V_basis.basis is None:
             V_basis.compute(tip_J[self._rows])
-        if N_basis._V is None:
+        if N_basis.basis is None:
             E0 = self._zeros_0m if k == 0 else self._task_vector(n_hat)[None, :]
             N_basis.compute(E0)
             self._E_prev = self._zeros_0m[:, :0]  # align the new basis once
@@ -413,16 +414,24 @@ class ExHIC(ControllerBase):
         f = self.force
         f_d = float(f(t)) if callable(f) else float(f)
         lay = self._layouts[k]
-        out = np.empty(lay.size)
-        status, V, N, E_F = exhic_step(
-            H, C, g, v, tip_J, tip_dJ, F, V_basis._V, N_basis._V, self._E_prev,
-            k, self._sphere, n_hat, n_dot, x, R, _f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr,
-            grad, has_grad, f_d, self._surface_now(t) if self._sphere else self._surf, self._idx, self._par,
-            self._GP, self._GN, out)
+        out, ar = np.empty(lay.size), self._arena
+        status = exhic_step(
+            (H, C, g, v, tip_J, tip_dJ, x, R, F), (V_basis.basis, N_basis.basis, self._E_prev),
+            (k, self._sphere, n_hat, n_dot, self._surface_now(t) if self._sphere else self._surf, f_d),
+            (_f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr, grad, has_grad),
+            (self._idx, self._par, self._GP, self._GN), (out, ar))
+        if ar[1] > ar.shape[0]:
+            self._arena = fit_arena(ar)
         lam = float(out[lay.damping])
         if status:
             raise _kernel_error(status, lam)
-        V_basis._V, N_basis._V = V, N  # the transported bases (NullSpaceBasis state)
+        n, r = self.robot.nv, self._r
+        m = n - r
+        V = out[lay.V].reshape(n, r)
+        N = out[lay.N].reshape(m, m - k)
+        E_F = out[lay.E_F].reshape(k, m)
+        V_basis.advance(V)  # the transported bases (NullSpaceBasis state)
+        N_basis.advance(N)
         self._E_prev = E_F
         self._inputs = (tip_J, H, V, E_F, N, lam)
 

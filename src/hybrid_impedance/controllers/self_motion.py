@@ -26,6 +26,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from .._validation import as_gain, positive
+from ..linalg import ARENA_HEAD, fit_arena, new_arena
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution
 from ..qp import kernels as qp_kernels
@@ -42,9 +43,8 @@ from ..subspaces import (
 )
 from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics, trusted_context, trusted_kinematics
 from ..tasks.stack import DEFAULT_LIMITS, Limits
-from ..trajectories import Trajectory
 from . import _self_motion_kernel
-from .ahic import _EYE3, _NO_FORCE, AHIC, cholesky_lower
+from .ahic import _NO_FORCE, AHIC, cholesky_lower
 from .base import ControlStep
 
 __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
@@ -163,9 +163,11 @@ class AHICSelfMotion(AHIC):
         self._acc_solver = PriorityQP(robot.nv, acc_specs, on_infeasible=on_infeasible)  # type: ignore[arg-type]
         self._null = NullSpaceBasis("J_e")
         # one SVD cache for both stacks and the self-motion level: they whiten the same main-task rows
-        self._svd_cache = self._vel_solver._svd_cache
-        self._acc_solver._svd_cache = self._svd_cache
+        self._acc_solver.share_svd_cache(self._vel_solver)
+        self._svd_cache = self._vel_solver.kernel_params()[2]
         self._svd_cache_J = svd_cache(robot.nv)  # the self-motion level's SVD of J (warm from the last step's)
+        self._caches = (self._svd_cache, self._svd_cache_J)
+        self._arena = new_arena()  # the compiled stages' intermediate arrays (grown to fit between steps)
         self._levels = levels
         # the compiled stages: the whole step ("step") unless a subclass changes the torque model, the
         # law or the damping; both stacks around its Python torque model ("stages") if only that changes
@@ -209,7 +211,7 @@ class AHICSelfMotion(AHIC):
             self._targets[task.name] = tgt
         elif dt > 0 and type(task) is HybridTask:
             z, zdot = tgt.z.copy(), tgt.zdot.copy()  # new arrays, as the step-by-step update makes
-            zdd = task._advance_target(z, zdot, t, dt, self._forces)
+            zdd = task.advance_target(z, zdot, t, dt, self._forces)
             if zdd is not None:
                 tgt.z, tgt.zdot = z, zdot
                 return tgt, zdd
@@ -234,7 +236,7 @@ class AHICSelfMotion(AHIC):
     def _coordinate_rate(self, task: Task, zdot: np.ndarray, t: float) -> np.ndarray:
         """ż of the coordinate z (for the main task z = X − X_d, so ż = Ẋ − Ẋ_d)."""
         if isinstance(task, HybridTask):
-            return zdot - task._E @ task._traj(t)[1]  # Ẋ_d = desired(t)[1]
+            return zdot - task.embedding @ task.desired_pva(t)[1]  # Ẋ_d = desired(t)[1]
         return zdot
 
     def _references(self, ctx: TaskContext, rows, L: np.ndarray | None = None) -> References:
@@ -307,11 +309,7 @@ class AHICSelfMotion(AHIC):
     def _main_rows(self, st: RobotState, task: HybridTask | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(J, J̇) (m, n) of a hybrid task's rows (the main task's by default): T J_tip[rows], T J̇_tip[rows]."""
         main = self.main if task is None else task
-        J = st.tip_jacobian if main._all_rows else st.tip_jacobian[main._row_list]
-        Jdot = st.tip_jacobian_dot if main._all_rows else st.tip_jacobian_dot[main._row_list]
-        if not main._T_eye:
-            J, Jdot = main._T @ J, main._T @ Jdot
-        return J, Jdot
+        return main.rows_of(st.tip_jacobian, st.tip_jacobian_dot)
 
     def _references_compiled(self, st, L, A, bv, ba, Dh, w, offs, J, Jdot) -> References | None:
         """Both stacks by the compiled stages; ``None`` when they do not apply or decline (the
@@ -320,55 +318,52 @@ class AHICSelfMotion(AHIC):
         n, me = self.robot.nv, J.shape[0]
         prev = self._V_sm if n > me else self._no_basis
         declined, self._declined = self._declined, False
-        if (declined or self._compiled is None
-                or not (vs.closed_form and vs._use_kernel and acs.closed_form and acs._use_kernel)
+        if (declined or self._compiled is None or not (vs.compiled and acs.compiled)
                 or prev is None or prev.shape != (n, n - me)):
             return None
         t0 = time.perf_counter()
         H_metric = self.stack.metric == "H"
         Lm = L if H_metric else _NO_MATRIX
-        lb, ub, hi = self.stack._limit_args(st.q, st.v)
+        lb, ub, hi = self.stack.limit_args(st.q, st.v)
         has_box, has_tau = lb is not None, hi is not None
         if not has_box:
             lb = ub = self._no_vec
         if not has_tau:
             hi = self._no_vec
         qd_r, qdd_r, V = np.empty(n), np.empty(n), np.empty((n, n - me))
-        cache = self._svd_cache
-        qp = acs._qp_params()
+        vparams, aparams, ar = vs.kernel_params(), acs.kernel_params(), self._arena
+        rows, level = (A, bv, ba, Dh, w, offs), (J, Jdot, Lm, H_metric, st.C, H_metric)
+        sm, box, torque = (prev, self._sm_params), (has_box, lb, ub), (hi, has_tau)
         if self._compiled == "step":
             tau = np.empty(n)
             K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
-            fv, fc = self.friction if self.friction is not None else (self._no_vec, self._no_vec)
+            fr = self._friction_pack
+            if self.friction is not None:
+                fr[0], fr[1] = self.friction
             status = _self_motion_kernel.self_motion_step(
-                A, bv, ba, Dh, w, offs, self._vmax(), vs._dkind, vs._dthr, vs._dmax, J, Jdot, Lm, H_metric,
-                H_metric, prev, self._sm_params, acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub,
-                st.H, st.C, st.g, st.v, K_D, kd, self._ff, fv, fc, self.friction is not None, hi, has_tau, qp,
-                qd_r, qdd_r, tau, vs._eps_buf, vs._res_buf, acs._eps_buf, acs._res_buf, V, *cache, *self._svd_cache_J)
-            if status != OK:
-                return None
-            share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
+                rows, (st.H, st.C, st.g, st.v), level, sm, (self._vmax(), vparams, aparams[1]), aparams, box,
+                (K_D, kd, self._ff, fr, self.friction is not None), torque, (qd_r, qdd_r, tau, V), self._caches, ar)
         else:  # an overridden torque model (AdaptiveAHIC): G, c from Python between the stages
             vmax = self._vmax()
+            ar[0] = ARENA_HEAD  # rewind: the stages below continue on it
             status = qp_kernels.closed_form_stack(
-                (A, bv, w, offs), (Lm, H_metric), (vs._dkind, vs._dthr, vs._dmax),
-                (True, self._vbox[1], vmax, self._no_rows, self._no_vec, self._no_vec), qp,
-                (qd_r, vs._eps_buf, vs._res_buf), cache)
-            if status != OK:
-                return None
-            G, c = self._torque_affine(st, qd_r)
-            status = _self_motion_kernel.acceleration_stage(
-                qd_r, A, ba, Dh, w, offs, J, Jdot, Lm, H_metric, st.C, H_metric, prev, self._sm_params,
-                acs._dkind, acs._dthr, acs._dmax, has_box, lb, ub, G, c, hi, has_tau, qp, qdd_r, acs._eps_buf,
-                acs._res_buf, V, *cache, *self._svd_cache_J)
-            if status != OK:
-                return None
+                (A, bv, w, offs), (Lm, H_metric), vparams[0],
+                (True, self._vbox[1], vmax, self._no_rows, self._no_vec, self._no_vec), aparams[1],
+                (qd_r, *vparams[3][:2]), self._svd_cache, ar)
+            if status == OK:
+                G, c = self._torque_affine(st, qd_r)
+                status = _self_motion_kernel.acceleration_stage(
+                    qd_r, rows, level, sm, aparams, box, (G, c, hi, has_tau), (qdd_r, V), self._caches, ar)
             tau = None
-            share = (time.perf_counter() - t0) / len(acs._names)  # the call split over the reported levels
+        if ar[1] > ar.shape[0]:
+            self._arena = fit_arena(ar)
+        if status != OK:
+            return None
+        share = (time.perf_counter() - t0) / len(acs.names)  # the call split over the reported levels
         if n > me:
             self._V_sm = V
         qd_r.flags.writeable = False  # as the solution objects' x
-        asol = acs._closed_form_solution(qdd_r, share)
+        asol = acs.closed_form_result(qdd_r, share)
         # the velocity stack took the closed form: nothing of it is reported (velocity=None, velocity_qp 0)
         return References(qd_r=qd_r, qdd_r=qdd_r, velocity=None, acceleration=asol, tau=tau)
 
@@ -397,7 +392,7 @@ class AHICSelfMotion(AHIC):
             w = np.concatenate([w, np.ones(J_N.shape[0])])
         offs = np.append(offs, A.shape[0]).astype(np.int64)
         H_t, c = self._torque_affine(st, qd_r)
-        asol = self.stack._solve_stacked(st, L, A, b, w, offs, H_t, c, solver=self._acc_solver)
+        asol = self.stack.solve_stacked(st, L, A, b, w, offs, H_t, c, solver=self._acc_solver)
         return References(qd_r=qd_r, qdd_r=asol.x, velocity=vsol, acceleration=asol)
 
     def _self_motion_rows(self, st: RobotState, qd_r: np.ndarray, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -412,9 +407,9 @@ class AHICSelfMotion(AHIC):
         r = n - m
         V, J_N, h_N = np.empty((n, r)), np.empty((r, n)), np.empty(r)
         H_metric = self.stack.metric == "H"
-        ok = _self_motion_kernel.self_motion_level(J, Jdot, L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric,
-                                        qd_r, prev, _SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY, V, J_N, h_N,
-                                        *self._svd_cache, *self._svd_cache_J)
+        ok = _self_motion_kernel.self_motion_level(
+            J, Jdot, (L, H_metric, st.H_dot if H_metric else _NO_MATRIX, H_metric), qd_r, prev, self._sm_params,
+            (V, J_N, h_N), self._caches, None)
         if not ok:  # pragma: no cover - a non-converged Jacobi sweep
             lev = self._self_motion_level(st, qd_r)
             return lev[0], lev[1]
@@ -425,11 +420,11 @@ class AHICSelfMotion(AHIC):
         r"""Lowest level :math:`J_N \ddot q = -\dot J_N \dot q_r` of the main task (docs/theory.md §6.6)."""
         main = self.main
         rows_ = list(main.task_rows)
-        J = main._T @ st.tip_jacobian[rows_]
+        J = main.transform @ st.tip_jacobian[rows_]
         n, m = self.robot.nv, J.shape[0]
         if n == m:
             return (np.zeros((0, n)), np.zeros(0), np.ones(0))
-        Jdot = main._T @ st.tip_jacobian_dot[rows_]
+        Jdot = main.transform @ st.tip_jacobian_dot[rows_]
         Hm = Metric.from_cholesky(st.H_cho)
         W = Hm if self.stack.metric == "H" else Metric.identity(n)
         # the null-space basis, transported from the previous step's (canonical after a reset)
@@ -469,7 +464,7 @@ class AHICSelfMotion(AHIC):
         L = cholesky_lower(st.H)
         self._forces = forces
         ctx = trusted_context(t, st, forces)
-        rows = self.stack._rows_fast(ctx, L, targets=False)  # the references set their own targets
+        rows = self.stack.rows_trusted(ctx, L, targets=False)  # the references set their own targets
         self._ff = self._feedforward(rows)
         ref = self.reference(t, st) if self.reference is not None else self._references(ctx, rows, L)
         s = st.v - ref.qd_r
@@ -487,60 +482,54 @@ class AHICSelfMotion(AHIC):
         main, stack = self.main, self.stack
         n, m = self.robot.nv, main.m
         prev = self._V_sm if n > m else self._no_basis
-        if (prev is None or prev.shape != (n, n - m)
-                or not (vs.closed_form and vs._use_kernel and acs.closed_form and acs._use_kernel)):
+        if prev is None or prev.shape != (n, n - m) or not (vs.compiled and acs.compiled):
             return None
         terms = self._compiled_terms(q, v, plan, dynamics=True, state=self._fused_needs_state())
         if terms is None:
             return None
         st, (x, R, J6, dJ6, H, C, g) = terms
-        traj = main._traj
         tgt = self._targets.get(main.name)
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         if tgt is None:
             mode, zt, zdt = 0, np.empty(m), np.empty(m)
         else:  # new arrays, as the reference path's update makes
             mode, zt, zdt = (2 if dt > 0 else 1), tgt.z.copy(), tgt.zdot.copy()
-        if isinstance(traj, Trajectory):
-            pva = traj._pva(t)
-            pva_prev = traj._pva(t - dt) if mode == 2 else pva
-        else:
-            pva = np.array(traj(t), dtype=float)
-            pva_prev = np.array(traj(t - dt), dtype=float) if mode == 2 else pva
+        pva = main.desired_pva(t)
+        pva_prev = main.desired_pva(t - dt) if mode == 2 else pva
         Fd = main.desired_force(t)
         Fd_prev = main.desired_force(t - dt) if mode == 2 else Fd
         grad = self._gradient_inputs(plan, st)
-        box, horizon, hi = stack._limit_inputs(q, v)
-        K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
-        fr = self._friction_pack
-        if self.friction is not None:
-            fr[0], fr[1] = self.friction
+        limits = stack.kernel_limits(q, v)
         qd_r, qdd_r, tau, V = np.empty(n), np.empty(n), np.empty(n), np.empty((n, n - m))
         err, ferr, gval = np.empty(m), np.empty(m), np.empty(len(plan.gradient))
         f0 = forces[0] if forces.size else _NO_FORCE
-        rows_args = (
-            H, J6, dJ6, q, v, x, R, plan.rows, plan.kind, main._pack, main._T_eye, pva, pva_prev,
-            main._R_d if main._R_d is not None else _EYE3, float(main._theta_d or 0.0), main.B, main.K, Fd, Fd_prev,
-            f0, float(main.weight), mode, float(dt), self.reference_gain, zt, zdt, plan.gkind, grad, plan.offs,
-            self._vmax(), vs._damping_pack, stack.metric == "H")
-        tau_hi, has_tau = (self._no_vec, False) if hi is None else (hi, True)
+        R_d, theta_d = main.orientation_target()
+        state = (H, C, g, J6, dJ6, q, v, x, R, f0)
+        target = (pva, pva_prev, R_d, theta_d, Fd, Fd_prev, mode, float(dt), self.reference_gain, zt, zdt)
+        grads, has_L = (plan.gkind, grad, plan.offs), stack.metric == "H"
+        aparams, ar = acs.kernel_params(), self._arena
+        vel = (self._vmax(), vs.kernel_params(), aparams[1])
         k0 = time.perf_counter()
         if self._compiled == "step":
+            K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
+            fr = self._friction_pack
+            if self.friction is not None:
+                fr[0], fr[1] = self.friction
             status = _self_motion_kernel.self_motion_task_step(
-                *rows_args[:1], C, g, *rows_args[1:], prev, self._sm_params, acs._damping_pack,
-                box is not None, stack._bounds_pack, horizon, K_D, kd, fr, self.friction is not None,
-                tau_hi, has_tau, acs._qp_params(), qd_r, qdd_r, tau, err, ferr, gval, vs._eps_buf, vs._res_buf,
-                acs._eps_buf, acs._res_buf, V, *self._svd_cache, *self._svd_cache_J)
+                state, main.kernel_params(), target, grads, vel, aparams, limits,
+                (K_D, kd, fr, self.friction is not None), (has_L, prev, self._sm_params),
+                (qd_r, qdd_r, tau, err, ferr, gval, V), self._caches, ar)
         else:  # a torque model of its own (AdaptiveAHIC): from Python between the stages
-            qp = acs._qp_params()
             front = _self_motion_kernel.self_motion_task_front(
-                *rows_args, box is not None, stack._bounds_pack, horizon, qp, qd_r, err, ferr, gval,
-                vs._eps_buf, vs._res_buf, *self._svd_cache)
+                state, main.kernel_params(), target, grads, vel, limits, has_L, (qd_r, err, ferr, gval), self._caches,
+                ar)
             status = front[0]
             if status == OK:
                 self._forces = forces
                 status, tau = self._fused_stage(st, q, v, C, qd_r, front, (
-                    plan.offs, rows_args[-1], prev, box is not None, tau_hi, has_tau, qp, qdd_r, V))
+                    has_L, prev, limits[0], limits[4], limits[3], qdd_r, V))
+        if ar[1] > ar.shape[0]:
+            self._arena = fit_arena(ar)
         if status != OK:
             self._declined = True  # the same stacks would decline in the compiled stages: skip them
             return None
@@ -557,9 +546,9 @@ class AHICSelfMotion(AHIC):
         if n > m:
             self._V_sm = V
         self._forces = forces
-        share = (k1 - k0) / len(acs._names)  # the call split over the reported levels
+        share = (k1 - k0) / len(acs.names)  # the call split over the reported levels
         qd_r.flags.writeable = False  # as the solution objects' x
-        sol = acs._closed_form_solution(qdd_r, share)
+        sol = acs.closed_form_result(qdd_r, share)
         s_ = v - qd_r
         if self._compiled != "step":
             tau = self._fused_law(st, q, v, qd_r, qdd_r, sol, s_, tau)
@@ -576,17 +565,15 @@ class AHICSelfMotion(AHIC):
         """The acceleration stage of :meth:`_compute_fused` after ``_self_motion_kernel.self_motion_task_front``
         (``front``: its answer) for a torque model of the controller's own: (G, c) of
         :meth:`_torque_affine` (``st`` a :class:`RobotState`), the stack by
-        ``_self_motion_kernel.acceleration_stage``. ``stage``: (offs, has_L, previous basis, has_box, τ_hi,
-        has_tau, qp parameters, q̈_r out, basis out). Returns (status, τ or ``None``: by :meth:`_fused_law`)."""
-        acs = self._acc_solver
-        _, _, L, A, ba, Dh, w, J, Jd, ff, lb, ub = front
-        offs, has_L, prev, has_box, tau_hi, has_tau, qp, qdd_r, V = stage
-        self._ff = ff
+        ``_self_motion_kernel.acceleration_stage``. ``stage``: (has_L, previous basis, has_box, τ_hi,
+        has_tau, q̈_r out, basis out). Returns (status, τ or ``None``: by :meth:`_fused_law`)."""
+        _, _, L, rows, J, Jd, ff, lb, ub = front
+        has_L, prev, has_box, tau_hi, has_tau, qdd_r, V = stage
+        self._ff = ff.copy()  # (a view of the arena)
         G, c = self._torque_affine(st, qd_r)
         status = _self_motion_kernel.acceleration_stage(
-            qd_r, A, ba, Dh, w, offs, J, Jd, L, has_L, C, has_L, prev, self._sm_params, acs._dkind, acs._dthr,
-            acs._dmax, has_box, lb, ub, G, c, tau_hi, has_tau, qp, qdd_r, acs._eps_buf, acs._res_buf, V,
-            *self._svd_cache, *self._svd_cache_J)
+            qd_r, rows, (J, Jd, L, has_L, C, has_L), (prev, self._sm_params), self._acc_solver.kernel_params(),
+            (has_box, lb, ub), (G, c, tau_hi, has_tau), (qdd_r, V), self._caches, self._arena)
         return status, None
 
     def _fused_law(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, qd_r: np.ndarray, qdd_r: np.ndarray,
@@ -622,7 +609,7 @@ class AHICSelfMotion(AHIC):
         base = self._diagnostics(t, st, rows, sol, tau, elapsed)  # a fresh step: extend its dicts in place
         vel = ref.velocity
         base.extras.update(qd_r=ref.qd_r.copy(), qdd_r=ref.qdd_r.copy(),
-                           velocity_qp=float(vel is not None and "_cascade" not in vel.__dict__  # closed form: no QP
+                           velocity_qp=float(vel is not None and vel.closed_form is None  # closed form: no QP
                                              and any(lev.used_qp for lev in vel.levels)))
         base.errors["s"] = s.copy()
         self._extend_extras(base.extras)

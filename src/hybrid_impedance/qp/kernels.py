@@ -29,7 +29,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..linalg import mm, mtv, mv, solve_lower_t_vec, svd, svd_cached, whiten
+from ..linalg import mm, mtv, mv, solve_lower_t_vec, svd, svd_cached, take, take2, whiten, zeros, zeros2
 from ..status import FALLBACK, INCONSISTENT, OK
 
 __all__ = ["FALLBACK", "INCONSISTENT", "OK", "auto_damping", "closed_form_stack", "joint_bounds", "torque_rows"]
@@ -62,22 +62,22 @@ def _violation(x, has_box, lb, ub, G, l, u):
             m = a if a > b else b
             if m > worst:
                 worst = m
-    p = G.shape[0]
-    if p:
-        Gx = mv(G, x)
-        for i in range(p):
-            a = l[i] - Gx[i]
-            b = Gx[i] - u[i]
-            if a != a or b != b:
-                return math.nan
-            m = a if a > b else b
-            if m > worst:
-                worst = m
+    for i in range(G.shape[0]):
+        gx = 0.0
+        for j in range(n):
+            gx += G[i, j] * x[j]
+        a = l[i] - gx
+        b = gx - u[i]
+        if a != a or b != b:
+            return math.nan
+        m = a if a > b else b
+        if m > worst:
+            worst = m
     return worst
 
 
 @njit(cache=True, nogil=True)
-def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
+def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=None):
     """The closed-form cascade (see the module docstring).
 
     Args:
@@ -91,6 +91,7 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
         out: (x_out (n,), eps_out (K,), res (K,)): filled with q̈, each level's ε and its
             unweighted residual ‖A_k q̈ − b_k‖ (valid when the status is :data:`OK`).
         cache: (cA, cU, cs, cV, meta) the SVD cache of :func:`~hybrid_impedance.linalg.svd_cached` (first level).
+        ar: the caller's arena (:mod:`hybrid_impedance.linalg`) for the intermediate arrays.
 
     Returns:
         status: :data:`OK`, :data:`FALLBACK` (some point needs ProxQP) or
@@ -107,7 +108,7 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
     K = offs.shape[0] - 1
     eps_out[:] = 0.0
     res[:] = 0.0
-    x = np.zeros(n)
+    x = zeros(ar, n)
     if has_box:
         for i in range(n):
             if lb[i] > ub[i]:
@@ -116,9 +117,12 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
         if l[i] > u[i]:
             return INCONSISTENT
     tiny = min(1e-11, 1e-2 * rank_tol)
-    y = np.zeros(n)
-    Zp = np.zeros((n, 0))
-    Z = np.eye(n)
+    y = zeros(ar, n)
+    Zp_all = take2(ar, n, n)  # the kept directions of the levels so far: its first p columns
+    p = 0
+    Z = zeros2(ar, n, n)
+    for i in range(n):
+        Z[i, i] = 1.0
     whole = True
     x_ok = _violation(x, has_box, lb, ub, G, l, u) <= feas_tol
     for k in range(K):
@@ -126,19 +130,31 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
         d = Z.shape[1]
         if r1 == r0 or d == 0:
             continue
-        sw = np.sqrt(w[r0:r1])
-        Ak = A[r0:r1] * sw.reshape((-1, 1))
-        bk = b[r0:r1] * sw
-        Ah = whiten(Ak, L) if has_L else Ak
-        thresh = rank_tol * math.sqrt(np.sum(Ah * Ah))
+        mk = r1 - r0
+        Ak = take2(ar, mk, n)
+        bk = take(ar, mk)
+        for i in range(mk):
+            sw = math.sqrt(w[r0 + i])
+            for j in range(n):
+                Ak[i, j] = A[r0 + i, j] * sw
+            bk[i] = b[r0 + i] * sw
+        Ah = whiten(Ak, L, ar) if has_L else Ak
+        sq = 0.0
+        for i in range(mk):
+            for j in range(n):
+                sq += Ah[i, j] * Ah[i, j]
+        thresh = rank_tol * math.sqrt(sq)
         if whole:
-            ok, U, s, V = svd_cached(Ah, tiny, cA, cU, cs, cV, meta)
+            ok, U, s, V = svd_cached(Ah, tiny, cA, cU, cs, cV, meta, ar)
             rk = bk
             y0 = y  # unused
         else:
-            y0 = mv(Zp, mtv(Zp, y))
-            ok, U, s, V = svd(mm(Ah, Z), tiny)
-            rk = bk - mv(Ah, y0)
+            Zp = Zp_all[:, :p]
+            y0 = mv(Zp, mtv(Zp, y, ar), ar)
+            ok, U, s, V = svd(mm(Ah, Z, ar), tiny, ar)
+            rk = mv(Ah, y0, ar)
+            for i in range(mk):
+                rk[i] = bk[i] - rk[i]
         if not ok:
             return FALLBACK
         rank = 0
@@ -156,23 +172,33 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
         x_ok = True
         if rank == 0:
             continue
-        sr = s[:rank]
-        beta = mtv(U[:, :rank], rk)
-        VrT = np.ascontiguousarray(V[:, :rank])
-        ZV = VrT if whole else mm(Z, VrT)
-        step = mv(ZV, sr / (sr * sr + eps) * beta)
-        y_c = step if whole else y0 + step
-        x_c = solve_lower_t_vec(L, y_c) if has_L else y_c
+        beta = mtv(U[:, :rank], rk, ar)
+        for i in range(rank):
+            beta[i] = s[i] / (s[i] * s[i] + eps) * beta[i]
+        dk = V.shape[1]
+        VrT = take2(ar, dk, rank)
+        VrT[:] = V[:, :rank]
+        ZV = VrT if whole else mm(Z, VrT, ar)
+        step = mv(ZV, beta, ar)
+        if whole:
+            y_c = step
+        else:
+            y_c = step
+            for i in range(n):
+                y_c[i] = y0[i] + step[i]
+        x_c = solve_lower_t_vec(L, y_c, ar) if has_L else y_c
         if not _violation(x_c, has_box, lb, ub, G, l, u) < -margin:
             return FALLBACK
         y, x = y_c, x_c
-        Zp = np.hstack((Zp, ZV))
-        rest = np.ascontiguousarray(V[:, rank:])
-        Z = rest if whole else mm(Z, rest)
+        Zp_all[:, p : p + rank] = ZV
+        p += rank
+        rest = take2(ar, dk, dk - rank)
+        rest[:] = V[:, rank:]
+        Z = rest if whole else mm(Z, rest, ar)
         whole = False
     # the minimum-W-norm point among the optima
     d = Z.shape[1]
-    c = y if whole else mtv(Z, y)
+    c = y if whole else mtv(Z, y, ar)
     big = 0.0
     ymax = 0.0
     for i in range(c.shape[0]):
@@ -182,8 +208,13 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
         if abs(y[i]) > ymax:
             ymax = abs(y[i])
     if not x_ok or (d and big > 1e-12 * (1.0 + ymax)):
-        y_f = y - mv(Z, c) if d else y
-        x_f = solve_lower_t_vec(L, y_f) if has_L else y_f
+        if d:
+            y_f = mv(Z, c, ar)
+            for i in range(n):
+                y_f[i] = y[i] - y_f[i]
+        else:
+            y_f = y
+        x_f = solve_lower_t_vec(L, y_f, ar) if has_L else y_f
         if not _violation(x_f, has_box, lb, ub, G, l, u) < -margin:
             return FALLBACK
         x = x_f
@@ -193,8 +224,14 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache):
     for k in range(K):
         r0, r1 = offs[k], offs[k + 1]
         if r1 > r0:
-            r = mv(A[r0:r1], x) - b[r0:r1]
-            res[k] = math.sqrt(np.sum(r * r))
+            sq = 0.0
+            for i in range(r0, r1):
+                acc = 0.0
+                for j in range(n):
+                    acc += A[i, j] * x[j]
+                ri = acc - b[i]
+                sq += ri * ri
+            res[k] = math.sqrt(sq)
     x_out[:] = x
     return OK
 
@@ -238,14 +275,14 @@ def joint_bounds(q, v, q_min, q_max, v_max, T, Tv, lb, ub):
 
 
 @njit(cache=True, nogil=True)
-def torque_rows(G, c, tau_hi, has_tau):
+def torque_rows(G, c, tau_hi, has_tau, ar=None):
     """(G, l, u) of the torque rows −τ_hi − c ≤ G q̈ ≤ τ_hi − c (``torque_limit_rows``), or empty
     rows on G's n columns without torque limits."""
     n = G.shape[1]
     if not has_tau:
-        return np.zeros((0, n)), np.zeros(0), np.zeros(0)
-    lo = np.empty(n)
-    up = np.empty(n)
+        return zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)
+    lo = take(ar, n)
+    up = take(ar, n)
     for i in range(n):
         lo[i] = -tau_hi[i] - c[i]
         up[i] = tau_hi[i] - c[i]

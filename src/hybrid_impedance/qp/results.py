@@ -161,6 +161,12 @@ class StackSolution:
     feasible: bool
     best_effort: bool
 
+    @property
+    def closed_form(self) -> tuple | None:
+        """(names, residuals, dampings, time share [s]) of the levels when the compiled closed-form
+        cascade solved every one of them (read without building :attr:`levels`), else ``None``."""
+        return self.__dict__.get("_cascade")
+
     def level(self, name: str) -> LevelResult:
         """The result of the level called ``name``.
 

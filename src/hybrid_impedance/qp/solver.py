@@ -315,7 +315,6 @@ class PriorityQP:
             else:
                 self._dthr[k] = float(d)
         self._names = tuple(names)
-        self._damping_pack = np.vstack([self._dkind.astype(float), self._dthr, self._dmax])  # (3, K), compiled steps
         self._no_rows = np.zeros((0, self._n))
         self._no_vec = np.zeros(0)
         self._no_box = np.zeros(self._n)
@@ -496,6 +495,40 @@ class PriorityQP:
         if status != OK:
             return None
         return self._closed_form_solution(x, (time.perf_counter() - t0) / K)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether a solve tries the compiled closed-form cascade first (``closed_form`` and the kernel on)."""
+        return self.closed_form and self._use_kernel
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The levels' names, highest priority first."""
+        return self._names
+
+    def kernel_params(self) -> tuple:
+        """The solver as the compiled steps take it (:func:`~hybrid_impedance.qp.kernels.closed_form_stack`):
+        (damping = (kind (K,) int64, threshold or fixed ε (K,), ε_max (K,)), settings (3,) = (rank_tol,
+        margin, feasibility tolerance), the first level's SVD cache (cA, cU, cs, cV, meta), buffers =
+        (eps (K,), res (K,), offs (K+1,) int64): where a step writes each level's ε and residual (read by
+        :meth:`closed_form_result`) and a scratch for the levels' row offsets). The same tuple while
+        rank_tol, margin and the SVD cache stay; the cache is warm across steps."""
+        p = self.__dict__.get("_kernel_params")
+        settings = self._qp_params()
+        if p is None or p[1] is not settings or p[2] is not self._svd_cache:
+            bufs = (self._eps_buf, self._res_buf, np.zeros(len(self._levels) + 1, dtype=np.int64))
+            p = self._kernel_params = ((self._dkind, self._dthr, self._dmax), settings, self._svd_cache, bufs)
+        return p
+
+    def share_svd_cache(self, other: PriorityQP) -> None:
+        """Use ``other``'s SVD cache of the first level (two stacks that whiten the same rows in one step)."""
+        self._svd_cache = other._svd_cache
+
+    def closed_form_result(self, x: np.ndarray, share: float) -> StackSolution:
+        """The :class:`StackSolution` of a compiled closed-form cascade that wrote its levels' ε and
+        residuals into :meth:`kernel_params`' buffers: q̈ = x (n,) (made read-only), ``share`` [s]
+        each level's time."""
+        return self._closed_form_solution(x, share)
 
     def _qp_params(self) -> np.ndarray:
         """(3,) rank_tol, margin and the feasibility tolerance, as the compiled stages take them."""

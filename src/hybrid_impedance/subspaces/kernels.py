@@ -35,7 +35,9 @@ from ..linalg import (
     solve_lower,
     solve_lower_t,
     sym,
+    take2,
     upper_inverse,
+    zeros2,
 )
 from ..status import ERR_DAMPING, ERR_FORCE, ERR_MOTION, ERR_NULL, OK
 
@@ -43,20 +45,21 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @njit(**_JIT)
-def damped_right_inverse(A, lam):
+def damped_right_inverse(A, lam, ar=None):
     """``(A⁺_λ (n, p), R, R_inv, ok)`` from the thin QR of [Aᵀ; λI] (see ``_linalg``)."""
     p, n = A.shape
     if p == 0:
-        return np.zeros((n, 0)), np.zeros((0, 0)), np.zeros((0, 0)), True
+        return zeros2(ar, n, 0), zeros2(ar, 0, 0), zeros2(ar, 0, 0), True
     if lam > 0.0:
-        stacked = np.zeros((n + p, p))
+        stacked = zeros2(ar, n + p, p)
         stacked[:n] = A.T
         for i in range(p):
             stacked[n + i, i] = lam
     else:
-        stacked = np.ascontiguousarray(A.T)
-    Q, R, R_inv, ok = qr_factor(stacked)
-    return mm(Q[:n], R_inv.T), R, R_inv, ok
+        stacked = take2(ar, n, p)
+        stacked[:] = A.T
+    Q, R, R_inv, ok = qr_factor(stacked, ar)
+    return mm(Q[:n], R_inv.T, ar), R, R_inv, ok
 
 
 @njit(**_JIT)
@@ -233,9 +236,9 @@ def drifts(J, Jd, v, metric, E_Fdot, extra, ets):
 
 
 @njit(**_JIT)
-def complement(F, tau, p, n):
+def complement(F, tau, p, n, ar=None):
     """Columns p… of the full Q of a Householder QR (:func:`householder` of Aᵀ): null(A)."""
-    Q = np.zeros((n, n - p))
+    Q = zeros2(ar, n, n - p)
     for i in range(n - p):
         Q[p + i, i] = 1.0
     apply_reflectors(F, tau, Q)
@@ -243,7 +246,7 @@ def complement(F, tau, p, n):
 
 
 @njit(**_JIT)
-def null_basis_aligned(A, previous, rank_tol):
+def null_basis_aligned(A, previous, rank_tol, ar=None):
     r"""The null-space basis of A (p, n) closest to ``previous`` (n, n − p): orthogonal Procrustes,
     continuous through a rank drop (``nullspace.NullSpaceBasis``, docs/theory.md §1.5).
 
@@ -255,16 +258,21 @@ def null_basis_aligned(A, previous, rank_tol):
     p, n = A.shape
     r = n - p
     if r == 0:
-        return np.zeros((n, 0))
+        return zeros2(ar, n, 0)
     if p == 0:
-        Q = np.eye(n)
-        return mm(Q, polar(mm(Q.T, previous)))
-    F, tau = householder(np.ascontiguousarray(A.T))
-    R = np.triu(F[:p])
-    R_inv, ok = upper_inverse(R)
+        Q = zeros2(ar, n, n)
+        for i in range(n):
+            Q[i, i] = 1.0
+        return mm(Q, polar(mm(Q.T, previous, ar), ar), ar)
+    F, tau = householder(A.T, ar)
+    R = zeros2(ar, p, p)
+    for i in range(p):
+        for j in range(i, p):
+            R[i, j] = F[i, j]
+    R_inv, ok = upper_inverse(R, ar)
     if ok and 1.0 / fro(R_inv) > rank_tol * fro(R):
-        Q = complement(F, tau, p, n)
-        return mm(Q, polar(mm(Q.T, previous)))
+        Q = complement(F, tau, p, n, ar)
+        return mm(Q, polar(mm(Q.T, previous, ar), ar), ar)
     _, s, Vt = np.linalg.svd(np.ascontiguousarray(A))
     d = p
     if s[0] > 0.0:

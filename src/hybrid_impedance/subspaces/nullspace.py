@@ -264,6 +264,11 @@ class NullSpaceBasis:
         """Forget the previous basis: the next :meth:`compute` returns the canonical one."""
         self._V = None
 
+    def advance(self, V: np.ndarray) -> None:
+        """Take V (n, r) as this step's basis: for a compiled step that aligned the last basis itself
+        (:func:`~hybrid_impedance.subspaces.kernels.null_basis_aligned`, trusted; not checked)."""
+        self._V = V
+
     def compute(self, A: object) -> np.ndarray:
         r"""The null-space basis at this step, continuous with the previous one.
 

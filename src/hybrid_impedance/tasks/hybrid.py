@@ -234,7 +234,81 @@ class HybridTask(Task):
             p = self._cta_params = (self.B, self.K, self._sel, self._free, self._Mdiag, self._E)
         return p
 
-    def _advance_target(self, z_t: np.ndarray, zdot_t: np.ndarray, t: float, dt: float,
+    def kernel_params(self) -> tuple | None:
+        """The task's constants as the compiled controller steps take them (docs/theory.md §11):
+        (rows (m,) int64 the tip rows of :data:`TASK_ROWS`, kind (:data:`~hybrid_impedance.tasks.kernels.KIND_CODES`),
+        pack (m, m + 6) = [T | E | sel | free | Mdiag] (T (m, m) world → constraint rows, E (m, 3) the
+        embedding of a world 3-vector, sel = diag S, free = 1 − sel, Mdiag = diag M), T_eye (T = I),
+        B, K (m, m), weight); ``None`` when M is not diagonal. The same tuple while S, M, B, K and
+        the weight stay."""
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        if self._pack is None:
+            return None
+        p = self.__dict__.get("_kernel_params")
+        if p is None or p[2] is not self._pack or p[4] is not self.B or p[5] is not self.K or p[6] != self.weight:
+            rows = np.array(self.task_rows, dtype=np.int64)
+            p = self._kernel_params = (rows, self._kind_code, self._pack, self._T_eye, self.B, self.K,
+                                       float(self.weight))
+        return p
+
+    @property
+    def targets_ready(self) -> bool:
+        """Whether the trajectory and the orientation target are set (else the next
+        :meth:`start` takes them from the state)."""
+        return self._traj is not None and (self._R_d is not None or self.kind != "pose") and (
+            self._theta_d is not None or self.kind != "xytheta")
+
+    def start(self, state: RobotState) -> None:
+        """Take the targets not given from ``state``: the tip position (no trajectory), its rotation
+        (a pose without ``orientation``) or angle (``xytheta``). Nothing once they are set."""
+        self._init(state)
+
+    def desired_pva(self, t: float) -> np.ndarray:
+        """(3, 3) rows p_d [m], ṗ_d [m/s], p̈_d [m/s²] of the tip's desired motion at t [s], world axes
+        (after :meth:`start`)."""
+        traj = self._traj
+        return traj.pva(t) if isinstance(traj, Trajectory) else np.array(traj(t), dtype=float)  # type: ignore[misc]
+
+    def orientation_target(self) -> tuple[np.ndarray, float]:
+        """(R_d (3, 3), θ_d [rad]) of the orientation rows: the identity and 0 where the kind has none."""
+        return (self._R_d if self._R_d is not None else _EYE3,
+                float(self._theta_d) if self._theta_d is not None else 0.0)
+
+    @property
+    def force_axes(self) -> np.ndarray:
+        """(m,) bool: the force-controlled rows (S = 0), a new array whenever S or M is replaced."""
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        return self._force_axes
+
+    @property
+    def motion_axes(self) -> np.ndarray:
+        """(m,) bool: the motion-controlled rows (S = 1)."""
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        return self._motion_axes
+
+    @property
+    def embedding(self) -> np.ndarray:
+        """E (m, 3): X = E p puts a world 3-vector into the task rows (constraint axes; zero orientation rows)."""
+        return self._E
+
+    @property
+    def transform(self) -> np.ndarray:
+        """T (m, m): the rotation of the task rows from world to constraint axes."""
+        return self._T
+
+    def rows_of(self, J6: np.ndarray, dJ6: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J, J̇) (m, n) = (T J6[rows], T J̇6[rows]) of the tip's 6-row Jacobian and its derivative
+        (LOCAL_WORLD_ALIGNED, (6, n) each)."""
+        J = J6 if self._all_rows else J6[self._row_list]
+        Jdot = dJ6 if self._all_rows else dJ6[self._row_list]
+        if not self._T_eye:
+            J, Jdot = self._T @ J, self._T @ Jdot
+        return J, Jdot
+
+    def advance_target(self, z_t: np.ndarray, zdot_t: np.ndarray, t: float, dt: float,
                         forces: np.ndarray) -> np.ndarray | None:
         """The integrated target of AHICSelfMotion over one period, compiled (diagonal M only):
         (z_t, ż_t) advanced in place, returns z̈_t at t; ``None`` where it does not apply (the

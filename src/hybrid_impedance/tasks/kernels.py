@@ -9,27 +9,27 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
-from ..linalg import log3, mm, mv, solve_lower_t_vec, solve_lower_vec
+from ..linalg import log3, mm, mv, mv_to, solve_lower_t_vec, solve_lower_vec, take, take2, zeros
 
 
 @njit(cache=True, nogil=True)
-def hybrid_target(task, v, a, zdot, z, Fd, f, out):
+def hybrid_target(task, v, a, zdot, z, Fd, f, out, ar=None):
     r"""The CTA of :meth:`~hybrid_impedance.tasks.HybridTask.target` for a diagonal M, into out (m,).
 
     :math:`\ddot X_t = S E a + M^{-1}[B(S E v - \dot z) + K S(-z) + (1 - S)(F_d - E f)]`
     with S = diag(sel), free = 1 − sel, E (m, 3) the embedding of a world 3-vector in the
     task rows, (v, a) the desired tip velocity and acceleration, f (3,) the measured tip
     force (zeros when there is none), in the same order of operations as the NumPy form.
-    ``task`` = (B, K, sel, free, Mdiag, E): :meth:`~hybrid_impedance.tasks.HybridTask.cta_params`.
+    ``task`` = (B, K, sel, free, Mdiag, E): :meth:`~hybrid_impedance.tasks.HybridTask.cta_params`;
+    ``ar`` an arena (:mod:`hybrid_impedance.linalg`).
     """
     B, K, sel, free, Mdiag, E = task
     m = sel.shape[0]
-    t1 = np.empty(m)
-    t2 = np.empty(m)
-    fe = np.empty(m)
+    t1 = take(ar, m)
+    t2 = take(ar, m)
+    fe = take(ar, m)
     for i in range(m):
         ev = 0.0
         ea = 0.0
@@ -53,17 +53,17 @@ def hybrid_target(task, v, a, zdot, z, Fd, f, out):
 
 
 @njit(cache=True, nogil=True)
-def posture_step(L, q, posture, v, gain, damping, qdd0, qd0):
+def posture_step(L, q, posture, v, gain, damping, qdd0, qd0, ar=None):
     r"""q̈₀ = κ H⁻¹(q_ref − q) − D₀ q̇ into qdd0 and q̇₀ = κ H⁻¹(q_ref − q) into qd0 (H = L Lᵀ, two
     triangular solves); returns the value w = −½‖q − q_ref‖² (:class:`~hybrid_impedance.tasks.PostureTask`)."""
     n = q.shape[0]
-    y = np.empty(n)
+    y = take(ar, n)
     for j in range(n):  # L y = q_ref − q
         acc = posture[j] - q[j]
         for k in range(j):
             acc -= L[j, k] * y[k]
         y[j] = acc / L[j, j]
-    x = solve_lower_t_vec(L, y)
+    x = solve_lower_t_vec(L, y, ar)
     val = 0.0
     for i in range(n):
         qd0[i] = gain * x[i]
@@ -74,7 +74,7 @@ def posture_step(L, q, posture, v, gain, damping, qdd0, qd0):
 
 
 @njit(cache=True, nogil=True)
-def hybrid_target_step(task, desired_prev, desired_now, f, dt, z_t, zdot_t, zdd_out):
+def hybrid_target_step(task, desired_prev, desired_now, f, dt, z_t, zdot_t, zdd_out, ar=None):
     r"""One control period of a :class:`~hybrid_impedance.tasks.HybridTask`'s integrated target
     (AHICSelfMotion's ACT, docs/theory.md §6.2), in place on (z_t, ż_t), and its CTA z̈_t at t:
 
@@ -87,8 +87,8 @@ def hybrid_target_step(task, desired_prev, desired_now, f, dt, z_t, zdot_t, zdd_
     v_prev, a_prev, Fd_prev = desired_prev
     v_now, a_now, Fd_now = desired_now
     m = sel.shape[0]
-    zdd_prev = np.empty(m)
-    hybrid_target(task, v_prev, a_prev, zdot_t, z_t, Fd_prev, f, zdd_prev)
+    zdd_prev = take(ar, m)
+    hybrid_target(task, v_prev, a_prev, zdot_t, z_t, Fd_prev, f, zdd_prev, ar)
     for i in range(m):
         zdot_t[i] = zdot_t[i] + dt * zdd_prev[i]
     for i in range(m):
@@ -96,7 +96,7 @@ def hybrid_target_step(task, desired_prev, desired_now, f, dt, z_t, zdot_t, zdd_
         for k in range(3):
             ev += E[i, k] * v_now[k]
         z_t[i] = z_t[i] + dt * (zdot_t[i] - ev)
-    hybrid_target(task, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out)
+    hybrid_target(task, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out, ar)
 
 
 #: Task kinds (``HybridTask.kind``, ``ExHIC``'s ``task``) as the kernels' integer codes.
@@ -105,44 +105,44 @@ KIND_CODES = {"pose": KIND_POSE, "position": KIND_POSITION, "xy": KIND_XY, "xyth
 
 
 @njit(cache=True, nogil=True)
-def task_error(kind, p_d, x, R_d, R, theta_d):
+def task_error(kind, p_d, x, R_d, R, theta_d, ar=None):
     r"""The task error X_d − X (docs/theory.md §2.5, §5.1) in world axes, (m,) for a kind of
     :data:`KIND_CODES`: the position rows p_d − x (x, y only for the planar kinds), then the
     orientation: log(R_d Rᵀ) (as ``pinocchio.log3``) for a pose, the wrapped angle θ_d − θ for
     ``xytheta``. p_d, x (3,) [m]; R_d, R (3, 3); theta_d [rad]."""
     if kind == KIND_XY or kind == KIND_XYTHETA:
-        e = np.empty(2 if kind == KIND_XY else 3)
+        e = take(ar, 2 if kind == KIND_XY else 3)
         e[0] = p_d[0] - x[0]
         e[1] = p_d[1] - x[1]
         if kind == KIND_XYTHETA:
             d = theta_d - math.atan2(R[1, 0], R[0, 0])
             e[2] = math.atan2(math.sin(d), math.cos(d))
         return e
-    e = np.empty(3 if kind == KIND_POSITION else 6)
+    e = take(ar, 3 if kind == KIND_POSITION else 6)
     for i in range(3):
         e[i] = p_d[i] - x[i]
     if kind == KIND_POSE:
-        Re = np.empty((3, 3))  # R_d Rᵀ
+        Re = take2(ar, 3, 3)  # R_d Rᵀ
         for i in range(3):
             for j in range(3):
                 Re[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
-        e[3:] = log3(Re)
+        e[3:] = log3(Re, ar)
     return e
 
 
 @njit(cache=True, nogil=True)
-def pose_error(p_d, x, R_d, R, T, T_eye, out):
+def pose_error(p_d, x, R_d, R, T, T_eye, out, ar=None):
     r"""A pose task's error in its rows into ``out`` (6,): T :func:`task_error` (``T_eye``: T = I).
     p_d, x (3,) [m]; R_d, R (3, 3); T (6, 6)."""
-    e = task_error(KIND_POSE, p_d, x, R_d, R, 0.0)
+    e = task_error(KIND_POSE, p_d, x, R_d, R, 0.0, ar)
     if T_eye:
         out[:] = e
     else:
-        out[:] = mv(T, e)
+        mv_to(T, e, out)
 
 
 @njit(cache=True, nogil=True)
-def main_terms(J6, dJ6, v, x, R, frame, target, err_out):
+def main_terms(J6, dJ6, v, x, R, frame, target, err_out, ar=None):
     """A :class:`~hybrid_impedance.tasks.HybridTask`'s rows J = T J6[rows] (m, n), their derivative
     T J̇6[rows] (m, n) and velocity J q̇ (m,); its error X_d − X into err_out (m,) (docs/theory.md §5.1).
     ``frame`` = (rows (m,) int64 of the 6 tip rows, kind of :data:`KIND_CODES`, T (m, m), T_eye);
@@ -151,22 +151,25 @@ def main_terms(J6, dJ6, v, x, R, frame, target, err_out):
     p_d, R_d, theta_d = target
     m = rows.shape[0]
     n = v.shape[0]
-    Jr = np.empty((m, n))
-    Jdr = np.empty((m, n))
+    Jr = take2(ar, m, n)
+    Jdr = take2(ar, m, n)
     for i in range(m):
         Jr[i] = J6[rows[i]]
         Jdr[i] = dJ6[rows[i]]
     if T_eye:
         J, Jd = Jr, Jdr
     else:
-        J, Jd = mm(T, Jr), mm(T, Jdr)
-    e = task_error(kind, p_d, x, R_d, R, theta_d)
-    err_out[:] = e if T_eye else mv(T, e)
-    return J, Jd, mv(J, v)
+        J, Jd = mm(T, Jr, ar), mm(T, Jdr, ar)
+    e = task_error(kind, p_d, x, R_d, R, theta_d, ar)
+    if T_eye:
+        err_out[:] = e
+    else:
+        mv_to(T, e, err_out)
+    return J, Jd, mv(J, v, ar)
 
 
 @njit(cache=True, nogil=True)
-def force_terms(sel, E, Fd, f0, J6, ferr_out):
+def force_terms(sel, E, Fd, f0, J6, ferr_out, ar=None):
     """The main task's force error F_d − E f₀ on the force axes (NaN on motion axes) into ferr_out (m,),
     and its feed-forward J_eᵀ f₀ (n,) (zero when the reading f₀ (3,) is not finite)."""
     finite = True
@@ -182,7 +185,7 @@ def force_terms(sel, E, Fd, f0, J6, ferr_out):
         else:
             ferr_out[i] = math.nan
     n = J6.shape[1]
-    ff = np.zeros(n)
+    ff = zeros(ar, n)
     if finite:
         for j in range(n):
             ff[j] = J6[0, j] * f0[0] + J6[1, j] * f0[1] + J6[2, j] * f0[2]
@@ -190,13 +193,13 @@ def force_terms(sel, E, Fd, f0, J6, ferr_out):
 
 
 @njit(cache=True, nogil=True)
-def gradient_rows(L, q, v, gkind, grad, damped, r, A, b, w, gval_out):
+def gradient_rows(L, q, v, gkind, grad, damped, r, A, b, w, gval_out, ar=None):
     r"""The gradient tasks' rows Lᵀ into A[r:], their targets Lᵀ q̈₀ (``damped``: q̈₀ = κ H⁻¹∇w − D₀ q̇)
     or Lᵀ q̇₀ (q̇₀ = κ H⁻¹∇w) into b[r:] and weights into w[r:] (docs/theory.md §5.5); ``gkind``,
     ``grad`` and gval_out as :func:`ahic_step`."""
     n = v.shape[0]
     for t in range(gkind.shape[0]):
-        g = np.empty(n)
+        g = take(ar, n)
         if gkind[t] == 0:
             val = 0.0
             for j in range(n):
@@ -207,7 +210,7 @@ def gradient_rows(L, q, v, gkind, grad, damped, r, A, b, w, gval_out):
             for j in range(n):
                 g[j] = grad[t, j]
         gain, damp, gw = grad[t, n], grad[t, n + 1], grad[t, n + 2]
-        xg = solve_lower_t_vec(L, solve_lower_vec(L, g))
+        xg = solve_lower_t_vec(L, solve_lower_vec(L, g, ar), ar)
         for j in range(n):
             xg[j] = gain * xg[j] - damp * v[j] if damped else gain * xg[j]
         for i in range(n):

@@ -94,6 +94,7 @@ class TaskStack:
         self._bounds_pack = np.zeros((3, robot.nv))  # the same, (3, n)
         self._tau_box: tuple = (None, None, None, None)  # (tau_max, tau_scale, −hi, hi)
         self._inputs: tuple | None = None  # _limit_inputs' last answer and what it was for
+        self._kernel_limits: tuple | None = None  # kernel_limits' last answer and what it was for
 
     @property
     def tasks(self) -> list[Task]:
@@ -140,7 +141,7 @@ class TaskStack:
 
     # -- the controllers' hot path (trusted inputs) ---------------------------
 
-    def _rows_fast(self, ctx: TaskContext, L: np.ndarray, targets: bool = True
+    def rows_trusted(self, ctx: TaskContext, L: np.ndarray, targets: bool = True
                    ) -> list[list[tuple[Task, TaskRows | None, TaskKinematics]]]:
         """:meth:`rows` given the lower Cholesky factor L of H (the gradient tasks' rows are Lᵀ);
         ``targets=False``: the library's tasks without their targets (``Task._rows_fast``)."""
@@ -191,8 +192,8 @@ class TaskStack:
         qp_kernels.joint_bounds(q, v, *self._bounds_args, T, T, lb, ub)  # type: ignore[call-arg]
         return lb, ub
 
-    def _solve_fast(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:
-        """:meth:`solve` on the hot path: the rows of :meth:`_rows_fast`, the factor L of H."""
+    def solve_trusted(self, st: RobotState, L: np.ndarray, rows, extra_torque: np.ndarray) -> StackSolution:
+        """:meth:`solve` on the hot path: the rows of :meth:`rows_trusted`, the factor L of H."""
         levels = [[(r.A, r.b, r.weights) for _, r, _ in level if r is not None] for level in rows]
         return self._solve_levels(st, L, levels, st.H, st.nle + extra_torque)
 
@@ -200,9 +201,9 @@ class TaskStack:
                       solver: PriorityQP | None = None) -> StackSolution:
         """Solve stacked levels under the limits with torque rows τ = G q̈ + c (trusted inputs)."""
         A, b, w, offs = self._stacked(levels)
-        return self._solve_stacked(st, L, A, b, w, offs, G, c, solver)
+        return self.solve_stacked(st, L, A, b, w, offs, G, c, solver)
 
-    def _limit_args(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None,
+    def limit_args(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None,
                                                                  np.ndarray | None]:
         """(lb, ub, τ_hi) of this step's limits: the joint acceleration box (``None`` without joint
         limits) and the torque bound τ_hi = tau_scale · τ_max (``None`` without torque limits)."""
@@ -225,7 +226,7 @@ class TaskStack:
         return box[3]
 
     def _limit_inputs(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, float, np.ndarray | None]:
-        """What a compiled step needs to form :meth:`_limit_args` itself: ((3, n) rows q_min, q_max,
+        """What a compiled step needs to form :meth:`limit_args` itself: ((3, n) rows q_min, q_max,
         v_max or ``None`` without joint limits, the horizon [s], τ_hi or ``None``). The limits are
         validated by the public function the first time and whenever they change (as
         :meth:`_joint_bounds`)."""
@@ -245,11 +246,24 @@ class TaskStack:
         self._inputs = (lim, R.q_min, R.q_max, R.v_max, R.tau_max, out)  # Limits is frozen: its identity suffices
         return out
 
-    def _solve_stacked(self, st: RobotState, L: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray,
+    def kernel_limits(self, q: np.ndarray, v: np.ndarray) -> tuple:
+        """This step's limits as the compiled steps take them: (has_box, bounds (3, n) = (q_min, q_max,
+        v_max), horizon [s], has_tau, τ_hi (n,) = tau_scale · τ_max), with zeros in place of what is
+        off. The same tuple while the limits and the robot's bounds stay (validated when they change)."""
+        box, horizon, hi = self._limit_inputs(q, v)
+        c = self._kernel_limits
+        if c is None or c[0] is not box or c[1] != horizon or c[2] is not hi:
+            zeros = np.zeros((3, self.robot.nv))
+            out = (box is not None, zeros if box is None else box, float(horizon), hi is not None,
+                   zeros[0] if hi is None else hi)
+            c = self._kernel_limits = (box, horizon, hi, out)
+        return c[3]
+
+    def solve_stacked(self, st: RobotState, L: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray,
                        offs: np.ndarray, G: np.ndarray, c: np.ndarray, solver: PriorityQP | None = None
                        ) -> StackSolution:
-        """:meth:`_solve_levels` on rows already stacked (A, b, w and the (K+1,) offsets)."""
-        lb, ub, hi = self._limit_args(st.q, st.v)
+        """:meth:`solve` on trusted rows already stacked (A, b, w and the (K+1,) offsets)."""
+        lb, ub, hi = self.limit_args(st.q, st.v)
         Gm = l = u = None
         if hi is not None:
             Gm, l, u = G, self._tau_box[2] - c, hi - c  # torque_limit_rows(G, c, hi): l = −hi − c, u = hi − c

@@ -1,0 +1,135 @@
+"""No allocation in the hot path: once warm, a compiled controller step allocates nothing.
+
+Every compiled variant of the suite (the cases of ``test_determinism``) is stepped along a seeded
+walk of states. After a warm-up (the first steps size each controller's arena,
+``hybrid_impedance.linalg``), every call a controller makes to one of its kernels is measured with
+numba's runtime allocation statistics: the allocations of the call, less those of a do-nothing
+compiled function given the same arguments (numba allocates a small record for each NumPy array
+it receives from Python, which is the boundary's cost, not the kernel's).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+from numba import njit
+from numba.core.runtime import _nrt_python, rtsys
+
+import test_determinism as td
+
+#: The kernels each controller module calls: (controller module, name it uses, functions).
+_ENTRY_POINTS = (
+    ("exhic", None, ("exhic_step",)),
+    ("ahic", "_ahic_kernel", ("ahic_step",)),
+    ("self_motion", "_self_motion_kernel", ("self_motion_task_step", "self_motion_task_front", "self_motion_step",
+                                            "acceleration_stage")),
+    ("self_motion", "qp_kernels", ("closed_form_stack",)),
+    ("adaptive", "_adaptive_kernel", ("adaptive_stage", "adaptive_update")),
+)
+
+
+@njit(cache=True)
+def _boundary(*args):
+    """Receives the arguments and does nothing: what crossing into compiled code allocates."""
+    return 0
+
+
+def _allocations() -> int:
+    return rtsys.get_allocation_stats().alloc
+
+
+class _Meter:
+    """Wraps one kernel: records (name, allocations of the call − those of the boundary) per call."""
+
+    def __init__(self, name, fn, calls):
+        self.name, self.fn, self.calls = name, fn, calls
+
+    def __call__(self, *args):
+        a0 = _allocations()
+        _boundary(*args)
+        a1 = _allocations()
+        out = self.fn(*args)
+        a2 = _allocations()
+        self.calls.append((self.name, (a2 - a1) - (a1 - a0)))
+        return out
+
+
+class _Module:
+    def __init__(self, module, **meters):
+        self._module = module
+        self.__dict__.update(meters)
+
+    def __getattr__(self, name):
+        return getattr(self._module, name)
+
+
+def _meter_kernels(monkeypatch, calls) -> None:
+    """Replace, in each controller module only, its reference to the kernels by meters."""
+    for controller, attr, names in _ENTRY_POINTS:
+        module = importlib.import_module(f"hybrid_impedance.controllers.{controller}")
+        if attr is None:
+            for name in names:
+                monkeypatch.setattr(module, name, _Meter(name, getattr(module, name), calls))
+        else:
+            kernels = getattr(module, attr)
+            meters = {name: _Meter(name, getattr(kernels, name), calls) for name in names}
+            monkeypatch.setattr(module, attr, _Module(kernels, **meters))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _statistics():
+    was = _nrt_python.memsys_stats_enabled()
+    _nrt_python.memsys_enable_stats()  # (NUMBA_NRT_STATS=1 at start-up does the same)
+    yield
+    if not was:
+        _nrt_python.memsys_disable_stats()
+
+
+@pytest.mark.parametrize("name", sorted(td._cases()))
+def test_a_warm_compiled_step_allocates_nothing(name, monkeypatch):
+    build, q0, F = td._cases()[name]
+    walk = td._walk(q0)
+    ctrl = build()
+    for t, q, v in walk[:10]:  # warm-up: compiles, and the arenas grow to fit
+        ctrl.compute(t, q, v, F)
+    calls: list[tuple[str, int]] = []
+    _meter_kernels(monkeypatch, calls)
+    for t, q, v in walk[10:]:
+        ctrl.compute(t, q, v, F)
+    assert calls, "no compiled kernel ran"
+    allocating = [(kernel, count) for kernel, count in calls if count != 0]
+    assert not allocating, f"{len(allocating)} of {len(calls)} kernel calls allocated: {allocating[:5]}"
+
+
+def test_the_meter_sees_an_allocation():
+    """The measurement bites: a kernel that makes one array per call is counted once per call."""
+    @njit
+    def makes_one(x):
+        return np.empty(x.shape[0])
+
+    calls: list[tuple[str, int]] = []
+    meter = _Meter("makes_one", makes_one, calls)
+    x = np.zeros(3)
+    meter(x)
+    meter(x)
+    assert calls == [("makes_one", 1), ("makes_one", 1)]
+
+
+def test_a_step_without_its_arena_allocates(monkeypatch):
+    """The test bites: the same AHIC step with an arena that never grows (every intermediate array
+    then comes from the allocator) is caught."""
+    from hybrid_impedance.controllers import ahic
+
+    monkeypatch.setattr(ahic, "fit_arena", lambda ar: ar)
+    build, q0, F = td._cases()["AHIC panda"]
+    walk = td._walk(q0)
+    ctrl = build()
+    for t, q, v in walk[:10]:
+        ctrl.compute(t, q, v, F)
+    calls: list[tuple[str, int]] = []
+    _meter_kernels(monkeypatch, calls)
+    for t, q, v in walk[10:20]:
+        ctrl.compute(t, q, v, F)
+    assert len(calls) == 10 and all(count > 20 for _, count in calls), calls
