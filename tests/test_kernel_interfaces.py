@@ -60,8 +60,7 @@ def test_the_scans_bite():
     assert _negative_indexed_results("def f(out):\n    return out[-4]\n") == ["out[-4]"]
 
 
-#: Controller modules and the other packages' objects they hold (what a read ``<name>._x`` means).
-_CONTROLLERS = ("ahic.py", "self_motion.py", "adaptive.py", "exhic.py")
+#: Names under which the controller modules hold other packages' objects (what a read ``<name>._x`` means).
 _FOREIGN = {"main", "task", "stack", "solver", "vs", "acs", "traj", "basis", "V_basis", "N_basis"}
 
 
@@ -79,7 +78,7 @@ def _private_reads(source: str) -> list[str]:
     return hits
 
 
-@pytest.mark.parametrize("module", ["ahic.py", "exhic.py"])
+@pytest.mark.parametrize("module", ["ahic.py", "exhic.py", "self_motion.py", "adaptive.py", "base.py"])
 def test_the_compiled_controllers_read_tasks_and_solvers_through_public_views(module):
     assert _private_reads((PACKAGE / "controllers" / module).read_text()) == []
 
