@@ -198,7 +198,7 @@ def _panda_main(R):
 @pytest.mark.parametrize("metric", ["H", "I"])
 def test_self_motion_level_kernel_equals_reference(metric):
     hi, R, q0, main, extra = _panda_case()
-    from hybrid_impedance.controllers.ahic import cholesky_lower
+    from hybrid_impedance.linalg import cholesky as cholesky_lower
 
     ctrl = hi.AHICSelfMotion(R, main, extra, metric=metric)
     rng = np.random.default_rng(2)
@@ -299,7 +299,7 @@ def test_controller_fast_path_equals_reference_solves(cls):
 
 def test_fast_task_rows_equal_validated_rows():
     hi, R, q0, main, extra = _panda_case()
-    from hybrid_impedance.controllers.ahic import cholesky_lower
+    from hybrid_impedance.linalg import cholesky as cholesky_lower
     from hybrid_impedance.tasks import TaskContext
 
     ctrl = hi.AHIC(R, main, [[extra[0][0]], [hi.tasks.JointLimitTask(R, 3, upper=-2.1, margin=0.2)]])

@@ -31,6 +31,7 @@ __all__ = [
     "COND_MAX",
     "apply_reflectors",
     "arena_reset",
+    "cholesky",
     "cholesky_lower",
     "cholesky_solve",
     "eigh_jacobi",
@@ -81,6 +82,19 @@ def new_arena(size: int = 0) -> np.ndarray:
     ar = np.zeros(ARENA_HEAD + max(int(size), 0))
     ar[0] = ar[1] = ARENA_HEAD
     return ar
+
+
+def cholesky(A: np.ndarray) -> np.ndarray:
+    """The lower Cholesky factor L (n, n) of a symmetric positive definite A = L Lᵀ, for Python callers:
+    :func:`cholesky_lower`, the library's one Cholesky factorisation (a zero upper triangle).
+
+    Raises:
+        numpy.linalg.LinAlgError: A is not numerically positive definite (or not finite).
+    """
+    L, ok = cholesky_lower(np.ascontiguousarray(A, dtype=np.float64))
+    if not ok:
+        raise np.linalg.LinAlgError("matrix is not positive definite (a non-positive pivot in its Cholesky factor)")
+    return L
 
 
 def fit_arena(ar: np.ndarray) -> np.ndarray:

@@ -17,10 +17,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import lapack
 
 from .._validation import all_finite, positive
-from ..linalg import fit_arena, new_arena
+from ..linalg import cholesky, fit_arena, new_arena
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
 from ..qp import PriorityQP, StackSolution
@@ -111,22 +110,6 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
 __all__ = ["AHIC"]
 
 
-_POTRF = lapack.dpotrf
-
-
-def cholesky_lower(H: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factor L of H = L Lᵀ (Fortran order, zero upper triangle), as
-    ``np.tril(scipy.linalg.cho_factor(H, lower=True)[0])`` (the same LAPACK potrf).
-
-    Raises:
-        numpy.linalg.LinAlgError: H is not positive definite.
-    """
-    L, info = _POTRF(H, lower=1, clean=1)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"{info}-th leading minor of H not positive definite")
-    return L
-
-
 class AHIC(ControllerBase):
     r"""Computed-torque AHIC on a prioritised task stack (docs/theory.md §5).
 
@@ -197,7 +180,7 @@ class AHIC(ControllerBase):
             if tau is not None:
                 return tau
         st = self._state(q, v)
-        L = cholesky_lower(st.H)
+        L = cholesky(st.H)
         self._forces = forces
         ctx = trusted_context(t, st, forces)
         rows = self.stack.rows_trusted(ctx, L)

@@ -28,7 +28,7 @@ from .. import status as status_codes
 from .._validation import as_gain, as_vector, positive
 from ..errors import InvalidParameter
 from ..geometry import Plane, Sphere, Surface
-from ..linalg import fit_arena, new_arena, symmetrize_upper
+from ..linalg import cholesky, fit_arena, new_arena, symmetrize_upper
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
@@ -483,7 +483,7 @@ class ExHIC(ControllerBase):
             return None
         tip_J, H, V, E_F, N, lam = self._inputs
         J = tip_J[self._rows]
-        metric = Metric.from_cholesky(np.linalg.cholesky(H)) if self.metric == "H" else Metric.identity(self.robot.nv)
+        metric = Metric.from_cholesky(cholesky(H)) if self.metric == "H" else Metric.identity(self.robot.nv)
         return compute_extended_task_space(J, metric, metric if self.metric == "H" else H, V, E_F, N, damping=lam)
 
 

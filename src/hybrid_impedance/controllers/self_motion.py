@@ -26,7 +26,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from .._validation import as_gain, positive
-from ..linalg import ARENA_HEAD, fit_arena, new_arena
+from ..linalg import ARENA_HEAD, cholesky, fit_arena, new_arena
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution
 from ..qp import kernels as qp_kernels
@@ -44,7 +44,7 @@ from ..subspaces import (
 from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics, trusted_context, trusted_kinematics
 from ..tasks.stack import DEFAULT_LIMITS, Limits
 from . import _self_motion_kernel
-from .ahic import _NO_FORCE, AHIC, cholesky_lower
+from .ahic import _NO_FORCE, AHIC
 from .base import ControlStep
 
 __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
@@ -252,7 +252,7 @@ class AHICSelfMotion(AHIC):
         """
         st, t = ctx.state, ctx.t
         if L is None:
-            L = cholesky_lower(st.H)
+            L = cholesky(st.H)
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         self._t_prev = t
         n = self.robot.nv
@@ -461,7 +461,7 @@ class AHICSelfMotion(AHIC):
                 if tau is not None:
                     return tau
         st = self._state(q, v)
-        L = cholesky_lower(st.H)
+        L = cholesky(st.H)
         self._forces = forces
         ctx = trusted_context(t, st, forces)
         rows = self.stack.rows_trusted(ctx, L, targets=False)  # the references set their own targets

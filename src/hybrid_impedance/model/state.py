@@ -14,11 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg import cho_factor
 
 from .._validation import as_vector
 from ..errors import HybridImpedanceError
-from ..linalg import symmetrize_upper
+from ..linalg import cholesky, symmetrize_upper
 from .robot import RobotModel
 
 __all__ = ["PointKinematics", "RobotState", "Workspace", "skew"]
@@ -279,8 +278,9 @@ class RobotState:
 
     @cached_property
     def H_cho(self) -> tuple[np.ndarray, bool]:
-        """Cholesky factor of H as returned by ``scipy.linalg.cho_factor`` (lower)."""
-        return cho_factor(self.H, lower=True, check_finite=False)
+        """(L, True): the lower Cholesky factor of H (:func:`hybrid_impedance.linalg.cholesky`), in the
+        ``(c, lower)`` layout of ``scipy.linalg.cho_factor``."""
+        return (cholesky(self.H), True)
 
     @cached_property
     def C(self) -> np.ndarray:

@@ -12,7 +12,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.linalg import lapack
 
-from ..linalg import eye
+from ..linalg import cholesky, eye
 
 __all__ = [
     "SingularMatrix",
@@ -29,7 +29,7 @@ __all__ = [
 
 # LAPACK is called directly: for the 1–9 dimensional matrices of a control step the
 # scipy.linalg wrappers cost 5–10 times the factorisation itself.
-_potrf, _trtrs = lapack.dpotrf, lapack.dtrtrs
+_trtrs = lapack.dtrtrs
 _geqrf, _orgqr, _gesdd = lapack.dgeqrf, lapack.dorgqr, lapack.dgesdd
 
 #: A triangular factor whose Frobenius condition number exceeds this is treated
@@ -75,10 +75,10 @@ def chol(A: np.ndarray) -> CholFactor:
     """
     if A.shape[0] == 0:
         return (np.zeros((0, 0)), True)
-    c, info = _potrf(A, lower=1, clean=1)
-    if info != 0:
-        raise SingularMatrix(f"not positive definite (LAPACK potrf info = {info})")
-    return (c, True)
+    try:
+        return (cholesky(A), True)
+    except np.linalg.LinAlgError as exc:
+        raise SingularMatrix(f"not positive definite ({exc})") from None
 
 
 def tri_solve(T: np.ndarray, B: np.ndarray, *, lower: bool, trans: bool = False) -> np.ndarray:
