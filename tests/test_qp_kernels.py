@@ -119,7 +119,7 @@ def test_trusted_entry_equals_public_solve():
         bb = np.concatenate([lev[1] for lev in levels])
         w = np.concatenate([lev[2] for lev in levels])
         offs = np.array([0, 6, 13], dtype=np.int64)
-        got = s2._solve_trusted(A, bb, w, offs, np.asfortranarray(M.L), lb, ub, G, l, u)
+        got = s2.solve_trusted(A, bb, w, offs, np.asfortranarray(M.L), lb, ub, G, l, u)
         np.testing.assert_allclose(got.x, ref.x, rtol=1e-10, atol=1e-10)
         assert [lev.used_qp for lev in got.levels] == [lev.used_qp for lev in ref.levels]
 

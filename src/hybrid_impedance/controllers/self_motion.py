@@ -381,7 +381,7 @@ class AHICSelfMotion(AHIC):
         # otherwise ask for hundreds of rad/s where the metric's damping threshold is not reached)
         vmax = self._vmax()
         Lm = L if self.stack.metric == "H" else None
-        vsol = self._vel_solver._solve_trusted(A, bv, w, offs, Lm, self._vbox[1], vmax, None, None, None)
+        vsol = self._vel_solver.solve_trusted(A, bv, w, offs, Lm, self._vbox[1], vmax, None, None, None)
         qd_r = vsol.x
         # acceleration level: drifts at q̇_r for the hybrid tasks, at q̇ for the others (docs/theory.md §6.6)
         b = ba - Dh @ qd_r if Dh.shape[0] else ba

@@ -53,7 +53,7 @@ one-sided Jacobi SVD instead of LAPACK's gesdd (equal to rounding; several times
 these sizes, where gesdd's set-up dominates). As soon as some point fails the feasibility
 check, the whole stack is solved again by the Python reference path described here, so
 ProxQP levels, retries and best effort are unchanged. The controllers call it through
-``_solve_trusted`` with already validated, stacked rows; ``solve`` validates first.
+``solve_trusted`` with already validated, stacked rows; ``solve`` validates first.
 
 **Limits a level presses against.** After an undamped level solved by ProxQP,
 the limits active at its optimum with a non-zero multiplier join the kept
@@ -157,7 +157,7 @@ _TRSM, _TRSV = blas.dtrsm, blas.dtrsv
 
 
 def _lsolve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """L⁻¹ B for the (Fortran-ordered) lower factor L and B (n, p), by BLAS trsm.
+    """L⁻¹ B for the lower factor L and B (n, p), by BLAS trsm.
 
     Not LAPACK ``trtrs``: OpenBLAS threads its own ``trtrs``, and on a busy
     machine with other thread pools (OpenMP) loaded its median time for a 7×6
@@ -544,9 +544,9 @@ class PriorityQP:
         :class:`LevelResult` objects are built when ``levels`` is first read)."""
         return closed_form_solution(self._names, x, self._res_buf.tolist(), self._eps_buf.tolist(), share)
 
-    def _solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:
+    def solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:
         """:meth:`solve` on trusted inputs (the controllers' hot path): stacked rows as for
-        :meth:`_kernel`, L the metric's lower Cholesky factor (Fortran order; ``None``: W = I).
+        :meth:`_kernel`, L the metric's lower Cholesky factor (``None``: W = I).
         The compiled closed form first; the reference stack when it does not apply."""
         if self.closed_form and self._use_kernel:
             sol = self._kernel(A, b, w, offs, L, lb, ub, G, l, u)

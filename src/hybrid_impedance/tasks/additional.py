@@ -281,7 +281,7 @@ class GradientTask(Task):
         return kin.J @ kin.extras["qdd0"]
 
     def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
-        """:meth:`kinematics` with the given lower Cholesky factor L of H (Fortran order, clean
+        """:meth:`kinematics` with the given lower Cholesky factor L of H (clean
         upper triangle): the same rows Lᵀ and q̈₀, without ``state.H_cho``."""
         n = state.robot.nv
         x, info = _POTRS(L, self.gradient(state), lower=1)

@@ -186,7 +186,7 @@ class Task:
     _trusted_types: frozenset[type] = frozenset()
 
     def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:
-        """:meth:`kinematics` given the lower Cholesky factor L of H (Fortran order); the
+        """:meth:`kinematics` given the lower Cholesky factor L of H (`linalg.cholesky`); the
         gradient tasks use it instead of ``state.H_cho``, the others ignore it."""
         return self.kinematics(state, t)
 

@@ -266,6 +266,6 @@ class TaskStack:
         lb, ub, hi = self.limit_args(st.q, st.v)
         Gm = l = u = None
         if hi is not None:
-            Gm, l, u = G, self._tau_box[2] - c, hi - c  # torque_limit_rows(G, c, hi): l = −hi − c, u = hi − c
+            Gm, l, u = qp_kernels.torque_rows(G, c, hi, True)  # the rows −τ_hi − c ≤ G q̈ ≤ τ_hi − c
         solver = self.solver if solver is None else solver
-        return solver._solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u)
+        return solver.solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u)
