@@ -535,20 +535,26 @@ class Unpacking(Public):
     """:class:`Public`, reading ``last.errors`` after each step (a packed step becomes an ordinary one,
     logged from its dicts)."""
 
+    packed_steps = 0
+
     def compute(self, t, q, v, f_meas):
         tau = self.inner.compute(t, q, v, f_meas)
-        assert self.inner.last._packed is not None  # the compiled step's record
-        self.inner.last.errors  # noqa: B018 - unpacks it
+        if self.inner.last._packed is not None:  # the compiled step's record (the reference path's is not)
+            self.packed_steps += 1
+            self.inner.last.errors  # noqa: B018 - unpacks it
         return tau
 
 
-def test_packed_diagnostics_log_as_their_dicts():
-    """AHIC's compiled steps hand the simulator packed records; their log equals that of the same
-    steps unpacked (timings aside), in the same series order."""
-    sc = hi.scenarios.build("panda_wipe")
+@pytest.mark.parametrize("controller", ["ahic", "ahic_self_motion", "adaptive"])
+def test_packed_diagnostics_log_as_their_dicts(controller):
+    """The AHIC family's compiled steps hand the simulator packed records; their log equals that of
+    the same steps unpacked (timings aside), in the same series order."""
+    sc = hi.scenarios.build("panda_wipe", controller=controller)
     sim = sc.simulator()
     packed = sim.run(sc.controller, sc.q0, sc.v0, duration=0.1, progress=False)
-    plain = sim.run(Unpacking(sc.controller), sc.q0, sc.v0, duration=0.1, progress=False)
+    unpacking = Unpacking(sc.controller)
+    plain = sim.run(unpacking, sc.q0, sc.v0, duration=0.1, progress=False)
+    assert unpacking.packed_steps >= 49  # all of the 50 but, for the self-motion family, the first
     timings = {"step_time", "solve_time"} | {k for k in plain.extras if k.endswith("_time")}
     for name in hi.sim.log._ARRAYS:
         if name != "step_time":

@@ -272,3 +272,11 @@ class AdaptiveAHIC(AHICSelfMotion):
     def _extend_extras(self, extras: dict) -> None:
         extras["a_hat"] = self.estimates.copy()
         extras["masses"] = self.estimates[: self.a0.size : 10].copy()
+
+    def _packed_extras(self) -> tuple[tuple[str, int], ...]:
+        return (("a_hat", self.estimates.size), ("masses", self.a0.size // 10))
+
+    def _fill_packed_extras(self, values: np.ndarray, more: dict[str, int]) -> None:
+        est, a, m = self.estimates, more["a_hat"], more["masses"]
+        values[a : a + est.size] = est
+        values[m : m + self.a0.size // 10] = est[: self.a0.size : 10]

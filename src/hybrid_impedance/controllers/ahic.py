@@ -44,10 +44,9 @@ _ONE.flags.writeable = _ZERO.flags.writeable = False
 
 #: The additional tasks the compiled AHIC step evaluates (exact classes; docs/theory.md §11).
 _COMPILED_GRADIENT_TASKS = (PostureTask, ManipulabilityTask, CompatibilityTask)
-# Kernel arguments in place of a missing force reading / orientation target. Never written, but left
-# writable: a read-only array is another numba type, and each type compiles the kernel once more.
+# The kernel argument in place of a missing force reading. Never written, but left writable: a
+# read-only array is another numba type, and each type compiles the kernel once more.
 _NO_FORCE = np.zeros(3)
-_EYE3 = np.eye(3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,13 +72,20 @@ class _CompiledPlan:
     slots: tuple[int, int] = (0, 0)  # the solve time's and the level time share's entries
 
 
-def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list[str]) -> tuple:
-    """(layout, kernel offsets (6,) int64, (solve-time entry, time-share entry)) of the packed
-    :class:`ControlStep` of a closed-form AHIC step: the entries of :meth:`AHIC._step_record` for a
-    main task of m rows, the gradient tasks' ``keys`` and the levels ``names`` (n joints)."""
+def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list[str],
+                  more_errors: tuple[tuple[str, int], ...] = (),
+                  more_extras: tuple[tuple[str, int | None], ...] = ()) -> tuple:
+    """(layout, kernel offsets (6,) int64, (solve-time entry, time-share entry), the starts of the further
+    items) of the packed :class:`ControlStep` of a closed-form AHIC step: the entries of
+    :meth:`AHIC._step_record` for a main task of m rows, the gradient tasks' ``keys`` and the levels
+    ``names`` (n joints); then a subclass's ``more_errors`` (key, size) arrays and ``more_extras``
+    (key, size) arrays or (key, ``None``) constant zeros, before ``safe_mode``."""
     P, K = len(keys), len(names)
     sizes = {"err": m, "ferr": m, "gval": P, "qdd": n, "eps": K, "res": K, "time": 1, "share": 1, "safe": 1,
              "one": 1, "zero": 1}
+    for key, size in (*more_errors, *more_extras):
+        if size is not None:
+            sizes[f"+{key}"] = size
     at, pos = {}, 0
     for name, size in sizes.items():
         at[name], pos = pos, pos + size
@@ -95,6 +101,9 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
         extras += [(f"level{k}_qp", zero, (), "float"), (f"level{k}_solved", one, (), "float")]
     for k in range(K):
         extras += [(f"level{k}_residual", at["res"] + k, (), "float"), (f"level{k}_time", at["share"], (), "float")]
+    errors += [(key, at[f"+{key}"], (size,), "array") for key, size in more_errors]
+    extras += [(key, zero, (), "float") if size is None else (key, at[f"+{key}"], (size,), "array")
+               for key, size in more_extras]
     extras.append(("safe_mode", at["safe"], (), "float"))
     q0, r0, e0, s0 = at["qdd"], at["res"], at["eps"], at["share"]
 
@@ -104,7 +113,8 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
 
     layout = DiagnosticsLayout(errors, extras, template, objects)
     offs = np.array([at[k] for k in ("err", "ferr", "gval", "qdd", "eps", "res")], dtype=np.int64)
-    return layout, offs, (at["time"], at["share"])
+    more = {key: at[f"+{key}"] for key, size in (*more_errors, *more_extras) if size is not None}
+    return layout, offs, (at["time"], at["share"]), more
 
 
 __all__ = ["AHIC"]
@@ -227,7 +237,7 @@ class AHIC(ControllerBase):
             offs.append(offs[-1] + rows)
         P = len(gradient)
         keys = tuple((f"task:{t.name}", f"active:{t.name}") for t, _ in gradient)
-        layout, out, slots = _stack_layout(m, n, keys, stack.solver.names)
+        layout, out, slots, _ = _stack_layout(m, n, keys, stack.solver.names)
         return _CompiledPlan(
             gradient=tuple(gradient), offs=np.array(offs, dtype=np.int64),
             rows=np.array(main.task_rows, dtype=np.int64), kind=KIND_CODES[main.kind], keys=keys,

@@ -44,7 +44,7 @@ from ..subspaces import (
 from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics, trusted_context, trusted_kinematics
 from ..tasks.stack import DEFAULT_LIMITS, Limits
 from . import _self_motion_kernel
-from .ahic import _NO_FORCE, AHIC
+from .ahic import _NO_FORCE, AHIC, _stack_layout
 from .base import ControlStep
 
 __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
@@ -167,6 +167,7 @@ class AHICSelfMotion(AHIC):
         self._svd_cache = self._vel_solver.kernel_params()[2]
         self._svd_cache_J = svd_cache(robot.nv)  # the self-motion level's SVD of J (warm from the last step's)
         self._caches = (self._svd_cache, self._svd_cache_J)
+        self._packed_cache: tuple | None = None  # (plan, its packed layout) of _packed_layout
         self._arena = new_arena()  # the compiled stages' intermediate arrays (grown to fit between steps)
         self._levels = levels
         # the compiled stages: the whole step ("step") unless a subclass changes the torque model, the
@@ -500,8 +501,16 @@ class AHICSelfMotion(AHIC):
         Fd_prev = main.desired_force(t - dt) if mode == 2 else Fd
         grad = self._gradient_inputs(plan, st)
         limits = stack.kernel_limits(q, v)
-        qd_r, qdd_r, tau, V = np.empty(n), np.empty(n), np.empty(n), np.empty((n, n - m))
-        err, ferr, gval = np.empty(m), np.empty(m), np.empty(len(plan.gradient))
+        tau, V, P = np.empty(n), np.empty((n, n - m)), len(plan.gradient)
+        packed = self._packed_layout(plan)
+        if packed is not None:  # the kernel writes its results into this step's diagnostics vector
+            layout, o, _, more = packed
+            values = layout.new_values()
+            err, ferr, gval = values[o[0] : o[0] + m], values[o[1] : o[1] + m], values[o[2] : o[2] + P]
+            qd_r, qdd_r = values[more["qd_r"] : more["qd_r"] + n], values[o[3] : o[3] + n]
+        else:
+            qd_r, qdd_r = np.empty(n), np.empty(n)
+            err, ferr, gval = np.empty(m), np.empty(m), np.empty(P)
         f0 = forces[0] if forces.size else _NO_FORCE
         R_d, theta_d = main.orientation_target()
         state = (H, C, g, J6, dJ6, q, v, x, R, f0)
@@ -547,6 +556,8 @@ class AHICSelfMotion(AHIC):
             self._V_sm = V
         self._forces = forces
         share = (k1 - k0) / len(acs.names)  # the call split over the reported levels
+        if packed is not None:
+            return self._packed_step(t, st, q, v, forces, plan, packed, values, tau, share, t0)
         qd_r.flags.writeable = False  # as the solution objects' x
         sol = acs.closed_form_result(qdd_r, share)
         s_ = v - qd_r
@@ -559,6 +570,60 @@ class AHICSelfMotion(AHIC):
         self._extend_extras(extras)
         self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
+
+    def _packed_layout(self, plan) -> tuple | None:
+        """(layout, kernel offsets, (time, share) entries, the further items' starts) of this plan's
+        packed steps (``ahic._stack_layout`` over the acceleration stack's levels, with ``s``, ``qd_r``,
+        ``qdd_r``, ``velocity_qp`` and a subclass's :meth:`_packed_extras`); ``None`` when a subclass
+        extends the extras without saying how to pack them (its steps keep the dicts)."""
+        cached = self._packed_cache
+        if cached is not None and cached[0] is plan:
+            return cached[1]
+        mro = type(self).__mro__
+        owner = [next(c for c in mro if name in c.__dict__) for name in ("_extend_extras", "_fill_packed_extras")]
+        out = None
+        if owner[0] is owner[1]:
+            n = self.robot.nv
+            layout, o, slots, more = _stack_layout(
+                self.main.m, n, plan.keys, list(self._acc_solver.names), more_errors=(("s", n),),
+                more_extras=(("qd_r", n), ("qdd_r", n), ("velocity_qp", None), *self._packed_extras()))
+            out = (layout, o, slots, more)
+        self._packed_cache = (plan, out)
+        return out
+
+    def _packed_extras(self) -> tuple[tuple[str, int], ...]:
+        """(key, size) of a subclass's own array extras in a packed step (none here)."""
+        return ()
+
+    def _fill_packed_extras(self, values: np.ndarray, more: dict[str, int]) -> None:
+        """Write :meth:`_packed_extras` into a packed step's ``values`` at their starts ``more`` (none here)."""
+
+    def _packed_step(self, t: float, st: RobotState | None, q: np.ndarray, v: np.ndarray, forces: np.ndarray, plan,
+                     packed: tuple, values: np.ndarray, tau: np.ndarray | None, share: float, t0: float) -> np.ndarray:
+        """The end of :meth:`_compute_fused` for a packed step: the kernel wrote err, ferr, gval, q̇_r and
+        q̈_r into ``values``; here the levels' ε and residuals, s = q̇ − q̇_r, the copies the extras hold,
+        the times and a subclass's extras, then the step's :class:`ControlStep`."""
+        layout, o, (s_time, s_share), more = packed
+        acs, n, K = self._acc_solver, self.robot.nv, len(self._acc_solver.names)
+        eps, res = acs.kernel_params()[3][:2]
+        values[o[4] : o[4] + K] = eps
+        values[o[5] : o[5] + K] = res
+        qd_r = values[more["qd_r"] : more["qd_r"] + n]
+        qdd_r = values[o[3] : o[3] + n]
+        values[more["qdd_r"] : more["qdd_r"] + n] = qdd_r
+        s_ = np.subtract(v, qd_r, out=values[more["s"] : more["s"] + n])
+        g0 = o[2]
+        for i, (task, kind) in enumerate(plan.gradient):
+            if kind != 0:
+                values[g0 + i] = task.value(st)
+        if self._compiled != "step":
+            sol = acs.closed_form_result(qdd_r.copy(), share)
+            tau = self._fused_law(st, q, v, qd_r.copy(), qdd_r.copy(), sol, s_.copy(), tau)
+        self._fill_packed_extras(values, more)
+        values[s_share] = share
+        values[s_time] = time.perf_counter() - t0
+        self._last = ControlStep.packed(t, tau, layout, values, self._force_desired_rows(t, forces.shape[0], ()))
+        return tau  # type: ignore[return-value]
 
     def _fused_stage(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, C: np.ndarray, qd_r: np.ndarray,
                      front: tuple, stage: tuple) -> tuple[int, np.ndarray | None]:
