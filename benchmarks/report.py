@@ -8,7 +8,7 @@ With several JSON files (repeated runs) every number is the median over the runs
 (of each run's median; ratios are formed within each run, then their median is
 taken) and the ``runs`` column gives the spread of the medians. Ratios are a
 controller step's median over ``test_floor``'s median for the same robot in the
-same run. PASS/FAIL compares with the targets of issue 8; nothing here fails the
+same run. PASS/FAIL compares with the targets of issue 17 (``RATIO_TARGETS``); nothing here fails the
 build (the exit status is 0 unless the input is unreadable).
 """
 
@@ -23,15 +23,16 @@ from pathlib import Path
 
 __all__ = ["RATIO_TARGETS", "RTF_TARGET", "Run", "load", "main", "render"]
 
-#: Panda targets: controller step median / floor median (same run).
+#: Panda targets (issue "One compiled core"; those of issue 8 were 8, 15, 20, 25 and RTF 20): controller
+#: step median / floor median (same run).
 RATIO_TARGETS = {
-    "test_exhic_step": ("ExHIC", 8.0),
-    "test_ahic_step": ("AHIC", 15.0),
-    "test_ahic_self_motion_step": ("AHICSelfMotion", 20.0),
-    "test_adaptive_step": ("AdaptiveAHIC", 25.0),
+    "test_exhic_step": ("ExHIC", 2.5),
+    "test_ahic_step": ("AHIC", 2.5),
+    "test_ahic_self_motion_step": ("AHICSelfMotion", 5.0),
+    "test_adaptive_step": ("AdaptiveAHIC", 8.0),
 }
 #: Simulator: simulated time / wall time of the whole wipe run.
-RTF_TARGET = 20.0
+RTF_TARGET = 40.0
 TARGET_ROBOT = "panda"
 
 STEP_ROWS = ("test_floor", "test_state", "test_sim_step", "test_exhic_step", "test_ahic_step",

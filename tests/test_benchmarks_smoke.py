@@ -97,8 +97,8 @@ def _fake_json(tmp_path: Path) -> Path:
     benches = []
     for rb, floor in (("planar_3r", 5e-6), ("panda", 1e-5)):
         benches.append(bench("test_floor", {"robot": rb}, floor))
-        for fn, k in (("test_state", 4), ("test_sim_step", 3), ("test_exhic_step", 7), ("test_ahic_step", 16),
-                      ("test_ahic_self_motion_step", 19), ("test_adaptive_step", 30)):
+        for fn, k in (("test_state", 4), ("test_sim_step", 3), ("test_exhic_step", 2), ("test_ahic_step", 3),
+                      ("test_ahic_self_motion_step", 4), ("test_adaptive_step", 9)):
             benches.append(bench(fn, {"robot": rb}, k * floor, {"qp_fraction": 0.25}))
     benches.append(bench("test_wipe_rtf", {}, 0.2, {"scenario": "panda_wipe", "controller": "ExHIC",
                                                     "simulated_time": 6.0, "rtf_median": 30.0,
@@ -117,11 +117,11 @@ def _fake_json(tmp_path: Path) -> Path:
 def test_report_ratios_and_verdicts(tmp_path):
     path = _fake_json(tmp_path)
     text = report.render([report.load(path), report.load(path)])
-    assert "[PASS] ExHIC step ≤ 8× floor (panda): 7.0× (min/min: 7.0×)" in text
-    assert "[FAIL] AHIC step ≤ 15× floor (panda): 16.0×" in text
-    assert "[PASS] AHICSelfMotion step ≤ 20× floor (panda): 19.0×" in text
-    assert "[FAIL] AdaptiveAHIC step ≤ 25× floor (panda): 30.0×" in text
-    assert "[PASS] simulator RTF ≥ 20 (panda_wipe): 30.00" in text
+    assert "[PASS] ExHIC step ≤ 2.5× floor (panda): 2.0× (min/min: 2.0×)" in text
+    assert "[FAIL] AHIC step ≤ 2.5× floor (panda): 3.0×" in text
+    assert "[PASS] AHICSelfMotion step ≤ 5× floor (panda): 4.0×" in text
+    assert "[FAIL] AdaptiveAHIC step ≤ 8× floor (panda): 9.0×" in text
+    assert "[FAIL] simulator RTF ≥ 40 (panda_wipe): 30.00" in text
     assert "Scaling with joints" in text and "Scaling with priority levels" in text
     md = report.render([report.load(path)], markdown=True)
     assert "| test_exhic_step |" in md
