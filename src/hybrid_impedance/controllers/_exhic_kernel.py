@@ -19,13 +19,11 @@ from ..linalg import (
     arena_reset,
     cholesky_lower,
     fro,
-    householder,
     mm,
     mtv,
     mtv_to,
     mv,
     mv_to,
-    polar,
     qr_factor,
     solve_lower,
     solve_lower_t,
@@ -34,7 +32,6 @@ from ..linalg import (
     sym,
     take,
     take2,
-    upper_inverse,
     zeros,
     zeros2,
 )
@@ -119,26 +116,6 @@ def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
     """The ``idx`` array of :func:`exhic_step`: 8 codes, then rows, pos_index, pos_src, manip_rows."""
     head = [len(rows), len(pos_index), len(manip_rows), kind, int(metric_H), *(int(h) for h in has_M)]
     return np.array(head + list(rows) + list(pos_index) + list(pos_src) + list(manip_rows), dtype=np.int64)
-
-
-@njit(**_JIT)
-def _task_factor_R(At, lam, ar):
-    """R (m, m), R⁻¹ and ok of the thin QR of [At; λI] (RᵀR = AtᵀAt + λ²I; ``K.damped_right_inverse``)."""
-    n, m = At.shape
-    if lam > 0.0:
-        X = zeros2(ar, n + m, m)
-        X[:n] = At
-        for i in range(m):
-            X[n + i, i] = lam
-    else:
-        X = At
-    Fq, _ = householder(X, ar)
-    R = zeros2(ar, m, m)
-    for i in range(m):
-        for j in range(i, m):
-            R[i, j] = Fq[i, j]
-    R_inv, ok = upper_inverse(R, ar)
-    return R, R_inv, ok
 
 
 @njit(**_JIT)
@@ -305,19 +282,11 @@ def exhic_step(state, bases, contact, target, consts, ws):
     L, okH = cholesky_lower(H, ar)
 
     # J's QR: the null basis V (docs/theory.md §1.5; ``subspaces.kernels.null_basis_aligned``)
-    FJ, tauJ = householder(Jt, ar)
-    RJ = zeros2(ar, m, m)
-    for i in range(m):
-        for j in range(i, m):
-            RJ[i, j] = FJ[i, j]
-    RJ_inv, okJ = upper_inverse(RJ, ar)
+    FJ, tauJ, RJ, RJ_inv, okJ = K.damped_factor(Jt, 0.0, ar)
     if r == 0:
         V = zeros2(ar, n, 0)
-    elif okJ and 1.0 / fro(RJ_inv) > par[P_RANK_TOL] * fro(RJ):
-        Q = K.complement(FJ, tauJ, m, n, ar)
-        V = mm(Q, polar(mm(Q.T, V_prev, ar), ar), ar)
     else:
-        V = K.null_basis_aligned(J, V_prev, par[P_RANK_TOL], ar)
+        V = K.null_basis_from_factor(J, (FJ, tauJ, RJ, RJ_inv, okJ), V_prev, par[P_RANK_TOL], ar)
     same_E = E_prev.shape[0] == k and E_prev.shape[1] == m
     if same_E and k > 0:
         for j in range(m):
@@ -331,7 +300,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
     # task metric RᵀR = J W⁻¹ Jᵀ + λ²I, singularity-robust λ from σ_min(J L⁻ᵀ) (docs/theory.md §1.1, §1.3)
     At = Jt if not metric_H else solve_lower(L, Jt, ar)
     if metric_H:
-        R_, R_inv, ok = _task_factor_R(At, 0.0, ar)
+        _, _, R_, R_inv, ok = K.damped_factor(At, 0.0, ar)
     else:
         R_, R_inv, ok = RJ, RJ_inv, okJ
     lam = 0.0
@@ -343,7 +312,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
                 sigma = sv[m - 1] if okS else np.linalg.svd(At)[1][-1]
             lam = K.damping_from_sigma(sigma, sigma0, lam_max)
             if lam > 0.0:
-                R_, R_inv, ok = _task_factor_R(At, lam, ar)
+                _, _, R_, R_inv, ok = K.damped_factor(At, lam, ar)
     status = OK if ok else ERR_DAMPING
     B = Jt if not metric_H else solve_lower_t(L, At, ar)  # W⁻¹ Jᵀ (n, m)
     S = take2(ar, m, m)  # J W⁻¹ Jᵀ + λ²I

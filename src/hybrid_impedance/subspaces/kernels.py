@@ -35,8 +35,8 @@ from ..linalg import (
     solve_lower,
     solve_lower_t,
     sym,
-    take2,
     upper_inverse,
+    zeros,
     zeros2,
 )
 from ..status import ERR_DAMPING, ERR_FORCE, ERR_MOTION, ERR_NULL, OK
@@ -45,20 +45,45 @@ _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @njit(**_JIT)
+def damped_factor(At, lam, ar=None):
+    """The thin QR of X = [At; λI] (X = At when λ = 0), At (n, m): ``(F, tau, R, R_inv, ok)``, the
+    reflectors of :func:`~hybrid_impedance.linalg.householder`, R (m, m) upper triangular with
+    RᵀR = AtᵀAt + λ²I (docs/theory.md §1.1, §1.3) and its inverse; ok False when R is
+    (numerically) singular or X has fewer rows than columns. The one factorisation behind
+    :func:`damped_right_inverse`, :func:`null_basis_aligned` and the compiled ExHIC step."""
+    n, m = At.shape
+    if lam > 0.0:
+        X = zeros2(ar, n + m, m)
+        X[:n] = At
+        for i in range(m):
+            X[n + i, i] = lam
+    else:
+        X = At
+    if X.shape[0] < m:
+        return zeros2(ar, X.shape[0], m), zeros(ar, m), zeros2(ar, m, m), zeros2(ar, m, m), False
+    F, tau = householder(X, ar)
+    R = zeros2(ar, m, m)
+    for i in range(m):
+        for j in range(i, m):
+            R[i, j] = F[i, j]
+    R_inv, ok = upper_inverse(R, ar)
+    return F, tau, R, R_inv, ok
+
+
+@njit(**_JIT)
 def damped_right_inverse(A, lam, ar=None):
-    """``(A⁺_λ (n, p), R, R_inv, ok)`` from the thin QR of [Aᵀ; λI] (see ``_linalg``)."""
+    """``(A⁺_λ (n, p), R, R_inv, ok)`` from the thin QR of [Aᵀ; λI] (:func:`damped_factor`):
+    A⁺_λ = Q[:n] R⁻ᵀ."""
     p, n = A.shape
     if p == 0:
         return zeros2(ar, n, 0), zeros2(ar, 0, 0), zeros2(ar, 0, 0), True
-    if lam > 0.0:
-        stacked = zeros2(ar, n + p, p)
-        stacked[:n] = A.T
-        for i in range(p):
-            stacked[n + i, i] = lam
-    else:
-        stacked = take2(ar, n, p)
-        stacked[:] = A.T
-    Q, R, R_inv, ok = qr_factor(stacked, ar)
+    F, tau, R, R_inv, ok = damped_factor(A.T, lam, ar)
+    if not ok and F.shape[0] < p:
+        return zeros2(ar, n, p), R, R_inv, False
+    Q = zeros2(ar, F.shape[0], p)
+    for i in range(p):
+        Q[i, i] = 1.0
+    apply_reflectors(F, tau, Q)
     return mm(Q[:n], R_inv.T, ar), R, R_inv, ok
 
 
@@ -264,12 +289,16 @@ def null_basis_aligned(A, previous, rank_tol, ar=None):
         for i in range(n):
             Q[i, i] = 1.0
         return mm(Q, polar(mm(Q.T, previous, ar), ar), ar)
-    F, tau = householder(A.T, ar)
-    R = zeros2(ar, p, p)
-    for i in range(p):
-        for j in range(i, p):
-            R[i, j] = F[i, j]
-    R_inv, ok = upper_inverse(R, ar)
+    F, tau, R, R_inv, ok = damped_factor(A.T, 0.0, ar)
+    return null_basis_from_factor(A, (F, tau, R, R_inv, ok), previous, rank_tol, ar)
+
+
+@njit(**_JIT)
+def null_basis_from_factor(A, factor, previous, rank_tol, ar=None):
+    """:func:`null_basis_aligned` for A (p, n), 0 < p < n, given ``factor`` = :func:`damped_factor`
+    (Aᵀ, 0) (a caller that needs the QR of Aᵀ anyway)."""
+    p, n = A.shape
+    F, tau, R, R_inv, ok = factor
     if ok and 1.0 / fro(R_inv) > rank_tol * fro(R):
         Q = complement(F, tau, p, n, ar)
         return mm(Q, polar(mm(Q.T, previous, ar), ar), ar)
