@@ -391,26 +391,13 @@ def exhic_step(state, bases, contact, target, consts, ws):
     # drifts (§4.3): V̇ = −J⁺_λ J̇ V, Ṅ = −E_F⁺ Ė_F N
     x_dot = mv_to(J, v, sc[3 * m: 4 * m])
     Jdv = mv_to(Jd, v, sc[4 * m: 5 * m])
-    V_dot = zeros2(ar, n, r)
-    if r > 0:
-        Z = mm(Jd, V, ar)
-        if lam == 0.0:  # J⁺ = Q R_J⁻ᵀ from J's QR above
-            for c in range(r):
-                for i in range(m):
-                    s = 0.0
-                    for j in range(i + 1):
-                        s += RJ_inv[j, i] * Z[j, c]
-                    V_dot[i, c] = -s
-            apply_reflectors(FJ, tauJ, V_dot)
-            okT = okJ
-        else:
-            J_pinv, _, _, okT = K.damped_right_inverse(J, lam, ar)
-            V_dot = mm(J_pinv, Z, ar)
-            for i in range(n):
-                for c in range(r):
-                    V_dot[i, c] = -V_dot[i, c]
+    if r > 0:  # J's QR above when λ = 0
+        factor = (FJ, tauJ, RJ, RJ_inv, okJ) if lam == 0.0 else K.damped_factor(Jt, lam, ar)
+        V_dot, okT = K.transport_from_factor(factor, Jd, V, ar)
         if status == OK and not okT:
             status = ERR_DAMPING
+    else:
+        V_dot = zeros2(ar, n, r)
     N_dot = zeros2(ar, m, mk)
     h_F = e @ Jdv
     if has_Ed:

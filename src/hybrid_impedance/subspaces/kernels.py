@@ -177,12 +177,32 @@ def extended_task_space(J, L, W, ident, H, V, E, N, lam, consistent):
 
 
 @njit(**_JIT)
-def transport_derivative(J, Jdot, V, lam):
-    """V̇ = −J⁺_λ J̇ V (Moore–Penrose, damped); ``(V_dot, ok)``."""
-    if J.shape[0] == 0 or V.shape[1] == 0:
-        return np.zeros(V.shape), True
-    J_pinv, _, _, ok = damped_right_inverse(J, lam)
-    return -mm(J_pinv, mm(Jdot, V)), ok
+def transport_derivative(J, Jdot, V, lam, ar=None):
+    """V̇ = −J⁺_λ J̇ V (Moore–Penrose, damped; docs/theory.md §1.5); ``(V_dot, ok)``: :func:`transport_from_factor`
+    on the :func:`damped_factor` of Jᵀ."""
+    n, r = V.shape
+    if J.shape[0] == 0 or r == 0:
+        return zeros2(ar, n, r), True
+    return transport_from_factor(damped_factor(J.T, lam, ar), Jdot, V, ar)
+
+
+@njit(**_JIT)
+def transport_from_factor(factor, Jdot, V, ar=None):
+    """V̇ = −J⁺_λ J̇ V for J (m, n), given ``factor`` = :func:`damped_factor` (Jᵀ, λ): J⁺_λ = Q[:n] R⁻ᵀ
+    with Q the reflectors' thin factor, so V̇ = −(Q [R⁻ᵀ J̇V; 0])[:n]; ``(V_dot (n, r), ok)``."""
+    F, tau, _, R_inv, ok = factor
+    n, r = V.shape
+    m = R_inv.shape[0]
+    Z = mm(Jdot, V, ar)
+    Y = zeros2(ar, F.shape[0], r)
+    for c in range(r):
+        for i in range(m):
+            s = 0.0
+            for j in range(i + 1):
+                s += R_inv[j, i] * Z[j, c]
+            Y[i, c] = -s
+    apply_reflectors(F, tau, Y)
+    return Y[:n], ok
 
 
 @njit(**_JIT)
