@@ -18,6 +18,7 @@ from numba import njit
 from numba.core.runtime import _nrt_python, rtsys
 
 import test_determinism as td
+import test_qp_kernels as tq
 
 #: The kernels each controller module calls: (controller module, name it uses, functions).
 _ENTRY_POINTS = (
@@ -56,15 +57,6 @@ class _Meter:
         return out
 
 
-class _Module:
-    def __init__(self, module, **meters):
-        self._module = module
-        self.__dict__.update(meters)
-
-    def __getattr__(self, name):
-        return getattr(self._module, name)
-
-
 def _meter_kernels(monkeypatch, calls) -> None:
     """Replace, in each controller module only, its reference to the kernels by meters."""
     for controller, attr, names in _ENTRY_POINTS:
@@ -75,7 +67,7 @@ def _meter_kernels(monkeypatch, calls) -> None:
         else:
             kernels = getattr(module, attr)
             meters = {name: _Meter(name, getattr(kernels, name), calls) for name in names}
-            monkeypatch.setattr(module, attr, _Module(kernels, **meters))
+            monkeypatch.setattr(module, attr, tq._KernelSpy(kernels, **meters))
 
 
 @pytest.fixture(scope="module", autouse=True)

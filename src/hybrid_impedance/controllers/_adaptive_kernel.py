@@ -10,9 +10,9 @@ import math
 import numpy as np
 from numba import njit
 
-from ..linalg import eigh_jacobi, mv, mv_to, symmetrize_upper, take, take2, zeros, zeros2
+from ..linalg import eigh_jacobi, mv, mv_to, symmetrize_upper, take2, zeros, zeros2
 from ..status import OK
-from ._self_motion_kernel import acceleration_stage
+from ._self_motion_kernel import acceleration_stage, damping_term
 
 
 @njit(cache=True, nogil=True)
@@ -165,15 +165,7 @@ def adaptive_stage(qd_r, rows, level, sm, solver, box, model, law, torque, outs,
     if has_friction:
         for i in range(n):
             c[i] = c[i] + (est[pb + i] * v[i] + est[pb + n + i] * np.sign(v[i]))
-    s = take(ar, n)
-    for i in range(n):
-        s[i] = v[i] - qd_r[i]
-    if kd > 0.0:
-        damp = mv(H, s, ar)
-        for i in range(n):
-            damp[i] = kd * damp[i]
-    else:
-        damp = mv(KD, s, ar)
+    damp = damping_term(H, KD, kd, v, qd_r, ar)
     for i in range(n):
         c[i] = c[i] - damp[i] + ff[i]
     G = symmetrize_upper(H_hat, ar)

@@ -265,6 +265,21 @@ def self_motion_step(rows, dyn, level, sm, vel, acc, box, law, torque, outs, cac
 
 
 @njit(cache=True, nogil=True)
+def damping_term(H, KD, kd, v, qd_r, ar=None):
+    """K_D s with s = q̇ − q̇_r (docs/theory.md §6.5): kd · H s when kd > 0, else KD s (KD (n, n)); (n,)."""
+    n = v.shape[0]
+    s = take(ar, n)
+    for i in range(n):
+        s[i] = v[i] - qd_r[i]
+    if kd > 0.0:
+        damp = mv(H, s, ar)
+        for i in range(n):
+            damp[i] = kd * damp[i]
+        return damp
+    return mv(KD, s, ar)
+
+
+@njit(cache=True, nogil=True)
 def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, ar):
     """:func:`self_motion_step` after the velocity stack (q̇_r in outs[0]): the acceleration stage with
     G = H and its c, then the law. Returns :data:`OK` or :data:`ACCELERATION_DECLINED`."""
@@ -274,15 +289,7 @@ def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, 
     qd_r, qdd_out, tau_out, V_out = outs
     fv, fc = friction[0], friction[1]
     n = v.shape[0]
-    s = take(ar, n)
-    for i in range(n):
-        s[i] = v[i] - qd_r[i]
-    if kd > 0.0:
-        damp = mv(H, s, ar)
-        for i in range(n):
-            damp[i] = kd * damp[i]
-    else:
-        damp = mv(KD, s, ar)
+    damp = damping_term(H, KD, kd, v, qd_r, ar)
     Cq = mv(C, qd_r, ar)
     fric = zeros(ar, n)
     if has_friction:
