@@ -230,6 +230,12 @@ def test_exhic_input_errors(planar, panda):
         hi.ExHIC(panda, gains=hi.ExHICGains(B_P=-1.0))
     with pytest.raises(hi.DimensionError, match="q"):
         hi.ExHIC(panda).compute(0.0, np.zeros(3), np.zeros(7), None)
+    q0 = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
+    with pytest.raises(hi.DimensionError, match=r"trajectory\(t\)"):  # a callable's outputs: three (3,) arrays
+        hi.ExHIC(panda, trajectory=lambda t: (np.zeros(3), np.zeros(3))).compute(0.0, q0, np.zeros(7), None)
+    p0 = panda.state(q0).tip_position
+    tau = hi.ExHIC(panda, trajectory=lambda t: (p0, np.zeros(3), np.zeros(3))).compute(0.0, q0, np.zeros(7), None)
+    assert np.isfinite(tau).all()
 
 
 def test_exhic_line_scenario_meets_every_criterion():

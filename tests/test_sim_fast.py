@@ -568,6 +568,46 @@ def test_packed_diagnostics_log_as_their_dicts(controller):
     assert packed.extras["level1_qp"].shape == (50,) and not np.isnan(packed.extras["level0_residual"]).any()
 
 
+def _exhic_approach():
+    """The planar arm's ExHIC moving its tip 1 cm down onto a plane 2 mm under it: free motion, then contact."""
+    robot = hi.load_robot("planar_3r")
+    q0 = np.deg2rad([60, -90, -30.0])
+    tip = robot.state(q0).tip_position
+    plane = hi.Plane(point=tip - [0, 0.002, 0], normal=(0, 1, 0), stiffness=2e4)
+    path = hi.trajectories.Polyline([tip, tip - [0, 0.01, 0]], [0.2])
+    ctrl = hi.ExHIC(robot, trajectory=path, task="xy", surface=plane, force=5.0,
+                    contact=hi.ContactSwitch(mode="auto", on=1.0, off=0.2, dwell=0.05))
+    return hi.Simulator(robot, [plane]), ctrl, q0, None, 0.4
+
+
+def _exhic_wipe():
+    sc = hi.scenarios.build("panda_wipe", controller="exhic")
+    return sc.simulator(), sc.controller, sc.q0, sc.v0, 0.1
+
+
+@pytest.mark.parametrize("case", [_exhic_approach, _exhic_wipe])
+def test_exhic_packed_diagnostics_log_as_their_dicts(case):
+    """ExHIC's steps hand the simulator packed records (one layout per contact mode); the log equals
+    that of the same steps unpacked (timings aside), in the same series order, across the mode switch."""
+    sim, ctrl, q0, v0, duration = case()
+    packed = sim.run(ctrl, q0, v0, duration=duration, progress=False)
+    unpacking = Unpacking(ctrl)
+    plain = sim.run(unpacking, q0, v0, duration=duration, progress=False)
+    assert unpacking.packed_steps == len(plain.t)
+    for name in hi.sim.log._ARRAYS:
+        if name != "step_time":
+            np.testing.assert_array_equal(getattr(packed, name), getattr(plain, name))
+    for group in ("errors", "extras"):
+        a, b = getattr(packed, group), getattr(plain, group)
+        assert list(a) == list(b) and len(a) >= 5
+        for key in a:
+            if key != "solve_time":
+                np.testing.assert_array_equal(a[key], b[key])
+    if case is _exhic_approach:  # both layouts were logged: free motion, then contact
+        assert set(np.unique(packed.extras["mode"])) == {0.0, 1.0}
+        assert packed.meta["events"]
+
+
 def _wipe_case():
     sc = hi.scenarios.build("panda_wipe", duration=0.3)
     return sc.simulator, sc.controller, sc.q0, sc.v0, 0.3

@@ -61,6 +61,11 @@ class Constant(Trajectory):
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.point.copy(), np.zeros(3), np.zeros(3)
 
+    def pva(self, t: float) -> np.ndarray:
+        out = np.zeros((3, 3))
+        out[0] = self.point
+        return out
+
 
 class Polyline(Trajectory):
     """Straight segments between ``points``, each with a fifth-order time law.

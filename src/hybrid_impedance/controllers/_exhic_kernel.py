@@ -30,6 +30,7 @@ from ..linalg import (
     spd_solve,
     svd,
     sym,
+    symmetrize_upper,
     take,
     take2,
     zeros,
@@ -197,7 +198,8 @@ def exhic_step(state, bases, contact, target, consts, ws):
     Shapes: n joints, m task rows, k ∈ {0, 1} force rows, r = n − m.
 
     Args:
-        state: (H, C, g, v, tipJ, tipJd, x, R, F): H, C (n, n); g, v (n,); tipJ, tipJd (6, n) the
+        state: (H, C, g, v, tipJ, tipJd, x, R, F): H (n, n) (its upper triangle is read), C (n, n);
+            g, v (n,); tipJ, tipJd (6, n) the
             tip's LWA Jacobian and its derivative; x (3,), R (3, 3) the tip pose; F (3,) the
             measured tip force [N].
         bases: (V_prev (n, r), N_prev (m, m − k), E_prev): the previous bases, E_prev the force
@@ -206,8 +208,8 @@ def exhic_step(state, bases, contact, target, consts, ws):
             rate (read when k = 1; Ė_F ≠ 0 if ``has_Ed``); surf (8,) the surface model: ``SURF_*``
             code, then a point of the plane and its normal, or the sphere's centre now and its
             radius; f_d the desired push [N].
-        target: (p_d, pd_dot, pd_ddot, R_d, grad, has_grad): p_d, pd_dot, pd_ddot (3,) the desired
-            point (projected here on the surface in contact); R_d (3, 3) the orientation target;
+        target: (pva, R_d, grad, has_grad): pva (3, 3) the rows p_d, ṗ_d, p̈_d of the desired point
+            (p_d projected here on the surface in contact); R_d (3, 3) the orientation target;
             grad (n,) the null-space objective's gradient (read if ``has_grad``).
         consts: (idx, par, GP, GN): ``idx`` (:func:`pack_constants`: task rows, task rows ← linear
             rows, manipulability rows, task kind ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀,
@@ -230,10 +232,12 @@ def exhic_step(state, bases, contact, target, consts, ws):
     H, C, g, v, tipJ, tipJd, x, R, F = state
     V_prev, N_prev, E_prev = bases
     k, has_Ed, n_hat, n_dot, surf, f_d = contact
-    p_d, pd_dot, pd_ddot, R_d, grad, has_grad = target
+    pva, R_d, grad, has_grad = target
+    p_d, pd_dot, pd_ddot = pva[0], pva[1], pva[2]
     idx, par, GP, GN = consts
     out, ar = ws
     arena_reset(ar)
+    H = symmetrize_upper(H, ar)
     n = H.shape[0]
     m = idx[I_M]
     npos = idx[I_NPOS]

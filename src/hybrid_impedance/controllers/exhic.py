@@ -26,10 +26,10 @@ import numpy as np
 
 from .. import status as status_codes
 from .._validation import as_gain, as_vector, positive
-from ..errors import InvalidParameter
+from ..errors import DimensionError, InvalidParameter
 from ..geometry import Plane, Sphere, Surface
-from ..linalg import cholesky, fit_arena, new_arena, symmetrize_upper
-from ..model import RobotModel, RobotState
+from ..linalg import cholesky, fit_arena, new_arena
+from ..model import RobotModel, RobotState, Workspace
 from ..model.state import tip_dynamics
 from ..subspaces import ExtendedTaskSpace, Metric, NullSpaceBasis, compute_extended_task_space
 from ..tasks.kernels import KIND_CODES, KIND_POSE
@@ -42,7 +42,7 @@ from ._exhic_kernel import (
     out_layout,
     pack_constants,
 )
-from .base import ControllerBase, ControlStep, Safety
+from .base import ControllerBase, ControlStep, DiagnosticsLayout, Safety
 
 __all__ = ["ContactSwitch", "ExHIC", "ExHICGains", "TaskSpace"]
 
@@ -255,6 +255,7 @@ class ExHIC(ControllerBase):
         self._kind = KIND_CODES[kind]
         self._metric_H = metric == "H"
         self._layouts = (out_layout(n, m, 0), out_layout(n, m, 1))  # where exhic_step puts what, per k
+        self._packs = (self._packed_layout(0), self._packed_layout(1))  # the packed ControlStep, per k
         self._arena = new_arena()  # the compiled step's intermediate arrays (grown to fit by its first step)
         has_M = tuple(self._M[b] is not None for b in "PFN")
         self._idx = pack_constants(self.task.rows, self._pos_index, self._pos_src, self._manip_index, self._kind,
@@ -280,7 +281,8 @@ class ExHIC(ControllerBase):
         self._R_d_arr = np.eye(3)  # the kernel's R_d (a placeholder until initialised)
         self._posture: np.ndarray | None = self._posture_arg
         self._mode_k: int | None = None
-        self._inputs: tuple | None = None
+        self._inputs: tuple | None = None  # (q, q̇, V, E_F, N, λ) of the last step, for decomposition()
+        self._decomposition_ws: Workspace | None = None
         self._ready = False  # targets taken from the first state
         cls = type(self)
         self._own_state = all(getattr(cls, k) is getattr(ExHIC, k) for k in ("_state", "_initialise"))
@@ -373,8 +375,7 @@ class ExHIC(ControllerBase):
         st = None
         no = self.null_objective
         if self._ready and self._own_state and (no is None or no == "posture"):  # the Pinocchio terms, no state
-            x, R, tip_J, tip_dJ, H, C, g = tip_dynamics(self.robot, self.workspace, q, v)
-            H = symmetrize_upper(H)  # (a new array: decomposition() reads it later)
+            x, R, tip_J, tip_dJ, H, C, g = tip_dynamics(self.robot, self.workspace, q, v)  # H: its upper triangle
         else:
             st = self._state(q, v)
             if not self._ready:
@@ -403,7 +404,7 @@ class ExHIC(ControllerBase):
             N_basis.compute(E0)
             self._E_prev = self._zeros_0m[:, :0]  # align the new basis once
 
-        p_d, pd_dot, pd_ddot = self._traj(t)
+        pva = self._desired_pva(t)
         has_grad = self._r > 0 and self.null_objective is not None
         if not has_grad:
             grad = self._zeros_n
@@ -414,17 +415,17 @@ class ExHIC(ControllerBase):
         f = self.force
         f_d = float(f(t)) if callable(f) else float(f)
         lay = self._layouts[k]
-        out, ar = np.empty(lay.size), self._arena
+        pack, time_at = self._packs[k]
+        out, ar = pack.new_values(), self._arena
         status = exhic_step(
             (H, C, g, v, tip_J, tip_dJ, x, R, F), (V_basis.basis, N_basis.basis, self._E_prev),
             (k, self._sphere, n_hat, n_dot, self._surface_now(t) if self._sphere else self._surf, f_d),
-            (_f3(p_d), _f3(pd_dot), _f3(pd_ddot), self._R_d_arr, grad, has_grad),
+            (pva, self._R_d_arr, grad, has_grad),
             (self._idx, self._par, self._GP, self._GN), (out, ar))
         if ar[1] > ar.shape[0]:
             self._arena = fit_arena(ar)
-        lam = float(out[lay.damping])
         if status:
-            raise _kernel_error(status, lam)
+            raise _kernel_error(status, float(out[lay.damping]))
         n, r = self.robot.nv, self._r
         m = n - r
         V = out[lay.V].reshape(n, r)
@@ -433,29 +434,53 @@ class ExHIC(ControllerBase):
         V_basis.advance(V)  # the transported bases (NullSpaceBasis state)
         N_basis.advance(N)
         self._E_prev = E_F
-        self._inputs = (tip_J, H, V, E_F, N, lam)
-
+        self._inputs = (q.copy(), v.copy(), V, E_F, N, float(out[lay.damping]))
         tau = out[lay.tau]
-        extras: dict[str, object] = {
-            "mode": float(k), "damping": lam, "lambda_F": float(out[lay.lam_F.start]) if k else 0.0,
-            "manipulability": float(out[lay.manipulability]), "a_E": out[lay.a_E], "h_E": out[lay.h_E],
-            "solve_time": time.perf_counter() - t0,
-        }
+        out[time_at] = time.perf_counter() - t0
+        step = ControlStep.packed(t, tau, pack, out, out[lay.force_desired].reshape(1, 3), events)
         if self.diagnostics:
-            ets = self.decomposition()
-            extras["ets"] = ets
-            extras["coupling"] = ets.coupling()
-        errors = {  # 0-d entries: views of out (or constants)
-            "position": out[lay.x_error.start: lay.x_error.start + self._n_pos],
-            "tangential": out[lay.tangential, ...] if surface is not None else np.array(0.0),
-            "force": out[lay.e_F.start, ...] if k else np.array(np.nan),
-            "null_velocity": out[lay.e_N_dot],
-            "x_N_dot": out[lay.x_N_dot],
-        }
-        if self._kind == KIND_POSE:
-            errors["orientation"] = out[lay.orientation, ...]
-        self._last = ControlStep(t, tau, errors, out[lay.force_desired].reshape(1, 3), extras, events)
+            ets, extras = self.decomposition(), step.extras  # (an ordinary step from here on)
+            del extras["safe_mode"]  # compute() sets it, after these
+            extras["ets"], extras["coupling"] = ets, ets.coupling()
+        self._last = step
         return tau
+
+    def _packed_layout(self, k: int) -> tuple[DiagnosticsLayout, int]:
+        """(layout, solve-time entry) of the packed :class:`ControlStep` of a step with k force rows: the
+        errors position (the linear rows of x_d − x), tangential, force, null_velocity, x_N_dot
+        (and orientation for a pose task), the extras mode, damping, lambda_F, manipulability, a_E,
+        h_E, solve_time and safe_mode, all in :func:`exhic_step`'s result vector (:func:`out_layout`)
+        followed by a few entries of their own (the constants 0, NaN and k, the time, safe mode)."""
+        lay = self._layouts[k]
+        zero, nan, mode, time_at, safe = range(lay.size, lay.size + 5)
+        template = np.zeros(lay.size + 5)
+        template[nan], template[mode] = np.nan, float(k)
+        r = self._r
+        errors = [("position", lay.x_error.start, (self._n_pos,), "array"),
+                  ("tangential", lay.tangential if self.surface is not None else zero, (), "array"),
+                  ("force", lay.e_F.start if k else nan, (), "array"),
+                  ("null_velocity", lay.e_N_dot.start, (r,), "array"),
+                  ("x_N_dot", lay.x_N_dot.start, (r,), "array")]
+        if self._kind == KIND_POSE:
+            errors.append(("orientation", lay.orientation, (), "array"))
+        n = self.robot.nv
+        extras = [("mode", mode, (), "float"), ("damping", lay.damping, (), "float"),
+                  ("lambda_F", lay.lam_F.start if k else zero, (), "float"),
+                  ("manipulability", lay.manipulability, (), "float"), ("a_E", lay.a_E.start, (n,), "array"),
+                  ("h_E", lay.h_E.start, (n,), "array"), ("solve_time", time_at, (), "float"),
+                  ("safe_mode", safe, (), "float")]
+        return DiagnosticsLayout(errors, extras, template), time_at
+
+    def _desired_pva(self, t: float) -> np.ndarray:
+        """(3, 3) rows p_d, ṗ_d, p̈_d [m, m/s, m/s²] of the trajectory at t (world; a user's callable:
+        its three (3,) outputs)."""
+        traj = self._traj
+        if isinstance(traj, Trajectory):
+            return traj.pva(t)
+        pva = np.array(traj(t), dtype=float)
+        if pva.shape != (3, 3):
+            raise DimensionError("trajectory(t)", "three (3,) arrays (p, ṗ, p̈)", pva.shape)
+        return pva
 
     def _gain_or_zero(self, block: str) -> np.ndarray:
         M = self._M[block]
@@ -481,15 +506,13 @@ class ExHIC(ControllerBase):
         ``None`` before the first step)."""
         if self._inputs is None:
             return None
-        tip_J, H, V, E_F, N, lam = self._inputs
-        J = tip_J[self._rows]
+        q, v, V, E_F, N, lam = self._inputs
+        if self._decomposition_ws is None:  # (not the step's workspace: a call between steps changes nothing)
+            self._decomposition_ws = Workspace(self.robot)
+        st = RobotState(self.robot, q, v, workspace=self._decomposition_ws, _checked=True)
+        J, H = st.tip_jacobian[self._rows], st.H
         metric = Metric.from_cholesky(cholesky(H)) if self.metric == "H" else Metric.identity(self.robot.nv)
         return compute_extended_task_space(J, metric, metric if self.metric == "H" else H, V, E_F, N, damping=lam)
-
-
-def _f3(p: object) -> np.ndarray:
-    """A trajectory's (3,) output as a float array (no copy when it already is one)."""
-    return p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float)  # type: ignore[return-value]
 
 
 def _kernel_error(status: int, lam: float) -> Exception:
