@@ -120,78 +120,6 @@ def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
 
 
 @njit(**_JIT)
-def _gram_solve(R_inv, y, ar):
-    """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y for upper-triangular R⁻¹ (b, b)."""
-    b = y.shape[0]
-    z = take(ar, b)
-    for i in range(b):  # z = R⁻ᵀ y
-        s = 0.0
-        for j in range(i + 1):
-            s += R_inv[j, i] * y[j]
-        z[i] = s
-    out = take(ar, b)
-    for i in range(b):  # R⁻¹ z
-        s = 0.0
-        for j in range(i, b):
-            s += R_inv[i, j] * z[j]
-        out[i] = s
-    return out
-
-
-@njit(**_JIT)
-def _S_dot_times(z, Jd, B, C, metric_H, ar):
-    r"""Ṡ z with S = J W⁻¹ Jᵀ: J̇ B z + Bᵀ J̇ᵀ z − Bᵀ Ẇ B z, B = W⁻¹Jᵀ, Ẇ = C + Cᵀ (docs/theory.md §4.3)."""
-    m, n = Jd.shape
-    Bz = mv(B, z, ar)
-    u = mtv(Jd, z, ar)  # J̇ᵀ z − Ẇ B z
-    if metric_H:
-        for i in range(n):
-            s = 0.0
-            for j in range(n):
-                s += (C[i, j] + C[j, i]) * Bz[j]
-            u[i] -= s
-    out = mtv(B, u, ar)
-    for i in range(m):
-        s = 0.0
-        for j in range(n):
-            s += Jd[i, j] * Bz[j]
-        out[i] += s
-    return out
-
-
-@njit(**_JIT)
-def _E_P_dot(y, force, motion, ar):
-    r"""Ė_P y (``drifts.compute_drifts``, docs/theory.md §4.3) for E_F = eᵀ (k = 1); zero for k = 0.
-
-    With b = g_F eᵀy, g_F = (e S eᵀ)⁻¹, S = J W⁻¹ Jᵀ + λ²I: Ė_F^# a = b Ṡe − g_F c Se (+ b S ė),
-    c = b (eᵀṠe + ėᵀSe + eᵀSė); Ė_P y = (NᵀN)⁻¹ Nᵀ (−Ė_F^# a − E_F^# ėᵀy − Ṅ E_P y).
-    Se = S e, Sde = Ṡ e, Sed = S ė and cE = ėᵀSe + eᵀSė (0 without Ė_F) are y-independent.
-    ``force`` = (k, e, ė, has_Ed, g_F, Se, Sde, Sed, cE), ``motion`` = (E_F^#, N, Ṅ, E_P, R_N⁻¹).
-    """
-    k, e, ed, has_Ed, gF, Se, Sde, Sed, cE = force
-    E_Fs, N, N_dot, E_P, R_N_inv = motion
-    mk = N.shape[1]
-    if k == 0:
-        return zeros(ar, mk)
-    m = e.shape[0]
-    b = gF * (e @ y)
-    gc = gF * b * ((e @ Sde) + cE)
-    T_dot_y = take(ar, m)
-    for i in range(m):
-        T_dot_y[i] = Se[i] * gc - b * Sde[i]
-    if has_Ed:
-        edy = ed @ y
-        for i in range(m):
-            T_dot_y[i] -= b * Sed[i] + E_Fs[i] * edy
-    rhs_P = mtv(N, T_dot_y, ar)
-    if has_Ed:
-        corr = mtv(N, mv(N_dot, mv(E_P, y, ar), ar), ar)
-        for i in range(mk):
-            rhs_P[i] -= corr[i]
-    return _gram_solve(R_N_inv, rhs_P, ar)
-
-
-@njit(**_JIT)
 def exhic_step(state, bases, contact, target, consts, ws):
     r"""One ExHIC torque (docs/theory.md §4.2) and what the controller reports.
 
@@ -222,7 +150,9 @@ def exhic_step(state, bases, contact, target, consts, ws):
     ``subspaces.kernels.extended_task_space`` and ``subspaces.kernels.drifts``, restricted to what the
     law reads: no J⁺, M, J_E or their inverses; J's Householder QR serves both the
     null basis and, when λ = 0, the transport V̇ = −J⁺J̇V; E_F = n̂ᵀ is one row,
-    so its QR is a norm; Ṡ and Ė_P enter as products with vectors only.
+    so its QR is a norm. The null-space coordinates and every drift are the pieces ``drifts`` is
+    made of (``null_coordinates``, ``transport_from_factor``, ``S_dot_times`` on E_Fᵀ only,
+    ``motion_drift_terms``/``motion_drift_times``, ``null_drift``).
 
     Writes ``out`` (:func:`out_layout`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
     λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
@@ -356,10 +286,9 @@ def exhic_step(state, bases, contact, target, consts, ws):
                 E_P[i, j] -= c_P[i] * e[j]
 
     # null-space coordinates (§1.4): J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
-    Q_V, R_V, R_V_inv, ok = qr_factor(V if not metric_H else mm(L.T, V, ar), ar)
+    J_N, R_V, R_V_inv, ok = K.null_coordinates(V, L, not metric_H, ar)
     if status == OK and not ok:
         status = ERR_NULL
-    J_N = mm(R_V_inv, (Q_V if not metric_H else mm(L, Q_V, ar)).T, ar)
     if not okH:
         status = NOT_POSITIVE_DEFINITE
 
@@ -392,7 +321,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
         xd_dot = mv_to(N, mtv_to(N, xd_dot, t_mk), sc[m: 2 * m])
         xd_ddot = mv_to(N, mtv_to(N, xd_ddot, t_mk), sc[2 * m: 3 * m])
 
-    # drifts (§4.3): V̇ = −J⁺_λ J̇ V, Ṅ = −E_F⁺ Ė_F N
+    # drifts (§4.3): V̇ = −J⁺_λ J̇ V, Ṅ = −E_F⁺ Ė_F N (subspaces.kernels.transport_*)
     x_dot = mv_to(J, v, sc[3 * m: 4 * m])
     Jdv = mv_to(Jd, v, sc[4 * m: 5 * m])
     if r > 0:  # J's QR above when λ = 0
@@ -402,58 +331,44 @@ def exhic_step(state, bases, contact, target, consts, ws):
             status = ERR_DAMPING
     else:
         V_dot = zeros2(ar, n, r)
-    N_dot = zeros2(ar, m, mk)
+    E_F = e.reshape(k, m) if k > 0 else zeros2(ar, 0, m)  # E_F = n̂ᵀ in the task rows
+    Ed = ed.reshape(k, m) if has_Ed else E_F
+    if has_Ed:
+        N_dot, okN = K.transport_derivative(E_F, Ed, N, 0.0, ar)
+        if status == OK and not okN:
+            status = ERR_FORCE
+    else:
+        N_dot = zeros2(ar, m, mk)
     h_F = e @ Jdv
     if has_Ed:
-        ee = e @ e
-        if status == OK and not ee > 0.0:
-            status = ERR_FORCE
-        edN = mtv(N, ed, ar)
-        for i in range(m):
-            for j in range(mk):
-                N_dot[i, j] = -e[i] * edN[j] / ee
         h_F += ed @ x_dot
-    Se = mv_to(S, e, sc[5 * m: 6 * m]) if k > 0 else e
-    Sde = _S_dot_times(e, Jd, B, C, metric_H, ar) if k > 0 else Se
-    Sed = mv_to(S, ed, sc[6 * m: 7 * m]) if has_Ed else Se
-    cE = (ed @ Se + e @ Sed) if has_Ed else 0.0
-    force, motion = (k, e, ed, has_Ed, gF, Se, Sde, Sed, cE), (E_Fs, N, N_dot, E_P, R_N_inv)
-    h_P = _E_P_dot(x_dot, force, motion, ar)
+    # Ė_P (subspaces.kernels.motion_drift_times) with Ṡ E_Fᵀ, Ẇ = C + Cᵀ (W = H; W = I: Ẇ = 0)
+    W_dot = take2(ar, n, n)
+    if metric_H:
+        for i in range(n):
+            for j in range(n):
+                W_dot[i, j] = C[i, j] + C[j, i]
+    R_F_inv = take2(ar, k, k)  # E_F S E_Fᵀ = |y|² = R_F²
+    if k > 0:
+        R_F_inv[0, 0] = np.sqrt(gF)
+    EFt = take2(ar, m, k)
+    for j in range(m):
+        for c in range(k):
+            EFt[j, c] = E_F[c, j]
+    SdE = K.S_dot_times(EFt, Jd, B, W_dot, metric_H, ar)
+    terms = K.motion_drift_terms(E_F, R_F_inv, S, SdE, Ed, has_Ed, ar)
+    E_Fs_k = E_Fs.reshape(m, 1) if k > 0 else zeros2(ar, m, 0)
+    motion = (E_Fs_k, N, N_dot, E_P, R_N_inv)
+    h_P = K.motion_drift_times(x_dot, terms, motion, ar)
     for i in range(mk):
         s = 0.0
         for j in range(m):
             s += E_P[i, j] * Jdv[j]
         h_P[i] += s
-    E_P_dot_xd = _E_P_dot(xd_dot, force, motion, ar)
-    # h_N = (R_VᵀR_V)⁻¹ (V̇ᵀ W w − Vᵀ W V̇ ẋ_N + Vᵀ Ẇ w), w = q̇ − V ẋ_N, Ẇ = C + Cᵀ
+    E_P_dot_xd = K.motion_drift_times(xd_dot, terms, motion, ar)
+    # h_N = J̇_N q̇ (the same W, Ẇ)
     x_N_dot = mv(J_N, v, ar)
-    w = mv_to(V, x_N_dot, sc[7 * m: 7 * m + n])
-    for i in range(n):
-        w[i] = v[i] - w[i]
-    Vdu = mv_to(V_dot, x_N_dot, sc[7 * m + n: 7 * m + 2 * n])
-    Ww = sc[7 * m + 2 * n: 7 * m + 3 * n]  # W w
-    WVdu = sc[7 * m + 3 * n: 7 * m + 4 * n]  # W V̇ ẋ_N
-    Wdw = sc[7 * m + 4 * n: 7 * m + 5 * n]  # Ẇ w
-    Wdw[:] = 0.0
-    for i in range(n):
-        if metric_H:
-            s1 = 0.0
-            s2 = 0.0
-            s3 = 0.0
-            for j in range(n):
-                s1 += H[i, j] * w[j]
-                s2 += H[i, j] * Vdu[j]
-                s3 += (C[i, j] + C[j, i]) * w[j]
-            Ww[i], WVdu[i], Wdw[i] = s1, s2, s3
-        else:
-            Ww[i], WVdu[i] = w[i], Vdu[i]
-    rhs_N = take(ar, r)
-    for c in range(r):
-        s1 = 0.0
-        for i in range(n):
-            s1 += V_dot[i, c] * Ww[i] + V[i, c] * (Wdw[i] - WVdu[i])
-        rhs_N[c] = s1
-    h_N = _gram_solve(R_V_inv, rhs_N, ar)
+    h_N = K.null_drift(V, V_dot, J_N, v, H, not metric_H, W_dot, metric_H, R_V_inv, ar)
 
     # motion target a_P (docs/theory.md §2.5, §4.1)
     o = 7 * m + 5 * n
@@ -489,7 +404,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
     # null-space target a_N (docs/theory.md §4.4)
     if r > 0 and has_grad:
         Vg = mtv(V, grad, ar)
-        x_Nd_dot = _gram_solve(R_V_inv, Vg, ar) if metric_H else spd_solve(Lam_N, Vg, ar)
+        x_Nd_dot = K.gram_solve(R_V_inv, Vg, ar) if metric_H else spd_solve(Lam_N, Vg, ar)
         for i in range(r):
             x_Nd_dot[i] = kappa * x_Nd_dot[i]
     else:
@@ -501,7 +416,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
     if has_M_N or not metric_H:
         a_N = spd_solve(GN[1] if has_M_N else Lam_N, wrench_N, ar)
     else:
-        a_N = _gram_solve(R_V_inv, wrench_N, ar)
+        a_N = K.gram_solve(R_V_inv, wrench_N, ar)
 
     # τ = J_Eᵀ blockdiag(Λ_P, Λ_F, Λ_N)(a_E − h_E) + C q̇ + g + Jᵀ F (docs/theory.md §4.2)
     d_P = take(ar, mk)

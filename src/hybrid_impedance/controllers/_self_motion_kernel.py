@@ -26,9 +26,7 @@ from numba import njit
 from ..linalg import (
     arena_reset,
     cholesky_lower,
-    cholesky_solve,
     mm,
-    mtv,
     mv,
     mv_to,
     svd,
@@ -42,7 +40,7 @@ from ..linalg import (
 )
 from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
 from ..status import ACCELERATION_DECLINED, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
-from ..subspaces.kernels import damping_from_sigma
+from ..subspaces.kernels import damped_factor, damping_from_sigma, null_coordinates, null_drift, transport_from_factor
 from ..subspaces.nullspace import RANK_TOL
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, hybrid_target_step, main_terms
 
@@ -59,9 +57,9 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
     * V (n, r): the least significant right singular vectors of J (with, at a rank drop, those
       of σ_i ≤ ``RANK_TOL`` σ_1), rotated onto V_prev by orthogonal Procrustes;
     * λ from the smallest singular value σ of J L⁻ᵀ: λ_max √(1 − (σ/σ₀)²) below σ₀;
-    * D = Vᵀ W V, J_N = D⁻¹ (W V)ᵀ;
-    * V̇ = −J⁺_λ J̇ V (damped Moore–Penrose), u = J_N q̇_r, w = q̇_r − V u,
-      h_N = D⁻¹[V̇ᵀ W w − (W V)ᵀ V̇ u + Vᵀ Ẇ w].
+    * J_N = (Vᵀ W V)⁻¹ (W V)ᵀ (:func:`~hybrid_impedance.subspaces.kernels.null_coordinates`);
+    * V̇ = −J⁺_λ J̇ V (damped Moore–Penrose, :func:`~hybrid_impedance.subspaces.kernels.transport_from_factor`),
+      and h_N = J̇_N q̇_r (:func:`~hybrid_impedance.subspaces.kernels.null_drift` at q̇_r).
 
     Args:
         J, Jdot: (m, n), m < n; metric = (L (n, n) the metric's lower factor, has_L, Wdot (n, n) Ẇ,
@@ -71,8 +69,8 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
         step have just decomposed) and that of J itself (the last step's J: the sweeps start from its V).
 
     Returns:
-        True, or False if an SVD did not converge or the polar factor is degenerate
-        (the caller then uses the reference subspace functions).
+        True, or False if an SVD did not converge, the polar factor is degenerate, V is rank
+        deficient or J is singular undamped (the caller then uses the reference subspace functions).
     """
     L, has_L, Wdot, has_Wdot = metric
     threshold, lambda_max, tiny = sm[0], sm[1], sm[2]
@@ -80,7 +78,7 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
     (cA, cU, cs, cV, meta), (jA, jU, js, jV, jmeta) = caches
     m, n = J.shape
     r = n - m
-    ok, Uj, sj, Vj = svd_cached(J, tiny, jA, jU, js, jV, jmeta, ar)
+    ok, _, sj, Vj = svd_cached(J, tiny, jA, jU, js, jV, jmeta, ar)
     if not ok:
         return False
     # the candidates: the null space of J and, at a rank drop, its d right singular directions with
@@ -113,56 +111,30 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
         return False
     sigma = sw[m - 1]
     lam = damping_from_sigma(sigma, threshold, lambda_max)
-    lam2 = lam * lam
-    # W V, D, J_N
-    if has_L:
+    # J_N (subspaces.kernels.null_coordinates), V̇ = −J⁺_λ J̇ V (transport_from_factor), h_N (null_drift)
+    JN, _, R_V_inv, okN = null_coordinates(V, L, not has_L, ar)
+    if not okN:
+        return False
+    Jt = take2(ar, n, m)
+    for i in range(m):
+        for j in range(n):
+            Jt[j, i] = J[i, j]
+    Vdot, okT = transport_from_factor(damped_factor(Jt, lam, ar), Jdot, V, ar)
+    if not okT:
+        return False
+    W = L
+    if has_L:  # W = L Lᵀ
         W = mm(L, L.T, ar)
         for i in range(n):
             for j in range(i + 1, n):
                 a = 0.5 * (W[i, j] + W[j, i])
                 W[i, j] = a
                 W[j, i] = a
-        WV = mm(W, V, ar)
-    else:
-        W = zeros2(ar, n, n)
-        for i in range(n):
-            W[i, i] = 1.0
-        WV = take2(ar, n, r)
-        WV[:] = V
-    D = mm(V.T, WV, ar)
-    JN = cholesky_solve(D, WV.T, ar)
-    # V̇ = −J⁺_λ (J̇ V), J⁺_λ = V_j diag(s / (s² + λ²)) U_jᵀ
-    JdV = mm(Jdot, V, ar)
-    Vdot = zeros2(ar, n, r)
-    for i in range(m):
-        s = sj[i]
-        if s <= 0.0 or (lam2 == 0.0 and s <= tiny * sj[0]):
-            continue
-        g = s / (s * s + lam2)
-        for c in range(r):
-            acc = 0.0
-            for k in range(m):
-                acc += Uj[k, i] * JdV[k, c]
-            acc *= g
-            for j in range(n):
-                Vdot[j, c] -= Vj[j, i] * acc
-    u = mv(JN, qd_r, ar)
-    w = mv(V, u, ar)
-    for i in range(n):
-        w[i] = qd_r[i] - w[i]
-    rhs = mtv(Vdot, mv(W, w, ar), ar)
-    rhs2 = mtv(WV, mv(Vdot, u, ar), ar)
-    for i in range(r):
-        rhs[i] = rhs[i] - rhs2[i]
-    if has_Wdot:
-        rhs3 = mtv(V, mv(Wdot, w, ar), ar)
-        for i in range(r):
-            rhs[i] = rhs[i] + rhs3[i]
-    h = cholesky_solve(D, rhs.reshape((r, 1)), ar)
+    h = null_drift(V, Vdot, JN, qd_r, W, not has_L, Wdot, has_Wdot, R_V_inv, ar)
     V_out[:, :] = V
     JN_out[:, :] = JN
     for i in range(r):
-        hN_out[i] = h[i, 0]
+        hN_out[i] = h[i]
     return True
 
 

@@ -35,6 +35,8 @@ from ..linalg import (
     solve_lower,
     solve_lower_t,
     sym,
+    take,
+    take2,
     upper_inverse,
     zeros,
     zeros2,
@@ -105,6 +107,46 @@ def task_factor(J, L, ident, lam):
 
 
 @njit(**_JIT)
+def null_coordinates(V, L, ident, ar=None):
+    r"""The null-space coordinates ẋ_N = J_N q̇ of a basis V (n, r) (docs/theory.md §1.4): the W-weighted
+    left inverse J_N = (VᵀWV)⁻¹ VᵀW = R_V⁻¹ (L Q_V)ᵀ from the QR Lᵀ V = Q_V R_V (W = L Lᵀ; W = I when
+    ``ident``, L then not read), so that R_VᵀR_V = VᵀWV = Λ_N under W = H (§3.2).
+    Returns ``(J_N (r, n), R_V (r, r), R_V⁻¹, ok)``; ok False when V is (numerically) rank deficient."""
+    LtV = V if ident else mm(L.T, V, ar)
+    Q_V, R_V, R_V_inv, ok = qr_factor(LtV, ar)
+    LQ = Q_V if ident else mm(L, Q_V, ar)
+    return mm(R_V_inv, LQ.T, ar), R_V, R_V_inv, ok
+
+
+@njit(**_JIT)
+def null_drift(V, V_dot, J_N, v, W, ident, Wd, has_Wd, R_V_inv, ar=None):
+    r"""The null-space drift h_N = J̇_N q̇ (docs/theory.md §4.3) of :func:`null_coordinates`' J_N:
+
+    .. math:: h_N = (V^TWV)^{-1}\,[\dot V^T W w - V^T W \dot V u + V^T \dot W w],\quad u = J_N\dot q,\ w = \dot q - V u,
+
+    with (VᵀWV)⁻¹ = R_V⁻¹R_V⁻ᵀ. V, V̇ (n, r); v (n,) the velocity it is taken at; W, Ẇ (n, n) the
+    metric and its rate (W = I when ``ident``, Ẇ = 0 unless ``has_Wd``: then neither is read).
+    Returns h_N (r,)."""
+    n, r = V.shape
+    u = mv(J_N, v, ar)
+    w = mv(V, u, ar)
+    for i in range(n):
+        w[i] = v[i] - w[i]
+    Vdu = mv(V_dot, u, ar)
+    Ww = w if ident else mv(W, w, ar)
+    WVdu = Vdu if ident else mv(W, Vdu, ar)
+    rhs = mtv(V_dot, Ww, ar)
+    back = mtv(V, WVdu, ar)
+    for c in range(r):
+        rhs[c] -= back[c]
+    if has_Wd:
+        extra = mtv(V, mv(Wd, w, ar), ar)
+        for c in range(r):
+            rhs[c] += extra[c]
+    return gram_solve(R_V_inv, rhs, ar)
+
+
+@njit(**_JIT)
 def extended_task_space(J, L, W, ident, H, V, E, N, lam, consistent):
     r"""The decomposition of ``compute_extended_task_space`` (docs/theory.md §1–§3).
 
@@ -143,12 +185,9 @@ def extended_task_space(J, L, W, ident, H, V, E, N, lam, consistent):
     E_P = N_pinv - mm(mm(N_pinv, E_F_sharp), E)
 
     # null-space coordinates: J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
-    LtV = np.ascontiguousarray(V) if ident else mm(L.T, V)
-    Q_V, R_V, R_V_inv, ok = qr_factor(LtV)
+    J_N, R_V, R_V_inv, ok = null_coordinates(np.ascontiguousarray(V), L, ident)
     if status == OK and not ok:
         status = ERR_NULL
-    LQ = Q_V if ident else mm(L, Q_V)
-    J_N = mm(R_V_inv, LQ.T)
     WV = np.ascontiguousarray(V).copy() if ident else mm(W, V)
 
     J_P = mm(E_P, J)
@@ -206,32 +245,92 @@ def transport_from_factor(factor, Jdot, V, ar=None):
 
 
 @njit(**_JIT)
-def _gram_inv(R_inv, y):
-    """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y."""
-    return mv(R_inv, mtv(R_inv, y))
+def gram_solve(R_inv, y, ar=None):
+    """(RᵀR)⁻¹ y = R⁻¹ R⁻ᵀ y for R⁻¹ (b, b), y (b,): a solve with a Gram matrix from its square-root factor."""
+    return mv(R_inv, mtv(R_inv, y, ar), ar)
 
 
 @njit(**_JIT)
-def _E_P_dot_times(y, E_F, R_F_inv, S, S_dot, E_Fs, N, N_dot, E_P, R_N_inv, Ed, has_Ed):
-    """Ė_P y (see ``drifts.compute_drifts``)."""
-    a = mv(E_F, y)
-    b = _gram_inv(R_F_inv, a)
-    Et_b = mtv(E_F, b)
-    c = mv(E_F, mv(S_dot, Et_b))
-    Ed_t_b = np.zeros(0)
+def S_dot_times(Z, Jd, B, Wd, has_Wd, ar=None):
+    r"""Ṡ Z (m, k) for Z (m, k), Ṡ = J̇B + (J̇B)ᵀ − BᵀẆB the rate of S = J W⁻¹ Jᵀ + λ²I (docs/theory.md §4.3;
+    λ constant), with B = W⁻¹Jᵀ (n, m), J̇ (m, n) and Ẇ (n, n) (read only if ``has_Wd``): Ṡ itself for Z = I."""
+    m, n = Jd.shape
+    k = Z.shape[1]
+    BZ = mm(B, Z, ar)  # (n, k)
+    U = take2(ar, n, k)  # J̇ᵀ Z − Ẇ B Z
+    for i in range(n):
+        for c in range(k):
+            s = 0.0
+            for j in range(m):
+                s += Jd[j, i] * Z[j, c]
+            if has_Wd:
+                for j in range(n):
+                    s -= Wd[i, j] * BZ[j, c]
+            U[i, c] = s
+    out = take2(ar, m, k)
+    for i in range(m):
+        for c in range(k):
+            s = 0.0
+            for j in range(n):
+                s += B[j, i] * U[j, c] + Jd[i, j] * BZ[j, c]
+            out[i, c] = s
+    return out
+
+
+@njit(**_JIT)
+def motion_drift_terms(E_F, R_F_inv, S, SdE, Ed, has_Ed, ar=None):
+    r"""The y-independent terms of :func:`motion_drift_times`: (E_F, R_F⁻¹, S E_Fᵀ, Ṡ E_Fᵀ, S Ė_Fᵀ,
+    C = E_F Ṡ E_Fᵀ + Ė_F S E_Fᵀ + E_F S Ė_Fᵀ (k, k), Ė_F, has_Ed) for E_F, Ė_F (k, m), R_F⁻¹ (k, k) with
+    E_F S E_Fᵀ = R_FᵀR_F, S (m, m) and SdE = Ṡ E_Fᵀ (m, k) (:func:`S_dot_times`); Ė_F read only if ``has_Ed``."""
+    SE = mm(S, E_F.T, ar)
+    C = mm(E_F, SdE, ar)
+    SEd = SE
     if has_Ed:
-        Ed_t_b = mtv(Ed, b)
-        c = c + mv(Ed, mv(S, Et_b)) + mv(E_F, mv(S, Ed_t_b))
-    EFs_dot_a = mv(S_dot, Et_b) - mv(S, mtv(E_F, _gram_inv(R_F_inv, c)))
+        SEd = mm(S, Ed.T, ar)
+        C1 = mm(Ed, SE, ar)
+        C2 = mm(E_F, SEd, ar)
+        for i in range(C.shape[0]):
+            for j in range(C.shape[1]):
+                C[i, j] += C1[i, j] + C2[i, j]
+    return E_F, R_F_inv, SE, SdE, SEd, C, Ed, has_Ed
+
+
+@njit(**_JIT)
+def motion_drift_times(y, terms, motion, ar=None):
+    r"""Ė_P y (m − k,) for y (m,) (docs/theory.md §4.3), from E_P = N⁺(I − E_F^# E_F) and
+    E_F^# = S E_Fᵀ G, G = (E_F S E_Fᵀ)⁻¹:
+
+    .. math::
+        \dot E_P y = (N^TN)^{-1} N^T\big(-\dot E_F^{\#} E_F y - E_F^{\#}\dot E_F y - \dot N E_P y\big),\quad
+        \dot E_F^{\#} a = \dot S E_F^T b - S E_F^T G C b + S\dot E_F^T b,\ b = G a,
+
+    C as :func:`motion_drift_terms` (``terms``; the terms in Ė_F and Ṅ only when Ė_F ≠ 0).
+    ``motion`` = (E_F^# (m, k), N (m, m − k), Ṅ (m, m − k), E_P (m − k, m), R_N⁻¹ (m − k, m − k) with
+    NᵀN = R_NᵀR_N). Zero for k = 0."""
+    E_F, R_F_inv, SE, SdE, SEd, C, Ed, has_Ed = terms
+    E_Fs, N, N_dot, E_P, R_N_inv = motion
+    mk = N.shape[1]
+    k = E_F.shape[0]
+    if k == 0:
+        return zeros(ar, mk)
+    m = y.shape[0]
+    b = gram_solve(R_F_inv, mv(E_F, y, ar), ar)
+    Gc = gram_solve(R_F_inv, mv(C, b, ar), ar)
+    T_dot_y = take(ar, m)  # −Ė_F^# E_F y − E_F^# Ė_F y
+    Ed_y = mv(Ed, y, ar) if has_Ed else b
+    for i in range(m):
+        s = 0.0
+        for c in range(k):
+            s += SE[i, c] * Gc[c] - SdE[i, c] * b[c]
+            if has_Ed:
+                s -= SEd[i, c] * b[c] + E_Fs[i, c] * Ed_y[c]
+        T_dot_y[i] = s
+    rhs_P = mtv(N, T_dot_y, ar)
     if has_Ed:
-        EFs_dot_a = EFs_dot_a + mv(S, Ed_t_b)
-    T_dot_y = -EFs_dot_a
-    if has_Ed:
-        T_dot_y = T_dot_y - mv(E_Fs, mv(Ed, y))
-    rhs_P = mtv(N, T_dot_y)
-    if has_Ed:
-        rhs_P = rhs_P - mtv(N, mv(N_dot, mv(E_P, y)))
-    return _gram_inv(R_N_inv, rhs_P)
+        corr = mtv(N, mv(N_dot, mv(E_P, y, ar), ar), ar)
+        for i in range(mk):
+            rhs_P[i] -= corr[i]
+    return gram_solve(R_N_inv, rhs_P, ar)
 
 
 @njit(**_JIT)
@@ -248,13 +347,10 @@ def drifts(J, Jd, v, metric, E_Fdot, extra, ets):
     W, ident, Wd, has_Wd = metric
     Ed, has_Ed = E_Fdot
     extra, has_extra = extra
-    N, V, E_P, B, S, E_F, E_Fs, R_F_inv, R_N_inv, R_V_inv, J_N, WV, lam = ets
+    N, V, E_P, B, S, E_F, E_Fs, R_F_inv, R_N_inv, R_V_inv, J_N, _WV, lam = ets
     x = mv(J, v)
     Jdot_v = mv(Jd, v)
-    JdB = mm(Jd, B)
-    S_dot = JdB + JdB.T
-    if has_Wd:
-        S_dot = S_dot - mm(B.T, mm(Wd, B))
+    S_dot = S_dot_times(np.eye(J.shape[0]), Jd, B, Wd, has_Wd)
     V_dot, ok = transport_derivative(J, Jd, V, lam)
     status = OK if ok else ERR_DAMPING
     if has_Ed:
@@ -266,17 +362,13 @@ def drifts(J, Jd, v, metric, E_Fdot, extra, ets):
     h_F = mv(E_F, Jdot_v)
     if has_Ed:
         h_F = h_F + mv(Ed, x)
-    h_P = _E_P_dot_times(x, E_F, R_F_inv, S, S_dot, E_Fs, N, N_dot, E_P, R_N_inv, Ed, has_Ed) + mv(E_P, Jdot_v)
+    terms = motion_drift_terms(E_F, R_F_inv, S, mm(S_dot, E_F.T), Ed, has_Ed)
+    motion = (E_Fs, N, N_dot, E_P, R_N_inv)
+    h_P = motion_drift_times(x, terms, motion) + mv(E_P, Jdot_v)
     E_P_dot_y = np.zeros(0)
     if has_extra:
-        E_P_dot_y = _E_P_dot_times(extra, E_F, R_F_inv, S, S_dot, E_Fs, N, N_dot, E_P, R_N_inv, Ed, has_Ed)
-    u = mv(J_N, v)
-    w = v - mv(V, u)
-    Ww = w.copy() if ident else mv(W, w)
-    rhs_N = mtv(V_dot, Ww) - mtv(WV, mv(V_dot, u))
-    if has_Wd:
-        rhs_N = rhs_N + mtv(V, mv(Wd, w))
-    h_N = _gram_inv(R_V_inv, rhs_N)
+        E_P_dot_y = motion_drift_times(extra, terms, motion)
+    h_N = null_drift(V, V_dot, J_N, v, W, ident, Wd, has_Wd, R_V_inv)
     return status, h_P, h_F, h_N, Jdot_v, V_dot, N_dot, S_dot, E_P_dot_y
 
 
