@@ -84,16 +84,20 @@ def test_contact_forces_match_reference(name, rng):
         t = rng.uniform(0, 0.05)
         F, tau = sim.contact_forces(q, v, t)
         F_ref, tau_ref = reference_contact_forces(sim, q, v, t)
-        np.testing.assert_array_equal(F, F_ref)
-        np.testing.assert_array_equal(tau, tau_ref)
+        _assert_rounding_equal(F, F_ref)  # the oracle's J_p is J_v − skew(r) @ J_ω: its own rounding
+        _assert_rounding_equal(tau, tau_ref)
         touched += bool(F.any())
     assert touched > 100  # the sample touches (most of the time)
     # surfaces changed after the first call are picked up
     sim.contacts.pop(0)
     F, tau = sim.contact_forces(q0, np.zeros(robot.nv), 0.0)
     F_ref, tau_ref = reference_contact_forces(sim, q0, np.zeros(robot.nv), 0.0)
-    np.testing.assert_array_equal(F, F_ref)
-    np.testing.assert_array_equal(tau, tau_ref)
+    _assert_rounding_equal(F, F_ref)
+    _assert_rounding_equal(tau, tau_ref)
+
+
+def _assert_rounding_equal(a, ref):
+    np.testing.assert_allclose(a, ref, rtol=1e-12, atol=1e-12 * (1.0 + np.abs(ref).max()))
 
 
 @pytest.mark.parametrize("name", ["planar_3r", "panda"])

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from ._validation import as_vector, positive
 from .errors import DimensionError, InvalidParameter
@@ -35,19 +36,28 @@ def _vec3(name: str, value: object) -> np.ndarray:
     return as_vector(name, arr, 3)
 
 
-def force_law(stiffness: float, damping: float, friction: float, delta: float, n: np.ndarray,
-              rel: np.ndarray) -> tuple[float, np.ndarray]:
-    r"""Normal force f_n ≥ 0 and force (3,) on the surface at penetration δ > 0 along the
-    outward normal n (3,), relative velocity ``rel`` (3,) of the point w.r.t. the surface.
+@njit(cache=True, nogil=True)
+def force_law(stiffness, damping, friction, delta, n, rel):
+    r"""Normal force f_n ≥ 0 [N] and force F (3,) [N] on the surface at penetration δ > 0 [m] along the
+    outward unit normal n (3,), relative velocity ``rel`` (3,) [m/s] of the point w.r.t. the surface
+    (docs/theory.md §8.1): :math:`f_n = \max(0, K\delta - D\,n^T\dot x)`,
+    :math:`F = -f_n n + \mu f_n v_t/\sqrt{|v_t|^2 + v_\epsilon^2}` with v_t the tangential part of ``rel``.
 
-    The one place of the force law: :meth:`Surface.contact` and the simulator's hot path use it.
+    The one definition of the force law (compiled): :meth:`Surface.contact` and the simulator's
+    loops, the compiled planes-only path included, call it.
     """
-    ndr = n.dot(rel)
-    fn = max(0.0, stiffness * delta + damping * -float(ndr))
-    F = -fn * n
+    ndr = n[0] * rel[0] + n[1] * rel[1] + n[2] * rel[2]
+    fn = max(0.0, stiffness * delta + damping * -ndr)
+    F = np.empty(3)
+    for a in range(3):
+        F[a] = -fn * n[a]
     if friction > 0.0 and fn > 0.0:
-        vt = rel - ndr * n
-        F = F + friction * fn * vt / np.sqrt(vt.dot(vt) + FRICTION_VELOCITY**2)
+        vt = np.empty(3)
+        for a in range(3):
+            vt[a] = rel[a] - ndr * n[a]
+        den = math.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + vt[2] * vt[2] + FRICTION_VELOCITY**2)
+        for a in range(3):
+            F[a] = F[a] + friction * fn * vt[a] / den
     return fn, F
 
 

@@ -18,6 +18,7 @@ import pinocchio as pin
 from .._validation import as_vector
 from ..errors import HybridImpedanceError
 from ..linalg import cholesky, symmetrize_upper
+from .kernels import point_jacobian
 from .robot import RobotModel
 
 __all__ = ["PointKinematics", "RobotState", "Workspace", "skew"]
@@ -256,9 +257,9 @@ class RobotState:
         dJv, dJw = dJ[:3], dJ[3:]
         w = Jw @ self.v
         rdot = np.cross(w, r)
-        S = skew(r)
-        Jp = Jv - S @ Jw
-        dJp = dJv - skew(rdot) @ Jw - S @ dJw
+        nv = self.robot.nv
+        Jp = point_jacobian(Jv, Jw, r, np.empty((3, nv)))  # J_v − [r]× J_ω
+        dJp = point_jacobian(point_jacobian(dJv, dJw, r, np.empty((3, nv))), Jw, rdot, np.empty((3, nv)))
         pk = PointKinematics(
             position=pose.translation + r,
             velocity=Jp @ self.v,

@@ -31,8 +31,9 @@ from .._validation import finite_vectors as _all_finite2
 from .._version import __version__
 from ..controllers.base import ControllerBase
 from ..errors import HybridImpedanceError, InvalidParameter, NonFiniteError, UnstableStepError
-from ..model import RobotModel, skew
-from .contacts import FRICTION_VELOCITY, ContactPoint, Plane, Surface, force_law
+from ..model import RobotModel
+from ..model.kernels import point_jacobian
+from .contacts import ContactPoint, Plane, Surface, force_law
 from .log import Log, LogRecorder
 from .sensor import ForceSensor
 
@@ -102,32 +103,17 @@ def _plane_point(M, J, off, has_off, v, N, P, prm, Fi, y):
         if dist >= 0.0:
             continue
         if not have:
-            for j in range(nv):
-                if has_off:  # J_v − [r]× J_ω
-                    Jp[0, j] = J[0, j] - (r[1] * J[5, j] - r[2] * J[4, j])
-                    Jp[1, j] = J[1, j] - (r[2] * J[3, j] - r[0] * J[5, j])
-                    Jp[2, j] = J[2, j] - (r[0] * J[4, j] - r[1] * J[3, j])
-                else:
-                    Jp[0, j], Jp[1, j], Jp[2, j] = J[0, j], J[1, j], J[2, j]
+            if has_off:  # J_v − [r]× J_ω
+                point_jacobian(J[:3], J[3:], r, Jp)
+            else:
+                Jp[:] = J[:3]
             for a in range(3):
                 acc = 0.0
                 for j in range(nv):
                     acc += Jp[a, j] * v[j]
                 xdot[a] = acc
             have = True
-        K, D, mu = prm[s, 0], prm[s, 1], prm[s, 2]
-        ndr = N[s, 0] * xdot[0] + N[s, 1] * xdot[1] + N[s, 2] * xdot[2]
-        fn = max(0.0, K * -dist + D * -ndr)
-        f = np.empty(3)
-        for a in range(3):
-            f[a] = -fn * N[s, a]
-        if mu > 0.0 and fn > 0.0:
-            vt = np.empty(3)
-            for a in range(3):
-                vt[a] = xdot[a] - ndr * N[s, a]
-            den = math.sqrt(vt[0] * vt[0] + vt[1] * vt[1] + vt[2] * vt[2] + FRICTION_VELOCITY**2)
-            for a in range(3):
-                f[a] = f[a] + mu * fn * vt[a] / den
+        fn, f = force_law(prm[s, 0], prm[s, 1], prm[s, 2], -dist, N[s], xdot)
         pushes = pushes or fn > 0.0
         for a in range(3):
             Fi[a] = f[a] if not found else Fi[a] + f[a]
@@ -301,7 +287,7 @@ class Simulator:
         if not off.any():
             return J[:3]
         r = data.oMf[fid].rotation @ off
-        return J[:3] - skew(r) @ J[3:]
+        return point_jacobian(J[:3], J[3:], r, np.empty((3, J.shape[1])))
 
     def _make_plan(self) -> None:
         """The contact plan of the current surfaces (:meth:`_contact_plan`, and the planes-only path)."""
@@ -467,7 +453,7 @@ class Simulator:
                         continue
                 if Jp is None:
                     J = pin.getFrameJacobian(model, data, fid, _LWA)
-                    Jp = J[:3] if off is None else J[:3] - skew(r) @ J[3:]
+                    Jp = J[:3] if off is None else point_jacobian(J[:3], J[3:], r, np.empty((3, J.shape[1])))
                     xdot = Jp.dot(v)  # = Jp @ v (same BLAS call, less dispatch)
                 if kind == 2:
                     f = np.asarray(s.contact(x, xdot, t).force, dtype=float)
