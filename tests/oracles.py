@@ -50,3 +50,39 @@ def cartesian_target_acceleration(M, B, K, S, X_err, Xdot, Xdot_d, Xddot_d, F_d,
     """
     I = np.eye(S.shape[0])
     return S @ Xddot_d + np.linalg.solve(M, B @ (S @ Xdot_d - Xdot) + K @ S @ X_err + (I - S) @ (F_d - F_e))
+
+
+_BIG = np.finfo(float).max
+
+
+def _upper_position_bound(d, v, T):
+    """Largest constant a with q + v t + ½ a t² ≤ q_max on [0, T] (d = q_max − q), vectorised:
+    the end-of-horizon rule 2(d − vT)/T², or −v²/(2d) when the joint must stop inside the horizon."""
+    end = 2.0 * (d - v * T) / (T * T)
+    stop = (d > 0.0) & (v > 0.0) & (v * T > 2.0 * d)
+    if np.any(stop):
+        with np.errstate(divide="ignore", over="ignore"):
+            brake = -(v * v) / (2.0 * np.where(stop, d, 1.0))
+        end = np.where(stop, np.maximum(brake, -_BIG), end)
+    return end
+
+
+def joint_acceleration_bounds(q, v, q_min, q_max, v_max, T, Tv):
+    """docs/theory.md §9.2 in NumPy (the written-out oracle of ``qp.kernels.joint_bounds``): (lb, ub)."""
+    ub_p = _upper_position_bound(q_max - q, v, T)
+    lb_p = -_upper_position_bound(q - q_min, -v, T)  # the mirror image of the upper rule
+    cross = lb_p > ub_p
+    if np.any(cross):
+        up = np.where(v != 0.0, v > 0.0, (q_max - q) <= (q - q_min))
+        lb_p = np.where(cross & up, ub_p, lb_p)
+        ub_p = np.where(cross & ~up, lb_p, ub_p)
+    with np.errstate(invalid="ignore"):
+        ub_v = (v_max - v) / Tv
+        lb_v = (-v_max - v) / Tv
+    lb = np.maximum(lb_p, lb_v)
+    ub = np.minimum(ub_p, ub_v)
+    above = lb_v > ub_p  # position wins over velocity: the position interval's point nearest to it
+    below = ub_v < lb_p
+    lb = np.where(above, ub_p, np.where(below, lb_p, lb))
+    ub = np.where(above, ub_p, np.where(below, lb_p, ub))
+    return lb, ub

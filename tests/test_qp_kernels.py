@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import oracles
 from hybrid_impedance import linalg
 from hybrid_impedance.controllers import _adaptive_kernel, _ahic_kernel, _self_motion_kernel
 from hybrid_impedance.qp import AutoDamping, LevelSpec, PriorityQP, joint_acceleration_bounds
@@ -167,11 +168,14 @@ def test_joint_bounds_kernel_equals_reference():
             vm[2] = np.inf
         T = float(rng.uniform(0.002, 0.2))
         Tv = float(rng.uniform(0.002, 0.2))
-        ref = joint_acceleration_bounds(q, v, lo, hi, vm, T, velocity_horizon=Tv)
+        ref_lb, ref_ub = oracles.joint_acceleration_bounds(q, v, lo, hi, vm, T, Tv)
         lb, ub = np.empty(n), np.empty(n)
         kern.joint_bounds(q, v, lo, hi, vm, T, Tv, lb, ub)
-        np.testing.assert_array_equal(lb, ref.lb)
-        np.testing.assert_array_equal(ub, ref.ub)
+        np.testing.assert_array_equal(lb, ref_lb)
+        np.testing.assert_array_equal(ub, ref_ub)
+        public = joint_acceleration_bounds(q, v, lo, hi, vm, T, velocity_horizon=Tv)  # the kernel, validated
+        np.testing.assert_array_equal(public.lb, ref_lb)
+        np.testing.assert_array_equal(public.ub, ref_ub)
 
 
 # -- the controllers' compiled pieces against their reference computations ---------------------------

@@ -15,8 +15,9 @@ The stack's kernels, all ``njit(cache=True)`` and called with contiguous float64
   a point fails the feasibility check (a level or the final stage needs ProxQP),
   or the bounds are crossed, it reports so and the caller runs the reference
   Python stack instead, which then does exactly what it always did.
-* :func:`joint_bounds` — :func:`~hybrid_impedance.qp.joint_acceleration_bounds`
-  without its validation and without ``a_max``, element by element.
+* :func:`joint_bounds` — the joint-limit box of docs/theory.md §9.2, element by element: the one
+  definition, which :func:`~hybrid_impedance.qp.joint_acceleration_bounds` calls after validating
+  its input (and then clips to ``a_max``); ``tests/oracles.py`` holds the NumPy oracle.
 * :func:`torque_rows` — the torque-limit rows of a level.
 
 The inputs are trusted: the callers validate at the public boundary.
@@ -238,7 +239,9 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
 
 @njit(cache=True, nogil=True)
 def _upper(d, v, T):
-    """Upper position bound of one joint (``limits._upper_position_bound``)."""
+    """Largest constant a with q + v t + ½ a t² ≤ q_max on [0, T] (d = q_max − q, docs/theory.md §9.2): the
+    end-of-horizon rule 2(d − vT)/T², or −v²/(2d) when the joint must stop inside the horizon
+    (d > 0, vT > 2d); at or beyond the limit (d ≤ 0) the end-of-horizon rule (back at it after T)."""
     end = 2.0 * (d - v * T) / (T * T)
     if d > 0.0 and v > 0.0 and v * T > 2.0 * d:
         brake = -(v * v) / (2.0 * d)
@@ -248,8 +251,8 @@ def _upper(d, v, T):
 
 @njit(cache=True, nogil=True)
 def joint_bounds(q, v, q_min, q_max, v_max, T, Tv, lb, ub):
-    """Fill lb, ub (n,) with :func:`~hybrid_impedance.qp.joint_acceleration_bounds` (no ``a_max``),
-    trusted inputs."""
+    """Fill lb, ub (n,) with the box of :func:`~hybrid_impedance.qp.joint_acceleration_bounds` (whose docstring
+    gives the rules; without ``a_max``) for trusted inputs: q, v, q_min, q_max, v_max (n,), horizons T, Tv [s]."""
     n = q.shape[0]
     for i in range(n):
         qi, vi, lo, hi = q[i], v[i], q_min[i], q_max[i]

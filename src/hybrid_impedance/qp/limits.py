@@ -12,6 +12,7 @@ import numpy as np
 
 from .._validation import as_matrix, positive
 from ..errors import DimensionError, InvalidParameter, NonFiniteError
+from .kernels import joint_bounds
 
 __all__ = [
     "AccelerationBounds",
@@ -20,7 +21,6 @@ __all__ = [
     "torque_limit_rows",
 ]
 
-_BIG = np.finfo(float).max
 
 
 class AccelerationBounds(NamedTuple):
@@ -59,26 +59,6 @@ def _vec(name: str, value: object, n: int | None, *, allow_inf: bool = False) ->
     if np.any(bad):
         raise NonFiniteError(name, f"{arr}")
     return arr
-
-
-def _upper_position_bound(d: np.ndarray, v: np.ndarray, T: float) -> np.ndarray:
-    r"""Largest constant a with q(t) = q + v t + ½ a t² ≤ q_max for all t ∈ [0, T] (d = q_max − q).
-
-    q(t) increases with a for every t > 0, so the admissible a form a half-line.
-    If the joint does not have to stop within the horizon (v ≤ 0, or 2d ≥ vT) the
-    maximum of q over [0, T] is at t = T: a ≤ 2(d − vT)/T². Otherwise it must stop
-    inside the horizon, at the limit at the latest: v²/(2|a|) ≤ d, a ≤ −v²/(2d).
-    Both branches agree at 2d = vT. When already at or beyond the limit (d ≤ 0)
-    the end-of-horizon rule is used: back at the limit after T.
-    """
-    T2 = T * T
-    end = 2.0 * (d - v * T) / T2
-    stop = (d > 0.0) & (v > 0.0) & (v * T > 2.0 * d)
-    if np.any(stop):
-        with np.errstate(divide="ignore", over="ignore"):
-            brake = -(v * v) / (2.0 * np.where(stop, d, 1.0))
-        end = np.where(stop, np.maximum(brake, -_BIG), end)
-    return end
 
 
 def joint_acceleration_bounds(
@@ -159,24 +139,8 @@ def joint_acceleration_bounds(
         i = int(np.flatnonzero(vm < 0.0)[0])
         raise InvalidParameter(f"v_max[{i}]", float(vm[i]), "a number >= 0")
 
-    ub_p = _upper_position_bound(hi - qv, vv, T)
-    lb_p = -_upper_position_bound(qv - lo, -vv, T)  # the mirror image of the upper rule
-    cross = lb_p > ub_p
-    if np.any(cross):
-        up = np.where(vv != 0.0, vv > 0.0, (hi - qv) <= (qv - lo))
-        lb_p = np.where(cross & up, ub_p, lb_p)
-        ub_p = np.where(cross & ~up, lb_p, ub_p)
-    with np.errstate(invalid="ignore"):
-        ub_v = (vm - vv) / Tv
-        lb_v = (-vm - vv) / Tv
-    lb = np.maximum(lb_p, lb_v)
-    ub = np.minimum(ub_p, ub_v)
-    # Position wins over velocity: the point of the position interval nearest to
-    # the velocity interval.
-    above = lb_v > ub_p
-    below = ub_v < lb_p
-    lb = np.where(above, ub_p, np.where(below, lb_p, lb))
-    ub = np.where(above, ub_p, np.where(below, lb_p, ub))
+    lb, ub = np.empty(n), np.empty(n)
+    joint_bounds(qv, vv, lo, hi, vm, T, Tv, lb, ub)  # the one definition (compiled)
     if a_max is not None:
         am = _vec("a_max", a_max, n, allow_inf=True)
         if np.any(~(am > 0.0)):
