@@ -36,6 +36,7 @@ from ..linalg import (
     zeros,
     zeros2,
 )
+from ..model.kernels import inertia_rate, manipulability
 from ..status import ERR_DAMPING, ERR_FORCE, ERR_MOTION, ERR_NULL, NOT_POSITIVE_DEFINITE, OK
 from ..subspaces import kernels as K
 from ..tasks.kernels import KIND_POSE, task_error
@@ -343,11 +344,9 @@ def exhic_step(state, bases, contact, target, consts, ws):
     if has_Ed:
         h_F += ed @ x_dot
     # Ė_P (subspaces.kernels.motion_drift_times) with Ṡ E_Fᵀ, Ẇ = C + Cᵀ (W = H; W = I: Ẇ = 0)
-    W_dot = take2(ar, n, n)
+    W_dot = take2(ar, n, n)  # (not read with W = I)
     if metric_H:
-        for i in range(n):
-            for j in range(n):
-                W_dot[i, j] = C[i, j] + C[j, i]
+        inertia_rate(C, W_dot)
     R_F_inv = take2(ar, k, k)  # E_F S E_Fᵀ = |y|² = R_F²
     if k > 0:
         R_F_inv[0, 0] = np.sqrt(gF)
@@ -439,22 +438,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
             s += J_N[i, j] * f_N[i]
         tau[j] = s
 
-    # manipulability √det(J_m J_mᵀ) = ∏ diag(chol(J_m J_mᵀ)); 0 at a singularity
-    nm = manip_rows.shape[0]
-    G = take2(ar, nm, nm)
-    for i in range(nm):
-        for j in range(i, nm):
-            s = 0.0
-            for l in range(n):
-                s += J[manip_rows[i], l] * J[manip_rows[j], l]
-            G[i, j] = s
-            G[j, i] = s
-    Lm, okm = cholesky_lower(G, ar)
-    manip = 0.0
-    if okm:
-        manip = 1.0
-        for i in range(nm):
-            manip *= Lm[i, i]
+    manip = manipulability(J, manip_rows, ar)  # √det(J_m J_mᵀ) of the task rows
     tangential = 0.0
     for i in range(npos - k):
         tangential += e_P[i] * e_P[i]

@@ -38,6 +38,7 @@ from ..linalg import (
     zeros,
     zeros2,
 )
+from ..model.kernels import inertia_rate
 from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
 from ..status import ACCELERATION_DECLINED, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
 from ..subspaces.kernels import damped_factor, damping_from_sigma, null_coordinates, null_drift, transport_from_factor
@@ -168,10 +169,7 @@ def acceleration_stage(qd_r, rows, level, sm, solver, box, torque, outs, caches,
     hN = take(ar, r)
     if r > 0:
         if has_Wdot:
-            Wdot = take2(ar, n, n)
-            for i in range(n):
-                for j in range(n):
-                    Wdot[i, j] = C[i, j] + C[j, i]
+            Wdot = inertia_rate(C, take2(ar, n, n))
         else:
             Wdot = C
         if not self_motion_level(J, Jdot, (L, has_L, Wdot, has_Wdot), qd_r, V_prev, sm[1], (V_out, JN, hN),

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from numba import njit
 
-__all__ = ["point_jacobian"]
+from ..linalg import cholesky_lower, take2
+
+__all__ = ["inertia_rate", "manipulability", "point_jacobian"]
 
 
 @njit(cache=True, nogil=True)
@@ -19,4 +21,41 @@ def point_jacobian(Jv, Jw, r, out):
         b = Jv[1, j] - (r[2] * Jw[0, j] - r[0] * Jw[2, j])
         c = Jv[2, j] - (r[0] * Jw[1, j] - r[1] * Jw[0, j])
         out[0, j], out[1, j], out[2, j] = a, b, c
+    return out
+
+
+@njit(cache=True, nogil=True)
+def manipulability(J, rows, ar=None):
+    r"""Yoshikawa's manipulability :math:`w = \sqrt{\det(J_r J_r^T)}` of the rows ``rows`` (int64) of J (m, n)
+    (docs/theory.md §0.6), as the product of the diagonal of the Cholesky factor of :math:`J_r J_r^T`:
+    0 where that Gram matrix is not numerically positive definite (at a singularity). The one
+    definition: :meth:`~hybrid_impedance.RobotState.manipulability` and the ExHIC step call it."""
+    nm = rows.shape[0]
+    n = J.shape[1]
+    G = take2(ar, nm, nm)
+    for i in range(nm):
+        for j in range(i, nm):
+            s = 0.0
+            for col in range(n):
+                s += J[rows[i], col] * J[rows[j], col]
+            G[i, j] = s
+            G[j, i] = s
+    L, ok = cholesky_lower(G, ar)
+    w = 0.0
+    if ok:
+        w = 1.0
+        for i in range(nm):
+            w *= L[i, i]
+    return w
+
+
+@njit(cache=True, nogil=True)
+def inertia_rate(C, out):
+    r"""out (n, n) ← :math:`\dot H = C + C^T` from the Christoffel Coriolis matrix C (n, n) (docs/theory.md §0.4);
+    returns ``out``. The one definition: :attr:`~hybrid_impedance.RobotState.H_dot` and the compiled
+    steps' metric rate Ẇ = Ḣ call it."""
+    n = C.shape[0]
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = C[i, j] + C[j, i]
     return out

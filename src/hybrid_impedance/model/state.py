@@ -18,7 +18,7 @@ import pinocchio as pin
 from .._validation import as_vector
 from ..errors import HybridImpedanceError
 from ..linalg import cholesky, symmetrize_upper
-from .kernels import point_jacobian
+from .kernels import inertia_rate, manipulability, point_jacobian
 from .robot import RobotModel
 
 __all__ = ["PointKinematics", "RobotState", "Workspace", "skew"]
@@ -304,8 +304,10 @@ class RobotState:
 
     @cached_property
     def H_dot(self) -> np.ndarray:
-        r"""(nv, nv) time derivative of H: :math:`\dot H = C + C^T` (Christoffel form)."""
-        return self.C + self.C.T
+        r"""(nv, nv) time derivative of H: :math:`\dot H = C + C^T` (Christoffel form;
+        :func:`~hybrid_impedance.model.kernels.inertia_rate`)."""
+        C = self.C
+        return inertia_rate(C, np.empty(C.shape))
 
     # -- regressors -------------------------------------------------------
 
@@ -349,13 +351,13 @@ class RobotState:
         return (0, 1) if self.robot.planar else (0, 1, 2, 3, 4, 5)
 
     def manipulability(self, rows: tuple[int, ...] | None = None) -> float:
-        r"""Yoshikawa's manipulability :math:`m = \sqrt{\det(J J^T)}` of the tip Jacobian rows.
+        r"""Yoshikawa's manipulability :math:`m = \sqrt{\det(J J^T)}` of the tip Jacobian rows (docs/theory.md §0.6;
+        :func:`~hybrid_impedance.model.kernels.manipulability`: 0 where J J^T is numerically singular).
 
         Args:
             rows: rows of the 6-row tip Jacobian; default (x, y) for planar arms, all six else.
         """
-        J = self.tip_jacobian[list(self._rows(rows))]
-        return float(np.sqrt(max(np.linalg.det(J @ J.T), 0.0)))
+        return float(manipulability(self.tip_jacobian, np.array(self._rows(rows), dtype=np.int64)))
 
     def tip_jacobian_partials(self) -> np.ndarray:
         r"""(nv, 6, nv) partial derivatives :math:`\partial J/\partial q_i` of the tip Jacobian (LWA).
