@@ -21,10 +21,9 @@ from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
-from scipy.linalg import lapack
 
 from .._validation import as_vector, positive
-from ..errors import FrameNotFound, TaskDefinitionError
+from ..errors import DimensionError, FrameNotFound, TaskDefinitionError
 from ..geometry import Plane, Sphere
 from ..model import RobotModel, RobotState
 from . import kernels
@@ -272,10 +271,12 @@ class GradientTask(Task):
         raise NotImplementedError
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
-        L = np.tril(state.H_cho[0])
-        qdd0 = self.gain * _cho_solve(state, self.gradient(state)) - self.damping * state.v
-        return TaskKinematics(z=np.array([self.value(state)]), J=L.T, drift=np.zeros(state.robot.nv),
-                              zdot=np.zeros(state.robot.nv), extras={"qdd0": qdd0})
+        L = state.H_cho[0]  # (lower, with a clean upper triangle)
+        n = state.robot.nv
+        qdd0, qd0 = np.empty(n), np.empty(n)
+        kernels.gradient_step(L, _gradient(self, state, n), state.v, self.gain, self.damping, qdd0, qd0)
+        return TaskKinematics(z=np.array([self.value(state)]), J=L.T.copy(), drift=np.zeros(n), zdot=np.zeros(n),
+                              extras={"qdd0": qdd0})
 
     def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
         return kin.J @ kin.extras["qdd0"]
@@ -284,21 +285,18 @@ class GradientTask(Task):
         """:meth:`kinematics` with the given lower Cholesky factor L of H (clean
         upper triangle): the same rows Lᵀ and q̈₀, without ``state.H_cho``."""
         n = state.robot.nv
-        x, info = _POTRS(L, self.gradient(state), lower=1)
-        if info != 0:  # pragma: no cover - L comes from a successful potrf
-            raise np.linalg.LinAlgError(f"potrs failed (info {info})")
-        qd0 = self.gain * x
+        qdd0, qd0 = np.empty(n), np.empty(n)
+        kernels.gradient_step(L, _gradient(self, state, n), state.v, self.gain, self.damping, qdd0, qd0)
         return trusted_kinematics(np.array([self.value(state)]), L.T, np.zeros(n), np.zeros(n), None,
-                           {"qdd0": qd0 - self.damping * state.v, "qd0": qd0})
+                                  {"qdd0": qdd0, "qd0": qd0})
 
 
-_POTRS = lapack.dpotrs
-
-
-def _cho_solve(state: RobotState, b: np.ndarray) -> np.ndarray:
-    from scipy.linalg import cho_solve
-
-    return cho_solve(state.H_cho, b, check_finite=False)
+def _gradient(task: GradientTask, state: RobotState, n: int) -> np.ndarray:
+    """A gradient task's ∇w (n,) as a float64 array, checked (a subclass's own gradient is user code)."""
+    g = np.asarray(task.gradient(state), dtype=float)
+    if g.shape != (n,):
+        raise DimensionError(f"{type(task).__name__}.gradient(state)", (n,), g.shape)
+    return g
 
 
 class ManipulabilityTask(GradientTask):

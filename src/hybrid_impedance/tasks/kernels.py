@@ -53,23 +53,28 @@ def hybrid_target(task, v, a, zdot, z, Fd, f, out, ar=None):
 
 
 @njit(cache=True, nogil=True)
-def posture_step(L, q, posture, v, gain, damping, qdd0, qd0, ar=None):
-    r"""q̈₀ = κ H⁻¹(q_ref − q) − D₀ q̇ into qdd0 and q̇₀ = κ H⁻¹(q_ref − q) into qd0 (H = L Lᵀ, two
-    triangular solves); returns the value w = −½‖q − q_ref‖² (:class:`~hybrid_impedance.tasks.PostureTask`)."""
-    n = q.shape[0]
-    y = take(ar, n)
-    for j in range(n):  # L y = q_ref − q
-        acc = posture[j] - q[j]
-        for k in range(j):
-            acc -= L[j, k] * y[k]
-        y[j] = acc / L[j, j]
-    x = solve_lower_t_vec(L, y, ar)
-    val = 0.0
-    for i in range(n):
+def gradient_step(L, g, v, gain, damping, qdd0, qd0, ar=None):
+    r"""The gradient level's joint motion (docs/theory.md §5.5): q̇₀ = κ H⁻¹ g into qd0 and
+    q̈₀ = q̇₀ − D₀ q̇ into qdd0 for the gradient g = ∇w (n,), H = L Lᵀ (two triangular solves),
+    gain κ and damping D₀ [1/s]. The one definition: :class:`~hybrid_impedance.tasks.GradientTask`,
+    :func:`posture_step` and :func:`gradient_rows` call it."""
+    x = solve_lower_t_vec(L, solve_lower_vec(L, g, ar), ar)
+    for i in range(g.shape[0]):
         qd0[i] = gain * x[i]
         qdd0[i] = qd0[i] - damping * v[i]
-        d = q[i] - posture[i]
-        val += d * d
+
+
+@njit(cache=True, nogil=True)
+def posture_step(L, q, posture, v, gain, damping, qdd0, qd0, ar=None):
+    r""":func:`gradient_step` for the posture objective, ∇w = q_ref − q; returns the value
+    w = −½‖q − q_ref‖² (:class:`~hybrid_impedance.tasks.PostureTask`)."""
+    n = q.shape[0]
+    g = take(ar, n)
+    val = 0.0
+    for j in range(n):
+        g[j] = posture[j] - q[j]
+        val += g[j] * g[j]
+    gradient_step(L, g, v, gain, damping, qdd0, qd0, ar)
     return -0.5 * val
 
 
@@ -210,9 +215,9 @@ def gradient_rows(L, q, v, gkind, grad, damped, r, A, b, w, gval_out, ar=None):
             for j in range(n):
                 g[j] = grad[t, j]
         gain, damp, gw = grad[t, n], grad[t, n + 1], grad[t, n + 2]
-        xg = solve_lower_t_vec(L, solve_lower_vec(L, g, ar), ar)
-        for j in range(n):
-            xg[j] = gain * xg[j] - damp * v[j] if damped else gain * xg[j]
+        qdd0, qd0 = take(ar, n), take(ar, n)
+        gradient_step(L, g, v, gain, damp, qdd0, qd0, ar)
+        xg = qdd0 if damped else qd0
         for i in range(n):
             acc = 0.0
             for k in range(i, n):  # Lᵀ is upper triangular
