@@ -67,8 +67,8 @@ __all__ = [
     "zeros2",
 ]
 
-#: A triangular factor whose Frobenius condition number exceeds this is singular
-#: (the same bound as ``subspaces._linalg._COND_MAX``).
+#: A triangular factor whose Frobenius condition number exceeds this is singular (about
+#: 1e-2 / machine epsilon: far beyond any usable inverse; :func:`upper_inverse`).
 COND_MAX = 1e-2 / np.finfo(np.float64).eps
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}

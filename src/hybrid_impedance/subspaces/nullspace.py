@@ -64,7 +64,9 @@ from scipy.linalg import lapack, qr
 
 from .._validation import as_matrix, positive
 from ..errors import DimensionError, InvalidParameter
-from ._linalg import SingularMatrix, damped_right_inverse, polar, right_singular_vectors
+from ..linalg import polar
+from . import kernels
+from ._linalg import right_singular_vectors
 
 #: Relative rank tolerance of the transport: right singular directions of A with
 #: σ_i ≤ RANK_TOL · σ_1 count as lost rows, so that the basis keeps to its previous
@@ -337,12 +339,12 @@ def transport_derivative(J: np.ndarray, Jdot: np.ndarray, V: np.ndarray, lam: fl
     """Core of :func:`null_space_velocity_derivative` on validated input (hot path)."""
     if J.shape[0] == 0 or V.shape[1] == 0:
         return np.zeros(V.shape)
-    try:
-        J_pinv, _, _ = damped_right_inverse(J, lam)
-    except SingularMatrix as err:
+    V_dot, ok = kernels.transport_derivative(np.asarray(J, dtype=float), np.asarray(Jdot, dtype=float),
+                                             np.asarray(V, dtype=float), float(lam))
+    if not ok:
         raise InvalidParameter(
             "damping",
             lam,
             "> 0: the matrix is rank deficient, its Moore–Penrose inverse is ill-posed",
-        ) from err
-    return -J_pinv @ (Jdot @ V)
+        )
+    return V_dot

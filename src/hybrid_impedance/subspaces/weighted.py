@@ -23,10 +23,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .. import linalg
 from .._validation import as_matrix, positive
 from ..errors import DimensionError, InvalidParameter
 from . import kernels
-from ._linalg import SingularMatrix, chol, damped_right_inverse, eye, sym, tri_solve
+from ._linalg import SingularMatrix, chol, eye, sym
 
 __all__ = [
     "Metric",
@@ -122,16 +123,18 @@ class Metric:
         return self.solve_lower_t(self.solve_lower(B))
 
     def solve_lower(self, B: np.ndarray) -> np.ndarray:
-        r""":math:`L^{-1} B`. ``B``: (n,) or (n, p)."""
+        r""":math:`L^{-1} B`. ``B``: (n,) or (n, p) (:func:`hybrid_impedance.linalg.solve_lower`)."""
+        B = np.asarray(B, dtype=float)
         if self.L is None:
-            return np.asarray(B, dtype=float)
-        return tri_solve(self.L, B, lower=True)
+            return B
+        return linalg.solve_lower_vec(self.L, B) if B.ndim == 1 else linalg.solve_lower(self.L, B)
 
     def solve_lower_t(self, B: np.ndarray) -> np.ndarray:
-        r""":math:`L^{-T} B`. ``B``: (n,) or (n, p)."""
+        r""":math:`L^{-T} B`. ``B``: (n,) or (n, p) (:func:`hybrid_impedance.linalg.solve_lower_t`)."""
+        B = np.asarray(B, dtype=float)
         if self.L is None:
-            return np.asarray(B, dtype=float)
-        return tri_solve(self.L, B, lower=True, trans=True)
+            return B
+        return linalg.solve_lower_t_vec(self.L, B) if B.ndim == 1 else linalg.solve_lower_t(self.L, B)
 
     def apply_lower(self, B: np.ndarray) -> np.ndarray:
         r""":math:`L B`. ``B``: (n,) or (n, p)."""
@@ -237,27 +240,30 @@ class TaskMetric(NamedTuple):
     R_inv: np.ndarray  # (m, m) R⁻¹, so M = R⁻¹ R⁻ᵀ
 
 
+_NO_L = np.zeros((0, 0))  # the factor argument of a kernel under W = I (not read)
+
+
 def task_metric(J: np.ndarray, metric: Metric, damping: float) -> TaskMetric:
     r"""Core of :func:`weighted_pinv` on validated input (no checks: hot path).
 
     With :math:`A = J L^{-T}` (so that :math:`J W^{-1} J^T = A A^T`),
     :math:`J^+_W = L^{-T} A^+_\lambda` and :math:`W^{-1}J^T = L^{-T} A^T`; the
     factor of :math:`A A^T + \lambda^2 I` comes from a QR of
-    :math:`[A^T; \lambda I]` (see ``_linalg.damped_right_inverse``).
+    :math:`[A^T; \lambda I]` (:func:`~hybrid_impedance.subspaces.kernels.task_factor`, the compiled steps' own).
 
     Raises:
         InvalidParameter: ``damping == 0`` and J W⁻¹ Jᵀ is singular.
     """
     m = J.shape[0]
-    At = metric.solve_lower(J.T)
-    try:
-        A_pinv, R, R_inv = damped_right_inverse(At.T, damping)
-    except SingularMatrix as err:
+    ident = metric.L is None
+    At, A_pinv, R, R_inv, ok = kernels.task_factor(np.asarray(J, dtype=float), _NO_L if ident else metric.L, ident,
+                                                   float(damping))
+    if not ok:
         raise InvalidParameter(
             "damping",
             damping,
             "> 0: J W⁻¹ Jᵀ is singular (J has rank < m), the undamped inverse does not exist",
-        ) from err
+        )
     both = metric.solve_lower_t(np.hstack([A_pinv, At]))
     M_inv = At.T @ At
     if damping > 0.0:
