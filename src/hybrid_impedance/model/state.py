@@ -17,7 +17,7 @@ import pinocchio as pin
 
 from .._validation import as_vector
 from ..errors import HybridImpedanceError
-from ..linalg import cholesky, symmetrize_upper
+from ..linalg import cholesky, mv, symmetrize_upper
 from .kernels import inertia_rate, manipulability, point_jacobian
 from .robot import RobotModel
 
@@ -189,8 +189,10 @@ class RobotState:
 
     @cached_property
     def tip_drift(self) -> np.ndarray:
-        """(6,) classical tip acceleration at q̈ = 0: J̇ q̇ [m/s², rad/s²]."""
-        return self.tip_jacobian_dot @ self.v
+        """(6,) classical tip acceleration at q̈ = 0: J̇ q̇ [m/s², rad/s²] (docs/theory.md §0.5; J̇ is Pinocchio's
+        LOCAL_WORLD_ALIGNED ``getFrameJacobianTimeVariation``, the product :func:`hybrid_impedance.linalg.mv`
+        as in the compiled steps)."""
+        return mv(self.tip_jacobian_dot, self.v)
 
     @cached_property
     def task_jacobian(self) -> np.ndarray:
