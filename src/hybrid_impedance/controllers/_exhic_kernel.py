@@ -24,7 +24,6 @@ from ..linalg import (
     mtv_to,
     mv,
     mv_to,
-    qr_factor,
     solve_lower,
     solve_lower_t,
     spd_solve,
@@ -260,31 +259,20 @@ def exhic_step(state, bases, contact, target, consts, ws):
             S[j, i] = s
         S[i, i] += lam * lam
 
-    # force coordinates (§2.3): with y = R e, E_F^# = Rᵀ y / |y|², Λ_F = 1/|y|²
-    E_Fs = zeros(ar, m)
-    gF = 0.0
+    # force coordinates (§2.3) and motion coordinates (§2.2): E_F^#, Λ_F = R_F⁻¹R_F⁻ᵀ, E_P = N⁺ (I − E_F^# E_F)
+    E_F = e.reshape(k, m) if k > 0 else zeros2(ar, 0, m)  # E_F = n̂ᵀ in the task rows
+    E_F_sharp, R_F_inv, okF = K.force_coordinates(R_, E_F, ar)
+    if status == OK and not okF:
+        status = ERR_FORCE
+    E_Fs = zeros(ar, m)  # E_F^# as a vector (k ≤ 1)
+    gF = 0.0  # Λ_F
     if k > 0:
-        y = mv(R_, e, ar)
-        yy = y @ y
-        if status == OK and not yy > 0.0:
-            status = ERR_FORCE
-        gF = 1.0 / yy
-        mtv_to(R_, y, E_Fs)
+        gF = R_F_inv[0, 0] * R_F_inv[0, 0]
         for i in range(m):
-            E_Fs[i] *= gF
-
-    # motion coordinates (§2.2): E_P = N⁺ (I − E_F^# E_F)
-    Q_N, _R_N, R_N_inv, ok = qr_factor(N, ar)
+            E_Fs[i] = E_F_sharp[i, 0]
+    E_P, R_N_inv, ok = K.motion_coordinates(N, E_F_sharp, E_F, ar)
     if status == OK and not ok:
         status = ERR_MOTION
-    N_pinv = mm(R_N_inv, Q_N.T, ar)
-    E_P = take2(ar, mk, m)
-    E_P[:] = N_pinv
-    if k > 0:
-        c_P = mv(N_pinv, E_Fs, ar)
-        for i in range(mk):
-            for j in range(m):
-                E_P[i, j] -= c_P[i] * e[j]
 
     # null-space coordinates (§1.4): J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
     J_N, R_V, R_V_inv, ok = K.null_coordinates(V, L, not metric_H, ar)
@@ -332,7 +320,6 @@ def exhic_step(state, bases, contact, target, consts, ws):
             status = ERR_DAMPING
     else:
         V_dot = zeros2(ar, n, r)
-    E_F = e.reshape(k, m) if k > 0 else zeros2(ar, 0, m)  # E_F = n̂ᵀ in the task rows
     Ed = ed.reshape(k, m) if has_Ed else E_F
     if has_Ed:
         N_dot, okN = K.transport_derivative(E_F, Ed, N, 0.0, ar)
@@ -347,17 +334,13 @@ def exhic_step(state, bases, contact, target, consts, ws):
     W_dot = take2(ar, n, n)  # (not read with W = I)
     if metric_H:
         inertia_rate(C, W_dot)
-    R_F_inv = take2(ar, k, k)  # E_F S E_Fᵀ = |y|² = R_F²
-    if k > 0:
-        R_F_inv[0, 0] = np.sqrt(gF)
     EFt = take2(ar, m, k)
     for j in range(m):
         for c in range(k):
             EFt[j, c] = E_F[c, j]
     SdE = K.S_dot_times(EFt, Jd, B, W_dot, metric_H, ar)
     terms = K.motion_drift_terms(E_F, R_F_inv, S, SdE, Ed, has_Ed, ar)
-    E_Fs_k = E_Fs.reshape(m, 1) if k > 0 else zeros2(ar, m, 0)
-    motion = (E_Fs_k, N, N_dot, E_P, R_N_inv)
+    motion = (E_F_sharp, N, N_dot, E_P, R_N_inv)
     h_P = K.motion_drift_times(x_dot, terms, motion, ar)
     for i in range(mk):
         s = 0.0

@@ -107,6 +107,33 @@ def task_factor(J, L, ident, lam):
 
 
 @njit(**_JIT)
+def force_coordinates(R, E, ar=None):
+    r"""The force coordinates of the force directions E = E_F (k, m) (docs/theory.md §2.3): the
+    M-weighted right inverse :math:`E_F^{\#} = M^{-1}E_F^T(E_F M^{-1} E_F^T)^{-1} = R^T Q_F R_F^{-T}` (m, k)
+    from the QR :math:`R E_F^T = Q_F R_F` (R (m, m) upper with RᵀR = M⁻¹), and R_F⁻¹ (k, k), so
+    that Λ_F = R_F⁻¹R_F⁻ᵀ. Returns ``(E_F^#, R_F⁻¹, ok)``; ok False when E_F lacks full row rank."""
+    Q_F, _, R_F_inv, ok = qr_factor(mm(R, E.T, ar), ar)
+    return mm(R.T, mm(Q_F, R_F_inv.T, ar), ar), R_F_inv, ok
+
+
+@njit(**_JIT)
+def motion_coordinates(N, E_Fs, E, ar=None):
+    r"""The motion coordinates (docs/theory.md §2.2): :math:`E_P = N^+(I - E_F^{\#}E_F)` (m − k, m) for the
+    motion basis N (m, m − k), with N⁺ = R_N⁻¹Q_Nᵀ from N = Q_N R_N, E_F^# (m, k) of
+    :func:`force_coordinates` and E = E_F (k, m). Returns ``(E_P, R_N⁻¹, ok)`` (NᵀN = R_NᵀR_N); ok
+    False when N lacks full column rank."""
+    Q_N, _, R_N_inv, ok = qr_factor(N, ar)
+    N_pinv = mm(R_N_inv, Q_N.T, ar)
+    C = mm(mm(N_pinv, E_Fs, ar), E, ar)
+    mk, m = N_pinv.shape
+    E_P = take2(ar, mk, m)
+    for i in range(mk):
+        for j in range(m):
+            E_P[i, j] = N_pinv[i, j] - C[i, j]
+    return E_P, R_N_inv, ok
+
+
+@njit(**_JIT)
 def null_coordinates(V, L, ident, ar=None):
     r"""The null-space coordinates ẋ_N = J_N q̇ of a basis V (n, r) (docs/theory.md §1.4): the W-weighted
     left inverse J_N = (VᵀWV)⁻¹ VᵀW = R_V⁻¹ (L Q_V)ᵀ from the QR Lᵀ V = Q_V R_V (W = L Lᵀ; W = I when
@@ -172,17 +199,14 @@ def extended_task_space(J, L, W, ident, H, V, E, N, lam, consistent):
     M = sym(mm(R_inv, R_inv.T))
 
     # force coordinates: E_F^# = Rᵀ Q_F R_F⁻ᵀ with R E_Fᵀ = Q_F R_F
-    Q_F, _R_F, R_F_inv, ok = qr_factor(mm(R, E.T))
+    E_F_sharp, R_F_inv, ok = force_coordinates(R, E)
     if status == OK and not ok:
         status = ERR_FORCE
-    E_F_sharp = mm(R.T, mm(Q_F, R_F_inv.T))
 
     # motion coordinates: E_P = N⁺ (I − E_F^# E_F)
-    Q_N, _R_N, R_N_inv, ok = qr_factor(N)
+    E_P, R_N_inv, ok = motion_coordinates(np.ascontiguousarray(N), E_F_sharp, E)
     if status == OK and not ok:
         status = ERR_MOTION
-    N_pinv = mm(R_N_inv, Q_N.T)
-    E_P = N_pinv - mm(mm(N_pinv, E_F_sharp), E)
 
     # null-space coordinates: J_N = R_V⁻¹ (L Q_V)ᵀ with Lᵀ V = Q_V R_V
     J_N, R_V, R_V_inv, ok = null_coordinates(np.ascontiguousarray(V), L, ident)
