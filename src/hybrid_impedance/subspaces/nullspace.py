@@ -13,7 +13,8 @@ inside the null space (r ≥ 2, all their singular values are 0), and LAPACK
 resolves that freedom differently from one step to the next.
 
 Here the basis is *transported* instead. At each step any orthonormal null
-basis Q is computed (SVD), then rotated to the orthogonal R that brings it
+basis Q is computed (the complement of a Householder QR of Aᵀ; an SVD where that QR
+cannot prove full rank), then rotated to the orthogonal R that brings it
 closest to the previous basis (orthogonal Procrustes):
 
 .. math::
@@ -45,7 +46,8 @@ closest to V_prev. V then changes by O(Δt) through the rank drop instead of
 jumping, at the price of ‖A V‖ ≤ ``rank_tol`` · σ_1 while the rank is lost (inside
 the region where the task is damped anyway, docs/theory.md §1.3). With d = 0
 (A of full rank to that tolerance, the normal case) the step is the plain
-Procrustes step above, and A V = 0 exactly.
+Procrustes step above, and A V = 0 exactly. The aligned step is compiled, one definition for
+this module and the controllers' steps: :func:`~hybrid_impedance.subspaces.kernels.null_basis_aligned`.
 
 The first basis (and the one after :meth:`NullSpaceBasis.reset`) is canonical,
 independent of the SVD's arbitrary choices: a column-pivoted QR of Qᵀ picks the
@@ -60,7 +62,7 @@ gives N = [e_x e_z]).
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import lapack, qr
+from scipy.linalg import qr
 
 from .._validation import as_matrix, positive
 from ..errors import DimensionError, InvalidParameter
@@ -98,19 +100,6 @@ def _any_null_basis(A: np.ndarray) -> np.ndarray:
     return right_singular_vectors(A)[p:].T
 
 
-def _near_null_basis(A: np.ndarray, rank_tol: float) -> np.ndarray:
-    """Orthonormal (n, n − p + d): the null basis of A plus its d right singular directions
-    with σ_i ≤ rank_tol · σ_1 (none while A has full row rank to that tolerance)."""
-    p, n = A.shape
-    if p == 0 or n == p:
-        return _any_null_basis(A)
-    _, s, Vt, info = lapack.dgesdd(A, compute_uv=1, full_matrices=1)
-    if info != 0:  # pragma: no cover - LAPACK convergence failure
-        _, s, Vt = np.linalg.svd(A)
-    d = int(np.count_nonzero(s <= rank_tol * s[0])) if s[0] > 0.0 else p
-    return Vt[p - d:].T
-
-
 def _canonical(Q: np.ndarray) -> np.ndarray:
     """The basis of span(Q) closest to the coordinate axes it contains best (see module doc)."""
     n, r = Q.shape
@@ -123,17 +112,11 @@ def _canonical(Q: np.ndarray) -> np.ndarray:
     return Q @ polar(Q[axes, :].T)
 
 
-def _align(Q: np.ndarray, previous: np.ndarray) -> np.ndarray:
-    """Orthogonal Procrustes: Q R with R orthogonal minimising ‖Q R − previous‖_F.
-
-    Q (n, r + d) may span more than r = previous.shape[1] directions (a rank drop,
-    :class:`NullSpaceBasis`): then R is (r + d, r) with orthonormal columns and Q R
-    is the orthonormalised projection of ``previous`` onto span(Q).
-    """
-    if Q.shape[1] == previous.shape[1]:
-        return Q @ polar(Q.T @ previous)
-    U, _, Wt = np.linalg.svd(Q.T @ previous, full_matrices=False)
-    return Q @ (U @ Wt)
+def _aligned(A: np.ndarray, previous: np.ndarray, rank_tol: float) -> np.ndarray:
+    """The null basis of A closest to ``previous`` (orthogonal Procrustes, with the rank-drop search of
+    the module docstring): :func:`~hybrid_impedance.subspaces.kernels.null_basis_aligned`, the compiled
+    steps' own definition."""
+    return kernels.null_basis_aligned(np.asarray(A, dtype=float), np.asarray(previous, dtype=float), float(rank_tol))
 
 
 def _check_wide(name: str, A: object) -> np.ndarray:
@@ -198,7 +181,7 @@ def compute_null_space_basis(A: object, previous: object = None, *, rank_tol: fl
     tol = positive("rank_tol", rank_tol, allow_zero=True)
     if prev is None:
         return _canonical(_any_null_basis(Am))
-    return _align(_near_null_basis(Am, tol), prev)
+    return _aligned(Am, prev, tol)
 
 
 def compute_motion_basis(E_F: object, previous: object = None) -> np.ndarray:
@@ -222,8 +205,7 @@ def compute_motion_basis(E_F: object, previous: object = None) -> np.ndarray:
     if k > m:
         raise DimensionError("E_F", f"(k, m) with k <= m = {m}", Em.shape)
     prev = _check_previous(previous, m, m - k)
-    Q = _any_null_basis(Em)
-    return _canonical(Q) if prev is None else _align(Q, prev)
+    return _canonical(_any_null_basis(Em)) if prev is None else _aligned(Em, prev, 0.0)
 
 
 class NullSpaceBasis:
@@ -291,7 +273,7 @@ class NullSpaceBasis:
         if prev is None or prev.shape != (n, n - p):
             V = _canonical(_any_null_basis(Am))
         else:
-            V = _align(_near_null_basis(Am, self.rank_tol), prev)
+            V = _aligned(Am, prev, self.rank_tol)
         self._V = V
         return V
 
