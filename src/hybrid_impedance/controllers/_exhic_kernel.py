@@ -27,7 +27,6 @@ from ..linalg import (
     solve_lower,
     solve_lower_t,
     spd_solve,
-    svd,
     sym,
     symmetrize_upper,
     take,
@@ -242,8 +241,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
         if not (ok and 1.0 / fro(R_inv) >= sigma0):
             sigma = 0.0
             if m <= n:
-                okS, _, sv, _ = svd(At, 1e-14, ar)
-                sigma = sv[m - 1] if okS else np.linalg.svd(At)[1][-1]
+                sigma = K.weighted_singular_values(At, ar)[m - 1]
             lam = K.damping_from_sigma(sigma, sigma0, lam_max)
             if lam > 0.0:
                 _, _, R_, R_inv, ok = K.damped_factor(At, lam, ar)

@@ -34,6 +34,7 @@ from ..linalg import (
     qr_factor,
     solve_lower,
     solve_lower_t,
+    svd,
     sym,
     take,
     take2,
@@ -95,6 +96,20 @@ def damping_from_sigma(sigma, threshold, lambda_max):
     if sigma >= threshold:
         return 0.0
     return lambda_max * np.sqrt(1.0 - (sigma / threshold) ** 2)
+
+
+@njit(**_JIT)
+def weighted_singular_values(At, ar=None):
+    r"""The singular values (min(n, m),), descending, of J L⁻ᵀ given At = L⁻¹Jᵀ (n, m) (docs/theory.md §1.3):
+    J's singular values in the metric W = L Lᵀ, by the Jacobi :func:`~hybrid_impedance.linalg.svd`
+    (LAPACK's should the sweeps not converge). The one definition: ``subspaces.weighted_singular_values``,
+    ``weighted_sigma_min`` and the ExHIC step call it."""
+    n, m = At.shape
+    p = min(n, m)
+    ok, _, s, _ = svd(At, 1e-14, ar)
+    if ok:
+        return s[:p]
+    return np.linalg.svd(np.ascontiguousarray(At))[1][:p]
 
 
 @njit(**_JIT)
