@@ -18,7 +18,8 @@ The stack's kernels, all ``njit(cache=True)`` and called with contiguous float64
 * :func:`joint_bounds` — the joint-limit box of docs/theory.md §9.2, element by element: the one
   definition, which :func:`~hybrid_impedance.qp.joint_acceleration_bounds` calls after validating
   its input (and then clips to ``a_max``); ``tests/oracles.py`` holds the NumPy oracle.
-* :func:`torque_rows` — the torque-limit rows of a level.
+* :func:`torque_rows_between`, :func:`torque_rows` — the torque-limit rows of a level (the one definition,
+  behind :func:`~hybrid_impedance.qp.torque_limit_rows`).
 
 The inputs are trusted: the callers validate at the public boundary.
 """
@@ -33,7 +34,8 @@ from numba import njit
 from ..linalg import mm, mtv, mv, solve_lower_t_vec, svd, svd_cached, take, take2, whiten, zeros, zeros2
 from ..status import FALLBACK, INCONSISTENT, OK
 
-__all__ = ["FALLBACK", "INCONSISTENT", "OK", "auto_damping", "closed_form_stack", "joint_bounds", "torque_rows"]
+__all__ = ["FALLBACK", "INCONSISTENT", "OK", "auto_damping", "closed_form_stack", "joint_bounds", "torque_rows",
+           "torque_rows_between"]
 
 
 _BIG = np.finfo(np.float64).max
@@ -278,17 +280,26 @@ def joint_bounds(q, v, q_min, q_max, v_max, T, Tv, lb, ub):
 
 
 @njit(cache=True, nogil=True)
-def torque_rows(G, c, tau_hi, has_tau, ar=None):
-    """(G, l, u) of the torque rows −τ_hi − c ≤ G q̈ ≤ τ_hi − c (``torque_limit_rows``), or empty
-    rows on G's n columns without torque limits."""
-    n = G.shape[1]
-    if not has_tau:
-        return zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)
+def torque_rows_between(G, c, tau_lo, tau_hi, ar=None):
+    """(G, l, u) of the torque rows τ_lo ≤ G q̈ + c ≤ τ_hi, i.e. l = τ_lo − c, u = τ_hi − c (docs/theory.md §9.2):
+    the one definition, behind :func:`~hybrid_impedance.qp.torque_limit_rows` and :func:`torque_rows`."""
+    n = c.shape[0]
     lo = take(ar, n)
     up = take(ar, n)
     for i in range(n):
-        lo[i] = -tau_hi[i] - c[i]
+        lo[i] = tau_lo[i] - c[i]
         up[i] = tau_hi[i] - c[i]
     return G, lo, up
 
 
+@njit(cache=True, nogil=True)
+def torque_rows(G, c, tau_hi, has_tau, ar=None):
+    """(G, l, u) of the torque rows −τ_hi − c ≤ G q̈ ≤ τ_hi − c (:func:`torque_rows_between` with τ_lo = −τ_hi),
+    or empty rows on G's n columns without torque limits."""
+    n = G.shape[1]
+    if not has_tau:
+        return zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)
+    neg = take(ar, n)
+    for i in range(n):
+        neg[i] = -tau_hi[i]
+    return torque_rows_between(G, c, neg, tau_hi, ar)

@@ -12,7 +12,7 @@ import numpy as np
 
 from .._validation import as_matrix, positive
 from ..errors import DimensionError, InvalidParameter, NonFiniteError
-from .kernels import joint_bounds
+from .kernels import joint_bounds, torque_rows_between
 
 __all__ = [
     "AccelerationBounds",
@@ -180,4 +180,4 @@ def torque_limit_rows(H: object, c: object, tau_max: object, *, tau_min: object 
     if np.any(lo > hi):
         i = int(np.flatnonzero(lo > hi)[0])
         raise InvalidParameter(f"tau_min[{i}]", float(lo[i]), f"<= tau_max[{i}] = {hi[i]:.6g}")
-    return TorqueLimitRows(Hm.copy(), lo - cv, hi - cv)
+    return TorqueLimitRows(*torque_rows_between(Hm.copy(), cv, lo, hi))
