@@ -49,15 +49,21 @@ STEP_SAFETY = 0.5
 PROGRESS_AFTER = 2.0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _euler_entry(v: float, a: float, dt: float) -> tuple[float, float]:
+    """One entry of the semi-implicit Euler step (docs/theory.md §8.3): (v⁺ = v + Δt·a, Δq = Δt·v⁺), in
+    the two roundings of NumPy's ``v + dt * a`` and ``dt * v`` (no fastmath, so no fused multiply-add).
+    The one definition: :func:`_euler` and :func:`_euler_flat`, and so every stepper loop, take it."""
+    w = v + dt * a
+    return w, dt * w
+
+
 @njit(cache=True, nogil=True)
 def _euler(v: np.ndarray, a: np.ndarray, dt: float, dq: np.ndarray, out: np.ndarray) -> None:
-    """Semi-implicit Euler velocity update: ``out`` (nv,) = v⁺ = v + Δt·a and ``dq`` (nv,) = Δt·v⁺
-    (``out`` may be ``v``); the same two roundings per entry as NumPy's ``v + dt * a`` and
-    ``dt * v`` (no fastmath, so no fused multiply-add)."""
+    """Semi-implicit Euler velocity update (:func:`_euler_entry`): ``out`` (nv,) = v⁺ = v + Δt·a and ``dq`` (nv,)
+    = Δt·v⁺ (``out`` may be ``v``)."""
     for i in range(v.shape[0]):
-        w = v[i] + dt * a[i]
-        out[i] = w
-        dq[i] = dt * w
+        out[i], dq[i] = _euler_entry(v[i], a[i], dt)
 
 
 @njit(cache=True, nogil=True)
@@ -66,9 +72,9 @@ def _euler_flat(v: np.ndarray, a: np.ndarray, dt: float, q: np.ndarray, v_out: n
     (``_FLAT_JOINTS``: q⁺ = q + Δt·v⁺): v_out = v + Δt·a, q_out = q + Δt·v_out, in the same roundings
     (the outputs may be the inputs)."""
     for i in range(v.shape[0]):
-        w = v[i] + dt * a[i]
+        w, d = _euler_entry(v[i], a[i], dt)
         v_out[i] = w
-        q_out[i] = q[i] + dt * w
+        q_out[i] = q[i] + d
 
 
 #: Joints whose ``pinocchio.integrate`` is q + v (1-dof revolute and prismatic joints, bounded).
