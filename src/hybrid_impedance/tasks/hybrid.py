@@ -18,6 +18,7 @@ import numpy as np
 
 from .._validation import as_gain, as_matrix, as_vector
 from ..errors import TaskDefinitionError
+from ..linalg import mv
 from ..model import RobotModel, RobotState
 from ..trajectories import Constant, Trajectory
 from . import kernels
@@ -170,18 +171,24 @@ class HybridTask(Task):
         return e if self._T_eye else self._T @ e
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
+        """The rows J = T J_tip[rows], drift T J̇_tip[rows] q̇, velocity J q̇ and coordinate z = X − X_d
+        (docs/theory.md §5.1), by :func:`~hybrid_impedance.tasks.kernels.main_terms`, the compiled steps' own."""
         self._init(state)
-        Jtip = state.tip_jacobian
-        if self._all_rows:
-            J, drift = Jtip, state.tip_drift
-        else:
-            rows = self._row_list
-            J, drift = Jtip[rows], state.tip_drift[rows]
-        if not self._T_eye:
-            J, drift = self._T @ J, self._T @ drift
-        zdot = state.tip_velocity if self._all_rows and self._T_eye else J @ state.v  # tip_velocity = J v
+        if self.S is not self._S_src or self.M is not self._M_src:
+            self._derive()
+        p, _, _ = self._traj(t)  # type: ignore[misc]
+        p = p if type(p) is np.ndarray and p.dtype == np.float64 else np.asarray(p, dtype=float)
+        rows = self.__dict__.get("_rows_i64")
+        if rows is None:
+            rows = self._rows_i64 = np.array(self.task_rows, dtype=np.int64)
+        err = np.empty(self.m)
+        R_d = self._R_d if self._R_d is not None else _EYE3
+        theta_d = 0.0 if self._theta_d is None else float(self._theta_d)
+        J, Jd, zdot = kernels.main_terms(state.tip_jacobian, state.tip_jacobian_dot, state.v, state.tip_position,
+                                         state.tip_rotation, (rows, self._kind_code, self._T, self._T_eye),
+                                         (p, R_d, theta_d), err)
         # z = X − X_d: the task coordinate relative to its target
-        return trusted_kinematics(-self.error(state, t), J, drift, zdot, Jtip[:3])
+        return trusted_kinematics(-err, J, mv(Jd, state.v), zdot, state.tip_jacobian[:3])
 
     def measured_force(self, forces: np.ndarray) -> np.ndarray:
         """(m,) measured tip force in the constraint frame (zeros on orientation rows)."""
