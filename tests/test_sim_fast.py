@@ -549,6 +549,20 @@ class Unpacking(Public):
         return tau
 
 
+def _assert_same_log(packed, plain, min_series):
+    """Two logs equal series by series, in the same order, timings aside (≥ min_series errors and extras)."""
+    timings = {"step_time", "solve_time"} | {k for k in plain.extras if k.endswith("_time")}
+    for name in hi.sim.log._ARRAYS:
+        if name != "step_time":
+            np.testing.assert_array_equal(getattr(packed, name), getattr(plain, name))
+    for group in ("errors", "extras"):
+        a, b = getattr(packed, group), getattr(plain, group)
+        assert list(a) == list(b) and len(a) >= min_series
+        for key in a:
+            if key not in timings:
+                np.testing.assert_array_equal(a[key], b[key])
+
+
 @pytest.mark.parametrize("controller", ["ahic", "ahic_self_motion", "adaptive"])
 def test_packed_diagnostics_log_as_their_dicts(controller):
     """The AHIC family's compiled steps hand the simulator packed records; their log equals that of
@@ -559,16 +573,7 @@ def test_packed_diagnostics_log_as_their_dicts(controller):
     unpacking = Unpacking(sc.controller)
     plain = sim.run(unpacking, sc.q0, sc.v0, duration=0.1, progress=False)
     assert unpacking.packed_steps >= 49  # all of the 50 but, for the self-motion family, the first
-    timings = {"step_time", "solve_time"} | {k for k in plain.extras if k.endswith("_time")}
-    for name in hi.sim.log._ARRAYS:
-        if name != "step_time":
-            np.testing.assert_array_equal(getattr(packed, name), getattr(plain, name))
-    for group in ("errors", "extras"):
-        a, b = getattr(packed, group), getattr(plain, group)
-        assert list(a) == list(b) and len(a) >= 4
-        for key in a:
-            if key not in timings:
-                np.testing.assert_array_equal(a[key], b[key])
+    _assert_same_log(packed, plain, 4)
     assert packed.extras["level1_qp"].shape == (50,) and not np.isnan(packed.extras["level0_residual"]).any()
 
 
@@ -598,15 +603,7 @@ def test_exhic_packed_diagnostics_log_as_their_dicts(case):
     unpacking = Unpacking(ctrl)
     plain = sim.run(unpacking, q0, v0, duration=duration, progress=False)
     assert unpacking.packed_steps == len(plain.t)
-    for name in hi.sim.log._ARRAYS:
-        if name != "step_time":
-            np.testing.assert_array_equal(getattr(packed, name), getattr(plain, name))
-    for group in ("errors", "extras"):
-        a, b = getattr(packed, group), getattr(plain, group)
-        assert list(a) == list(b) and len(a) >= 5
-        for key in a:
-            if key != "solve_time":
-                np.testing.assert_array_equal(a[key], b[key])
+    _assert_same_log(packed, plain, 5)
     if case is _exhic_approach:  # both layouts were logged: free motion, then contact
         assert set(np.unique(packed.extras["mode"])) == {0.0, 1.0}
         assert packed.meta["events"]

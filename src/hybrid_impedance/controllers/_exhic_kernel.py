@@ -348,7 +348,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
     E_P_dot_xd = K.motion_drift_times(xd_dot, terms, motion, ar)
     # h_N = J̇_N q̇ (the same W, Ẇ)
     x_N_dot = mv(J_N, v, ar)
-    h_N = K.null_drift(V, V_dot, J_N, v, H, not metric_H, W_dot, metric_H, R_V_inv, ar)
+    h_N = K.null_drift(V, V_dot, x_N_dot, v, H, not metric_H, W_dot, metric_H, R_V_inv, ar)
 
     # motion target a_P (docs/theory.md §2.5, §4.1)
     o = 7 * m + 5 * n

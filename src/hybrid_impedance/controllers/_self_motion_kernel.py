@@ -131,7 +131,7 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
                 a = 0.5 * (W[i, j] + W[j, i])
                 W[i, j] = a
                 W[j, i] = a
-    h = null_drift(V, Vdot, JN, qd_r, W, not has_L, Wdot, has_Wdot, R_V_inv, ar)
+    h = null_drift(V, Vdot, mv(JN, qd_r, ar), qd_r, W, not has_L, Wdot, has_Wdot, R_V_inv, ar)
     V_out[:, :] = V
     JN_out[:, :] = JN
     for i in range(r):

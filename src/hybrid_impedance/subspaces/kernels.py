@@ -161,16 +161,15 @@ def null_coordinates(V, L, ident, ar=None):
 
 
 @njit(**_JIT)
-def null_drift(V, V_dot, J_N, v, W, ident, Wd, has_Wd, R_V_inv, ar=None):
+def null_drift(V, V_dot, u, v, W, ident, Wd, has_Wd, R_V_inv, ar=None):
     r"""The null-space drift h_N = J̇_N q̇ (docs/theory.md §4.3) of :func:`null_coordinates`' J_N:
 
     .. math:: h_N = (V^TWV)^{-1}\,[\dot V^T W w - V^T W \dot V u + V^T \dot W w],\quad u = J_N\dot q,\ w = \dot q - V u,
 
-    with (VᵀWV)⁻¹ = R_V⁻¹R_V⁻ᵀ. V, V̇ (n, r); v (n,) the velocity it is taken at; W, Ẇ (n, n) the
-    metric and its rate (W = I when ``ident``, Ẇ = 0 unless ``has_Wd``: then neither is read).
-    Returns h_N (r,)."""
+    with (VᵀWV)⁻¹ = R_V⁻¹R_V⁻ᵀ. V, V̇ (n, r); v (n,) the velocity it is taken at and u (r,) = J_N v (the
+    caller's null-space velocity); W, Ẇ (n, n) the metric and its rate (W = I when ``ident``, Ẇ = 0
+    unless ``has_Wd``: then neither is read). Returns h_N (r,)."""
     n, r = V.shape
-    u = mv(J_N, v, ar)
     w = mv(V, u, ar)
     for i in range(n):
         w[i] = v[i] - w[i]
@@ -407,7 +406,7 @@ def drifts(J, Jd, v, metric, E_Fdot, extra, ets):
     E_P_dot_y = np.zeros(0)
     if has_extra:
         E_P_dot_y = motion_drift_times(extra, terms, motion)
-    h_N = null_drift(V, V_dot, J_N, v, W, ident, Wd, has_Wd, R_V_inv)
+    h_N = null_drift(V, V_dot, mv(J_N, v), v, W, ident, Wd, has_Wd, R_V_inv)
     return status, h_P, h_F, h_N, Jdot_v, V_dot, N_dot, S_dot, E_P_dot_y
 
 
