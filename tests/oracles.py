@@ -86,3 +86,12 @@ def joint_acceleration_bounds(q, v, q_min, q_max, v_max, T, Tv):
     lb = np.where(above, ub_p, np.where(below, lb_p, lb))
     ub = np.where(above, ub_p, np.where(below, lb_p, ub))
     return lb, ub
+
+
+def adaptation_step(est, Y, s, Gamma, sigma, a0, dt, dead_zone):
+    """One explicit-Euler step of the adaptive law (docs/theory.md §7.3, §7.5), before the projection:
+    â + dt (−Γ Yᵀ s − σ Γ (â − a₀)), the first term zero while ‖s‖ < dead_zone."""
+    rate = np.zeros_like(est) if np.linalg.norm(s) < dead_zone else -(Gamma @ (Y.T @ s))
+    if sigma:
+        rate = rate - sigma * (Gamma @ (est - a0))
+    return est + dt * rate

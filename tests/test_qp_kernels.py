@@ -676,29 +676,33 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
         assert sum(used_qp) > 0
 
 
+@pytest.mark.parametrize("gamma", ["diagonal", "full"])
 @pytest.mark.parametrize("sigma, dead_zone", [(0.0, 0.0), (0.5, 0.0), (0.0, 10.0), (0.3, 0.05)])
-def test_adapt_kernel_equals_python_update(sigma, dead_zone):
-    """The compiled estimate update (diagonal Γ) equals the NumPy update and its projection."""
+def test_adapt_kernel_equals_python_update(sigma, dead_zone, gamma):
+    """The update law (``_adaptive_kernel.adapt_estimates``, behind ``AdaptiveAHIC._adapt``) equals the
+    written-out oracle and its projection, for a diagonal and a full Γ."""
     hi, R, _q0, main, extra = _panda_case()
     from hybrid_impedance.controllers.adaptive import project_consistent
 
     ctrl = hi.AdaptiveAHIC(R, main, extra, sigma=sigma, dead_zone=dead_zone, gamma=50.0)
     rng = np.random.default_rng(21)
     p, nb = ctrl.estimates.size, ctrl.a0.size
+    if gamma == "full":
+        A = rng.standard_normal((p, p))
+        ctrl.Gamma = ctrl.Gamma + 1e-3 * (A @ A.T) / p
+        assert ctrl._gamma_diagonal() is None
     for trial in range(20):
         est = ctrl._a0_full + 0.01 * rng.standard_normal(p)
         Y = rng.standard_normal((7, p))
         s = 0.2 * rng.standard_normal(7)
         dt = 2e-3 * (1 + 40 * (trial % 4 == 3))  # some steps push bodies out of the consistent set
-        gd = np.diag(ctrl.Gamma)
-        rate = np.zeros(p) if np.sqrt(s @ s) < dead_zone else -(gd * (Y.T @ s))
-        if sigma:
-            rate -= sigma * (gd * (est - ctrl._a0_full))
-        want = est + dt * rate
+        want = oracles.adaptation_step(est, Y, s, ctrl.Gamma, sigma, ctrl._a0_full, dt, dead_zone)
         want[:nb] = project_consistent(want[:nb])
         ctrl.estimates, ctrl._t_adapt, ctrl._t_now = est.copy(), 0.0, dt
         ctrl._adapt(Y, s)
         np.testing.assert_allclose(ctrl.estimates, want, rtol=1e-12, atol=1e-12)
+        if trial == 0 and dead_zone < 1.0:  # the law moved the estimates
+            assert np.max(np.abs(ctrl.estimates - est)) > 1e-9
     bad = ctrl.estimates.copy()
     ctrl.dead_zone = 0.0
     ctrl._t_adapt, ctrl._t_now = 0.0, 1e300

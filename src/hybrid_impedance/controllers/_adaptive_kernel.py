@@ -62,46 +62,52 @@ def pseudo_inertia_above(pi, eps, ok, ar=None):
 
 
 @njit(cache=True, nogil=True)
-def _adapt_from(est, Yts, move, gamma, sigma, a0, dt, out):
-    r"""â + dt (−Γ Yᵀs [when ``move``] − σΓ(â − a₀)) into out from Yts = Yᵀ s (p,); False when not finite."""
-    for j in range(est.shape[0]):
-        rate = -(gamma[j] * Yts[j]) if move else 0.0
-        if sigma != 0.0:
-            rate -= sigma * (gamma[j] * (est[j] - a0[j]))
-        x = est[j] + dt * rate
-        if not math.isfinite(x):
-            return False
-        out[j] = x
-    return True
+def _gamma_times(gamma, Gamma, x, j):
+    """(Γ x)_j: gamma[j] x[j] for a diagonal Γ (``Gamma`` (0, 0)), else row j of ``Gamma`` (p, p) times x."""
+    if Gamma.shape[0] == 0:
+        return gamma[j] * x[j]
+    acc = 0.0
+    for k in range(x.shape[0]):
+        acc += Gamma[j, k] * x[k]
+    return acc
 
 
 @njit(cache=True, nogil=True)
-def adapt_estimates(est, Y, s, law, nb, out, ok):
-    r"""One explicit-Euler step of AdaptiveAHIC's law (docs/theory.md §7.3) with a diagonal Γ = diag(gamma):
-    :math:`\hat a \leftarrow \hat a + dt\,(-\Gamma Y^T s - \sigma\Gamma(\hat a - a_0))`, the first term
-    zero while ‖s‖ < dead_zone, into ``out`` (p,); then ``ok`` (nb,) says which of the first nb
-    bodies are inside the consistent set (:func:`pseudo_inertia_above` at ``eps``).
+def adapt_estimates(est, Y, s, law, nb, out, ok, ar=None):
+    r"""One explicit-Euler step of AdaptiveAHIC's law (docs/theory.md §7.3, §7.5), the library's one
+    definition of it: :math:`\hat a \leftarrow \hat a + dt\,(-\Gamma Y^T s - \sigma\Gamma(\hat a - a_0))`,
+    the first term zero while ‖s‖ < dead_zone, into ``out`` (p,); then ``ok`` (nb,) says which of
+    the first nb bodies are inside the consistent set (:func:`pseudo_inertia_above` at ``eps``).
 
-    Y (n, p), s (n,), est (p,); ``law`` = (gamma (p,), σ, a0 (p,), dt [s], dead_zone, eps) as
-    :func:`adaptive_update`. Returns False (``out`` not to be used) when the new estimates are not
-    finite, else True.
+    Y (n, p), s (n,), est (p,); ``law`` = (gamma (p,) the diagonal of Γ, Gamma (p, p) a full Γ or
+    (0, 0) when Γ = diag(gamma), σ [1/s], a0 (p,), dt [s], dead_zone [rad/s], eps [kg·m²]).
+    Returns False (``out`` not to be used) when the new estimates are not finite, else True.
     """
-    gamma, sigma, a0, dt, dead_zone, eps = law
+    gamma, Gamma, sigma, a0, dt, dead_zone, eps = law
     n, p = Y.shape
     norm = 0.0
     for i in range(n):
         norm += s[i] * s[i]
     move = math.sqrt(norm) >= dead_zone
-    Yts = np.zeros(p)
+    Yts = zeros(ar, p)  # Yᵀ s
+    off = zeros(ar, p)  # â − a₀
     if move:
         for j in range(p):
             acc = 0.0
             for i in range(n):
                 acc += Y[i, j] * s[i]
             Yts[j] = acc
-    if not _adapt_from(est, Yts, move, gamma, sigma, a0, dt, out):
-        return False
-    pseudo_inertia_above(out[: 10 * nb], eps, ok)
+    for j in range(p):
+        off[j] = est[j] - a0[j]
+    for j in range(p):
+        rate = -_gamma_times(gamma, Gamma, Yts, j) if move else 0.0
+        if sigma != 0.0:
+            rate -= sigma * _gamma_times(gamma, Gamma, off, j)
+        x = est[j] + dt * rate
+        if not math.isfinite(x):
+            return False
+        out[j] = x
+    pseudo_inertia_above(out[: 10 * nb], eps, ok, ar)
     return True
 
 
@@ -185,28 +191,19 @@ def adaptive_update(est, Yq, S, v, s, law, has_friction, outs, ar):
     Y = [Y_0(0, q̈_r) + S | diag(q̇) | diag(sign q̇)] (the friction columns when ``has_friction``),
     given Yq = Y_0(0, q̈_r) and S (n, p_b): outs = (out (p,) the new estimates, ok (nb,) whether each
     body was inside the consistent set before). Returns False (``out`` not to be used) when not finite.
-    ``law`` = (gamma (p,) the diagonal Γ, σ, a0 (p,), dt [s], dead zone, ε of the consistency test).
-    Continues on the arena ``ar`` of the step's stage kernels."""
-    gamma, sigma, a0, dt, dead_zone, eps = law
+    ``law`` as :func:`adapt_estimates`. Continues on the arena ``ar`` of the step's stage kernels."""
     out, ok = outs
     n, pb = S.shape
-    norm = 0.0
+    p = est.shape[0]
+    Y = zeros2(ar, n, p)
     for i in range(n):
-        norm += s[i] * s[i]
-    move = math.sqrt(norm) >= dead_zone
-    Yts = zeros(ar, est.shape[0])
-    if move:
         for j in range(pb):
-            acc = 0.0
-            for i in range(n):
-                acc += (Yq[i, j] + S[i, j]) * s[i]
-            Yts[j] = acc
-        if has_friction:
-            for i in range(n):
-                Yts[pb + i] = v[i] * s[i]
-                Yts[pb + n + i] = np.sign(v[i]) * s[i]
-    if not _adapt_from(est, Yts, move, gamma, sigma, a0, dt, out):
+            Y[i, j] = Yq[i, j] + S[i, j]
+    if has_friction:
+        for i in range(n):
+            Y[i, pb + i] = v[i]
+            Y[i, pb + n + i] = np.sign(v[i])
+    if not adapt_estimates(est, Y, s, law, pb // 10, out, ok, ar):
         return False
-    pseudo_inertia_above(out[:pb], eps, ok, ar)
-    project_bodies(out[:pb], ok, eps, ar)
+    project_bodies(out[:pb], ok, law[-1], ar)
     return True

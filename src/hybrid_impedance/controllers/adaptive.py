@@ -96,6 +96,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._ok_buf = np.empty(self.a0.size // 10, dtype=np.bool_)
         self._gamma_src: np.ndarray | None = None
         self._S_buf = np.empty((robot.nv, self.a0.size))  # Y_SL(q̇_r, 0) of the compiled step
+        self._no_gamma = np.zeros((0, 0))  # a diagonal Γ (adapt_estimates' law)
         cls = type(self)
         self._own_model = all(getattr(cls, k) is getattr(AdaptiveAHIC, k) for k in (
             "_torque_affine", "_law", "_adapt", "_damping", "_friction", "_polarisation", "_hat", "regressor"))
@@ -187,34 +188,25 @@ class AdaptiveAHIC(AHICSelfMotion):
         return tau
 
     def _adapt(self, Y: np.ndarray, s: np.ndarray) -> None:
+        """One step of the update law (docs/theory.md §7.3, §7.5) with the regressor Y (nv, p) and s (nv,):
+        ``_adaptive_kernel.adapt_estimates`` (any Γ), then the projection onto consistent bodies."""
+        new = np.empty(self._a0_full.size)
+        if not _adaptive_kernel.adapt_estimates(self.estimates, np.ascontiguousarray(Y, dtype=float),
+                                                np.ascontiguousarray(s, dtype=float), self._law_params(),
+                                                self.a0.size // 10, new, self._ok_buf):
+            return  # never let one bad step poison the estimates
+        _adaptive_kernel.project_bodies(new[: self.a0.size], self._ok_buf, _EPS_CONSISTENT)
+        self.estimates = new
+
+    def _law_params(self) -> tuple:
+        """The ``law`` bundle of ``_adaptive_kernel.adapt_estimates`` for this step (its dt from the last update)."""
         t = self._t_now
         dt = 0.0 if self._t_adapt is None else max(t - self._t_adapt, 0.0)
         self._t_adapt = t
         gd = self._gamma_diagonal()
-        nb = self.a0.size
-        if gd is not None and Y.flags.c_contiguous:
-            new = np.empty(self._a0_full.size)
-            law = (gd, float(self.sigma), self._a0_full, float(dt), float(self.dead_zone), _EPS_CONSISTENT)
-            if not _adaptive_kernel.adapt_estimates(self.estimates, Y, s, law, nb // 10, new, self._ok_buf):
-                return  # never let one bad step poison the estimates
-            _adaptive_kernel.project_bodies(new[:nb], self._ok_buf, _EPS_CONSISTENT)
-            self.estimates = new
-            return
-
-        def gamma(x: np.ndarray) -> np.ndarray:
-            return gd * x if gd is not None else self.Gamma @ x
-
-        if math.sqrt(float(s @ s)) < self.dead_zone:
-            rate = np.zeros_like(self.estimates)
-        else:
-            rate = -gamma(Y.T @ s)  # = (−Γ) Yᵀ s
-        if self.sigma:
-            rate -= self.sigma * gamma(self.estimates - self._a0_full)
-        new = self.estimates + dt * rate
-        if not np.all(np.isfinite(new)):  # never let one bad step poison the estimates
-            return
-        new[:nb] = project_consistent(new[:nb])
-        self.estimates = new
+        full = self._no_gamma if gd is not None else np.ascontiguousarray(self.Gamma, dtype=float)
+        return (gd if gd is not None else self._a0_full, full, float(self.sigma), self._a0_full, float(dt),
+                float(self.dead_zone), _EPS_CONSISTENT)
 
     def _gamma_diagonal(self) -> np.ndarray | None:
         """diag(Γ) (p,) when Γ is diagonal (Γ x = diag(Γ) * x exactly), else ``None``."""
@@ -256,14 +248,10 @@ class AdaptiveAHIC(AHICSelfMotion):
         Y = Y_0(0, q̈_r) + S and the friction columns, then the projection); τ as that stage gave it."""
         if st is not None:
             return super()._fused_law(st, q, v, qd_r, qdd_r, sol, s, tau)
-        t = self._t_now
-        dt = 0.0 if self._t_adapt is None else max(t - self._t_adapt, 0.0)
-        self._t_adapt = t
         Yq = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, q, self._zero, qdd_r)
         new = np.empty(self._a0_full.size)
-        law = (self._gamma_diag, float(self.sigma), self._a0_full, float(dt), float(self.dead_zone), _EPS_CONSISTENT)
-        if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, law, self.estimate_friction,
-                                            (new, self._ok_buf), self._arena):
+        if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, self._law_params(),
+                                            self.estimate_friction, (new, self._ok_buf), self._arena):
             self.estimates = new  # (never let one bad step poison the estimates)
         if self._arena[1] > self._arena.shape[0]:
             self._arena = fit_arena(self._arena)
