@@ -14,6 +14,17 @@ from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, main_term
 
 
 @njit(cache=True, nogil=True)
+def computed_torque(H, qdd, nle, ff, out):
+    r"""The AHIC law (docs/theory.md §5.4), its one definition: τ = H q̈* + (C q̇ + g) + Σ Jᵀ F into
+    out (n,) [N·m] from H (n, n) (symmetric, both triangles filled), q̈* (n,) [rad/s²] the stack's
+    solution, nle (n,) = C q̇ + g and ff (n,) the measured-force feed-forward; returns out."""
+    mv_to(H, qdd, out)
+    for i in range(out.shape[0]):
+        out[i] = out[i] + nle[i] + ff[i]
+    return out
+
+
+@njit(cache=True, nogil=True)
 def ahic_step(state, target, task, stack, ws):
     r"""One :class:`~hybrid_impedance.controllers.AHIC` step for the library's own tasks (docs/theory.md §11):
     the main :class:`~hybrid_impedance.tasks.HybridTask`'s rows and CTA (§5.1–§5.2), the gradient
@@ -102,7 +113,5 @@ def ahic_step(state, target, task, stack, ws):
                            (qdd_out, eps_out, res_out), cache, ar)
     if st != OK:
         return st
-    mv_to(H, qdd_out, tau_out)
-    for i in range(n):
-        tau_out[i] = tau_out[i] + nle[i] + ff[i]
+    computed_torque(H, qdd_out, nle, ff, tau_out)
     return OK

@@ -196,7 +196,9 @@ class AHIC(ControllerBase):
         rows = self.stack.rows_trusted(ctx, L)
         ff = self._feedforward(rows)
         sol = self.stack.solve_trusted(st, L, rows, ff)
-        tau = st.H @ sol.x + st.nle + ff
+        c = np.ascontiguousarray
+        tau = _ahic_kernel.computed_torque(c(st.H), c(sol.x, dtype=float), c(st.nle), c(ff, dtype=float),
+                                           np.empty(self.robot.nv))  # (docs/theory.md §5.4)
         self._last = self._diagnostics(t, st, rows, sol, tau, time.perf_counter() - t0)
         return tau
 
