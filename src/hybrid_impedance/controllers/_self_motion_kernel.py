@@ -235,18 +235,54 @@ def self_motion_step(rows, dyn, level, sm, vel, acc, box, law, torque, outs, cac
 
 
 @njit(cache=True, nogil=True)
+def damping_times(H, KD, kd, s, ar=None):
+    """K_D s (n,) [N·m] (docs/theory.md §6.5), its one definition: kd · H s when kd > 0, else KD s (KD (n, n))."""
+    if kd > 0.0:
+        damp = mv(H, s, ar)
+        for i in range(s.shape[0]):
+            damp[i] = kd * damp[i]
+        return damp
+    return mv(KD, s, ar)
+
+
+@njit(cache=True, nogil=True)
 def damping_term(H, KD, kd, v, qd_r, ar=None):
-    """K_D s with s = q̇ − q̇_r (docs/theory.md §6.5): kd · H s when kd > 0, else KD s (KD (n, n)); (n,)."""
+    """K_D s with s = q̇ − q̇_r (docs/theory.md §6.5; :func:`damping_times`); (n,)."""
     n = v.shape[0]
     s = take(ar, n)
     for i in range(n):
         s[i] = v[i] - qd_r[i]
-    if kd > 0.0:
-        damp = mv(H, s, ar)
-        for i in range(n):
-            damp[i] = kd * damp[i]
-        return damp
-    return mv(KD, s, ar)
+    return damping_times(H, KD, kd, s, ar)
+
+
+@njit(cache=True, nogil=True)
+def friction_torque(friction, has_friction, v, out):
+    """f(q̇) = F_v q̇ + F_c sign(q̇) (n,) [N·m] into out (zeros without friction); friction (2, n) = (F_v, F_c)."""
+    for i in range(v.shape[0]):
+        out[i] = friction[0, i] * v[i] + friction[1, i] * np.sign(v[i]) if has_friction else 0.0
+    return out
+
+
+@njit(cache=True, nogil=True)
+def torque_offset(C, g, qd_r, fric, damp, ff, out):
+    """c (n,) of τ = G q̈_r + c (docs/theory.md §6.5, §9.2), its one definition:
+    c = C q̇_r + g − K_D s + J_eᵀF_e + f(q̇), from ``damp`` = K_D s and ``fric`` = f(q̇) (zeros without friction)."""
+    Cq = mv_to(C, qd_r, out)
+    for i in range(out.shape[0]):
+        out[i] = Cq[i] + g[i] - damp[i] + ff[i] + fric[i]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def slotine_li_torque(H, C, g, qd_r, qdd_r, fric, damp, ff, out, ar=None):
+    r"""The Slotine–Li law (docs/theory.md §6.5), its one definition:
+    τ = H q̈_r + C q̇_r + g + f(q̇) − K_D s + J_eᵀF_e (n,) [N·m] into out, from ``damp`` = K_D s,
+    ``fric`` = f(q̇) (zeros without friction) and ff = J_eᵀF_e."""
+    Cq = mv(C, qd_r, ar)
+    mv_to(H, qdd_r, out)
+    for i in range(out.shape[0]):
+        out[i] = out[i] + Cq[i] + g[i] + fric[i] - damp[i] + ff[i]
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -257,28 +293,14 @@ def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, 
     KD, kd, ff, friction, has_friction = law
     tau_hi, has_tau = torque
     qd_r, qdd_out, tau_out, V_out = outs
-    fv, fc = friction[0], friction[1]
     n = v.shape[0]
     damp = damping_term(H, KD, kd, v, qd_r, ar)
-    Cq = mv(C, qd_r, ar)
-    fric = zeros(ar, n)
-    if has_friction:
-        for i in range(n):
-            fric[i] = fv[i] * v[i] + fc[i] * np.sign(v[i])
-    c = take(ar, n)
-    for i in range(n):
-        c[i] = Cq[i] + g[i] - damp[i] + ff[i]
-        if has_friction:
-            c[i] = c[i] + fric[i]
+    fric = friction_torque(friction, has_friction, v, take(ar, n))
+    c = torque_offset(C, g, qd_r, fric, damp, ff, take(ar, n))
     st = acceleration_stage(qd_r, rows, level, sm, acc, box, (H, c, tau_hi, has_tau), (qdd_out, V_out), caches, ar)
     if st != OK:
         return ACCELERATION_DECLINED
-    mv_to(H, qdd_out, tau_out)
-    for i in range(n):
-        t = tau_out[i] + Cq[i] + g[i]
-        if has_friction:
-            t = t + fric[i]
-        tau_out[i] = t - damp[i] + ff[i]
+    slotine_li_torque(H, C, g, qd_r, qdd_out, fric, damp, ff, tau_out, ar)
     return OK
 
 

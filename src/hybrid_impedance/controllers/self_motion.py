@@ -105,6 +105,11 @@ class JointReference:
         return References(qd_r=qd_dot - lam @ (st.q - qd), qdd_r=qd_ddot - lam @ (st.v - qd_dot))
 
 
+def _vec(x: object) -> np.ndarray:
+    """x as a contiguous float64 array (the compiled law's operands)."""
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
 class AHICSelfMotion(AHIC):
     r"""AHIC with self-motion stabilisation (Slotine–Li form; docs/theory.md §6).
 
@@ -437,17 +442,19 @@ class AHICSelfMotion(AHIC):
         return (ets.J_N, -dr.h_N, np.ones(n - m))
 
     def _torque_affine(self, st: RobotState, qd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(G, c) with τ = G q̈_r + c for the law's torque (the torque-limit rows, docs/theory.md §9.2)."""
-        c = st.C @ qd_r + st.g - self._damping(st, st.v - qd_r) + self._ff
-        if self.friction is not None:  # + f(q̇) (adding the zeros of no friction changes nothing)
-            c = c + self._friction(st.v)
+        """(G, c) with τ = G q̈_r + c for the law's torque (the torque-limit rows, docs/theory.md §9.2):
+        G = H, c = C q̇_r + g − K_D s + J_eᵀF_e + f(q̇) (``_self_motion_kernel.torque_offset``)."""
+        damp = self._damping(st, st.v - qd_r)
+        c = _self_motion_kernel.torque_offset(st.C, st.g, _vec(qd_r), self._friction(st.v), _vec(damp),
+                                              _vec(self._ff), np.empty(self.robot.nv))
         return st.H, c
 
     def _friction(self, v: np.ndarray) -> np.ndarray:
-        if self.friction is None:
-            return np.zeros(self.robot.nv)
-        fv, fc = self.friction
-        return fv * v + fc * np.sign(v)
+        """f(q̇) = F_v q̇ + F_c sign(q̇) (nv,) [N·m] (``_self_motion_kernel.friction_torque``; zeros without friction)."""
+        fr = self._friction_pack
+        if self.friction is not None:
+            fr[0], fr[1] = self.friction
+        return _self_motion_kernel.friction_torque(fr, self.friction is not None, _vec(v), np.empty(self.robot.nv))
 
     # -- control law ------------------------------------------------------
 
@@ -656,14 +663,15 @@ class AHICSelfMotion(AHIC):
         """Add a subclass's own entries to a step's extras (in place; none here)."""
 
     def _damping(self, st: RobotState, s: np.ndarray) -> np.ndarray:
-        """K_D s [N·m]."""
-        return self._kd_inertia * (st.H @ s) if self.K_D is None else self.K_D @ s
+        """K_D s [N·m] (``_self_motion_kernel.damping_times``)."""
+        K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
+        return _self_motion_kernel.damping_times(st.H, K_D, kd, _vec(s))
 
     def _law(self, st: RobotState, ref: References, s: np.ndarray) -> np.ndarray:
-        tau = st.H @ ref.qdd_r + st.C @ ref.qd_r + st.g
-        if self.friction is not None:  # + f(q̇) (adding the zeros of no friction changes nothing)
-            tau = tau + self._friction(st.v)
-        return tau - self._damping(st, s) + self._ff
+        """τ = H q̈_r + C q̇_r + g + f(q̇) − K_D s + J_eᵀF_e (docs/theory.md §6.5; ``_self_motion_kernel.slotine_li_torque``)."""
+        return _self_motion_kernel.slotine_li_torque(
+            st.H, st.C, st.g, _vec(ref.qd_r), _vec(ref.qdd_r), self._friction(st.v), _vec(self._damping(st, s)),
+            _vec(self._ff), np.empty(self.robot.nv))
 
     def _step(self, t, st, rows, ref: References, s, tau, elapsed) -> ControlStep:
         sol = ref.acceleration or ref.velocity
