@@ -42,6 +42,7 @@ from ..subspaces import (
     weighted_sigma_min,
 )
 from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics, trusted_context, trusted_kinematics
+from ..tasks import kernels as task_kernels
 from ..tasks.stack import DEFAULT_LIMITS, Limits
 from . import _self_motion_kernel
 from .ahic import _NO_FORCE, AHIC, _stack_layout
@@ -187,7 +188,7 @@ class AHICSelfMotion(AHIC):
             self._compiled = "stages"
         # the task rows compiled too (library tasks): in the whole step (_self_motion_kernel.self_motion_task_step), or
         # with the velocity stack before a torque model from Python (_self_motion_kernel.self_motion_task_front)
-        own = ("_references", "_target_kin", "_step", "_main_rows", "_coordinate_rate", "_references_compiled")
+        own = ("_references", "_target_kin", "_step", "_main_rows", "_rate_offset", "_target_kin_steps", "_references_compiled")
         self._fused = self._compiled is not None and all(getattr(cls, k) is getattr(AHICSelfMotion, k) for k in own)
         self._friction_pack = np.zeros((2, robot.nv))
         self._sm_params = np.array([_SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY])
@@ -232,18 +233,20 @@ class AHICSelfMotion(AHIC):
                           dt: float) -> tuple[TargetState, np.ndarray]:
         """The target update of :meth:`_target_kin` by the task's own :meth:`~Task.target`."""
         at = trusted_kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)  # kin at the target
-        zdd_prev = np.asarray(task.target(at, t - dt, self._forces), float)
-        tgt.zdot = tgt.zdot + dt * zdd_prev  # semi-implicit Euler at the control rate
-        tgt.z = tgt.z + dt * self._coordinate_rate(task, tgt.zdot, t)
+        zdd_prev = _vec(task.target(at, t - dt, self._forces))
+        z, zdot = _vec(tgt.z).copy(), _vec(tgt.zdot).copy()  # new arrays, as the compiled update makes
+        task_kernels.target_euler(z, zdot, zdd_prev, self._rate_offset(task, zdot.shape[0], t), float(dt))
+        tgt.z, tgt.zdot = z, zdot  # semi-implicit Euler at the control rate (docs/theory.md §6.2)
         at = trusted_kinematics(tgt.z, kin.J, kin.drift, tgt.zdot, kin.force_jacobian, kin.extras)
         zdd = np.asarray(task.target(at, t, self._forces), float)
         return tgt, zdd
 
-    def _coordinate_rate(self, task: Task, zdot: np.ndarray, t: float) -> np.ndarray:
-        """ż of the coordinate z (for the main task z = X − X_d, so ż = Ẋ − Ẋ_d)."""
+    @staticmethod
+    def _rate_offset(task: Task, m: int, t: float) -> np.ndarray:
+        """r (m,) of ż = ż_t − r for the coordinate z: E Ẋ_d(t) for a hybrid task (z = X − X_d), zeros else."""
         if isinstance(task, HybridTask):
-            return zdot - task.embedding @ task.desired_pva(t)[1]  # Ẋ_d = desired(t)[1]
-        return zdot
+            return _vec(task.embedding @ task.desired_pva(t)[1])  # Ẋ_d = desired(t)[1]
+        return np.zeros(m)
 
     def _references(self, ctx: TaskContext, rows, L: np.ndarray | None = None) -> References:
         """q̇_r and q̈_r of this step (docs/theory.md §6.3, §6.6); L: the lower Cholesky factor

@@ -79,11 +79,24 @@ def posture_step(L, q, posture, v, gain, damping, qdd0, qd0, ar=None):
 
 
 @njit(cache=True, nogil=True)
+def target_euler(z_t, zdot_t, zdd_prev, rate_offset, dt):
+    r"""One control period of an integrated task target (AHICSelfMotion's ACT, docs/theory.md §6.2), its one
+    definition, in place: ż_t ← ż_t + dt z̈_t(t − dt), then z_t ← z_t + dt (ż_t − r) with r (m,) the
+    coordinate's own rate offset (E v_d(t) for a hybrid task, whose z = X − X_d; zeros else).
+    Semi-implicit Euler at the control rate; z_t, ż_t, z̈_t (m,)."""
+    for i in range(z_t.shape[0]):
+        zdot_t[i] = zdot_t[i] + dt * zdd_prev[i]
+    for i in range(z_t.shape[0]):
+        z_t[i] = z_t[i] + dt * (zdot_t[i] - rate_offset[i])
+
+
+@njit(cache=True, nogil=True)
 def hybrid_target_step(task, desired_prev, desired_now, f, dt, z_t, zdot_t, zdd_out, ar=None):
     r"""One control period of a :class:`~hybrid_impedance.tasks.HybridTask`'s integrated target
     (AHICSelfMotion's ACT, docs/theory.md §6.2), in place on (z_t, ż_t), and its CTA z̈_t at t:
 
-    ż_t ← ż_t + dt · CTA(z_t, ż_t; t − dt), z_t ← z_t + dt (ż_t − E v(t)), z̈_t = CTA(z_t, ż_t; t),
+    ż_t ← ż_t + dt · CTA(z_t, ż_t; t − dt), z_t ← z_t + dt (ż_t − E v(t)) (:func:`target_euler`),
+    z̈_t = CTA(z_t, ż_t; t),
 
     with :func:`hybrid_target` for the CTA (diagonal M; ``task`` as there) and the desired tip
     velocity, acceleration and force ``desired_prev`` = (v, a, F_d) at t − dt, ``desired_now`` at t.
@@ -94,13 +107,13 @@ def hybrid_target_step(task, desired_prev, desired_now, f, dt, z_t, zdot_t, zdd_
     m = sel.shape[0]
     zdd_prev = take(ar, m)
     hybrid_target(task, v_prev, a_prev, zdot_t, z_t, Fd_prev, f, zdd_prev, ar)
+    ev = take(ar, m)  # E v(t)
     for i in range(m):
-        zdot_t[i] = zdot_t[i] + dt * zdd_prev[i]
-    for i in range(m):
-        ev = 0.0
+        acc = 0.0
         for k in range(3):
-            ev += E[i, k] * v_now[k]
-        z_t[i] = z_t[i] + dt * (zdot_t[i] - ev)
+            acc += E[i, k] * v_now[k]
+        ev[i] = acc
+    target_euler(z_t, zdot_t, zdd_prev, ev, dt)
     hybrid_target(task, v_now, a_now, zdot_t, z_t, Fd_now, f, zdd_out, ar)
 
 
