@@ -305,6 +305,19 @@ def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, 
 
 
 @njit(cache=True, nogil=True)
+def reference_targets(measured, target, lam, bv_out, ba_out):
+    r"""A task's rows of the two stacks of AHICSelfMotion (docs/theory.md §6.3–§6.4), their one definition:
+    the velocity target Ż_r − (ż − A q̇) with Ż_r = ż_t − Λ(z − z_t) into bv_out, and the acceleration
+    target Z̈_r = z̈_t − Λ(ż − ż_t) into ba_out (m,), from measured = (z, ż, A q̇), target = (z_t, ż_t,
+    z̈_t) (m,) and the reference gain Λ = lam [1/s]. (A q̇ is ż without the explicit time rate of z.)"""
+    z, zdot, Av = measured
+    zt, zdt, zdd = target
+    for i in range(z.shape[0]):
+        bv_out[i] = zdt[i] - lam * (z[i] - zt[i]) - (zdot[i] - Av[i])
+        ba_out[i] = zdd[i] - lam * (zdot[i] - zdt[i])
+
+
+@njit(cache=True, nogil=True)
 def _self_motion_rows(state, main, target, grads, errs, ar):
     r"""The task rows of :class:`~hybrid_impedance.controllers.AHICSelfMotion` for the library's own tasks
     (docs/theory.md §6.2–§6.3, §11): the main task's rows A = J, velocity targets
@@ -352,12 +365,13 @@ def _self_motion_rows(state, main, target, grads, errs, ar):
     else:
         hybrid_target((B, K, sel, free, Mdiag, E), pva[1], pva[2], zdt, zt, Fd, f0, zdd, ar)
     Jv = mv(J, v, ar)
+    z = take(ar, m)
     for i in range(m):
         A[i] = J[i]
         Dh[i] = Jd[i]
-        bv[i] = zdt[i] - lam * (-err_out[i] - zt[i]) - (zdot[i] - Jv[i])
-        ba[i] = zdd[i] - lam * (zdot[i] - zdt[i])
+        z[i] = -err_out[i]
         w[i] = w_main
+    reference_targets((z, zdot, Jv), (zt, zdt, zdd), lam, bv[:m], ba[:m])
     gradient_rows(L, q, v, gkind, grad, False, m, A, bv, w, gval_out, ar)
     return True, H, L, (A, bv, ba, Dh, w, offs), J, Jd, ff
 

@@ -283,11 +283,12 @@ class AHICSelfMotion(AHIC):
                     ba = np.zeros(A.shape[0])  # drift 0
                 else:
                     tgt, zdd_t = self._target_kin(task, kin, t, dt)
-                    zdot = np.asarray(kin.zdot, float)
                     # Ż_r = Ż_t − Λ(Z − Z_t), Z̈_r = Z̈_t − Λ(Ż − Ż_t) (docs/theory.md §6.3); for the main task
                     # z = X − X_d and the target state holds X_t − X_d, so z − z_t = X − X_t
-                    bv = tgt.zdot - lam * (np.asarray(kin.z, float) - tgt.z) - (zdot - A @ v)
-                    ba = zdd_t - lam * (zdot - tgt.zdot)
+                    bv, ba = np.empty(A.shape[0]), np.empty(A.shape[0])
+                    _self_motion_kernel.reference_targets(
+                        (_vec(np.atleast_1d(kin.z)), _vec(kin.zdot), _vec(A @ v)),
+                        (_vec(tgt.z), _vec(tgt.zdot), _vec(zdd_t)), float(lam), bv, ba)
                     if isinstance(task, HybridTask):
                         hybrid.append((m, task))
                     else:
