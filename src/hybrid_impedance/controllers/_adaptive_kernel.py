@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit
 
 from ..linalg import eigh_jacobi, mv, mv_to, symmetrize_upper, take2, zeros, zeros2
+from ..model.kernels import slotine_li_sum, slotine_li_velocity_part
 from ..status import OK
 from ._self_motion_kernel import acceleration_stage, damping_term
 
@@ -164,9 +165,7 @@ def adaptive_stage(qd_r, rows, level, sm, solver, box, model, law, torque, outs,
     v, H, KD, kd, ff = law
     S_out, qdd_out, tau_out, V_out = outs
     n, pb = Y4.shape
-    for i in range(n):
-        for j in range(pb):
-            S_out[i, j] = (Y4[i, j] - Y0[i, j]) * 0.25
+    slotine_li_velocity_part(Y4, Y0, S_out)
     c = mv(S_out, est[:pb], ar)
     if has_friction:
         for i in range(n):
@@ -196,9 +195,7 @@ def adaptive_update(est, Yq, S, v, s, law, has_friction, outs, ar):
     n, pb = S.shape
     p = est.shape[0]
     Y = zeros2(ar, n, p)
-    for i in range(n):
-        for j in range(pb):
-            Y[i, j] = Yq[i, j] + S[i, j]
+    slotine_li_sum(Yq, S, Y[:, :pb])
     if has_friction:
         for i in range(n):
             Y[i, pb + i] = v[i]

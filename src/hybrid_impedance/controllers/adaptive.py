@@ -21,6 +21,7 @@ import pinocchio as pin
 from .._validation import as_gain, positive
 from ..linalg import fit_arena, symmetrize_upper
 from ..model import RobotModel, RobotState
+from ..model.kernels import slotine_li_sum, slotine_li_velocity_part
 from . import _adaptive_kernel
 from .self_motion import AHICSelfMotion, References
 
@@ -88,9 +89,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         self._zero = np.zeros(robot.nv)
         # the regressors of the law, on copies of the kinematics with gravity 0 and 4g: Y_SL(q̇_r, 0) =
         # ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)] (polarisation, docs/theory.md §7.2) in 2 calls
-        self._model_g0, self._model_g4 = pin.Model(robot.model), pin.Model(robot.model)
-        self._model_g0.gravity.linear[:] = 0.0
-        self._model_g4.gravity.linear[:] = 4.0 * robot.model.gravity.linear
+        self._model_g0, self._model_g4 = robot.regressor_models
         self._data_g0, self._data_g4 = self._model_g0.createData(), self._model_g4.createData()
         self._pol: tuple | None = None
         self._ok_buf = np.empty(self.a0.size // 10, dtype=np.bool_)
@@ -145,9 +144,8 @@ class AdaptiveAHIC(AHICSelfMotion):
         regressor linearly, so a model with gravity 4g carries the 4 Y(0, 0) (remembered for :meth:`_law`)."""
         q, v, zero = st.q, st.v, self._zero
         reg = pin.computeJointTorqueRegressor
-        S = reg(self._model_g4, self._data_g4, q, v + qd_r, zero).copy()
-        S -= reg(self._model_g0, self._data_g0, q, v - qd_r, zero)
-        S *= 0.25
+        Y4 = reg(self._model_g4, self._data_g4, q, v + qd_r, zero)
+        S = slotine_li_velocity_part(Y4, reg(self._model_g0, self._data_g0, q, v - qd_r, zero), np.empty_like(Y4))
         self._pol = (st, qd_r, S)
         return S
 
@@ -176,8 +174,9 @@ class AdaptiveAHIC(AHICSelfMotion):
         pol = self._pol
         if pol is not None and pol[0] is st and pol[1] is ref.qd_r:
             # Y_SL(q̇_r, q̈_r) = Y(0, q̈_r) + ½P, as RobotState.slotine_li_regressor forms it
-            Y = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, st.q, self._zero,
-                                                np.asarray(ref.qdd_r, float)) + pol[2]
+            Yq = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, st.q, self._zero,
+                                                 np.asarray(ref.qdd_r, float))
+            Y = slotine_li_sum(Yq, pol[2], np.empty_like(pol[2]))
             if self.estimate_friction:
                 Y = np.hstack([Y, np.diag(st.v), np.diag(np.sign(st.v))])
         else:

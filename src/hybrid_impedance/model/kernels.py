@@ -6,7 +6,7 @@ from numba import njit
 
 from ..linalg import cholesky_lower, take2
 
-__all__ = ["inertia_rate", "manipulability", "point_jacobian"]
+__all__ = ["inertia_rate", "manipulability", "point_jacobian", "slotine_li_sum", "slotine_li_velocity_part"]
 
 
 @njit(cache=True, nogil=True)
@@ -58,4 +58,26 @@ def inertia_rate(C, out):
     for i in range(n):
         for j in range(n):
             out[i, j] = C[i, j] + C[j, i]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def slotine_li_velocity_part(Y4, Y0, out):
+    r"""out (nv, p) ← :math:`Y_{SL}(\dot q_r, 0) = \tfrac14[\mathcal Y_{4g}(q, \dot q + \dot q_r, 0) - \mathcal Y_0(q, \dot q - \dot q_r, 0)]`
+    (docs/theory.md §7.2) from the two regressors on the models with gravity 4g and 0
+    (:attr:`~hybrid_impedance.RobotModel.regressor_models`). With :func:`slotine_li_sum`, the one definition of
+    :math:`Y_{SL}`: ``RobotState.slotine_li_regressor`` and AdaptiveAHIC's steps call them. Returns ``out``."""
+    for i in range(Y4.shape[0]):
+        for j in range(Y4.shape[1]):
+            out[i, j] = (Y4[i, j] - Y0[i, j]) * 0.25
+    return out
+
+
+@njit(cache=True, nogil=True)
+def slotine_li_sum(Yq, S, out):
+    r"""out (nv, p) ← :math:`Y_{SL}(\dot q_r, \ddot q_r) = \mathcal Y_0(q, 0, \ddot q_r) + Y_{SL}(\dot q_r, 0)` (docs/theory.md
+    §7.2) from Yq = :math:`\mathcal Y_0(q, 0, \ddot q_r)` and S of :func:`slotine_li_velocity_part`. Returns ``out``."""
+    for i in range(Yq.shape[0]):
+        for j in range(Yq.shape[1]):
+            out[i, j] = Yq[i, j] + S[i, j]
     return out

@@ -122,6 +122,19 @@ class RobotModel:
         """A new ``pinocchio.Data`` workspace for this model."""
         return self.model.createData()
 
+    @property
+    def regressor_models(self) -> tuple[pin.Model, pin.Model]:
+        """(model with gravity 0, model with gravity 4g): copies of :attr:`model` for the Slotine–Li
+        regressor's three-call form (docs/theory.md §7.2); made on first use. Any of this model's
+        ``pinocchio.Data`` serves them (same structure)."""
+        models = self.__dict__.get("_regressor_models")
+        if models is None:
+            g0, g4 = pin.Model(self.model), pin.Model(self.model)
+            g0.gravity.linear[:] = 0.0
+            g4.gravity.linear[:] = 4.0 * self.model.gravity.linear
+            models = self.__dict__["_regressor_models"] = (g0, g4)
+        return models
+
     # -- limits -----------------------------------------------------------
 
     def set_limits(

@@ -18,7 +18,7 @@ import pinocchio as pin
 from .._validation import as_vector
 from ..errors import HybridImpedanceError
 from ..linalg import cholesky, mv, symmetrize_upper
-from .kernels import inertia_rate, manipulability, point_jacobian
+from .kernels import inertia_rate, manipulability, point_jacobian, slotine_li_sum, slotine_li_velocity_part
 from .robot import RobotModel
 
 __all__ = ["PointKinematics", "RobotState", "Workspace", "skew"]
@@ -322,17 +322,13 @@ class RobotState:
             self.robot.model, self._ws.dyn, self.q, np.asarray(v, float), np.asarray(a, float)
         ).copy()
 
-    @cached_property
-    def _gravity_regressor(self) -> np.ndarray:
-        zero = np.zeros(self.robot.nv)
-        return self.regressor(zero, zero)
-
     def slotine_li_regressor(self, v_r: object, a_r: object) -> np.ndarray:
-        r"""Slotine–Li regressor: :math:`Y_{SL}\,\pi = H \ddot q_r + C(q, \dot q)\dot q_r + g`.
+        r"""Slotine–Li regressor (nv, 10·nbodies): :math:`Y_{SL}\,\pi = H \ddot q_r + C(q, \dot q)\dot q_r + g`.
 
-        By polarisation of the quadratic velocity term (``docs/theory.md §7``):
-        :math:`Y_{SL} = Y(q,0,\ddot q_r) + \tfrac12[Y(q,\dot q+\dot q_r,0) - Y(q,\dot q,0)
-        - Y(q,\dot q_r,0) + Y(q,0,0)]`.
+        By polarisation of the quadratic velocity term (``docs/theory.md §7.2``), in three regressor
+        calls on the models of :attr:`RobotModel.regressor_models` (gravity 0 and 4g):
+        :math:`Y_{SL} = \mathcal Y_0(q,0,\ddot q_r) + \tfrac14[\mathcal Y_{4g}(q,\dot q+\dot q_r,0)
+        - \mathcal Y_0(q,\dot q-\dot q_r,0)]` (``model.kernels.slotine_li_velocity_part``, ``slotine_li_sum``).
 
         Args:
             v_r: (nv,) reference velocity q̇_r; a_r: (nv,) reference acceleration q̈_r.
@@ -340,10 +336,11 @@ class RobotState:
         vr = as_vector("v_r", v_r, self.robot.nv)
         ar = as_vector("a_r", a_r, self.robot.nv)
         zero = np.zeros(self.robot.nv)
-        Y0 = self._gravity_regressor
-        return self.regressor(zero, ar) + 0.5 * (
-            self.regressor(self.v + vr, zero) - self.regressor(self.v, zero) - self.regressor(vr, zero) + Y0
-        )
+        g0, g4 = self.robot.regressor_models
+        reg, dyn = pin.computeJointTorqueRegressor, self._ws.dyn
+        Y4 = reg(g4, dyn, self.q, self.v + vr, zero).copy()  # (the next call overwrites the data's regressor)
+        S = slotine_li_velocity_part(Y4, reg(g0, dyn, self.q, self.v - vr, zero), np.empty_like(Y4))
+        return slotine_li_sum(reg(g0, dyn, self.q, zero, ar), S, np.empty_like(Y4))
 
     # -- manipulability ---------------------------------------------------
 
