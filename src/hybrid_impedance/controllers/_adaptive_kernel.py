@@ -10,8 +10,8 @@ import math
 import numpy as np
 from numba import njit
 
-from ..linalg import eigh_jacobi, mv, mv_to, symmetrize_upper, take2, zeros, zeros2
-from ..model.kernels import slotine_li_sum, slotine_li_velocity_part
+from ..linalg import eigh_jacobi, mv, mv_to, symmetrize_upper, take, take2, zeros2
+from ..model.kernels import slotine_li_velocity_part
 from ..status import OK
 from ._self_motion_kernel import acceleration_stage, damping_term
 
@@ -74,30 +74,18 @@ def _gamma_times(gamma, Gamma, x, j):
 
 
 @njit(cache=True, nogil=True)
-def adapt_estimates(est, Y, s, law, nb, out, ok, ar=None):
-    r"""One explicit-Euler step of AdaptiveAHIC's law (docs/theory.md §7.3, §7.5), the library's one
-    definition of it: :math:`\hat a \leftarrow \hat a + dt\,(-\Gamma Y^T s - \sigma\Gamma(\hat a - a_0))`,
-    the first term zero while ‖s‖ < dead_zone, into ``out`` (p,); then ``ok`` (nb,) says which of
-    the first nb bodies are inside the consistent set (:func:`pseudo_inertia_above` at ``eps``).
-
-    Y (n, p), s (n,), est (p,); ``law`` = (gamma (p,) the diagonal of Γ, Gamma (p, p) a full Γ or
-    (0, 0) when Γ = diag(gamma), σ [1/s], a0 (p,), dt [s], dead_zone [rad/s], eps [kg·m²]).
-    Returns False (``out`` not to be used) when the new estimates are not finite, else True.
-    """
+def _adapt_from(est, Yts, s, law, nb, out, ok, ar):
+    r"""The update law (docs/theory.md §7.3, §7.5), its one definition, given Yts = Yᵀ s (p,):
+    :math:`\hat a + dt\,(-\Gamma Y^T s - \sigma\Gamma(\hat a - a_0))` into ``out``, the first term zero while
+    ‖s‖ < dead_zone; then ``ok`` (nb,) from :func:`pseudo_inertia_above`. False when not finite.
+    ``law`` as :func:`adapt_estimates`."""
     gamma, Gamma, sigma, a0, dt, dead_zone, eps = law
-    n, p = Y.shape
+    p = est.shape[0]
     norm = 0.0
-    for i in range(n):
+    for i in range(s.shape[0]):
         norm += s[i] * s[i]
     move = math.sqrt(norm) >= dead_zone
-    Yts = zeros(ar, p)  # Yᵀ s
-    off = zeros(ar, p)  # â − a₀
-    if move:
-        for j in range(p):
-            acc = 0.0
-            for i in range(n):
-                acc += Y[i, j] * s[i]
-            Yts[j] = acc
+    off = take(ar, p)  # â − a₀
     for j in range(p):
         off[j] = est[j] - a0[j]
     for j in range(p):
@@ -110,6 +98,27 @@ def adapt_estimates(est, Y, s, law, nb, out, ok, ar=None):
         out[j] = x
     pseudo_inertia_above(out[: 10 * nb], eps, ok, ar)
     return True
+
+
+@njit(cache=True, nogil=True)
+def adapt_estimates(est, Y, s, law, nb, out, ok, ar=None):
+    r"""One explicit-Euler step of AdaptiveAHIC's law (docs/theory.md §7.3, §7.5) for a regressor Y (n, p):
+    :math:`\hat a \leftarrow \hat a + dt\,(-\Gamma Y^T s - \sigma\Gamma(\hat a - a_0))`, the first term
+    zero while ‖s‖ < dead_zone, into ``out`` (p,); then ``ok`` (nb,) says which of the first nb
+    bodies are inside the consistent set (:func:`pseudo_inertia_above` at ``eps``).
+
+    Y (n, p), s (n,), est (p,); ``law`` = (gamma (p,) the diagonal of Γ, Gamma (p, p) a full Γ or
+    (0, 0) when Γ = diag(gamma), σ [1/s], a0 (p,), dt [s], dead_zone [rad/s], eps [kg·m²]).
+    Returns False (``out`` not to be used) when the new estimates are not finite, else True.
+    """
+    n, p = Y.shape
+    Yts = take(ar, p)  # Yᵀ s
+    for j in range(p):
+        acc = 0.0
+        for i in range(n):
+            acc += Y[i, j] * s[i]
+        Yts[j] = acc
+    return _adapt_from(est, Yts, s, law, nb, out, ok, ar)
 
 
 @njit(cache=True, nogil=True)
@@ -193,14 +202,17 @@ def adaptive_update(est, Yq, S, v, s, law, has_friction, outs, ar):
     ``law`` as :func:`adapt_estimates`. Continues on the arena ``ar`` of the step's stage kernels."""
     out, ok = outs
     n, pb = S.shape
-    p = est.shape[0]
-    Y = zeros2(ar, n, p)
-    slotine_li_sum(Yq, S, Y[:, :pb])
+    Yts = take(ar, est.shape[0])  # Yᵀ s with Y = [Y_SL | diag(q̇) | diag(sign q̇)]
+    for j in range(pb):
+        acc = 0.0
+        for i in range(n):
+            acc += (Yq[i, j] + S[i, j]) * s[i]  # (Y_SL = Yq + S: model.kernels.slotine_li_sum)
+        Yts[j] = acc
     if has_friction:
         for i in range(n):
-            Y[i, pb + i] = v[i]
-            Y[i, pb + n + i] = np.sign(v[i])
-    if not adapt_estimates(est, Y, s, law, pb // 10, out, ok, ar):
+            Yts[pb + i] = v[i] * s[i]
+            Yts[pb + n + i] = np.sign(v[i]) * s[i]
+    if not _adapt_from(est, Yts, s, law, pb // 10, out, ok, ar):
         return False
     project_bodies(out[:pb], ok, law[-1], ar)
     return True

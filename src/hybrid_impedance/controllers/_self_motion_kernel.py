@@ -29,7 +29,6 @@ from ..linalg import (
     mm,
     mv,
     mv_to,
-    svd,
     svd_cached,
     symmetrize_upper,
     take,
@@ -41,7 +40,14 @@ from ..linalg import (
 from ..model.kernels import inertia_rate
 from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
 from ..status import ACCELERATION_DECLINED, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
-from ..subspaces.kernels import damped_factor, damping_from_sigma, null_coordinates, null_drift, transport_from_factor
+from ..subspaces.kernels import (
+    damped_factor,
+    damping_from_sigma,
+    null_basis_from_factor,
+    null_coordinates,
+    null_drift,
+    transport_from_factor,
+)
 from ..subspaces.nullspace import RANK_TOL
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, hybrid_target_step, main_terms
 
@@ -55,8 +61,9 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
     (J_N) and ``compute_drifts`` (h_N) for free motion (no force directions), without
     the rest of the extended task space:
 
-    * V (n, r): the least significant right singular vectors of J (with, at a rank drop, those
-      of σ_i ≤ ``RANK_TOL`` σ_1), rotated onto V_prev by orthogonal Procrustes;
+    * V (n, r): the null basis of J (with, at a rank drop, its right singular directions of
+      σ_i ≤ ``RANK_TOL`` σ_1) rotated onto V_prev by orthogonal Procrustes
+      (:func:`~hybrid_impedance.subspaces.kernels.null_basis_from_factor`, as ``NullSpaceBasis``);
     * λ from the smallest singular value σ of J L⁻ᵀ: λ_max √(1 − (σ/σ₀)²) below σ₀;
     * J_N = (Vᵀ W V)⁻¹ (W V)ᵀ (:func:`~hybrid_impedance.subspaces.kernels.null_coordinates`);
     * V̇ = −J⁺_λ J̇ V (damped Moore–Penrose, :func:`~hybrid_impedance.subspaces.kernels.transport_from_factor`),
@@ -66,8 +73,8 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
         J, Jdot: (m, n), m < n; metric = (L (n, n) the metric's lower factor, has_L, Wdot (n, n) Ẇ,
         has_Wdot); qd_r (n,); V_prev (n, r) the previous basis; sm (3,) σ₀, λ_max and ``tiny`` as
         :func:`~hybrid_impedance.linalg.svd`. outs = (V_out (n, r), JN_out (r, n), hN_out (r,)).
-        caches: the stacks' SVD cache (J L⁻ᵀ is the whitened main-task level the stacks of the same
-        step have just decomposed) and that of J itself (the last step's J: the sweeps start from its V).
+        caches: caches[0] is the stacks' SVD cache (J L⁻ᵀ is the whitened main-task level the stacks of
+        the same step have just decomposed: σ is read from it).
 
     Returns:
         True, or False if an SVD did not converge, the polar factor is degenerate, V is rank
@@ -76,35 +83,17 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
     L, has_L, Wdot, has_Wdot = metric
     threshold, lambda_max, tiny = sm[0], sm[1], sm[2]
     V_out, JN_out, hN_out = outs
-    (cA, cU, cs, cV, meta), (jA, jU, js, jV, jmeta) = caches
+    cA, cU, cs, cV, meta = caches[0]
     m, n = J.shape
     r = n - m
-    ok, _, sj, Vj = svd_cached(J, tiny, jA, jU, js, jV, jmeta, ar)
-    if not ok:
-        return False
-    # the candidates: the null space of J and, at a rank drop, its d right singular directions with
-    # σ_i ≤ RANK_TOL σ_1 (NullSpaceBasis, docs/theory.md §1.5)
-    d = 0
-    if sj[0] > 0.0:
-        for i in range(m):
-            if sj[i] <= RANK_TOL * sj[0]:
-                d += 1
-    else:
-        d = m
-    Q = take2(ar, n, r + d)
-    Q[:] = Vj[:, m - d:]
-    # Procrustes: V = Q U Wᵀ with Qᵀ V_prev = U Σ Wᵀ (the polar factor when d = 0)
-    P = mm(Q.T, V_prev, ar)
-    if r == 1 and d == 0:
-        V = take2(ar, n, 1)
-        sgn = 1.0 if P[0, 0] >= 0.0 else -1.0
-        for i in range(n):
-            V[i, 0] = Q[i, 0] * sgn
-    else:
-        okp, Up, sp, Vp = svd(P, tiny, ar)
-        if not okp or sp[r - 1] <= 0.0:
-            return False
-        V = mm(Q, mm(Up, Vp.T, ar), ar)
+    Jt = take2(ar, n, m)
+    for i in range(m):
+        for j in range(n):
+            Jt[j, i] = J[i, j]
+    # V: the null basis of J aligned to V_prev by orthogonal Procrustes, continuous through a rank drop
+    # (subspaces.kernels.null_basis_from_factor, as NullSpaceBasis, docs/theory.md §1.4–§1.5)
+    FJ = damped_factor(Jt, 0.0, ar)
+    V = null_basis_from_factor(J, FJ, V_prev, RANK_TOL, ar)
     # λ from the weighted σ_min
     A = whiten(J, L, ar) if has_L else J
     okw, _, sw, _ = svd_cached(A, tiny, cA, cU, cs, cV, meta, ar)
@@ -116,11 +105,7 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
     JN, _, R_V_inv, okN = null_coordinates(V, L, not has_L, ar)
     if not okN:
         return False
-    Jt = take2(ar, n, m)
-    for i in range(m):
-        for j in range(n):
-            Jt[j, i] = J[i, j]
-    Vdot, okT = transport_from_factor(damped_factor(Jt, lam, ar), Jdot, V, ar)
+    Vdot, okT = transport_from_factor(FJ if lam == 0.0 else damped_factor(Jt, lam, ar), Jdot, V, ar)
     if not okT:
         return False
     W = L

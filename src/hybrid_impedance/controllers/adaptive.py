@@ -13,8 +13,6 @@ the estimates projected after each update onto the physically consistent set
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pinocchio as pin
 

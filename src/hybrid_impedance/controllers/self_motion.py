@@ -30,7 +30,6 @@ from ..linalg import ARENA_HEAD, cholesky, fit_arena, new_arena
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution
 from ..qp import kernels as qp_kernels
-from ..qp.solver import svd_cache
 from ..status import OK
 from ..subspaces import (
     Metric,
@@ -171,8 +170,7 @@ class AHICSelfMotion(AHIC):
         # one SVD cache for both stacks and the self-motion level: they whiten the same main-task rows
         self._acc_solver.share_svd_cache(self._vel_solver)
         self._svd_cache = self._vel_solver.kernel_params()[2]
-        self._svd_cache_J = svd_cache(robot.nv)  # the self-motion level's SVD of J (warm from the last step's)
-        self._caches = (self._svd_cache, self._svd_cache_J)
+        self._caches = (self._svd_cache,)
         self._packed_cache: tuple | None = None  # (plan, its packed layout) of _packed_layout
         self._arena = new_arena()  # the compiled stages' intermediate arrays (grown to fit between steps)
         self._levels = levels
@@ -188,7 +186,8 @@ class AHICSelfMotion(AHIC):
             self._compiled = "stages"
         # the task rows compiled too (library tasks): in the whole step (_self_motion_kernel.self_motion_task_step), or
         # with the velocity stack before a torque model from Python (_self_motion_kernel.self_motion_task_front)
-        own = ("_references", "_target_kin", "_step", "_main_rows", "_rate_offset", "_target_kin_steps", "_references_compiled")
+        own = ("_references", "_target_kin", "_step", "_main_rows", "_rate_offset", "_target_kin_steps",
+               "_references_compiled")
         self._fused = self._compiled is not None and all(getattr(cls, k) is getattr(AHICSelfMotion, k) for k in own)
         self._friction_pack = np.zeros((2, robot.nv))
         self._sm_params = np.array([_SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY])
@@ -200,7 +199,6 @@ class AHICSelfMotion(AHIC):
         super().reset()
         for solver in (self._vel_solver, self._acc_solver):  # (their SVD cache is shared)
             solver.reset()
-        self._svd_cache_J[4][:] = 0
         self._targets: dict[str, TargetState] = {}
         self._t_prev: float | None = None
         self._null.reset()
@@ -672,7 +670,8 @@ class AHICSelfMotion(AHIC):
         return _self_motion_kernel.damping_times(st.H, K_D, kd, _vec(s))
 
     def _law(self, st: RobotState, ref: References, s: np.ndarray) -> np.ndarray:
-        """τ = H q̈_r + C q̇_r + g + f(q̇) − K_D s + J_eᵀF_e (docs/theory.md §6.5; ``_self_motion_kernel.slotine_li_torque``)."""
+        """τ = H q̈_r + C q̇_r + g + f(q̇) − K_D s + J_eᵀF_e (docs/theory.md §6.5;
+        ``_self_motion_kernel.slotine_li_torque``)."""
         return _self_motion_kernel.slotine_li_torque(
             st.H, st.C, st.g, _vec(ref.qd_r), _vec(ref.qdd_r), self._friction(st.v), _vec(self._damping(st, s)),
             _vec(self._ff), np.empty(self.robot.nv))

@@ -63,10 +63,12 @@ def inertia_rate(C, out):
 
 @njit(cache=True, nogil=True)
 def slotine_li_velocity_part(Y4, Y0, out):
-    r"""out (nv, p) ← :math:`Y_{SL}(\dot q_r, 0) = \tfrac14[\mathcal Y_{4g}(q, \dot q + \dot q_r, 0) - \mathcal Y_0(q, \dot q - \dot q_r, 0)]`
+    r"""out (nv, p) ← :math:`Y_{SL}(\dot q_r, 0)
+    = \tfrac14[\mathcal Y_{4g}(q, \dot q + \dot q_r, 0) - \mathcal Y_0(q, \dot q - \dot q_r, 0)]`
     (docs/theory.md §7.2) from the two regressors on the models with gravity 4g and 0
-    (:attr:`~hybrid_impedance.RobotModel.regressor_models`). With :func:`slotine_li_sum`, the one definition of
-    :math:`Y_{SL}`: ``RobotState.slotine_li_regressor`` and AdaptiveAHIC's steps call them. Returns ``out``."""
+    (:attr:`~hybrid_impedance.RobotModel.regressor_models`). With :func:`slotine_li_sum`, the one
+    definition of :math:`Y_{SL}`: ``RobotState.slotine_li_regressor`` and AdaptiveAHIC's steps call
+    them. Returns ``out``."""
     for i in range(Y4.shape[0]):
         for j in range(Y4.shape[1]):
             out[i, j] = (Y4[i, j] - Y0[i, j]) * 0.25
@@ -75,8 +77,9 @@ def slotine_li_velocity_part(Y4, Y0, out):
 
 @njit(cache=True, nogil=True)
 def slotine_li_sum(Yq, S, out):
-    r"""out (nv, p) ← :math:`Y_{SL}(\dot q_r, \ddot q_r) = \mathcal Y_0(q, 0, \ddot q_r) + Y_{SL}(\dot q_r, 0)` (docs/theory.md
-    §7.2) from Yq = :math:`\mathcal Y_0(q, 0, \ddot q_r)` and S of :func:`slotine_li_velocity_part`. Returns ``out``."""
+    r"""out (nv, p) ← :math:`Y_{SL}(\dot q_r, \ddot q_r) = \mathcal Y_0(q, 0, \ddot q_r) + Y_{SL}(\dot q_r, 0)`
+    (docs/theory.md §7.2) from Yq = :math:`\mathcal Y_0(q, 0, \ddot q_r)` and S of
+    :func:`slotine_li_velocity_part`. Returns ``out``."""
     for i in range(Yq.shape[0]):
         for j in range(Yq.shape[1]):
             out[i, j] = Yq[i, j] + S[i, j]
