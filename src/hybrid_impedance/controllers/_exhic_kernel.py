@@ -241,7 +241,11 @@ def exhic_step(state, bases, contact, target, consts, ws):
         if not (ok and 1.0 / fro(R_inv) >= sigma0):
             sigma = 0.0
             if m <= n:
-                sigma = K.weighted_singular_values(At, ar)[m - 1]
+                Aw = take2(ar, m, n)  # J L⁻ᵀ
+                for i in range(m):
+                    for j in range(n):
+                        Aw[i, j] = At[j, i]
+                sigma = K.weighted_singular_values(Aw, ar)[m - 1]
             lam = K.damping_from_sigma(sigma, sigma0, lam_max)
             if lam > 0.0:
                 _, _, R_, R_inv, ok = K.damped_factor(At, lam, ar)

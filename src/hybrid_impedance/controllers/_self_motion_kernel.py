@@ -29,7 +29,6 @@ from ..linalg import (
     mm,
     mv,
     mv_to,
-    svd_cached,
     symmetrize_upper,
     take,
     take2,
@@ -47,6 +46,7 @@ from ..subspaces.kernels import (
     null_coordinates,
     null_drift,
     transport_from_factor,
+    weighted_singular_values,
 )
 from ..subspaces.nullspace import RANK_TOL
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, hybrid_target_step, main_terms
@@ -71,8 +71,8 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
 
     Args:
         J, Jdot: (m, n), m < n; metric = (L (n, n) the metric's lower factor, has_L, Wdot (n, n) Ẇ,
-        has_Wdot); qd_r (n,); V_prev (n, r) the previous basis; sm (3,) σ₀, λ_max and ``tiny`` as
-        :func:`~hybrid_impedance.linalg.svd`. outs = (V_out (n, r), JN_out (r, n), hN_out (r,)).
+        has_Wdot); qd_r (n,); V_prev (n, r) the previous basis; sm (2,) σ₀ and λ_max of the damping law.
+        outs = (V_out (n, r), JN_out (r, n), hN_out (r,)).
         caches: caches[0] is the stacks' SVD cache (J L⁻ᵀ is the whitened main-task level the stacks of
         the same step have just decomposed: σ is read from it).
 
@@ -81,9 +81,8 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
         deficient or J is singular undamped (the caller then uses the reference subspace functions).
     """
     L, has_L, Wdot, has_Wdot = metric
-    threshold, lambda_max, tiny = sm[0], sm[1], sm[2]
+    threshold, lambda_max = sm[0], sm[1]
     V_out, JN_out, hN_out = outs
-    cA, cU, cs, cV, meta = caches[0]
     m, n = J.shape
     r = n - m
     Jt = take2(ar, n, m)
@@ -96,10 +95,7 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
     V = null_basis_from_factor(J, FJ, V_prev, RANK_TOL, ar)
     # λ from the weighted σ_min
     A = whiten(J, L, ar) if has_L else J
-    okw, _, sw, _ = svd_cached(A, tiny, cA, cU, cs, cV, meta, ar)
-    if not okw:
-        return False
-    sigma = sw[m - 1]
+    sigma = weighted_singular_values(A, ar, caches[0])[m - 1]
     lam = damping_from_sigma(sigma, threshold, lambda_max)
     # J_N (subspaces.kernels.null_coordinates), V̇ = −J⁺_λ J̇ V (transport_from_factor), h_N (null_drift)
     JN, _, R_V_inv, okN = null_coordinates(V, L, not has_L, ar)

@@ -51,7 +51,7 @@ __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
 
 _NO_MATRIX = np.zeros((1, 1))
 #: The self-motion level's damping (σ₀, λ_max of ``damping_from_sigma``) and its SVDs' tolerance.
-_SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY = 1e-3, 0.05, 1e-11
+_SM_SIGMA0, _SM_LAMBDA_MAX = 1e-3, 0.05
 _POTRS = lapack.dpotrs
 
 
@@ -190,7 +190,7 @@ class AHICSelfMotion(AHIC):
                "_references_compiled")
         self._fused = self._compiled is not None and all(getattr(cls, k) is getattr(AHICSelfMotion, k) for k in own)
         self._friction_pack = np.zeros((2, robot.nv))
-        self._sm_params = np.array([_SM_SIGMA0, _SM_LAMBDA_MAX, _SM_TINY])
+        self._sm_params = np.array([_SM_SIGMA0, _SM_LAMBDA_MAX])
         self._no_vec, self._no_rows = np.zeros(0), np.zeros((0, robot.nv))
         self._no_gain, self._no_basis = np.zeros((robot.nv, robot.nv)), np.zeros((robot.nv, 0))
         self.reset()

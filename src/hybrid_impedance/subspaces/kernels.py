@@ -35,6 +35,7 @@ from ..linalg import (
     solve_lower,
     solve_lower_t,
     svd,
+    svd_cached,
     sym,
     take,
     take2,
@@ -99,17 +100,22 @@ def damping_from_sigma(sigma, threshold, lambda_max):
 
 
 @njit(**_JIT)
-def weighted_singular_values(At, ar=None):
-    r"""The singular values (min(n, m),), descending, of J L⁻ᵀ given At = L⁻¹Jᵀ (n, m) (docs/theory.md §1.3):
-    J's singular values in the metric W = L Lᵀ, by the Jacobi :func:`~hybrid_impedance.linalg.svd`
+def weighted_singular_values(A, ar=None, cache=None):
+    r"""The singular values (min(m, n),), descending, of A = J L⁻ᵀ (m, n) (docs/theory.md §1.3): J's
+    singular values in the metric W = L Lᵀ, by the Jacobi :func:`~hybrid_impedance.linalg.svd`
     (LAPACK's should the sweeps not converge). The one definition: ``subspaces.weighted_singular_values``,
-    ``weighted_sigma_min`` and the ExHIC step call it."""
-    n, m = At.shape
+    ``weighted_sigma_min``, the ExHIC step and the self-motion level call it; ``cache`` (the
+    buffers of :func:`~hybrid_impedance.linalg.svd_cached`, the self-motion level's: the stacks of
+    its step have just decomposed the same whitened rows) reuses an SVD of the same matrix."""
+    m, n = A.shape
     p = min(n, m)
-    ok, _, s, _ = svd(At, 1e-14, ar)
+    if cache is None:
+        ok, _, s, _ = svd(A, 1e-14, ar)
+    else:
+        ok, _, s, _ = svd_cached(A, 1e-14, cache[0], cache[1], cache[2], cache[3], cache[4], ar)
     if ok:
         return s[:p]
-    return np.linalg.svd(np.ascontiguousarray(At))[1][:p]
+    return np.linalg.svd(np.ascontiguousarray(A))[1][:p]
 
 
 @njit(**_JIT)

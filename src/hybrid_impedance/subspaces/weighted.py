@@ -333,7 +333,7 @@ def weighted_singular_values(J: object, W_chol: object = None) -> np.ndarray:
     metric = as_metric(W_chol, Jm.shape[1])
     if Jm.size == 0:
         return np.zeros(0)
-    return kernels.weighted_singular_values(np.ascontiguousarray(metric.solve_lower(Jm.T))).copy()
+    return kernels.weighted_singular_values(np.ascontiguousarray(metric.solve_lower(Jm.T).T)).copy()
 
 
 def weighted_sigma_min(J: object, W_chol: object = None) -> float:
@@ -350,7 +350,7 @@ def weighted_sigma_min(J: object, W_chol: object = None) -> float:
     metric = as_metric(W_chol, Jm.shape[1])
     if Jm.shape[0] > Jm.shape[1] or Jm.size == 0:
         return 0.0
-    s = kernels.weighted_singular_values(np.ascontiguousarray(metric.solve_lower(Jm.T)))
+    s = kernels.weighted_singular_values(np.ascontiguousarray(metric.solve_lower(Jm.T).T))
     if s.size == 0:
         return 0.0
     return float(s[-1])
