@@ -222,10 +222,12 @@ class HybridTask(Task):
             kernels.hybrid_target(params, c(v, float), c(a, float), c(kin.zdot, float), c(kin.z, float),
                                   self.desired_force(t), forces[0] if forces.size else _NO_FORCE, out)
             return out
-        F_e = E @ forces[0] if forces.size else np.zeros(self.m)
-        rhs = (self.B @ (sel * (E @ v) - kin.zdot) + self.K @ (sel * -kin.z)
-               + self._free * (self.desired_force(t) - F_e))
-        return sel * (E @ a) + np.linalg.solve(self.M, rhs)
+        c = np.ascontiguousarray
+        out = np.empty(self.m)
+        kernels.hybrid_target_full((self.B, self.K, sel, self._free, self._free, E), c(self.M, float), c(v, float),
+                                   c(a, float), c(kin.zdot, float), c(kin.z, float), c(self.desired_force(t), float),
+                                   forces[0] if forces.size else _NO_FORCE, out)
+        return out
 
     def cta_params(self) -> tuple | None:
         """The CTA's constants as :func:`hybrid_impedance.tasks.kernels.hybrid_target` takes them:

@@ -11,25 +11,20 @@ import math
 
 from numba import njit
 
-from ..linalg import log3, mm, mv, mv_to, solve_lower_t_vec, solve_lower_vec, take, take2, zeros
+from ..linalg import log3, mm, mv, mv_to, solve_lower_t_vec, solve_lower_vec, spd_solve, take, take2, zeros
 
 
 @njit(cache=True, nogil=True)
-def hybrid_target(task, v, a, zdot, z, Fd, f, out, ar=None):
-    r"""The CTA of :meth:`~hybrid_impedance.tasks.HybridTask.target` for a diagonal M, into out (m,).
-
-    :math:`\ddot X_t = S E a + M^{-1}[B(S E v - \dot z) + K S(-z) + (1 - S)(F_d - E f)]`
-    with S = diag(sel), free = 1 − sel, E (m, 3) the embedding of a world 3-vector in the
-    task rows, (v, a) the desired tip velocity and acceleration, f (3,) the measured tip
-    force (zeros when there is none), in the same order of operations as the NumPy form.
-    ``task`` = (B, K, sel, free, Mdiag, E): :meth:`~hybrid_impedance.tasks.HybridTask.cta_params`;
-    ``ar`` an arena (:mod:`hybrid_impedance.linalg`).
-    """
-    B, K, sel, free, Mdiag, E = task
+def _cta_terms(task, v, a, zdot, z, Fd, f, sea, ar=None):
+    r"""The CTA's terms (docs/theory.md §5.2): S E a into ``sea`` (m,), and the returned
+    rhs = B(S E v − ż) + K S(−z) + (1 − S)(F_d − E f) (m,), which M⁻¹ multiplies (arguments as
+    :func:`hybrid_target`; the ``Mdiag`` of ``task`` is not read)."""
+    B, K, sel, free, _, E = task
     m = sel.shape[0]
     t1 = take(ar, m)
     t2 = take(ar, m)
     fe = take(ar, m)
+    rhs = take(ar, m)
     for i in range(m):
         ev = 0.0
         ea = 0.0
@@ -41,15 +36,43 @@ def hybrid_target(task, v, a, zdot, z, Fd, f, out, ar=None):
         t1[i] = sel[i] * ev - zdot[i]
         t2[i] = sel[i] * -z[i]
         fe[i] = ef
-        out[i] = sel[i] * ea
+        sea[i] = sel[i] * ea
     for i in range(m):
         bt = 0.0
         kt = 0.0
         for j in range(m):
             bt += B[i, j] * t1[j]
             kt += K[i, j] * t2[j]
-        rhs = bt + kt + free[i] * (Fd[i] - fe[i])
-        out[i] = out[i] + rhs / Mdiag[i]
+        rhs[i] = bt + kt + free[i] * (Fd[i] - fe[i])
+    return rhs
+
+
+@njit(cache=True, nogil=True)
+def hybrid_target(task, v, a, zdot, z, Fd, f, out, ar=None):
+    r"""The CTA of :meth:`~hybrid_impedance.tasks.HybridTask.target` for a diagonal M, into out (m,).
+
+    :math:`\ddot X_t = S E a + M^{-1}[B(S E v - \dot z) + K S(-z) + (1 - S)(F_d - E f)]`
+    with S = diag(sel), free = 1 − sel, E (m, 3) the embedding of a world 3-vector in the
+    task rows, (v, a) the desired tip velocity and acceleration, f (3,) the measured tip
+    force (zeros when there is none); the terms by :func:`_cta_terms`, the one definition of the
+    CTA with :func:`hybrid_target_full` (any M).
+    ``task`` = (B, K, sel, free, Mdiag, E): :meth:`~hybrid_impedance.tasks.HybridTask.cta_params`;
+    ``ar`` an arena (:mod:`hybrid_impedance.linalg`).
+    """
+    rhs = _cta_terms(task, v, a, zdot, z, Fd, f, out, ar)
+    Mdiag = task[4]
+    for i in range(out.shape[0]):
+        out[i] = out[i] + rhs[i] / Mdiag[i]
+
+
+@njit(cache=True, nogil=True)
+def hybrid_target_full(task, M, v, a, zdot, z, Fd, f, out, ar=None):
+    r""":func:`hybrid_target` for any symmetric positive definite M (m, m) (the ``Mdiag`` of ``task`` is
+    not read): M⁻¹ by Cholesky (:func:`~hybrid_impedance.linalg.spd_solve`)."""
+    rhs = _cta_terms(task, v, a, zdot, z, Fd, f, out, ar)
+    x = spd_solve(M, rhs, ar)
+    for i in range(out.shape[0]):
+        out[i] = out[i] + x[i]
 
 
 @njit(cache=True, nogil=True)
