@@ -143,7 +143,7 @@ def test_task_errors(planar):
 
 @pytest.mark.parametrize("mass", ["diagonal", "full"])
 def test_cartesian_target_acceleration_equals_the_formula(panda, rng, mass):
-    """``HybridTask.target`` (compiled: ``hybrid_target`` for a diagonal M_x, ``hybrid_target_full`` for a full one) against
+    """``HybridTask.target`` (``hybrid_target`` for a diagonal M_x, ``hybrid_target_full`` for a full one) against
     the written-out §5.2 formula (``tests/oracles.py``), in a rotated constraint frame with a
     force-controlled axis, full B_x and K_x, a moving target and a measured force."""
     import pinocchio as pin
