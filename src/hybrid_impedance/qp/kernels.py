@@ -80,6 +80,66 @@ def _violation(x, has_box, lb, ub, G, l, u):
 
 
 @njit(cache=True, nogil=True)
+def level_rows(A, b, sw, L, has_L, rank_tol, ar=None):
+    r"""One level's rows as the cascade (docs/theory.md §5.3, §9.1) takes them: Ak = diag(sw) A and
+    bk = sw ∘ b (sw (m,) the square roots of the row weights), whitened Ah = Ak L⁻ᵀ (``has_L``; W = L Lᵀ),
+    and the rank threshold rank_tol · ‖Ah‖_F. Returns (Ah (m, n), bk (m,), threshold)."""
+    mk, n = A.shape
+    Ak = take2(ar, mk, n)
+    bk = take(ar, mk)
+    for i in range(mk):
+        for j in range(n):
+            Ak[i, j] = A[i, j] * sw[i]
+        bk[i] = b[i] * sw[i]
+    Ah = whiten(Ak, L, ar) if has_L else Ak
+    sq = 0.0
+    for i in range(mk):
+        for j in range(n):
+            sq += Ah[i, j] * Ah[i, j]
+    return Ah, bk, rank_tol * math.sqrt(sq)
+
+
+@njit(cache=True, nogil=True)
+def level_rank(s, m, threshold):
+    """The level's rank: how many of its first min(len(s), m) singular values exceed ``threshold``."""
+    rank = 0
+    for i in range(min(s.shape[0], m)):
+        if s[i] > threshold:
+            rank += 1
+    return rank
+
+
+@njit(cache=True, nogil=True)
+def level_step(U, s, V, rk, rank, eps, Z, whole, y0, ar=None):
+    r"""The level's damped least-squares step (docs/theory.md §5.3, §9.1), its one definition: with the SVD
+    Ah Z = U diag(s) Vᵀ (Z = I when ``whole``) and the residual rk of the rows at y0,
+    β = U_rᵀ rk (r = ``rank``), ZV = Z V_r (n, r) and y_c = y0 + ZV diag(s/(s² + ε)) β (y_c = the
+    step alone when ``whole``). Returns (y_c (n,), ZV, β (r,) undamped)."""
+    beta = mtv(U[:, :rank], rk, ar)
+    coef = take(ar, rank)
+    for i in range(rank):
+        coef[i] = s[i] / (s[i] * s[i] + eps) * beta[i]
+    dk = V.shape[0]
+    VrT = take2(ar, dk, rank)
+    VrT[:] = V[:, :rank]
+    ZV = VrT if whole else mm(Z, VrT, ar)
+    y_c = mv(ZV, coef, ar)
+    if not whole:
+        for i in range(y_c.shape[0]):
+            y_c[i] = y0[i] + y_c[i]
+    return y_c, ZV, beta
+
+
+@njit(cache=True, nogil=True)
+def level_kept(Z, V, rank, whole, ar=None):
+    """The freedom left below a level (docs/theory.md §5.3): Z V_{rank:} (V_{rank:} itself when ``whole``)."""
+    dk = V.shape[0]
+    rest = take2(ar, dk, dk - rank)
+    rest[:] = V[:, rank:]
+    return rest if whole else mm(Z, rest, ar)
+
+
+@njit(cache=True, nogil=True)
 def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=None):
     """The closed-form cascade (see the module docstring).
 
@@ -134,19 +194,10 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
         if r1 == r0 or d == 0:
             continue
         mk = r1 - r0
-        Ak = take2(ar, mk, n)
-        bk = take(ar, mk)
+        sw = take(ar, mk)
         for i in range(mk):
-            sw = math.sqrt(w[r0 + i])
-            for j in range(n):
-                Ak[i, j] = A[r0 + i, j] * sw
-            bk[i] = b[r0 + i] * sw
-        Ah = whiten(Ak, L, ar) if has_L else Ak
-        sq = 0.0
-        for i in range(mk):
-            for j in range(n):
-                sq += Ah[i, j] * Ah[i, j]
-        thresh = rank_tol * math.sqrt(sq)
+            sw[i] = math.sqrt(w[r0 + i])
+        Ah, bk, thresh = level_rows(A[r0:r1], b[r0:r1], sw, L, has_L, rank_tol, ar)
         if whole:
             ok, U, s, V = svd_cached(Ah, tiny, cA, cU, cs, cV, meta, ar)
             rk = bk
@@ -160,10 +211,7 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
                 rk[i] = bk[i] - rk[i]
         if not ok:
             return FALLBACK
-        rank = 0
-        for i in range(min(s.shape[0], Ah.shape[0])):
-            if s[i] > thresh:
-                rank += 1
+        rank = level_rank(s, Ah.shape[0], thresh)
         if dkind[k] == 1:
             eps = 0.0
             if rank:
@@ -175,29 +223,14 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
         x_ok = True
         if rank == 0:
             continue
-        beta = mtv(U[:, :rank], rk, ar)
-        for i in range(rank):
-            beta[i] = s[i] / (s[i] * s[i] + eps) * beta[i]
-        dk = V.shape[1]
-        VrT = take2(ar, dk, rank)
-        VrT[:] = V[:, :rank]
-        ZV = VrT if whole else mm(Z, VrT, ar)
-        step = mv(ZV, beta, ar)
-        if whole:
-            y_c = step
-        else:
-            y_c = step
-            for i in range(n):
-                y_c[i] = y0[i] + step[i]
+        y_c, ZV, _ = level_step(U, s, V, rk, rank, eps, Z, whole, y0, ar)
         x_c = solve_lower_t_vec(L, y_c, ar) if has_L else y_c
         if not _violation(x_c, has_box, lb, ub, G, l, u) < -margin:
             return FALLBACK
         y, x = y_c, x_c
         Zp_all[:, p : p + rank] = ZV
         p += rank
-        rest = take2(ar, dk, dk - rank)
-        rest[:] = V[:, rank:]
-        Z = rest if whole else mm(Z, rest, ar)
+        Z = level_kept(Z, V, rank, whole, ar)
         whole = False
     # the minimum-W-norm point among the optima
     d = Z.shape[1]
