@@ -8,13 +8,15 @@ The stack's kernels, all ``njit(cache=True)`` and called with contiguous float64
   per level the SVD of the rows restricted to the remaining freedom, the
   rank-revealing kept set, the (auto) damping, the damped least-squares step,
   the feasibility check against the box and the inequality rows, and the final
-  minimum-W-norm stage; then the unweighted residual of every level. It is the
-  same computation as ``PriorityQP._stack`` takes when every level is solved in
-  closed form (the same operations, with a Jacobi SVD in place of LAPACK's gesdd:
-  equal up to rounding, see :func:`~hybrid_impedance.linalg.svd`). When
-  a point fails the feasibility check (a level or the final stage needs ProxQP),
-  or the bounds are crossed, it reports so and the caller runs the reference
-  Python stack instead, which then does exactly what it always did.
+  minimum-W-norm stage; then the unweighted residual of every level. Each level is
+  made of the pieces below, which ``PriorityQP._stack`` (the reference stack, with
+  ProxQP where a point fails the feasibility check) calls too: :func:`level_rows`,
+  :func:`level_residual`, :func:`level_rank`, :func:`level_step` (the damped
+  least-squares step), :func:`level_kept` and :func:`violation`. The two differ in
+  the SVD only: the Jacobi :func:`~hybrid_impedance.linalg.svd` here, LAPACK's gesdd
+  there (whose full U and V the QPs use); equal up to rounding. When a point fails
+  the feasibility check (a level or the final stage needs ProxQP), or the bounds are
+  crossed, this kernel reports so and the caller runs the reference stack instead.
 * :func:`joint_bounds` — the joint-limit box of docs/theory.md §9.2, element by element: the one
   definition, which :func:`~hybrid_impedance.qp.joint_acceleration_bounds` calls after validating
   its input (and then clips to ``a_max``); ``tests/oracles.py`` holds the NumPy oracle.
@@ -34,8 +36,9 @@ from numba import njit
 from ..linalg import mm, mtv, mv, solve_lower_t_vec, svd, svd_cached, take, take2, whiten, zeros, zeros2
 from ..status import FALLBACK, INCONSISTENT, OK
 
-__all__ = ["FALLBACK", "INCONSISTENT", "OK", "auto_damping", "closed_form_stack", "joint_bounds", "torque_rows",
-           "torque_rows_between"]
+__all__ = ["FALLBACK", "INCONSISTENT", "OK", "auto_damping", "closed_form_stack", "joint_bounds", "level_kept",
+           "level_rank", "level_residual", "level_rows", "level_step", "torque_rows", "torque_rows_between",
+           "violation"]
 
 
 _BIG = np.finfo(np.float64).max
@@ -52,8 +55,10 @@ def auto_damping(sigma, threshold, eps_max):
 
 
 @njit(cache=True, nogil=True)
-def _violation(x, has_box, lb, ub, G, l, u):
-    """Largest violation of lb <= x <= ub and l <= G x <= u (-inf without constraints)."""
+def violation(x, has_box, lb, ub, G, l, u):
+    """Largest violation of lb <= x <= ub and l <= G x <= u (negative: the distance inside; -inf without
+    constraints; NaN when a bound or G x is NaN): the cascade's feasibility test (``PriorityQP`` and
+    :func:`closed_form_stack`)."""
     worst = -math.inf
     n = x.shape[0]
     if has_box:
@@ -97,6 +102,17 @@ def level_rows(A, b, sw, L, has_L, rank_tol, ar=None):
         for j in range(n):
             sq += Ah[i, j] * Ah[i, j]
     return Ah, bk, rank_tol * math.sqrt(sq)
+
+
+@njit(cache=True, nogil=True)
+def level_residual(Ah, bk, Zp, y, ar=None):
+    """The level's rows at the point the levels above fixed: y0 = Zp Zpᵀ y (the kept part of y, Zp (n, p)
+    the kept directions) and the residual rk = bk − Ah y0. Returns (rk (m,), y0 (n,))."""
+    y0 = mv(Zp, mtv(Zp, y, ar), ar)
+    rk = mv(Ah, y0, ar)
+    for i in range(rk.shape[0]):
+        rk[i] = bk[i] - rk[i]
+    return rk, y0
 
 
 @njit(cache=True, nogil=True)
@@ -187,7 +203,7 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
     for i in range(n):
         Z[i, i] = 1.0
     whole = True
-    x_ok = _violation(x, has_box, lb, ub, G, l, u) <= feas_tol
+    x_ok = violation(x, has_box, lb, ub, G, l, u) <= feas_tol
     for k in range(K):
         r0, r1 = offs[k], offs[k + 1]
         d = Z.shape[1]
@@ -203,12 +219,8 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
             rk = bk
             y0 = y  # unused
         else:
-            Zp = Zp_all[:, :p]
-            y0 = mv(Zp, mtv(Zp, y, ar), ar)
+            rk, y0 = level_residual(Ah, bk, Zp_all[:, :p], y, ar)
             ok, U, s, V = svd(mm(Ah, Z, ar), tiny, ar)
-            rk = mv(Ah, y0, ar)
-            for i in range(mk):
-                rk[i] = bk[i] - rk[i]
         if not ok:
             return FALLBACK
         rank = level_rank(s, Ah.shape[0], thresh)
@@ -225,7 +237,7 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
             continue
         y_c, ZV, _ = level_step(U, s, V, rk, rank, eps, Z, whole, y0, ar)
         x_c = solve_lower_t_vec(L, y_c, ar) if has_L else y_c
-        if not _violation(x_c, has_box, lb, ub, G, l, u) < -margin:
+        if not violation(x_c, has_box, lb, ub, G, l, u) < -margin:
             return FALLBACK
         y, x = y_c, x_c
         Zp_all[:, p : p + rank] = ZV
@@ -251,7 +263,7 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
         else:
             y_f = y
         x_f = solve_lower_t_vec(L, y_f, ar) if has_L else y_f
-        if not _violation(x_f, has_box, lb, ub, G, l, u) < -margin:
+        if not violation(x_f, has_box, lb, ub, G, l, u) < -margin:
             return FALLBACK
         x = x_f
     for i in range(n):

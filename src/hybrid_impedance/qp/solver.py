@@ -48,9 +48,11 @@ inequalities: Hessian :math:`B^TB + \varepsilon_kW`, :math:`B = S_rV_r^TZ^TL^T`,
 linear term :math:`-B^TU_r^T(\hat b_k - \hat A_ky_0)`.
 
 **Compiled hot path.** The all-closed-form case (the common one in a control loop) runs as one
-compiled routine (:mod:`hybrid_impedance.qp.kernels`, numba): the same cascade, with a
-one-sided Jacobi SVD instead of LAPACK's gesdd (equal to rounding; several times faster at
-these sizes, where gesdd's set-up dominates). As soon as some point fails the feasibility
+compiled routine (:mod:`hybrid_impedance.qp.kernels`, numba): the same cascade from the same
+compiled level pieces (``level_rows``, ``level_residual``, ``level_rank``, ``level_step``,
+``level_kept``, ``violation``, which the reference path here calls too), with a one-sided
+Jacobi SVD instead of LAPACK's gesdd (equal to rounding; several times faster at these sizes,
+where gesdd's set-up dominates). As soon as some point fails the feasibility
 check, the whole stack is solved again by the Python reference path described here, so
 ProxQP levels, retries and best effort are unchanged. The controllers call it through
 ``solve_trusted`` with already validated, stacked rows; ``solve`` validates first.
@@ -154,6 +156,7 @@ def _gesdd(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 _TRSM, _TRSV = blas.dtrsm, blas.dtrsv
+_NO_L = np.zeros((0, 0))  # the compiled level pieces' L when W = I (not read)
 
 
 def _lsolve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -174,10 +177,11 @@ def _ltsolve(L: np.ndarray, v: np.ndarray) -> np.ndarray:
 class _Constraints:
     """Box and inequality rows of one solve (validated), with cheap feasibility tests."""
 
-    __slots__ = ("C", "G", "box", "hi", "l", "lb", "lo", "u", "ub")
+    __slots__ = ("C", "G", "_args", "box", "hi", "l", "lb", "lo", "u", "ub")
 
     def __init__(self, lb, ub, G, l, u):
         self.lb, self.ub, self.G, self.l, self.u = lb, ub, G, l, u
+        self._args: tuple | None = None  # kernels.violation's constraint arguments, made on first use
         self.box = lb is not None
         rows = G is not None and G.shape[0] > 0
         # All limits as one stack lo <= C x <= hi, for a cheap feasibility test.
@@ -194,11 +198,16 @@ class _Constraints:
         return 0 if self.G is None else self.G.shape[0]
 
     def violation(self, x: np.ndarray) -> float:
-        """Largest violation (negative: distance inside); -inf without constraints."""
+        """Largest violation (negative: distance inside); -inf without constraints (``kernels.violation``)."""
         if self.lo is None:
             return -math.inf
-        v = x if self.C is None else self.C @ x
-        return float(np.maximum(self.lo - v, v - self.hi).max())
+        if self._args is None:
+            n = x.shape[0]
+            G = self.G if self.G is not None else np.zeros((0, n))
+            l, u = (self.l, self.u) if self.G is not None else (np.zeros(0), np.zeros(0))
+            box = (self.lb, self.ub) if self.box else (np.zeros(n), np.zeros(n))
+            self._args = (self.box, *(np.ascontiguousarray(a, dtype=float) for a in (*box, G, l, u)))
+        return float(kern.violation(np.ascontiguousarray(x, dtype=float), *self._args))
 
     def inconsistency(self) -> str | None:
         """A description of the first crossed bound, or None."""
@@ -674,6 +683,7 @@ class PriorityQP:
             y = x if L is None else L.T @ x
         Zp = np.zeros((n, 0))
         Z = eye(n)
+        Lc = _NO_L if L is None else np.ascontiguousarray(L)  # (the compiled level pieces' layout)
         whole = True  # nothing kept yet: Z = I, Zp empty (saves products)
         x_ok = cons.violation(x) <= FEAS_TOL
         records: list[list] = []
@@ -682,30 +692,25 @@ class PriorityQP:
             if A.shape[0] == 0 or Z.shape[1] == 0:
                 records.append(["solved", time.perf_counter() - t0, 0, 0.0, False, True])
                 continue
-            if sw is not None:
-                A = A * sw[:, None]
-                b = b * sw
-            Ah = A if L is None else _lsolve(L, A.T).T
-            flat = Ah.ravel()
-            thresh = self.rank_tol * math.sqrt(float(flat @ flat))
+            c = np.ascontiguousarray
+            Ah, b, thresh = kern.level_rows(c(A, dtype=float), c(b, dtype=float),
+                                            np.ones(A.shape[0]) if sw is None else c(sw, dtype=float), Lc,
+                                            L is not None, self.rank_tol)
             iters, used_qp, retried, z = 0, False, False, None
             while True:
                 if whole:
                     U, s, Vt = _gesdd(Ah)
-                    r_k = b
+                    r_k, y0 = b, y
                 else:
-                    y0 = Zp @ (Zp.T @ y)
+                    r_k, y0 = kern.level_residual(Ah, b, Zp, y)
                     U, s, Vt = _gesdd(Ah @ Z)
-                    r_k = b - Ah @ y0
-                rank = int((s > thresh).sum())
+                rank = kern.level_rank(s, Ah.shape[0], thresh)
                 eps = self._damping(self._levels[k], s, rank)
                 if rank == 0:
                     break  # nothing this level can change: x stays
-                Vr, sr = Vt[:rank], s[:rank]
-                beta = U[:, :rank].T @ r_k
-                ZV = Vr.T if whole else Z @ Vr.T
-                step = ZV @ (sr / (sr * sr + eps) * beta)
-                y_c = step if whole else y0 + step
+                V = np.ascontiguousarray(Vt.T)
+                y_c, ZV, beta = kern.level_step(np.ascontiguousarray(U), s, V, r_k, rank, eps, Z, whole, y0)
+                sr = s[:rank]
                 x_c = y_c if L is None else _ltsolve(L, y_c)
                 if closed_form and cons.violation(x_c) < margin:
                     y, x = y_c, x_c
@@ -738,7 +743,7 @@ class PriorityQP:
             x_ok = True
             if rank:
                 Zp = np.hstack([Zp, ZV])
-                Z = Z @ Vt[rank:].T if not whole else Vt[rank:].T
+                Z = kern.level_kept(Z, V, rank, whole)
                 whole = False
                 if z is not None and eps == 0.0 and Z.shape[1]:
                     Zp, Z = self._freeze_rows(self._active_rows(x, cons, z), L, Zp, Z)
