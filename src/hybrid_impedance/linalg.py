@@ -33,7 +33,6 @@ __all__ = [
     "arena_reset",
     "cholesky",
     "cholesky_lower",
-    "cholesky_solve",
     "eigh_jacobi",
     "eye",
     "fit_arena",
@@ -306,14 +305,6 @@ def cholesky_lower(A, ar=None):
                 t -= L[i, k] * L[j, k]
             L[i, j] = t / d
     return L, True
-
-
-@njit(**_JIT)
-def cholesky_solve(D, B, ar=None):
-    """D⁻¹ B for a symmetric positive definite D (r, r) and B (r, p): :func:`cholesky_lower`, then
-    :func:`solve_lower` and :func:`solve_lower_t` (D must be PD; nothing is checked)."""
-    L, _ = cholesky_lower(D, ar)
-    return solve_lower_t(L, solve_lower(L, B, ar), ar)
 
 
 @njit(**_JIT)
