@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..linalg import eigh_jacobi, mv, mv_to, symmetrize_upper, take, take2, zeros2
+from ..linalg import cholesky_lower, eigh_jacobi, mv, mv_to, symmetrize_upper, take, take2, zeros2
 from ..model.kernels import slotine_li_velocity_part
 from ..status import OK
 from ._self_motion_kernel import acceleration_stage, damping_term
@@ -41,25 +41,11 @@ def pseudo_inertia_above(pi, eps, ok, ar=None):
     """
     nb = pi.shape[0] // 10
     J = take2(ar, 4, 4)
-    C = take2(ar, 4, 4)
     for b in range(nb):
-        o = 10 * b
-        _pseudo_inertia(pi, o, J)
-        good = True
+        _pseudo_inertia(pi, 10 * b, J)
         for j in range(4):
-            acc = J[j, j] - eps
-            for k in range(j):
-                acc -= C[j, k] * C[j, k]
-            if not acc > 0.0:
-                good = False
-                break
-            C[j, j] = math.sqrt(acc)
-            for i in range(j + 1, 4):
-                acc = J[i, j]
-                for k in range(j):
-                    acc -= C[i, k] * C[j, k]
-                C[i, j] = acc / C[j, j]
-        ok[b] = good
+            J[j, j] = J[j, j] - eps
+        ok[b] = cholesky_lower(J, ar)[1]  # (the library's one Cholesky, linalg)
 
 
 @njit(cache=True, nogil=True)
