@@ -111,8 +111,9 @@ class AdaptiveAHIC(AHICSelfMotion):
         key = a.tobytes()  # the values as they are (cheaper to compare than np.array_equal)
         if key != self._hat_values:
             model = self._model_hat
+            inertias, make = model.inertias, pin.Inertia.FromDynamicParameters  # (each model.inertias read costs)
             for i in range(1, model.njoints):
-                model.inertias[i] = pin.Inertia.FromDynamicParameters(a[10 * (i - 1) : 10 * i])
+                inertias[i] = make(a[10 * (i - 1) : 10 * i])
             self._hat_values = key
         return self._model_hat, self._data_hat
 
