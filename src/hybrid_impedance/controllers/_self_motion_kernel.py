@@ -245,21 +245,20 @@ def friction_torque(friction, has_friction, v, out):
 
 
 @njit(cache=True, nogil=True)
-def torque_offset(C, g, qd_r, fric, damp, ff, out):
+def torque_offset(Cq, g, fric, damp, ff, out):
     """c (n,) of τ = G q̈_r + c (docs/theory.md §6.5, §9.2), its one definition:
-    c = C q̇_r + g − K_D s + J_eᵀF_e + f(q̇), from ``damp`` = K_D s and ``fric`` = f(q̇) (zeros without friction)."""
-    Cq = mv_to(C, qd_r, out)
+    c = C q̇_r + g − K_D s + J_eᵀF_e + f(q̇), from Cq = C q̇_r, ``damp`` = K_D s and ``fric`` = f(q̇)
+    (zeros without friction)."""
     for i in range(out.shape[0]):
         out[i] = Cq[i] + g[i] - damp[i] + ff[i] + fric[i]
     return out
 
 
 @njit(cache=True, nogil=True)
-def slotine_li_torque(H, C, g, qd_r, qdd_r, fric, damp, ff, out, ar=None):
+def slotine_li_torque(H, Cq, g, qdd_r, fric, damp, ff, out):
     r"""The Slotine–Li law (docs/theory.md §6.5), its one definition:
-    τ = H q̈_r + C q̇_r + g + f(q̇) − K_D s + J_eᵀF_e (n,) [N·m] into out, from ``damp`` = K_D s,
-    ``fric`` = f(q̇) (zeros without friction) and ff = J_eᵀF_e."""
-    Cq = mv(C, qd_r, ar)
+    τ = H q̈_r + C q̇_r + g + f(q̇) − K_D s + J_eᵀF_e (n,) [N·m] into out, from Cq = C q̇_r,
+    ``damp`` = K_D s, ``fric`` = f(q̇) (zeros without friction) and ff = J_eᵀF_e."""
     mv_to(H, qdd_r, out)
     for i in range(out.shape[0]):
         out[i] = out[i] + Cq[i] + g[i] + fric[i] - damp[i] + ff[i]
@@ -277,11 +276,12 @@ def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, 
     n = v.shape[0]
     damp = damping_term(H, KD, kd, v, qd_r, ar)
     fric = friction_torque(friction, has_friction, v, take(ar, n))
-    c = torque_offset(C, g, qd_r, fric, damp, ff, take(ar, n))
+    Cq = mv(C, qd_r, ar)  # C q̇_r, once: c and τ both read it
+    c = torque_offset(Cq, g, fric, damp, ff, take(ar, n))
     st = acceleration_stage(qd_r, rows, level, sm, acc, box, (H, c, tau_hi, has_tau), (qdd_out, V_out), caches, ar)
     if st != OK:
         return ACCELERATION_DECLINED
-    slotine_li_torque(H, C, g, qd_r, qdd_out, fric, damp, ff, tau_out, ar)
+    slotine_li_torque(H, Cq, g, qdd_out, fric, damp, ff, tau_out)
     return OK
 
 

@@ -26,7 +26,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from .._validation import as_gain, positive
-from ..linalg import ARENA_HEAD, cholesky, fit_arena, new_arena
+from ..linalg import ARENA_HEAD, cholesky, fit_arena, mv, new_arena
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution
 from ..qp import kernels as qp_kernels
@@ -447,7 +447,7 @@ class AHICSelfMotion(AHIC):
         """(G, c) with τ = G q̈_r + c for the law's torque (the torque-limit rows, docs/theory.md §9.2):
         G = H, c = C q̇_r + g − K_D s + J_eᵀF_e + f(q̇) (``_self_motion_kernel.torque_offset``)."""
         damp = self._damping(st, st.v - qd_r)
-        c = _self_motion_kernel.torque_offset(st.C, st.g, _vec(qd_r), self._friction(st.v), _vec(damp),
+        c = _self_motion_kernel.torque_offset(mv(st.C, _vec(qd_r)), st.g, self._friction(st.v), _vec(damp),
                                               _vec(self._ff), np.empty(self.robot.nv))
         return st.H, c
 
@@ -673,7 +673,7 @@ class AHICSelfMotion(AHIC):
         """τ = H q̈_r + C q̇_r + g + f(q̇) − K_D s + J_eᵀF_e (docs/theory.md §6.5;
         ``_self_motion_kernel.slotine_li_torque``)."""
         return _self_motion_kernel.slotine_li_torque(
-            st.H, st.C, st.g, _vec(ref.qd_r), _vec(ref.qdd_r), self._friction(st.v), _vec(self._damping(st, s)),
+            st.H, mv(st.C, _vec(ref.qd_r)), st.g, _vec(ref.qdd_r), self._friction(st.v), _vec(self._damping(st, s)),
             _vec(self._ff), np.empty(self.robot.nv))
 
     def _step(self, t, st, rows, ref: References, s, tau, elapsed) -> ControlStep:
