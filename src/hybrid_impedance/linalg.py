@@ -13,7 +13,8 @@ Failures are returned as flags (``ok``), not raised.
 function here that returns a new array takes an optional last argument ``ar``, an *arena*
 (:func:`new_arena`): one float64 buffer whose first two entries hold the next free index and
 the most that was ever asked of it. :func:`take` and :func:`take2` hand out views of it, bump
-by bump; the step that owns the arena rewinds it (:func:`arena_reset`) when it starts, so a
+by bump (views that hold no reference to it, so passing them between kernels costs no reference
+counting); the step that owns the arena rewinds it (:func:`arena_reset`) when it starts, so a
 view lives until the owner's next step. Without an arena (``ar`` omitted or ``None``), or
 when it is full, the functions allocate as NumPy does, with the same results.
 """
@@ -24,7 +25,9 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array, populate_array
 
 __all__ = [
     "ARENA_HEAD",
@@ -109,26 +112,78 @@ def arena_reset(ar):
     ar[0] = ARENA_HEAD
 
 
+@intrinsic
+def _arena_view(typingctx, ar, start, m, n):
+    """A C-contiguous (m, n) view of ``ar[start : start + m·n]`` that holds no reference to ``ar``
+    (a null meminfo, as ``numba.carray`` makes): passing it between kernels costs no reference
+    counting. Valid while ``ar`` lives; the arena's owner keeps it for the step's duration."""
+    ret = types.Array(types.float64, 2, "C")
+
+    def codegen(context, builder, sig, args):
+        src = make_array(sig.args[0])(context, builder, args[0])
+        start_, m_, n_ = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:]))
+        view = make_array(ret)(context, builder)
+        item = context.get_constant(types.intp, 8)
+        populate_array(view, data=builder.gep(src.data, [start_]), shape=[m_, n_],
+                       strides=[builder.mul(n_, item), item], itemsize=item, meminfo=None)
+        return view._getvalue()
+
+    return ret(ar, start, m, n), codegen
+
+
+@intrinsic
+def _arena_view1(typingctx, ar, start, n):
+    """:func:`_arena_view` of shape (n,)."""
+    ret = types.Array(types.float64, 1, "C")
+
+    def codegen(context, builder, sig, args):
+        src = make_array(sig.args[0])(context, builder, args[0])
+        start_, n_ = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:]))
+        view = make_array(ret)(context, builder)
+        item = context.get_constant(types.intp, 8)
+        populate_array(view, data=builder.gep(src.data, [start_]), shape=[n_], strides=[item], itemsize=item,
+                       meminfo=None)
+        return view._getvalue()
+
+    return ret(ar, start, n), codegen
+
+
 @njit(**_JIT)
-def take(ar, n):
-    """An uninitialised (n,) float64 array: a view of the arena ``ar`` (``None``, or full: a new array).
-    ar[1] records the largest end asked for, so the owner can grow a full arena between steps."""
-    if ar is None:
-        return np.empty(n)
+def _arena_bump(ar, n):
+    """The start of n entries of the arena ``ar``, or −1 when it is full (then ar[1] records the need)."""
     p = int(ar[0])
     e = p + n
     if e > ar[1]:
         ar[1] = e
     if e > ar.shape[0]:
-        return np.empty(n)
+        return -1
     ar[0] = e
-    return ar[p:e]
+    return p
+
+
+@njit(**_JIT)
+def take(ar, n):
+    """An uninitialised (n,) float64 array: a view of the arena ``ar`` (``None``, or full: a new array).
+    ar[1] records the largest end asked for, so the owner can grow a full arena between steps.
+    The view holds no reference to the arena (:func:`_arena_view`): it lives until the owner's next
+    step, and a kernel called from Python never returns one unless its caller keeps the arena."""
+    if ar is None:
+        return np.empty(n)
+    p = _arena_bump(ar, n)
+    if p < 0:
+        return np.empty(n)
+    return _arena_view1(ar, p, n)
 
 
 @njit(**_JIT)
 def take2(ar, m, n):
     """An uninitialised (m, n) float64 array from the arena ``ar`` (as :func:`take`)."""
-    return take(ar, m * n).reshape((m, n))
+    if ar is None:
+        return np.empty((m, n))
+    p = _arena_bump(ar, m * n)
+    if p < 0:
+        return np.empty((m, n))
+    return _arena_view(ar, p, m, n)
 
 
 @njit(**_JIT)
