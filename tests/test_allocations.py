@@ -17,6 +17,8 @@ import pytest
 from numba import njit
 from numba.core.runtime import _nrt_python, rtsys
 
+from hybrid_impedance import linalg
+
 import test_determinism as td
 import test_qp_kernels as tq
 
@@ -125,3 +127,27 @@ def test_a_step_without_its_arena_allocates(monkeypatch):
     for t, q, v in walk[10:20]:
         ctrl.compute(t, q, v, F)
     assert len(calls) == 10 and all(count > 20 for _, count in calls), calls
+
+
+@njit(cache=True)
+def _two_views(ar):
+    return linalg.take(ar, 3), linalg.take2(ar, 2, 2)
+
+
+def test_arena_views_hold_no_reference_to_the_arena():
+    """``take`` and ``take2`` hand out views of the arena with no meminfo (so the kernels count no
+    references to them): returned to Python they have no base, yet they are the arena's memory, one
+    after the other; without an arena they are ordinary arrays, owned by their meminfo."""
+    ar = linalg.new_arena(16)
+    v1, v2 = _two_views(ar)
+    assert v1.base is None and v2.base is None
+    assert v1.shape == (3,) and v2.shape == (2, 2) and v2.flags.c_contiguous
+    v1[:] = 1.0
+    v2[:] = 2.0
+    head = linalg.ARENA_HEAD
+    assert np.array_equal(ar[head: head + 7], [1, 1, 1, 2, 2, 2, 2]) and ar[0] == head + 7
+    o1, o2 = _two_views(None)
+    assert o1.base is not None and o2.base is not None  # numba's MemInfo: owned
+    full = linalg.new_arena(2)  # too small: the arrays come from the allocator, the largest end asked is recorded
+    f1, f2 = _two_views(full)
+    assert f1.base is not None and f2.base is not None and full[0] == head and full[1] == head + 4
