@@ -27,7 +27,7 @@ _ENTRY_POINTS = (
     ("exhic", None, ("exhic_step",)),
     ("ahic", "_ahic_kernel", ("ahic_step",)),
     ("self_motion", "_self_motion_kernel", ("self_motion_task_step", "self_motion_task_front", "self_motion_step",
-                                            "acceleration_stage")),
+                                            "acceleration_stage", "acceleration_stage_after")),
     ("self_motion", "qp_kernels", ("closed_form_stack",)),
     ("adaptive", "_adaptive_kernel", ("adaptive_stage", "adaptive_update")),
 )

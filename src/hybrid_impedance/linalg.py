@@ -34,6 +34,8 @@ __all__ = [
     "COND_MAX",
     "apply_reflectors",
     "arena_reset",
+    "carve",
+    "carve1",
     "cholesky",
     "cholesky_lower",
     "eigh_jacobi",
@@ -113,10 +115,11 @@ def arena_reset(ar):
 
 
 @intrinsic
-def _arena_view(typingctx, ar, start, m, n):
-    """A C-contiguous (m, n) view of ``ar[start : start + m·n]`` that holds no reference to ``ar``
-    (a null meminfo, as ``numba.carray`` makes): passing it between kernels costs no reference
-    counting. Valid while ``ar`` lives; the arena's owner keeps it for the step's duration."""
+def carve(typingctx, ar, start, m, n):
+    """A C-contiguous (m, n) view of ``ar[start : start + m·n]`` (ar a contiguous float64 vector) that
+    holds no reference to ``ar`` (a null meminfo, as ``numba.carray`` makes): passing it between
+    kernels costs no reference counting. Valid while ``ar`` lives (the caller keeps it alive); nothing
+    is checked. The arena's views (:func:`take2`) and the self-motion front records are made by it."""
     ret = types.Array(types.float64, 2, "C")
 
     def codegen(context, builder, sig, args):
@@ -132,8 +135,8 @@ def _arena_view(typingctx, ar, start, m, n):
 
 
 @intrinsic
-def _arena_view1(typingctx, ar, start, n):
-    """:func:`_arena_view` of shape (n,)."""
+def carve1(typingctx, ar, start, n):
+    """:func:`carve` of shape (n,)."""
     ret = types.Array(types.float64, 1, "C")
 
     def codegen(context, builder, sig, args):
@@ -165,14 +168,14 @@ def _arena_bump(ar, n):
 def take(ar, n):
     """An uninitialised (n,) float64 array: a view of the arena ``ar`` (``None``, or full: a new array).
     ar[1] records the largest end asked for, so the owner can grow a full arena between steps.
-    The view holds no reference to the arena (:func:`_arena_view`): it lives until the owner's next
-    step, and a kernel called from Python never returns one unless its caller keeps the arena."""
+    The view holds no reference to the arena (:func:`carve1`): it lives until the owner's next step,
+    and a kernel returns one to Python only to a caller that keeps the arena."""
     if ar is None:
         return np.empty(n)
     p = _arena_bump(ar, n)
     if p < 0:
         return np.empty(n)
-    return _arena_view1(ar, p, n)
+    return carve1(ar, p, n)
 
 
 @njit(**_JIT)
@@ -183,7 +186,7 @@ def take2(ar, m, n):
     p = _arena_bump(ar, m * n)
     if p < 0:
         return np.empty((m, n))
-    return _arena_view(ar, p, m, n)
+    return carve(ar, p, m, n)
 
 
 @njit(**_JIT)

@@ -13,7 +13,7 @@ from numba import njit
 from ..linalg import cholesky_lower, eigh_jacobi, mv, mv_to, symmetrize_upper, take, take2, zeros2
 from ..model.kernels import slotine_li_velocity_part
 from ..status import OK
-from ._self_motion_kernel import acceleration_stage, damping_term
+from ._self_motion_kernel import acceleration_stage, damping_term, front_parts
 
 
 @njit(cache=True, nogil=True)
@@ -139,7 +139,7 @@ def project_bodies(pi, ok, eps, ar=None):
 
 
 @njit(cache=True, nogil=True)
-def adaptive_stage(qd_r, rows, level, sm, solver, box, model, law, torque, outs, caches, ar):
+def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, outs, caches, ar):
     r""":class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s acceleration stage and law given q̇_r
     (docs/theory.md §7.2): S = Y_SL(q̇_r, 0) = ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)] into S_out
     (n, p_b) from the two regressors Y4, Y0; c = S â_b [+ F_v q̇ + F_c sign q̇] − K_D s + J_eᵀF_e;
@@ -147,17 +147,19 @@ def adaptive_stage(qd_r, rows, level, sm, solver, box, model, law, torque, outs,
     triangle read); τ = H(â) q̈_r + c (= Y_SL(q̇_r, q̈_r) â − K_D s + J_eᵀF_e).
 
     Args:
-        qd_r, rows, level, sm, solver, box, caches, ar: as :func:`acceleration_stage`.
+        front, qd_r, level, sm, solver, has_box, caches, ar: as ``_self_motion_kernel.acceleration_stage_after``
+            (the front record of ``self_motion_task_front`` holds the rows, H, L, J_eᵀF_e and the box).
         model = (H_hat (n, n), Y4, Y0 (n, p_b), est (p,) the estimates (body parameters first, p_b of
             them, then 2n friction ones when ``has_friction``), has_friction).
-        law = (v (n,), H (n, n) the nominal inertia for K_D = kd H (kd > 0, else KD (n, n)), KD, kd,
-            ff (n,) J_eᵀF_e).
+        law = (v (n,), KD, kd): K_D = kd H with the record's nominal inertia H when kd > 0, else KD (n, n).
         torque = (tau_hi (n,), has_tau); outs = (S_out (n, p_b), qdd_out, tau_out (n,), V_out (n, r)).
 
     Returns :data:`OK` or what :func:`acceleration_stage` returns.
     """
+    H, L, rows, J, Jd, ff, lb, ub = front_parts(front)
+    has_L, C = level
     H_hat, Y4, Y0, est, has_friction = model
-    v, H, KD, kd, ff = law
+    v, KD, kd = law
     S_out, qdd_out, tau_out, V_out = outs
     n, pb = Y4.shape
     slotine_li_velocity_part(Y4, Y0, S_out)
@@ -169,8 +171,8 @@ def adaptive_stage(qd_r, rows, level, sm, solver, box, model, law, torque, outs,
     for i in range(n):
         c[i] = c[i] - damp[i] + ff[i]
     G = symmetrize_upper(H_hat, ar)
-    st = acceleration_stage(qd_r, rows, level, sm, solver, box, (G, c, torque[0], torque[1]), (qdd_out, V_out),
-                            caches, ar)
+    st = acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub),
+                            (G, c, torque[0], torque[1]), (qdd_out, V_out), caches, ar)
     if st != OK:
         return st
     mv_to(G, qdd_out, tau_out)

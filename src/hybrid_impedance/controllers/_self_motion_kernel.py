@@ -25,6 +25,8 @@ from numba import njit
 
 from ..linalg import (
     arena_reset,
+    carve,
+    carve1,
     cholesky_lower,
     mm,
     mv,
@@ -358,11 +360,9 @@ def _self_motion_rows(state, main, target, grads, errs, ar):
 
 
 @njit(cache=True, nogil=True)
-def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar):
-    r""":func:`self_motion_task_step` up to q̇_r, for a torque model computed between the stages (as
-    :class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s): the task rows and the velocity stack; the
-    arguments as there (outs = (qd_out, err_out, ferr_out, gval_out)). Rewinds the arena: the
-    acceleration stage that follows (:func:`acceleration_stage`) continues on it.
+def _task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar):
+    r""":func:`self_motion_task_step` up to q̇_r: the task rows and the velocity stack; the arguments as
+    there (outs = (qd_out, err_out, ferr_out, gval_out)). Rewinds the arena.
 
     Returns (status, H symmetrised, L, rows, J, J̇, J_eᵀ f₀, lb, ub): the acceleration stage's inputs
     (with the joint box lb ≤ q̈ ≤ ub; all views of the arena); status :data:`OK`,
@@ -393,6 +393,94 @@ def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs,
 
 
 @njit(cache=True, nogil=True)
+def front_starts(n, M, m):
+    """Where the arrays of a front record (:func:`self_motion_task_front`) start, for n joints, M stacked
+    rows and m main-task rows: H, L (n, n), A (M, n), bv, ba (M,), Dh (M, n), w (M,), J, J̇ (m, n),
+    J_eᵀ f₀, lb, ub (n,), each flat and row-major after the head (n, M, m), then the record's length."""
+    s0 = 3
+    s1 = s0 + n * n
+    s2 = s1 + n * n
+    s3 = s2 + M * n
+    s4 = s3 + M
+    s5 = s4 + M
+    s6 = s5 + M * n
+    s7 = s6 + M
+    s8 = s7 + m * n
+    s9 = s8 + m * n
+    s10 = s9 + n
+    s11 = s10 + n
+    return (s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s11 + n)
+
+
+@njit(cache=True, nogil=True)
+def _put(blk, start, X):
+    """blk[start : start + X.size] ← X (2-D) row-major."""
+    k = start
+    for i in range(X.shape[0]):
+        for j in range(X.shape[1]):
+            blk[k] = X[i, j]
+            k += 1
+
+
+@njit(cache=True, nogil=True)
+def front_parts(front):
+    """(H, L, rows, J, J̇, J_eᵀ f₀, lb, ub) of a front record: front = (record, offs (K+1,) int64 of the
+    rows); views of the record (:func:`~hybrid_impedance.linalg.carve`)."""
+    blk, offs = front
+    n, M, m = int(blk[0]), int(blk[1]), int(blk[2])
+    s = front_starts(n, M, m)
+    rows = (carve(blk, s[2], M, n), carve1(blk, s[3], M), carve1(blk, s[4], M), carve(blk, s[5], M, n),
+            carve1(blk, s[6], M), offs)
+    return (carve(blk, s[0], n, n), carve(blk, s[1], n, n), rows, carve(blk, s[7], m, n), carve(blk, s[8], m, n),
+            carve1(blk, s[9], n), carve1(blk, s[10], n), carve1(blk, s[11], n))
+
+
+@njit(cache=True, nogil=True)
+def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar):
+    r""":func:`self_motion_task_step` up to q̇_r, for a torque model computed between the stages (as
+    :class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s): the task rows and the velocity stack; the
+    arguments as there (outs = (qd_out, err_out, ferr_out, gval_out)). Rewinds the arena: the stage
+    that follows (:func:`acceleration_stage_after`, ``_adaptive_kernel.adaptive_stage``) continues on it.
+
+    Returns (status, record): status :data:`OK`, :data:`VELOCITY_DECLINED` or
+    :data:`NOT_POSITIVE_DEFINITE`; the record, one vector of the arena holding the stage's inputs
+    (:func:`front_starts`, read back by :func:`front_parts`): one array crosses into Python instead of
+    thirteen (each array returned to Python costs about half a microsecond).
+    """
+    st, H, L, rows, J, Jd, ff, lb, ub = _task_front(state, main, target, grads, vel, limits, has_L, outs, caches,
+                                                     ar)
+    A, bv, ba, Dh, w, _ = rows
+    n, M, m = H.shape[0], A.shape[0], J.shape[0]
+    s = front_starts(n, M, m)
+    blk = take(ar, s[12])
+    blk[0], blk[1], blk[2] = n, M, m
+    _put(blk, s[0], H)
+    _put(blk, s[1], L)
+    _put(blk, s[2], A)
+    blk[s[3]: s[4]] = bv
+    blk[s[4]: s[5]] = ba
+    _put(blk, s[5], Dh)
+    blk[s[6]: s[7]] = w
+    _put(blk, s[7], J)
+    _put(blk, s[8], Jd)
+    blk[s[9]: s[10]] = ff
+    blk[s[10]: s[11]] = lb
+    blk[s[11]: s[12]] = ub
+    return st, blk
+
+
+@njit(cache=True, nogil=True)
+def acceleration_stage_after(front, qd_r, level, sm, solver, has_box, torque, outs, caches, ar):
+    """:func:`acceleration_stage` on a front record (:func:`front_parts`: front = (record, offs)); level =
+    (has_L, C) (Ẇ = C + Cᵀ when has_L), has_box: whether the record's box lb ≤ q̈ ≤ ub applies; the
+    rest as there."""
+    H, L, rows, J, Jd, ff, lb, ub = front_parts(front)
+    has_L, C = level
+    return acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub), torque, outs,
+                              caches, ar)
+
+
+@njit(cache=True, nogil=True)
 def self_motion_task_step(state, main, target, grads, vel, acc, limits, law, sm, outs, caches, ar):
     r"""One :class:`~hybrid_impedance.controllers.AHICSelfMotion` step for the library's own tasks
     (docs/theory.md §6, §11): the rows of :func:`_self_motion_rows`, then :func:`self_motion_step`'s stacks and law.
@@ -418,7 +506,7 @@ def self_motion_task_step(state, main, target, grads, vel, acc, limits, law, sm,
     """
     has_L, V_prev, params = sm
     qd_out, qdd_out, tau_out, err_out, ferr_out, gval_out, V_out = outs
-    st, H, L, rows, J, Jd, ff, lb, ub = self_motion_task_front(
+    st, H, L, rows, J, Jd, ff, lb, ub = _task_front(
         state, main, target, grads, vel, limits, has_L, (qd_out, err_out, ferr_out, gval_out), caches, ar)
     if st != OK:
         return st

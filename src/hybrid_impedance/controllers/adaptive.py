@@ -225,7 +225,6 @@ class AdaptiveAHIC(AHICSelfMotion):
         G = H(â) by CRBA, c from S = Y_SL(q̇_r, 0) (two regressors, kept for :meth:`_fused_law`), τ."""
         if st is not None:
             return super()._fused_stage(st, q, v, C, qd_r, front, stage)
-        _, H, L, rows, J, Jd, ff, lb, ub = front
         has_L, prev, has_box, tau_hi, has_tau, qdd_r, V = stage
         model, data = self._hat()
         H_hat = pin.crba(model, data, q)
@@ -236,9 +235,9 @@ class AdaptiveAHIC(AHICSelfMotion):
         K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
         S, tau = self._S_buf, np.empty(self.robot.nv)
         status = _adaptive_kernel.adaptive_stage(
-            qd_r, rows, (J, Jd, L, has_L, C, has_L), (prev, self._sm_params), self._acc_solver.kernel_params(),
-            (has_box, lb, ub), (H_hat, Y4, Y0, self.estimates, self.estimate_friction), (v, H, K_D, kd, ff),
-            (tau_hi, has_tau), (S, qdd_r, tau, V), self._caches, self._arena)
+            front, qd_r, (has_L, C), (prev, self._sm_params), self._acc_solver.kernel_params(), has_box,
+            (H_hat, Y4, Y0, self.estimates, self.estimate_friction), (v, K_D, kd), (tau_hi, has_tau),
+            (S, qdd_r, tau, V), self._caches, self._arena)
         return status, tau
 
     def _fused_law(self, st, q, v, qd_r, qdd_r, sol, s, tau):

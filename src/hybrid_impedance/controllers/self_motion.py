@@ -538,10 +538,10 @@ class AHICSelfMotion(AHIC):
                 (K_D, kd, fr, self.friction is not None), (has_L, prev, self._sm_params),
                 (qd_r, qdd_r, tau, err, ferr, gval, V), self._caches, ar)
         else:  # a torque model of its own (AdaptiveAHIC): from Python between the stages
-            front = _self_motion_kernel.self_motion_task_front(
+            status, record = _self_motion_kernel.self_motion_task_front(
                 state, main.kernel_params(), target, grads, vel, limits, has_L, (qd_r, err, ferr, gval), self._caches,
                 ar)
-            status = front[0]
+            front = (record, plan.offs)
             if status == OK:
                 self._forces = forces
                 status, tau = self._fused_stage(st, q, v, C, qd_r, front, (
@@ -637,17 +637,18 @@ class AHICSelfMotion(AHIC):
     def _fused_stage(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, C: np.ndarray, qd_r: np.ndarray,
                      front: tuple, stage: tuple) -> tuple[int, np.ndarray | None]:
         """The acceleration stage of :meth:`_compute_fused` after ``_self_motion_kernel.self_motion_task_front``
-        (``front``: its answer) for a torque model of the controller's own: (G, c) of
+        (``front`` = (its record, the rows' offsets)) for a torque model of the controller's own: (G, c) of
         :meth:`_torque_affine` (``st`` a :class:`RobotState`), the stack by
-        ``_self_motion_kernel.acceleration_stage``. ``stage``: (has_L, previous basis, has_box, τ_hi,
+        ``_self_motion_kernel.acceleration_stage_after``. ``stage``: (has_L, previous basis, has_box, τ_hi,
         has_tau, q̈_r out, basis out). Returns (status, τ or ``None``: by :meth:`_fused_law`)."""
-        _, _, L, rows, J, Jd, ff, lb, ub = front
         has_L, prev, has_box, tau_hi, has_tau, qdd_r, V = stage
-        self._ff = ff.copy()  # (a view of the arena)
+        record = front[0]
+        at = _self_motion_kernel.front_starts(int(record[0]), int(record[1]), int(record[2]))
+        self._ff = record[at[9] : at[10]].copy()  # J_eᵀ f₀ (the record is a view of the arena)
         G, c = self._torque_affine(st, qd_r)
-        status = _self_motion_kernel.acceleration_stage(
-            qd_r, rows, (J, Jd, L, has_L, C, has_L), (prev, self._sm_params), self._acc_solver.kernel_params(),
-            (has_box, lb, ub), (G, c, tau_hi, has_tau), (qdd_r, V), self._caches, self._arena)
+        status = _self_motion_kernel.acceleration_stage_after(
+            front, qd_r, (has_L, C), (prev, self._sm_params), self._acc_solver.kernel_params(), has_box,
+            (G, c, tau_hi, has_tau), (qdd_r, V), self._caches, self._arena)
         return status, None
 
     def _fused_law(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, qd_r: np.ndarray, qdd_r: np.ndarray,
