@@ -17,10 +17,9 @@ import pytest
 from numba import njit
 from numba.core.runtime import _nrt_python, rtsys
 
-from hybrid_impedance import linalg
-
 import test_determinism as td
 import test_qp_kernels as tq
+from hybrid_impedance import linalg
 
 #: The kernels each controller module calls: (controller module, name it uses, functions).
 _ENTRY_POINTS = (

@@ -124,7 +124,7 @@ def carve(typingctx, ar, start, m, n):
 
     def codegen(context, builder, sig, args):
         src = make_array(sig.args[0])(context, builder, args[0])
-        start_, m_, n_ = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:]))
+        start_, m_, n_ = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:], strict=True))
         view = make_array(ret)(context, builder)
         item = context.get_constant(types.intp, 8)
         populate_array(view, data=builder.gep(src.data, [start_]), shape=[m_, n_],
@@ -141,7 +141,7 @@ def carve1(typingctx, ar, start, n):
 
     def codegen(context, builder, sig, args):
         src = make_array(sig.args[0])(context, builder, args[0])
-        start_, n_ = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:]))
+        start_, n_ = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:], strict=True))
         view = make_array(ret)(context, builder)
         item = context.get_constant(types.intp, 8)
         populate_array(view, data=builder.gep(src.data, [start_]), shape=[n_], strides=[item], itemsize=item,

@@ -474,7 +474,7 @@ def acceleration_stage_after(front, qd_r, level, sm, solver, has_box, torque, ou
     """:func:`acceleration_stage` on a front record (:func:`front_parts`: front = (record, offs)); level =
     (has_L, C) (Ẇ = C + Cᵀ when has_L), has_box: whether the record's box lb ≤ q̈ ≤ ub applies; the
     rest as there."""
-    H, L, rows, J, Jd, ff, lb, ub = front_parts(front)
+    _, L, rows, J, Jd, _, lb, ub = front_parts(front)
     has_L, C = level
     return acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub), torque, outs,
                               caches, ar)
