@@ -114,40 +114,38 @@ def arena_reset(ar):
     ar[0] = ARENA_HEAD
 
 
+def _carve_codegen(ndim):
+    """The code of :func:`carve` (ndim 2) and :func:`carve1` (ndim 1): a C-contiguous float64 view of
+    ``ar[start:]`` of the given shape with a null meminfo."""
+    ret = types.Array(types.float64, ndim, "C")
+
+    def codegen(context, builder, sig, args):
+        src = make_array(sig.args[0])(context, builder, args[0])
+        start, *shape = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:], strict=True))
+        item = context.get_constant(types.intp, 8)
+        strides = [item] if ndim == 1 else [builder.mul(shape[1], item), item]
+        view = make_array(ret)(context, builder)
+        populate_array(view, data=builder.gep(src.data, [start]), shape=shape, strides=strides, itemsize=item,
+                       meminfo=None)
+        return view._getvalue()
+
+    return ret, codegen
+
+
 @intrinsic
 def carve(typingctx, ar, start, m, n):
     """A C-contiguous (m, n) view of ``ar[start : start + m·n]`` (ar a contiguous float64 vector) that
     holds no reference to ``ar`` (a null meminfo, as ``numba.carray`` makes): passing it between
     kernels costs no reference counting. Valid while ``ar`` lives (the caller keeps it alive); nothing
     is checked. The arena's views (:func:`take2`) and the self-motion front records are made by it."""
-    ret = types.Array(types.float64, 2, "C")
-
-    def codegen(context, builder, sig, args):
-        src = make_array(sig.args[0])(context, builder, args[0])
-        start_, m_, n_ = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:], strict=True))
-        view = make_array(ret)(context, builder)
-        item = context.get_constant(types.intp, 8)
-        populate_array(view, data=builder.gep(src.data, [start_]), shape=[m_, n_],
-                       strides=[builder.mul(n_, item), item], itemsize=item, meminfo=None)
-        return view._getvalue()
-
+    ret, codegen = _carve_codegen(2)
     return ret(ar, start, m, n), codegen
 
 
 @intrinsic
 def carve1(typingctx, ar, start, n):
     """:func:`carve` of shape (n,)."""
-    ret = types.Array(types.float64, 1, "C")
-
-    def codegen(context, builder, sig, args):
-        src = make_array(sig.args[0])(context, builder, args[0])
-        start_, n_ = (context.cast(builder, a, t, types.intp) for a, t in zip(args[1:], sig.args[1:], strict=True))
-        view = make_array(ret)(context, builder)
-        item = context.get_constant(types.intp, 8)
-        populate_array(view, data=builder.gep(src.data, [start_]), shape=[n_], strides=[item], itemsize=item,
-                       meminfo=None)
-        return view._getvalue()
-
+    ret, codegen = _carve_codegen(1)
     return ret(ar, start, n), codegen
 
 
