@@ -2,12 +2,12 @@
 
 Layers, bottom to top (a module may import its own layer and those below, never above)::
 
-    base (errors, _validation, _atomic, _blas, _version, linalg, geometry, status, trajectories)
+    base (errors, _validation, _atomic, _blas, _version, _revision, linalg, geometry, status, trajectories)
       → model → subspaces → qp → tasks → controllers → sim, viz → scenarios → cli
 
 and no module imports another package's underscore module or underscore name (``qp._backend``
 from ``controllers``, ``tasks.base._context``...): what crosses a package boundary is public. The
-root package's own underscore modules (``_validation``, ``_atomic``, ``_blas``, ``_version``) are
+root package's own underscore modules (``_validation``, ``_atomic``, ``_blas``, ``_version``, ``_revision``) are
 the library's shared helpers and may be imported from anywhere. Every import counts, including
 those inside functions and under ``TYPE_CHECKING``. The package's ``__init__`` and ``__main__``
 re-export and run everything and are not checked.
@@ -27,7 +27,7 @@ ROOT = "hybrid_impedance"
 
 #: Rank of each top-level module or subpackage of the library (higher imports lower).
 LAYERS: dict[str, int] = {
-    "errors": 0, "_validation": 0, "_atomic": 0, "_blas": 0, "_version": 0,
+    "errors": 0, "_validation": 0, "_atomic": 0, "_blas": 0, "_version": 0, "_revision": 0,
     "linalg": 0, "geometry": 0, "status": 0, "trajectories": 0,
     "model": 1,
     "subspaces": 2,

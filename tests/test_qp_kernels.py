@@ -554,6 +554,68 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
         assert sum(used_qp) <= 20  # the compiled step did most of them
 
 
+def _scale(obj, name, factor):
+    setattr(obj, name, factor * getattr(obj, name))
+
+
+#: Configuration changes between two steps (case of :func:`_ahic_case`, applied to a controller), each of
+#: which the compiled steps' cached arguments (``_revision``) must see: assignments, arrays changed in
+#: place, a reset.
+_CHANGES = {
+    "main K": ("panda", lambda c: _scale(c.main, "K", 1.5)),
+    "main B": ("panda", lambda c: _scale(c.main, "B", 0.7)),
+    "main M": ("panda", lambda c: _scale(c.main, "M", 2.0)),
+    "main weight": ("panda weighted", lambda c: setattr(c.main, "weight", 3.0)),
+    "main S": ("panda", lambda c: setattr(c.main, "S", np.diag([0.0, 1.0, 0.0, 1.0, 1.0, 1.0]))),
+    "F_d assigned": ("panda", lambda c: setattr(c.main, "force_desired", 1.5 * c.main.force_desired)),
+    "F_d in place": ("panda", lambda c: c.main.force_desired.__imul__(1.5)),
+    "K in place": ("panda", lambda c: c.main.K.__imul__(1.2)),
+    "posture gain": ("panda", lambda c: setattr(c.stack.levels[1][0], "gain", 35.0)),
+    "posture in place": ("panda", lambda c: c.stack.levels[1][0].posture.__iadd__(0.05)),
+    "posture assigned": ("panda", lambda c: setattr(c.stack.levels[1][0], "posture",
+                                                    c.stack.levels[1][0].posture - 0.05)),
+    "limits": ("panda", lambda c: setattr(c.stack, "limits", __import__("hybrid_impedance").Limits(tau_scale=0.12))),
+    "reset": ("panda", lambda c: c.reset()),
+}
+
+
+@pytest.mark.parametrize("change", sorted(_CHANGES))
+@pytest.mark.parametrize("family", ["AHIC"])
+def test_compiled_step_sees_configuration_changes(family, change, monkeypatch):
+    """A change of a task, the stack, the solver or the limits between two steps is seen by the next
+    compiled step, whose constant arguments are gathered once per configuration: it agrees with the
+    reference path (which reads everything each step) before and after the change."""
+    import copy
+
+    import hybrid_impedance as hi
+
+    variant, apply = _CHANGES[change]
+    R, q0, main, levels, kw, F = _ahic_case(variant)
+    pristine = copy.deepcopy((main, levels))
+    fast = getattr(hi, family)(R, main, levels, **kw)
+    ref = getattr(hi, family)(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
+    ref._use_compiled = False
+    calls = []
+    original = _ahic_kernel.ahic_step
+    _spy_on_kernels(monkeypatch, "ahic", "_ahic_kernel", ahic_step=lambda *a: calls.append(1) or original(*a))
+    taus = []
+    for i, (t, q, v) in enumerate(_walk(q0, 9, steps=12)):
+        if i == 6:
+            apply(fast)
+            apply(ref)
+        tau_f, tau_r = fast.compute(t, q, v, F), ref.compute(t, q, v, F)
+        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
+        np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
+        taus.append(tau_f)
+    assert len(calls) == 12  # the compiled step ran each time
+    # and the change changed the torque (else the test could not tell a stale cache)
+    probe = getattr(hi, family)(R, *pristine, **kw)
+    probe._use_compiled = False
+    for t, q, v in _walk(q0, 9, steps=12):
+        tau_p = probe.compute(t, q, v, F)
+    assert np.abs(tau_p - taus[-1]).max() > 1e-6
+
+
 def test_compiled_ahic_step_applies_only_to_library_tasks():
     """A user task, a subclass that changes the law, or a non-diagonal M: the reference path."""
     import hybrid_impedance as hi

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._revision import revision
 from .._validation import all_finite, positive
 from ..linalg import cholesky, fit_arena, new_arena
 from ..model import RobotModel, RobotState
@@ -70,6 +71,52 @@ class _CompiledPlan:
     layout: DiagnosticsLayout | None = None  # of the packed ControlStep (:func:`_stack_layout`)
     out: np.ndarray | None = None  # (6,) int64: where the kernel writes err, ferr, gval, q̈, ε, residuals
     slots: tuple[int, int] = (0, 0)  # the solve time's and the level time share's entries
+
+
+@dataclass(frozen=True, eq=False)
+class _StepArgs:
+    """The arguments of the compiled AHIC step that stay while the configuration does
+    (:func:`~hybrid_impedance._revision.revision`), for one :class:`_CompiledPlan`.
+
+    ``ready``: the step needs no :class:`RobotState` (posture tasks only, the main task's targets
+    taken, M diagonal) and reads ``consts``, ``stack`` and ``orientation`` from here (else it
+    gathers them each step); ``postures``: (row, posture array) copied into the plan's gradient
+    rows each step; ``force``: a constant F_d (m,) (``None``: a callable, asked each step) and
+    ``force_rows`` its logged desired forces; ``levels``: the number of levels.
+    """
+
+    revision: int
+    plan: _CompiledPlan
+    ready: bool
+    consts: tuple | None
+    stack: tuple | None
+    orientation: tuple
+    postures: tuple
+    force: np.ndarray | None
+    force_rows: np.ndarray | None
+    levels: int
+
+    @classmethod
+    def gather(cls, ctrl: AHIC, plan: _CompiledPlan, q: np.ndarray, v: np.ndarray) -> _StepArgs:
+        rev = revision()  # (before the accessors: a change they make is seen by the next step)
+        main, stack = ctrl.main, ctrl.stack
+        solver, n = stack.solver, ctrl.robot.nv
+        params = main.kernel_params()
+        ready = params is not None and plan.stateless and main.targets_ready
+        consts = stack_args = None
+        postures: tuple = ()
+        if ready:
+            ctrl._gradient_inputs(plan, None)  # the gains, damping and weights of plan.grad: constant until a change
+            postures = tuple((i, task.posture) for i, (task, _) in enumerate(plan.gradient))
+            consts = (params, plan.gkind)
+            stack_args = (plan.offs, stack.metric == "H", stack.kernel_limits(q, v), solver.kernel_params())
+        f = main.force_desired
+        force = None if callable(f) else main.desired_force(0.0)
+        rows = None
+        if force is not None:
+            rows = ctrl._force_desired_rows(0.0, 1, ())
+        return cls(rev, plan, ready, consts, stack_args, main.orientation_target(), postures, force, rows,
+                   len(solver.names))
 
 
 def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list[str],
@@ -155,6 +202,7 @@ class AHIC(ControllerBase):
         self._use_compiled = True  # False: the reference path only (tests compare the two)
         self._arena = new_arena()  # the compiled step's intermediate arrays (grown to fit by its first step)
         self._extras_template: tuple | None = None
+        self._args: _StepArgs | None = None  # the compiled step's constant arguments
 
     def reset(self) -> None:
         super().reset()
@@ -252,38 +300,55 @@ class AHIC(ControllerBase):
         as the reference path, which runs instead (``None`` returned) when the main task's M is not
         diagonal or the stack needs ProxQP (or H is not positive definite: it then raises there).
         Without gradient tasks that read a :class:`RobotState`, none is built after the first step
-        (:func:`~hybrid_impedance.model.state.tip_terms`)."""
+        (:func:`~hybrid_impedance.model.state.tip_terms`), and the step's constant arguments are
+        gathered once per configuration (:class:`_StepArgs`)."""
         main, stack = self.main, self.stack
         solver = stack.solver
         if not solver.compiled:
             return None
-        terms = self._compiled_terms(q, v, plan, dynamics=False)
-        if terms is None:
-            return None
-        st, (x, R, J6, dJ6, H, nle) = terms
-        grad = self._gradient_inputs(plan, st)
-        R_d, theta_d = main.orientation_target()
+        args = self._args
+        if args is None or args.revision != revision() or args.plan is not plan:
+            args = self._args = _StepArgs.gather(self, plan, q, v)
+        if args.ready:  # the Pinocchio terms, no state; the constants of args
+            st, (x, R, J6, dJ6, H, nle) = None, tip_terms(self.robot, self.workspace, q, v)
+            grad = plan.grad
+            for i, posture in args.postures:
+                grad[i, : self.robot.nv] = posture  # (read each step: a posture changed in place is seen)
+            consts, stack_args, (R_d, theta_d) = args.consts, args.stack, args.orientation
+        else:
+            terms = self._compiled_terms(q, v, plan, dynamics=False)
+            if terms is None:
+                return None
+            st, (x, R, J6, dJ6, H, nle) = terms
+            grad = self._gradient_inputs(plan, st)
+            R_d, theta_d = main.orientation_target()
+            consts = (main.kernel_params(), plan.gkind)
+            stack_args = (plan.offs, stack.metric == "H", stack.kernel_limits(q, v), solver.kernel_params())
         f0 = forces[0] if forces.size else _NO_FORCE
+        Fd = args.force if args.force is not None else main.desired_force(t)
         tau, values, ar = np.empty(self.robot.nv), plan.layout.new_values(), self._arena
         k0 = time.perf_counter()
         status = _ahic_kernel.ahic_step(
-            (H, nle, J6, dJ6, q, v, x, R, f0), (main.desired_pva(t), R_d, theta_d, main.desired_force(t), grad),
-            (main.kernel_params(), plan.gkind), (plan.offs, stack.metric == "H", stack.kernel_limits(q, v),
-                                                 solver.kernel_params()), (tau, values, plan.out, ar))
+            (H, nle, J6, dJ6, q, v, x, R, f0), (main.desired_pva(t), R_d, theta_d, Fd, grad), consts, stack_args,
+            (tau, values, plan.out, ar))
         k1 = time.perf_counter()
         if ar[1] > ar.shape[0]:
             self._arena = fit_arena(ar)
         if status != OK:
             return None
         s_time, s_share = plan.slots
-        values[s_share] = (k1 - k0) / len(solver.names)
+        values[s_share] = (k1 - k0) / args.levels
         values[s_time] = k1 - t0
-        g0 = plan.out[2]
-        for i, (task, kind) in enumerate(plan.gradient):
-            if kind != 0:
-                values[g0 + i] = task.value(st)
+        if not plan.stateless:
+            g0 = plan.out[2]
+            for i, (task, kind) in enumerate(plan.gradient):
+                if kind != 0:
+                    values[g0 + i] = task.value(st)
         self._forces = forces
-        self._last = ControlStep.packed(t, tau, plan.layout, values, self._force_desired_rows(t, forces.shape[0], ()))
+        k = forces.shape[0]
+        fd = args.force_rows if args.force_rows is not None and k == args.force_rows.shape[0] else (
+            self._force_desired_rows(t, k, ()))
+        self._last = ControlStep.packed(t, tau, plan.layout, values, fd)
         return tau
 
     def _compiled_terms(self, q: np.ndarray, v: np.ndarray, plan: _CompiledPlan, dynamics: bool,

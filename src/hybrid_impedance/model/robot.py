@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pinocchio as pin
 
+from .._revision import Revisioned
 from .._validation import as_vector
 from ..errors import DimensionError, FrameNotFound, InvalidParameter, ModelError
 
@@ -22,7 +23,7 @@ PLANAR_ROWS = (0, 1, 5)
 SPATIAL_ROWS = (0, 1, 2, 3, 4, 5)
 
 
-class RobotModel:
+class RobotModel(Revisioned):
     r"""A fixed-base arm: Pinocchio model, geometry, tip frame and limits.
 
     The model is constant: read ``robot.model``, never mutate it. Per-step

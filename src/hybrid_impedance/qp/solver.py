@@ -116,6 +116,7 @@ from typing import Literal
 import numpy as np
 from scipy.linalg import blas, lapack
 
+from .._revision import Revisioned, bump
 from ..errors import DimensionError, InfeasibleLevel, InvalidParameter, NonFiniteError
 from ..linalg import eye
 from ..status import OK
@@ -239,7 +240,7 @@ class _Outcome:
         self.x, self.records, self.fail, self.status, self.x_ok = x, records, fail, status, x_ok
 
 
-class PriorityQP:
+class PriorityQP(Revisioned):
     r"""Prioritised (lexicographic) least-squares solver on q̈ (docs/theory.md §5.3, §9).
 
     Create it once per controller; call :meth:`solve` every control step. It
@@ -532,6 +533,7 @@ class PriorityQP:
     def share_svd_cache(self, other: PriorityQP) -> None:
         """Use ``other``'s SVD cache of the first level (two stacks that whiten the same rows in one step)."""
         self._svd_cache = other._svd_cache
+        bump()
 
     def closed_form_result(self, x: np.ndarray, share: float) -> StackSolution:
         """The :class:`StackSolution` of a compiled closed-form cascade that wrote its levels' ε and

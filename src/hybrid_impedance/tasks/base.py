@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .._revision import Revisioned
 from ..errors import DimensionError
 from ..model import RobotState
 
@@ -125,7 +126,7 @@ def trusted_rows(name, A, b, weights, kin, target, force) -> TaskRows:
     return r
 
 
-class Task:
+class Task(Revisioned):
     """Base class of every task. Subclasses implement :meth:`kinematics` and :meth:`target`.
 
     Args:

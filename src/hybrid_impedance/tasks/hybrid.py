@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .._revision import bump
 from .._validation import as_gain, as_matrix, as_vector
 from ..errors import TaskDefinitionError
 from ..linalg import mv
@@ -137,8 +138,11 @@ class HybridTask(Task):
         self._traj = self.trajectory
         self._R_d: np.ndarray | None = None
         self._theta_d: float | None = None
+        bump()  # the targets are taken again (the compiled steps' cached ones are stale)
 
     def _init(self, state: RobotState) -> None:
+        if self.targets_ready:
+            return
         if self._traj is None:
             self._traj = Constant(state.tip_position.copy())
         if self.kind == "pose" and self._R_d is None:
@@ -146,6 +150,7 @@ class HybridTask(Task):
             self._R_d = state.tip_rotation.copy() if o is None else as_matrix("orientation", o, (3, 3))
         if self.kind == "xytheta" and self._theta_d is None:
             self._theta_d = state.tip_angle if self._orientation_arg is None else float(self._orientation_arg)
+        bump()
 
     def desired(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(m,) X_d, Ẋ_d, Ẍ_d in the constraint frame (orientation rows: zero velocity/acceleration)."""

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._revision import Revisioned
 from ..errors import InvalidParameter
 from ..model import RobotModel, RobotState
 from ..qp import LevelSpec, PriorityQP, StackSolution, joint_acceleration_bounds, torque_limit_rows
@@ -44,7 +45,7 @@ class Limits:
 DEFAULT_LIMITS = Limits()
 
 
-class TaskStack:
+class TaskStack(Revisioned):
     r"""Priority levels of tasks, resolved by one reusable :class:`PriorityQP`.
 
     Level 0 is the highest priority. ``formulation="weighted"`` puts every task in
