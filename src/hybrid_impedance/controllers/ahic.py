@@ -100,7 +100,7 @@ class _StepArgs:
     def gather(cls, ctrl: AHIC, plan: _CompiledPlan, q: np.ndarray, v: np.ndarray) -> _StepArgs:
         rev = revision()  # (before the accessors: a change they make is seen by the next step)
         main, stack = ctrl.main, ctrl.stack
-        solver, n = stack.solver, ctrl.robot.nv
+        solver = stack.solver
         params = main.kernel_params()
         ready = params is not None and plan.stateless and main.targets_ready
         consts = stack_args = None
