@@ -579,38 +579,57 @@ _CHANGES = {
 }
 
 
-@pytest.mark.parametrize("change", sorted(_CHANGES))
-@pytest.mark.parametrize("family", ["AHIC"])
-def test_compiled_step_sees_configuration_changes(family, change, monkeypatch):
+#: Changes the self-motion controllers' torques do not depend on over this walk (none of their paths:
+#: the change could not show a stale cache), and the weighted formulation they do not have.
+_NO_EFFECT = {("AHICSelfMotion", c) for c in ("main weight", "main K", "main S", "reset", "K in place")} | {
+    ("AdaptiveAHIC", c) for c in ("main weight", "main K", "main S", "reset", "K in place")}
+
+
+@pytest.mark.parametrize(("family", "change"), [
+    (family, change) for family in ("AHIC", "AHICSelfMotion", "AdaptiveAHIC") for change in sorted(_CHANGES)
+    if (family, change) not in _NO_EFFECT])
+def test_compiled_step_sees_configuration_changes(family, change):
     """A change of a task, the stack, the solver or the limits between two steps is seen by the next
-    compiled step, whose constant arguments are gathered once per configuration: it agrees with the
-    reference path (which reads everything each step) before and after the change."""
+    compiled step, whose constant arguments are gathered once per configuration (``ahic._StepArgs``):
+    it agrees with the reference path (which reads everything each step) before and after the change,
+    and the configuration does not change while the steps run (the arguments are gathered once)."""
     import copy
 
     import hybrid_impedance as hi
+    from hybrid_impedance._revision import revision
 
     variant, apply = _CHANGES[change]
     R, q0, main, levels, kw, F = _ahic_case(variant)
+    F = 1.3 * F  # a force error: the self-motion controllers' integrated targets then move with the gains
+    if family == "AHICSelfMotion" and change == "limits":  # 0.12 leaves the closed form in every step here
+        apply = lambda c: setattr(c.stack, "limits", hi.Limits(tau_scale=0.85))  # noqa: E731
     pristine = copy.deepcopy((main, levels))
-    fast = getattr(hi, family)(R, main, levels, **kw)
-    ref = getattr(hi, family)(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
-    ref._use_compiled = False
-    calls = []
-    original = _ahic_kernel.ahic_step
-    _spy_on_kernels(monkeypatch, "ahic", "_ahic_kernel", ahic_step=lambda *a: calls.append(1) or original(*a))
-    taus = []
+    cls = getattr(hi, family)
+    fast = cls(R, main, levels, **kw)
+    ref = cls(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
+    if family == "AHIC":
+        ref._use_compiled = False
+    else:
+        ref._fused = False
+    taus, gathered = [], []
     for i, (t, q, v) in enumerate(_walk(q0, 9, steps=12)):
         if i == 6:
             apply(fast)
             apply(ref)
+        r0 = revision()
         tau_f, tau_r = fast.compute(t, q, v, F), ref.compute(t, q, v, F)
-        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
+        if i not in (0, 6):
+            assert revision() == r0  # a step changes no configuration
+        gathered.append(fast._args)
+        tol = 1e-5 if family != "AHIC" and change == "limits" else 1e-9  # (ProxQP where the closed form declines)
+        np.testing.assert_allclose(tau_f, tau_r, rtol=tol, atol=tol * (1 + np.abs(tau_r).max()))
         np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
         taus.append(tau_f)
-    assert len(calls) == 12  # the compiled step ran each time
+    assert gathered[2] is gathered[5] and gathered[5].ready  # one gathering for steps 1 to 5
+    # gathered again after an assignment or reset; an array changed in place is read in place
+    assert (gathered[6] is gathered[5]) == ("in place" in change)
     # and the change changed the torque (else the test could not tell a stale cache)
-    probe = getattr(hi, family)(R, *pristine, **kw)
-    probe._use_compiled = False
+    probe = cls(R, *pristine, **kw)
     for t, q, v in _walk(q0, 9, steps=12):
         tau_p = probe.compute(t, q, v, F)
     assert np.abs(tau_p - taus[-1]).max() > 1e-6

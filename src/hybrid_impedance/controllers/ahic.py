@@ -82,7 +82,8 @@ class _StepArgs:
     taken, M diagonal) and reads ``consts``, ``stack`` and ``orientation`` from here (else it
     gathers them each step); ``postures``: (row, posture array) copied into the plan's gradient
     rows each step; ``force``: a constant F_d (m,) (``None``: a callable, asked each step) and
-    ``force_rows`` its logged desired forces; ``levels``: the number of levels.
+    ``force_rows`` its logged desired forces; ``levels``: the number of levels; ``more``: a
+    subclass's own constants (:meth:`AHIC._constant_args`).
     """
 
     revision: int
@@ -95,6 +96,7 @@ class _StepArgs:
     force: np.ndarray | None
     force_rows: np.ndarray | None
     levels: int
+    more: tuple
 
     @classmethod
     def gather(cls, ctrl: AHIC, plan: _CompiledPlan, q: np.ndarray, v: np.ndarray) -> _StepArgs:
@@ -105,18 +107,20 @@ class _StepArgs:
         ready = params is not None and plan.stateless and main.targets_ready
         consts = stack_args = None
         postures: tuple = ()
+        more: tuple = ()
         if ready:
             ctrl._gradient_inputs(plan, None)  # the gains, damping and weights of plan.grad: constant until a change
             postures = tuple((i, task.posture) for i, (task, _) in enumerate(plan.gradient))
             consts = (params, plan.gkind)
             stack_args = (plan.offs, stack.metric == "H", stack.kernel_limits(q, v), solver.kernel_params())
+            more = ctrl._constant_args()
         f = main.force_desired
         force = None if callable(f) else main.desired_force(0.0)
         rows = None
         if force is not None:
             rows = ctrl._force_desired_rows(0.0, 1, ())
         return cls(rev, plan, ready, consts, stack_args, main.orientation_target(), postures, force, rows,
-                   len(solver.names))
+                   len(solver.names), more)
 
 
 def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list[str],
@@ -306,9 +310,7 @@ class AHIC(ControllerBase):
         solver = stack.solver
         if not solver.compiled:
             return None
-        args = self._args
-        if args is None or args.revision != revision() or args.plan is not plan:
-            args = self._args = _StepArgs.gather(self, plan, q, v)
+        args = self._step_args(plan, q, v)
         if args.ready:  # the Pinocchio terms, no state; the constants of args
             st, (x, R, J6, dJ6, H, nle) = None, tip_terms(self.robot, self.workspace, q, v)
             grad = plan.grad
@@ -350,6 +352,18 @@ class AHIC(ControllerBase):
             self._force_desired_rows(t, k, ()))
         self._last = ControlStep.packed(t, tau, plan.layout, values, fd)
         return tau
+
+    def _constant_args(self) -> tuple:
+        """A subclass's own constant arguments of its compiled step, gathered with :class:`_StepArgs`
+        (from objects whose changes move :func:`~hybrid_impedance._revision.revision` on; none here)."""
+        return ()
+
+    def _step_args(self, plan: _CompiledPlan, q: np.ndarray, v: np.ndarray) -> _StepArgs:
+        """This configuration's :class:`_StepArgs` (gathered again after a change)."""
+        args = self._args
+        if args is None or args.revision != revision() or args.plan is not plan:
+            args = self._args = _StepArgs.gather(self, plan, q, v)
+        return args
 
     def _compiled_terms(self, q: np.ndarray, v: np.ndarray, plan: _CompiledPlan, dynamics: bool,
                         state: bool = False) -> tuple | None:

@@ -28,6 +28,7 @@ from scipy.linalg import lapack
 from .._validation import as_gain, positive
 from ..linalg import ARENA_HEAD, cholesky, fit_arena, mv, new_arena
 from ..model import RobotModel, RobotState
+from ..model.state import tip_dynamics
 from ..qp import LevelSpec, PriorityQP, StackSolution
 from ..qp import kernels as qp_kernels
 from ..status import OK
@@ -494,10 +495,25 @@ class AHICSelfMotion(AHIC):
         prev = self._V_sm if n > m else self._no_basis
         if prev is None or prev.shape != (n, n - m) or not (vs.compiled and acs.compiled):
             return None
-        terms = self._compiled_terms(q, v, plan, dynamics=True, state=self._fused_needs_state())
-        if terms is None:
-            return None
-        st, (x, R, J6, dJ6, H, C, g) = terms
+        args, needs_state = self._step_args(plan, q, v), self._fused_needs_state()
+        if args.ready and not needs_state:  # the Pinocchio terms, no state
+            st, (x, R, J6, dJ6, H, C, g) = None, tip_dynamics(self.robot, self.workspace, q, v)
+        else:
+            terms = self._compiled_terms(q, v, plan, dynamics=True, state=needs_state)
+            if terms is None:
+                return None
+            st, (x, R, J6, dJ6, H, C, g) = terms
+        if args.ready:  # the constants of args
+            grad = plan.grad
+            for i, posture in args.postures:
+                grad[i, :n] = posture  # (read each step: a posture changed in place is seen)
+            main_params, limits, (R_d, theta_d) = args.consts[0], args.stack[2], args.orientation
+            aparams, vel = args.more
+        else:
+            grad = self._gradient_inputs(plan, st)
+            main_params, limits = main.kernel_params(), stack.kernel_limits(q, v)
+            R_d, theta_d = main.orientation_target()
+            aparams, vel = self._constant_args()
         tgt = self._targets.get(main.name)
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         if tgt is None:
@@ -506,10 +522,11 @@ class AHICSelfMotion(AHIC):
             mode, zt, zdt = (2 if dt > 0 else 1), tgt.z.copy(), tgt.zdot.copy()
         pva = main.desired_pva(t)
         pva_prev = main.desired_pva(t - dt) if mode == 2 else pva
-        Fd = main.desired_force(t)
-        Fd_prev = main.desired_force(t - dt) if mode == 2 else Fd
-        grad = self._gradient_inputs(plan, st)
-        limits = stack.kernel_limits(q, v)
+        if args.force is not None:
+            Fd = Fd_prev = args.force
+        else:
+            Fd = main.desired_force(t)
+            Fd_prev = main.desired_force(t - dt) if mode == 2 else Fd
         tau, V, P = np.empty(n), np.empty((n, n - m)), len(plan.gradient)
         packed = self._packed_layout(plan)
         if packed is not None:  # the kernel writes its results into this step's diagnostics vector
@@ -521,12 +538,10 @@ class AHICSelfMotion(AHIC):
             qd_r, qdd_r = np.empty(n), np.empty(n)
             err, ferr, gval = np.empty(m), np.empty(m), np.empty(P)
         f0 = forces[0] if forces.size else _NO_FORCE
-        R_d, theta_d = main.orientation_target()
         state = (H, C, g, J6, dJ6, q, v, x, R, f0)
         target = (pva, pva_prev, R_d, theta_d, Fd, Fd_prev, mode, float(dt), self.reference_gain, zt, zdt)
         grads, has_L = (plan.gkind, grad, plan.offs), stack.metric == "H"
-        aparams, ar = acs.kernel_params(), self._arena
-        vel = (self._vmax(), vs.kernel_params(), aparams[1])
+        ar = self._arena
         k0 = time.perf_counter()
         if self._compiled == "step":
             K_D, kd = (self._no_gain, self._kd_inertia) if self.K_D is None else (self.K_D, 0.0)
@@ -534,12 +549,12 @@ class AHICSelfMotion(AHIC):
             if self.friction is not None:
                 fr[0], fr[1] = self.friction
             status = _self_motion_kernel.self_motion_task_step(
-                state, main.kernel_params(), target, grads, vel, aparams, limits,
+                state, main_params, target, grads, vel, aparams, limits,
                 (K_D, kd, fr, self.friction is not None), (has_L, prev, self._sm_params),
                 (qd_r, qdd_r, tau, err, ferr, gval, V), self._caches, ar)
         else:  # a torque model of its own (AdaptiveAHIC): from Python between the stages
             status, record = _self_motion_kernel.self_motion_task_front(
-                state, main.kernel_params(), target, grads, vel, limits, has_L, (qd_r, err, ferr, gval), self._caches,
+                state, main_params, target, grads, vel, limits, has_L, (qd_r, err, ferr, gval), self._caches,
                 ar)
             front = (record, plan.offs)
             if status == OK:
@@ -657,6 +672,12 @@ class AHICSelfMotion(AHIC):
         if tau is not None:
             return tau
         return self._law(st, References(qd_r=qd_r, qdd_r=qdd_r, acceleration=sol), s)
+
+    def _constant_args(self) -> tuple:
+        """(the acceleration solver's kernel parameters, the velocity stage's (v_max, the velocity solver's
+        kernel parameters, the acceleration solver's settings)) of the compiled step."""
+        aparams = self._acc_solver.kernel_params()
+        return aparams, (self._vmax(), self._vel_solver.kernel_params(), aparams[1])
 
     def _fused_needs_state(self) -> bool:
         """Whether :meth:`_fused_stage` reads a :class:`RobotState` (the whole compiled step does not)."""
