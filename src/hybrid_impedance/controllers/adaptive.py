@@ -240,11 +240,11 @@ class AdaptiveAHIC(AHICSelfMotion):
             (S, qdd_r, tau, V), self._caches, self._arena)
         return status, tau
 
-    def _fused_law(self, st, q, v, qd_r, qdd_r, sol, s, tau):
+    def _fused_law(self, st, q, v, qd_r, qdd_r, solution, s, tau):
         """The adaptation after :meth:`_fused_stage` (``_adaptive_kernel.adaptive_update``: :meth:`_adapt` with
         Y = Y_0(0, q̈_r) + S and the friction columns, then the projection); τ as that stage gave it."""
         if st is not None:
-            return super()._fused_law(st, q, v, qd_r, qdd_r, sol, s, tau)
+            return super()._fused_law(st, q, v, qd_r, qdd_r, solution, s, tau)
         Yq = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, q, self._zero, qdd_r)
         new = np.empty(self._a0_full.size)
         if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, self._law_params(),

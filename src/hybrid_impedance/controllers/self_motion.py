@@ -19,7 +19,7 @@ contains the self-motion:
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -586,7 +586,7 @@ class AHICSelfMotion(AHIC):
         sol = acs.closed_form_result(qdd_r, share)
         s_ = v - qd_r
         if self._compiled != "step":
-            tau = self._fused_law(st, q, v, qd_r, qdd_r, sol, s_, tau)
+            tau = self._fused_law(st, q, v, qd_r, qdd_r, lambda: sol, s_, tau)
         errors = self._compiled_errors(plan, st, err, ferr, gval)
         errors["s"] = s_
         extras = self._compiled_extras(sol, qdd_r, share, time.perf_counter() - t0)
@@ -640,9 +640,9 @@ class AHICSelfMotion(AHIC):
         for i, (task, kind) in enumerate(plan.gradient):
             if kind != 0:
                 values[g0 + i] = task.value(st)
-        if self._compiled != "step":
-            sol = acs.closed_form_result(qdd_r.copy(), share)
-            tau = self._fused_law(st, q, v, qd_r.copy(), qdd_r.copy(), sol, s_.copy(), tau)
+        if self._compiled != "step":  # (the solution object made only for a law that reads it)
+            solution = lambda: acs.closed_form_result(qdd_r.copy(), share)  # noqa: E731
+            tau = self._fused_law(st, q, v, qd_r.copy(), qdd_r.copy(), solution, s_.copy(), tau)
         self._fill_packed_extras(values, more)
         values[s_share] = share
         values[s_time] = time.perf_counter() - t0
@@ -667,11 +667,12 @@ class AHICSelfMotion(AHIC):
         return status, None
 
     def _fused_law(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, qd_r: np.ndarray, qdd_r: np.ndarray,
-                   sol: StackSolution, s: np.ndarray, tau: np.ndarray | None) -> np.ndarray:
-        """The torque of a step by :meth:`_fused_stage` once it is taken (``tau`` when that gave one)."""
+                   solution: Callable[[], StackSolution], s: np.ndarray, tau: np.ndarray | None) -> np.ndarray:
+        """The torque of a step by :meth:`_fused_stage` once it is taken (``tau`` when that gave one);
+        ``solution()`` gives the acceleration stack's :class:`StackSolution` (made when asked)."""
         if tau is not None:
             return tau
-        return self._law(st, References(qd_r=qd_r, qdd_r=qdd_r, acceleration=sol), s)
+        return self._law(st, References(qd_r=qd_r, qdd_r=qdd_r, acceleration=solution()), s)
 
     def _constant_args(self) -> tuple:
         """(the acceleration solver's kernel parameters, the velocity stage's (v_max, the velocity solver's
