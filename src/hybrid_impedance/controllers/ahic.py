@@ -122,6 +122,14 @@ class _StepArgs:
         return cls(rev, plan, ready, consts, stack_args, main.orientation_target(), postures, force, rows,
                    len(solver.names), more)
 
+    def gradient_rows(self) -> np.ndarray:
+        """The plan's (P, n + 3) gradient rows of this step: the gains gathered, each posture copied in
+        (read each step: a posture changed in place is seen)."""
+        grad = self.plan.grad
+        for i, posture in self.postures:
+            grad[i, : posture.shape[0]] = posture
+        return grad
+
 
 def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list[str],
                   more_errors: tuple[tuple[str, int], ...] = (),
@@ -313,9 +321,7 @@ class AHIC(ControllerBase):
         args = self._step_args(plan, q, v)
         if args.ready:  # the Pinocchio terms, no state; the constants of args
             st, (x, R, J6, dJ6, H, nle) = None, tip_terms(self.robot, self.workspace, q, v)
-            grad = plan.grad
-            for i, posture in args.postures:
-                grad[i, : self.robot.nv] = posture  # (read each step: a posture changed in place is seen)
+            grad = args.gradient_rows()
             consts, stack_args, (R_d, theta_d) = args.consts, args.stack, args.orientation
         else:
             terms = self._compiled_terms(q, v, plan, dynamics=False)

@@ -504,9 +504,7 @@ class AHICSelfMotion(AHIC):
                 return None
             st, (x, R, J6, dJ6, H, C, g) = terms
         if args.ready:  # the constants of args
-            grad = plan.grad
-            for i, posture in args.postures:
-                grad[i, :n] = posture  # (read each step: a posture changed in place is seen)
+            grad = args.gradient_rows()
             main_params, limits, (R_d, theta_d) = args.consts[0], args.stack[2], args.orientation
             aparams, vel = args.more
         else:
