@@ -91,7 +91,7 @@ def test_joint_and_torque_limits_hold_in_closed_loop():
     # without the limits the same command violates both (the test bites)
     free = hi.AHIC(robot, T.HybridTask(robot, kind="xy", trajectory=main.trajectory, mass=1.0, damping=60.0,
                                        stiffness=900.0),
-                   [[T.PostureTask(q0, gain=1.0, damping=5.0)]], limits=None)
+                   [[T.PostureTask(q0, gain=1.0, damping=5.0)]], limits=None, safety=hi.Safety(saturate=False))
     log2 = hi.Simulator(robot, dt=1e-3, control_rate=500.0).run(free, q0, duration=1.5, progress=False)
     assert log2.q[:, 1].max() > 0.7 and np.abs(log2.tau[:, 1]).max() > 60.0 and np.abs(log2.tau[:, 0]).max() > 200
 

@@ -212,7 +212,9 @@ def _cases():
 
 @pytest.mark.parametrize("name, robot, q0, kw", list(_cases()), ids=[c[0] for c in _cases()])
 def test_compiled_step_equals_the_python_composition(rng, name, robot, q0, kw):
-    ctrl = hi.ExHIC(robot, contact=hi.ContactSwitch(mode="force" if "surface" in kw else "motion"), **kw)
+    # the law itself (saturation off: these random states ask for more than τ_max)
+    ctrl = hi.ExHIC(robot, contact=hi.ContactSwitch(mode="force" if "surface" in kw else "motion"),
+                    safety=hi.Safety(saturate=False), **kw)
     st0 = robot.state(q0)
     ctrl.trajectory = Circle(st0.tip_position, 0.02, 0.5) \
         if not robot.planar else None

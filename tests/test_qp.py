@@ -379,12 +379,47 @@ def test_infeasible_constraints_best_effort(rng, case):
     assert not any(lev.feasible for lev in sol.levels)  # solved under relaxed limits, if at all
     assert sol.levels[0].status in ("inconsistent_bounds", "primal_infeasible", "max_iter_reached")
     if case == "box_vs_rows":
-        # the box stays hard, the row is relaxed by the least amount: G x as small as the box allows
-        assert np.all(sol.x >= 1.0 - 1e-7) and np.all(sol.x <= 2.0 + 1e-7)
-        np.testing.assert_allclose(sol.x, np.ones(n), atol=1e-5)
+        # the rows (torque limits) stay hard, the box gives way by the least amount: x is the point
+        # of {G x <= 0} nearest the box [1, 2]^n, i.e. its corner 1 projected onto G x = 0
+        g = kw["G"][0]
+        x_star = np.ones(n) - (g.sum() / (g @ g)) * g
+        assert float(g @ sol.x) <= 1e-7
+        np.testing.assert_allclose(sol.x, x_star, atol=1e-5)
+        assert [(b.index, b.side, b.box) for b in sol.softened] == [(i, "lower", "outer") for i in range(n)]
+        np.testing.assert_allclose([b.value for b in sol.softened], x_star, atol=1e-5)
+    else:
+        assert sol.softened == ()
     # the solver recovers at once when the constraints become feasible again
     again = solver.solve(rows, lb=-10 * np.ones(n), ub=10 * np.ones(n))
     assert again.feasible and not again.best_effort
+
+
+def test_best_effort_softens_the_inner_box_before_the_outer_one(rng):
+    """Torque-like rows H q̈ ∈ [l, u] that no q̈ of the box meets: the rows hold; the (position) box gives
+    way while the outer (velocity) box can hold, and the outer box only when it must."""
+    n = 3
+    M = rng.standard_normal((n, n))
+    H = M @ M.T + n * np.eye(n)
+    rows = [(rng.standard_normal((2, n)), np.ones(2)), (np.eye(n), np.zeros(n))]
+    lim = 5.0
+    l, u = -lim * np.ones(n), lim * np.ones(n)
+    lb, ub = np.array([40.0, -1.0, -1.0]), np.array([50.0, 1.0, 1.0])  # joint 0 needs q̈ ≥ 40: H q̈ too large
+    solver = PriorityQP(n, ["tip", "posture"])
+    # the outer box holds q̈₀ ≥ -100: reachable within the rows, so only the inner bound gives way
+    sol = solver.solve(rows, lb=lb, ub=ub, G=H, l=l, u=u, outer_lb=-100 * np.ones(n), outer_ub=100 * np.ones(n))
+    assert sol.best_effort and np.all(H @ sol.x >= l - 1e-7) and np.all(H @ sol.x <= u + 1e-7)
+    assert [(b.index, b.side, b.box) for b in sol.softened][:1] == [(0, "lower", "inner")]
+    assert all(b.box == "inner" for b in sol.softened)
+    # the outer box also asks q̈₀ ≥ 30: it has to give way too, the rows still hold
+    sol2 = solver.solve(rows, lb=lb, ub=ub, G=H, l=l, u=u, outer_lb=np.array([30.0, -100, -100]),
+                        outer_ub=100 * np.ones(n))
+    assert np.all(H @ sol2.x >= l - 1e-7) and np.all(H @ sol2.x <= u + 1e-7)
+    assert (0, "lower", "outer") in [(b.index, b.side, b.box) for b in sol2.softened]
+    # the least violation: no q̈ in the rows comes closer to q̈₀ ≥ 30 than this one
+    best = max(x[0] for x in np.linalg.solve(H, np.array(np.meshgrid(*[[-lim, lim]] * n)).reshape(n, -1)).T)
+    assert sol2.x[0] >= best - 1e-4
+    with pytest.raises(InvalidParameter, match="outer_lb"):
+        solver.solve(rows, outer_lb=np.zeros(n))
 
 
 @HYP

@@ -451,7 +451,11 @@ class AHIC(ControllerBase):
                 extras[k_time] = lev.solve_time
                 extras[k_qp] = float(lev.used_qp)
                 extras[k_ok] = float(lev.status == "solved")
-        events = () if sol.feasible else (f"QP best effort at t = {t:.4f} s",)
+        events: tuple[str, ...] = ()
+        if not sol.feasible:
+            events = (f"QP best effort at t = {t:.4f} s",)
+            if sol.softened:
+                events += (self.stack.softened_event(t, sol.softened),)
         return ControlStep(t=t, tau=tau, errors=errors, force_desired=fd, extras=extras, events=events)
 
     def _force_desired_rows(self, t: float, k: int, fd_rows) -> np.ndarray:

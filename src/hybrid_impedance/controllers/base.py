@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from numba import njit
 
 from .._validation import finite_matrix, finite_vector, state_vectors
 from ..errors import DimensionError, NonFiniteError
@@ -191,7 +192,11 @@ class Safety:
             (τ = g(q) − D_safe q̇: gravity compensation plus joint damping) until a valid
             reading arrives. The law never sees an invalid reading.
         safe_damping: D_safe [N·m·s/rad] of safe mode.
-        saturate: clip τ to ±τ_max of the model (URDF limits).
+        saturate: clip τ to ±τ_max of the model (URDF limits); on by default (a drive such as
+            Franka's rejects a command beyond its limits and stops the arm). Each step that clips
+            is an event in ``controller.last.events`` (and the simulator's log) naming the
+            joints, the law's torque and the limit (a clip below 1e-9 τ_max, a solver's rounding at an
+            active torque bound, is applied without one). ``False`` passes the law's torque through.
         rate_limit: largest torque change per second [N·m/s] (the Franka interface allows
             1000 N·m/s, i.e. 1 N·m/ms); ``None``: no limit.
         tare: for t < ``tare`` [s] the mean of the valid readings is taken as the sensor's
@@ -204,7 +209,7 @@ class Safety:
 
     force_hold: float = 0.05
     safe_damping: float = 5.0
-    saturate: bool = False
+    saturate: bool = True
     rate_limit: float | None = None
     tare: float = 0.0
 
@@ -216,6 +221,28 @@ class Safety:
         positive("safe_damping", self.safe_damping, allow_zero=True)
         if self.rate_limit is not None:
             positive("rate_limit", self.rate_limit)
+
+
+#: A clip of less than this (relative to τ_max) is a solver's rounding at an active torque bound: applied,
+#: not reported.
+SATURATION_REPORT_TOL = 1e-9
+
+
+@njit(cache=True, nogil=True)
+def clip_symmetric(x: np.ndarray, limit: np.ndarray, tol: float) -> int:
+    """Clip x (n,) into [−limit, limit] (n,) in place; returns how many entries it moved by more than
+    ``tol``·limit (compiled: the common no-clip step costs one pass, no temporaries)."""
+    count = 0
+    for i in range(x.shape[0]):
+        if x[i] > limit[i]:
+            if x[i] > limit[i] * (1.0 + tol):
+                count += 1
+            x[i] = limit[i]
+        elif x[i] < -limit[i]:
+            if x[i] < -limit[i] * (1.0 + tol):
+                count += 1
+            x[i] = -limit[i]
+    return count
 
 
 class ControllerBase:
@@ -380,12 +407,21 @@ class ControllerBase:
     def _limit(self, t: float, tau: np.ndarray, events: list[str]) -> np.ndarray:
         s = self.safety
         out = tau
-        # np.minimum(np.maximum(·)) is np.clip's result at a third of its cost on these short vectors
         if s.rate_limit is not None and self._tau_prev is not None and self._t_prev_cmd is not None:
             step = s.rate_limit * max(t - self._t_prev_cmd, 0.0)
             out = np.minimum(np.maximum(out, self._tau_prev - step), self._tau_prev + step)
         if s.saturate:
-            tau_max = self.robot.tau_max
-            out = np.minimum(np.maximum(out, -tau_max), tau_max)
+            law = out
+            out = law.copy()
+            if clip_symmetric(out, self.robot.tau_max, SATURATION_REPORT_TOL):
+                events.append(self._saturation_event(t, law, out))
         self._tau_prev, self._t_prev_cmd = out.copy(), t
         return out
+
+    def _saturation_event(self, t: float, tau: np.ndarray, out: np.ndarray) -> str:
+        """The event of a step whose torque was clipped to ±τ_max: each clipped joint, by name, with the
+        law's torque and the limit [N·m]."""
+        names, lim = self.robot.joint_names, self.robot.tau_max
+        hit = np.flatnonzero(np.abs(tau) > lim * (1.0 + SATURATION_REPORT_TOL))
+        return (f"torque saturated at t = {t:.4f} s: " +
+                ", ".join(f"{names[i]} {tau[i]:+.4g} -> {out[i]:+.4g} N·m (tau_max {lim[i]:.4g})" for i in hit))

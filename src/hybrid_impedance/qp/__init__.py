@@ -4,7 +4,7 @@ while keeping what levels 1..k−1 achieved, under hard box and inequality rows
 """
 
 from .limits import AccelerationBounds, TorqueLimitRows, joint_acceleration_bounds, torque_limit_rows
-from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, StackSolution
+from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, SoftenedBound, StackSolution
 from .solver import PriorityQP
 
 __all__ = [
@@ -14,6 +14,7 @@ __all__ = [
     "LevelRows",
     "LevelSpec",
     "PriorityQP",
+    "SoftenedBound",
     "StackSolution",
     "TorqueLimitRows",
     "joint_acceleration_bounds",

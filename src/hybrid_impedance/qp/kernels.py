@@ -297,6 +297,21 @@ def _upper(d, v, T):
 
 
 @njit(cache=True, nogil=True)
+def velocity_bound(v, v_max, Tv):
+    """(lower, upper) bound on q̈ [rad/s²] of one joint that keeps |q̇ + q̈ T_v| ≤ v_max (docs/theory.md §9.2):
+    ((−v_max − q̇)/T_v, (v_max − q̇)/T_v)."""
+    return (-v_max - v) / Tv, (v_max - v) / Tv
+
+
+@njit(cache=True, nogil=True)
+def velocity_bounds(v, v_max, Tv, lb, ub):
+    """Fill lb, ub (n,) with :func:`velocity_bound` of each joint: the velocity part of :func:`joint_bounds`' box,
+    the box best effort gives up last (``PriorityQP.solve``'s outer box)."""
+    for i in range(v.shape[0]):
+        lb[i], ub[i] = velocity_bound(v[i], v_max[i], Tv)
+
+
+@njit(cache=True, nogil=True)
 def joint_bounds(q, v, q_min, q_max, v_max, T, Tv, lb, ub):
     """Fill lb, ub (n,) with the box of :func:`~hybrid_impedance.qp.joint_acceleration_bounds` (whose docstring
     gives the rules; without ``a_max``) for trusted inputs: q, v, q_min, q_max, v_max (n,), horizons T, Tv [s]."""
@@ -311,8 +326,7 @@ def joint_bounds(q, v, q_min, q_max, v_max, T, Tv, lb, ub):
                 lb_p = ub_p
             else:
                 ub_p = lb_p
-        ub_v = (v_max[i] - vi) / Tv
-        lb_v = (-v_max[i] - vi) / Tv
+        lb_v, ub_v = velocity_bound(vi, v_max[i], Tv)
         if lb_v > ub_p:
             lb[i] = ub_p
             ub[i] = ub_p

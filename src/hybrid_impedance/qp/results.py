@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -23,6 +23,7 @@ __all__ = [
     "LevelResult",
     "LevelRows",
     "LevelSpec",
+    "SoftenedBound",
     "StackSolution",
 ]
 
@@ -145,6 +146,25 @@ class LevelResult:
     feasible: bool
 
 
+class SoftenedBound(NamedTuple):
+    """One bound of the box that best effort gave way on (docs/theory.md §9.2).
+
+    Attributes:
+        index: the variable (joint) [0, n).
+        side: ``"lower"`` or ``"upper"``.
+        bound: the bound as given [rad/s²].
+        value: q̈ of the solution there [rad/s²] (beyond ``bound``).
+        box: ``"inner"``: the box (lb, ub) gave way while the outer box held; ``"outer"``: the
+            outer box (or the only box) had to give way too.
+    """
+
+    index: int
+    side: str
+    bound: float
+    value: float
+    box: str
+
+
 @dataclass(frozen=True, eq=False)
 class StackSolution:
     """The result of one prioritised solve.
@@ -154,12 +174,16 @@ class StackSolution:
         levels: one :class:`LevelResult` per level, highest priority first.
         feasible: every level was solved under the true constraints.
         best_effort: a level failed and the ``"best_effort"`` policy produced ``x``.
+        softened: the box bounds best effort gave way on (:class:`SoftenedBound`), when the box and
+            the inequality rows had no common point; the rows (the torque limits) never give way
+            while they are consistent among themselves. Empty otherwise.
     """
 
     x: np.ndarray
     levels: tuple[LevelResult, ...]
     feasible: bool
     best_effort: bool
+    softened: tuple[SoftenedBound, ...] = ()
 
     @property
     def closed_form(self) -> tuple | None:

@@ -123,7 +123,7 @@ from ..status import OK
 from ..subspaces.weighted import Metric, factor_metric
 from . import kernels as kern
 from ._backend import EPS_ABS, MAX_ITER, QPCache
-from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, StackSolution
+from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, SoftenedBound, StackSolution
 
 __all__ = ["PriorityQP"]
 
@@ -178,10 +178,11 @@ def _ltsolve(L: np.ndarray, v: np.ndarray) -> np.ndarray:
 class _Constraints:
     """Box and inequality rows of one solve (validated), with cheap feasibility tests."""
 
-    __slots__ = ("C", "G", "_args", "box", "hi", "l", "lb", "lo", "u", "ub")
+    __slots__ = ("C", "G", "_args", "box", "hi", "l", "lb", "lo", "outer", "u", "ub")
 
-    def __init__(self, lb, ub, G, l, u):
+    def __init__(self, lb, ub, G, l, u, outer=None):
         self.lb, self.ub, self.G, self.l, self.u = lb, ub, G, l, u
+        self.outer = outer  # (lb_o, ub_o): the box best effort softens after (lb, ub), or None
         self._args: tuple | None = None  # kernels.violation's constraint arguments, made on first use
         self.box = lb is not None
         rows = G is not None and G.shape[0] > 0
@@ -230,7 +231,8 @@ class _Constraints:
 
         lb, ub = fix(self.lb, self.ub)
         l, u = fix(self.l, self.u)
-        return _Constraints(lb, ub, self.G, l, u)
+        outer = None if self.outer is None else fix(*self.outer)
+        return _Constraints(lb, ub, self.G, l, u, outer)
 
 
 class _Outcome:
@@ -399,7 +401,7 @@ class PriorityQP(Revisioned):
             raise DimensionError("W", (n, n), (W.n, W.n))
         return (None if W.L is None else np.asfortranarray(W.L)), W.W
 
-    def _constraints(self, lb, ub, G, l, u) -> _Constraints:
+    def _constraints(self, lb, ub, G, l, u, outer_lb=None, outer_ub=None) -> _Constraints:
         n = self._n
         lbv: np.ndarray | None
         ubv: np.ndarray | None
@@ -408,15 +410,21 @@ class PriorityQP(Revisioned):
             ubv = np.full(n, np.inf) if ub is None else _vector("ub", ub, n, allow_inf=True)
         else:
             lbv = ubv = None
+        outer = None
+        if outer_lb is not None or outer_ub is not None:
+            if lbv is None:
+                raise InvalidParameter("outer_lb/outer_ub", "given", "only with lb or ub (an outer box of a box)")
+            outer = (np.full(n, -np.inf) if outer_lb is None else _vector("outer_lb", outer_lb, n, allow_inf=True),
+                     np.full(n, np.inf) if outer_ub is None else _vector("outer_ub", outer_ub, n, allow_inf=True))
         if G is None:
             if l is not None or u is not None:
                 raise InvalidParameter("G", None, "an (m, n) matrix when l or u is given")
-            return _Constraints(lbv, ubv, None, None, None)
+            return _Constraints(lbv, ubv, None, None, None, outer)
         Gm = _matrix("G", G, n)
         m = Gm.shape[0]
         lv = np.full(m, -np.inf) if l is None else _vector("l", l, m, allow_inf=True)
         uv = np.full(m, np.inf) if u is None else _vector("u", u, m, allow_inf=True)
-        return _Constraints(lbv, ubv, Gm, lv, uv)
+        return _Constraints(lbv, ubv, Gm, lv, uv, outer)
 
     # ------------------------------------------------------------------ solve
 
@@ -430,6 +438,8 @@ class PriorityQP(Revisioned):
         G: np.ndarray | None = None,
         l: np.ndarray | None = None,
         u: np.ndarray | None = None,
+        outer_lb: np.ndarray | None = None,
+        outer_ub: np.ndarray | None = None,
     ) -> StackSolution:
         r"""Solve the stack for this control step (docs/theory.md §9.1).
 
@@ -444,6 +454,9 @@ class PriorityQP(Revisioned):
                 :func:`~hybrid_impedance.qp.joint_acceleration_bounds`.
             G, l, u: (m_in, n) rows with (m_in,) bounds, e.g. from
                 :func:`~hybrid_impedance.qp.torque_limit_rows` (±inf allowed).
+            outer_lb, outer_ub: (n,) a second box [rad/s²] that best effort gives up only after
+                (lb, ub), when the box and the rows have no common point (the velocity bounds,
+                when lb, ub also hold the position bounds); it constrains nothing otherwise.
 
         Returns:
             :class:`StackSolution`.
@@ -456,7 +469,7 @@ class PriorityQP(Revisioned):
         """
         data = self._rows(levels)
         L, Wm = self._metric(W)
-        cons = self._constraints(lb, ub, G, l, u)
+        cons = self._constraints(lb, ub, G, l, u, outer_lb, outer_ub)
         if self.closed_form and self._use_kernel:
             A = np.vstack([d[0] for d in data])
             b = np.concatenate([d[1] for d in data])
@@ -555,9 +568,10 @@ class PriorityQP(Revisioned):
         :class:`LevelResult` objects are built when ``levels`` is first read)."""
         return closed_form_solution(self._names, x, self._res_buf.tolist(), self._eps_buf.tolist(), share)
 
-    def solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u) -> StackSolution:
+    def solve_trusted(self, A, b, w, offs, L, lb, ub, G, l, u, outer=None) -> StackSolution:
         """:meth:`solve` on trusted inputs (the controllers' hot path): stacked rows as for
-        :meth:`_kernel`, L the metric's lower Cholesky factor (``None``: W = I).
+        :meth:`_kernel`, L the metric's lower Cholesky factor (``None``: W = I), ``outer`` the
+        (outer_lb, outer_ub) of :meth:`solve` or ``None``.
         The compiled closed form first; the reference stack when it does not apply."""
         if self.closed_form and self._use_kernel:
             sol = self._kernel(A, b, w, offs, L, lb, ub, G, l, u)
@@ -571,7 +585,8 @@ class PriorityQP(Revisioned):
         ]
         data = self._rows(levels)
         Lf, Wm = self._metric(None if L is None else (L, True))
-        return self._solve_checked(data, Lf, Wm, self._constraints(lb, ub, G, l, u))
+        o_lb, o_ub = (None, None) if outer is None else outer
+        return self._solve_checked(data, Lf, Wm, self._constraints(lb, ub, G, l, u, o_lb, o_ub))
 
     def _solve_checked(self, data, L, Wm, cons: _Constraints) -> StackSolution:
         """The reference solve on validated inputs (ProxQP where the closed form fails)."""
@@ -610,16 +625,23 @@ class PriorityQP(Revisioned):
         return self._relaxed(data, L, Wm, relax_from, fail, status, first, x_star)
 
     def _relaxed(self, data, L, Wm, cons, fail, status, first, x_star=None) -> StackSolution:
-        """Best effort when the constraints have no solution: widen the rows, solve again."""
+        """Best effort when the constraints have no solution: the box gives way by the least amount
+        (:meth:`_soften_box`: (lb, ub) first, then the outer box) while the rows hold; only rows that
+        contradict each other are widened themselves (:meth:`_phase1`). Then the stack is solved again."""
         _log.debug("constraints infeasible at level %d (%s): relaxing", fail, status)
-        if x_star is None:
-            x_star = self._phase1(L, Wm, cons)
-        relaxed = cons
-        if cons.G is not None and cons.G.shape[0]:
-            Gx = cons.G @ x_star
-            l = np.where(Gx < cons.l, Gx - RELAX_PAD, cons.l)
-            u = np.where(Gx > cons.u, Gx + RELAX_PAD, cons.u)
-            relaxed = _Constraints(cons.lb, cons.ub, cons.G, l, u)
+        soft = self._soften_box(L, Wm, cons)
+        softened: tuple[SoftenedBound, ...] = ()
+        if soft is not None:
+            x_star, relaxed, softened = soft
+        else:  # the rows alone have no solution: widen them, box hard
+            if x_star is None:
+                x_star = self._phase1(L, Wm, cons)
+            relaxed = cons
+            if cons.G is not None and cons.G.shape[0]:
+                Gx = cons.G @ x_star
+                l = np.where(Gx < cons.l, Gx - RELAX_PAD, cons.l)
+                u = np.where(Gx > cons.u, Gx + RELAX_PAD, cons.u)
+                relaxed = _Constraints(cons.lb, cons.ub, cons.G, l, u)
         out = self._stack(data, L, Wm, relaxed, x_start=x_star)
         records = out.records
         x = out.x
@@ -635,7 +657,56 @@ class PriorityQP(Revisioned):
             # keep the relaxed solve's time and iterations, report the original failure
             f_rec[1:5] = records[fail][1:5]
         records[fail] = f_rec
-        return self._finish(data, x, records, feasible=False, best_effort=True)
+        return self._finish(data, x, records, feasible=False, best_effort=True, softened=softened)
+
+    def _soften_box(self, L, Wm, cons: _Constraints) -> tuple[np.ndarray, _Constraints, tuple] | None:
+        r"""The least box violation the rows allow: (x*, the constraints with the box widened to x*,
+        the :class:`SoftenedBound` entries), or ``None`` when there is no box or the rows alone have
+        no solution.
+
+        Solves :math:`\min \tfrac12\|s\|^2 + \tfrac12\mu\|x\|^2_W` s.t. :math:`lb \le x - s \le ub`,
+        :math:`l \le Gx \le u` (rows hard), first with the outer box kept hard on x (only (lb, ub)
+        gives way), then, if that has no solution, softening the outer box itself."""
+        if not cons.box:
+            return None
+        stages = [(cons.lb, cons.ub, cons.outer, "inner")] if cons.outer is not None else []
+        o = cons.outer if cons.outer is not None else (cons.lb, cons.ub)
+        stages.append((o[0], o[1], None, "outer"))
+        n, m = self._n, cons.n_in
+        G = cons.G if m else np.zeros((0, n))
+        l, u = (cons.l, cons.u) if m else (np.zeros(0), np.zeros(0))
+        P = np.zeros((2 * n, 2 * n))
+        P[:n, :n] = PHASE1_MU * Wm
+        P[n:, n:] = eye(n)
+        C = np.block([[eye(n), -eye(n)], [G, np.zeros((m, n))]])
+        for k, (lo, hi, hard, box) in enumerate(stages):
+            lbz = ubz = None
+            if hard is not None:
+                lbz = np.concatenate([hard[0], np.full(n, -np.inf)])
+                ubz = np.concatenate([hard[1], np.full(n, np.inf)])
+            slot = self._cache.get(("soften", k), 2 * n, 0, n + m, hard is not None, True)
+            ok, _, _, z, _ = slot.solve(P, np.zeros(2 * n), None, None, C, np.concatenate([lo, l]),
+                                        np.concatenate([hi, u]), lbz, ubz)
+            if not ok:
+                continue
+            x = z[:n]
+            if m:
+                Gx = G @ x
+                scale = 1.0 + np.abs(Gx)
+                if np.any(Gx < l - FEAS_TOL * scale) or np.any(Gx > u + FEAS_TOL * scale):
+                    continue
+            tol = FEAS_TOL * (1.0 + np.abs(x))
+            lb = np.where(x < cons.lb - tol, x - RELAX_PAD, cons.lb)
+            ub = np.where(x > cons.ub + tol, x + RELAX_PAD, cons.ub)
+            softened = tuple(
+                SoftenedBound(int(i), "lower" if x[i] < cons.lb[i] else "upper",
+                              float(cons.lb[i] if x[i] < cons.lb[i] else cons.ub[i]), float(x[i]),
+                              "inner" if box == "inner" or (cons.outer is not None
+                                                            and cons.outer[0][i] <= x[i] <= cons.outer[1][i])
+                              else "outer")
+                for i in np.flatnonzero(lb != cons.lb) .tolist() + np.flatnonzero(ub != cons.ub).tolist())
+            return x, _Constraints(lb, ub, cons.G, cons.l, cons.u), tuple(sorted(softened))
+        return None
 
     def _phase1(self, L, Wm, cons: _Constraints) -> np.ndarray:
         r"""Least-violation point: min ½‖s‖² + ½μ‖x‖²_W s.t. l ≤ Gx − s ≤ u, box on x."""
@@ -833,7 +904,7 @@ class PriorityQP(Revisioned):
         slot = self._cache.get(stage, self._n, n_eq, cons.n_in, cons.box, not x_ok)
         return slot.solve(P, g, E, e, cons.G, l, u, lb, ub)
 
-    def _finish(self, data, x, records, *, feasible, best_effort) -> StackSolution:
+    def _finish(self, data, x, records, *, feasible, best_effort, softened=()) -> StackSolution:
         if not np.isfinite(x).all():  # pragma: no cover - guarded upstream
             raise NonFiniteError("x", "the solver produced a non-finite solution")
         x = np.array(x, dtype=float)
@@ -857,7 +928,8 @@ class PriorityQP(Revisioned):
                     feasible=bool(rec[5]),
                 )
             )
-        return StackSolution(x=x, levels=tuple(results), feasible=feasible, best_effort=best_effort)
+        return StackSolution(x=x, levels=tuple(results), feasible=feasible, best_effort=best_effort,
+                             softened=softened)
 
 
 def svd_cache(n: int, rows: int | None = None) -> tuple[np.ndarray, ...]:

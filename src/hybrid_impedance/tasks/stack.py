@@ -133,7 +133,10 @@ class TaskStack(Revisioned):
         if lim is not None and lim.joints:
             b = joint_acceleration_bounds(st.q, st.v, self.robot.q_min, self.robot.q_max, self.robot.v_max,
                                           horizon=lim.horizon)
-            kw.update(lb=b.lb, ub=b.ub)
+            v_lb, v_ub = np.empty(n), np.empty(n)
+            qp_kernels.velocity_bounds(st.v, np.ascontiguousarray(self.robot.v_max, dtype=float), float(lim.horizon),
+                                       v_lb, v_ub)
+            kw.update(lb=b.lb, ub=b.ub, outer_lb=v_lb, outer_ub=v_ub)
         if lim is not None and lim.torques:
             tr = torque_limit_rows(st.H, st.nle + extra_torque, lim.tau_scale * self.robot.tau_max)
             kw.update(G=tr.G, l=tr.l, u=tr.u)
@@ -269,4 +272,22 @@ class TaskStack(Revisioned):
         if hi is not None:
             Gm, l, u = qp_kernels.torque_rows(G, c, hi, True)  # the rows −τ_hi − c ≤ G q̈ ≤ τ_hi − c
         solver = self.solver if solver is None else solver
-        return solver.solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u)
+        return solver.solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u,
+                                    None if lb is None else self._velocity_box(st.v))
+
+    def _velocity_box(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity part (lb_v, ub_v) of this step's joint box (``qp.kernels.velocity_bounds``): what best
+        effort gives up only after the position bounds (``PriorityQP.solve``'s outer box)."""
+        n = self.robot.nv
+        lb, ub = np.empty(n), np.empty(n)
+        qp_kernels.velocity_bounds(v, self._bounds_args[2], float(self.limits.horizon), lb, ub)  # type: ignore[union-attr]
+        return lb, ub
+
+    def softened_event(self, t: float, softened) -> str:
+        """The event of a step whose joint bounds best effort softened (``StackSolution.softened``): each
+        joint by name, which bound (position: the box gave way within the velocity bounds; velocity: those
+        too), the bound and the q̈ used [rad/s²]; the torque limits held."""
+        names = self.robot.joint_names
+        parts = [f"{names[b.index]} {'position' if b.box == 'inner' else 'velocity'} "
+                 f"{'q̈ >= ' if b.side == 'lower' else 'q̈ <= '}{b.bound:.4g} -> {b.value:.4g} rad/s²" for b in softened]
+        return f"joint bounds softened at t = {t:.4f} s (torque limits kept): " + ", ".join(parts)

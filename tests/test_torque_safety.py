@@ -1,0 +1,106 @@
+"""Torques a real arm can take: saturation to τ_max by default, and a best effort that never gives up
+the torque limits (softened joint bounds instead), each reported as an event naming the joints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import hybrid_impedance as hi
+from hybrid_impedance import tasks as T
+from hybrid_impedance.qp.solver import PriorityQP
+
+PANDA_Q = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
+FAMILIES = [hi.AHIC, hi.AHICSelfMotion, hi.AdaptiveAHIC]
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return hi.load_robot("panda")
+
+
+def _fast_states(robot, rng, count):
+    """States inside the limits with joint velocities of N(0, 2) rad/s (as the issue's)."""
+    for _ in range(count):
+        q = rng.uniform(robot.q_min + 0.05, robot.q_max - 0.05)
+        yield q, rng.normal(0.0, 2.0, robot.nv)
+
+
+def test_saturation_is_on_by_default_and_names_the_joints(panda):
+    rng = np.random.default_rng(11)
+    law = hi.ExHIC(panda, task="pose", safety=hi.Safety(saturate=False))
+    ctrl = hi.ExHIC(panda, task="pose")
+    assert hi.Safety().saturate
+    over = 0
+    for i, (q, v) in enumerate(_fast_states(panda, rng, 40)):
+        raw = law.compute(0.01 * i, q, v, np.zeros(3))
+        tau = ctrl.compute(0.01 * i, q, v, np.zeros(3))
+        assert np.all(np.abs(tau) <= panda.tau_max)
+        hit = np.flatnonzero(np.abs(raw) > panda.tau_max * (1 + 1e-9))
+        events = [e for e in ctrl.last.events if e.startswith("torque saturated")]
+        if hit.size:
+            over += 1
+            np.testing.assert_array_equal(tau, np.clip(raw, -panda.tau_max, panda.tau_max))
+            assert len(events) == 1
+            assert [name for name in panda.joint_names if f"{name} " in events[0]] == [
+                panda.joint_names[j] for j in hit]
+        else:
+            np.testing.assert_array_equal(tau, raw)
+            assert not events
+    assert over >= 10  # the law did ask for more than τ_max (the test bites)
+
+
+def test_saturation_events_reach_the_log():
+    robot = hi.load_robot("planar_3r", tau_max=[5.0, 5.0, 5.0])  # too weak to hold the arm up
+    ctrl = hi.ExHIC(robot, task="xy")
+    log = hi.Simulator(robot, dt=1e-3, control_rate=500.0).run(ctrl, np.array([0.3, -1.2, -0.9]), duration=0.1,
+                                                                progress=False)
+    assert np.abs(log.tau).max() <= 5.0
+    events = [e for e in log.meta.get("events", []) if e.startswith("torque saturated")]
+    assert len(events) >= 40 and "joint1" in events[0]
+
+
+def _racing_state(robot):
+    """Joint 4 at 1e-4 rad from its upper limit, moving towards it at 2 rad/s: the position bound asks a
+    deceleration (2e4 rad/s²) no torque within τ_max gives."""
+    q = PANDA_Q.copy()
+    q[3] = robot.q_max[3] - 1e-4
+    v = np.zeros(robot.nv)
+    v[3] = 2.0
+    return q, v
+
+
+@pytest.mark.parametrize("family", FAMILIES, ids=lambda c: c.__name__)
+def test_best_effort_keeps_the_torque_limits_and_softens_the_joint_bound(panda, family, monkeypatch):
+    q, v = _racing_state(panda)
+
+    def make():
+        return family(panda, T.HybridTask(panda, kind="pose"), [[T.PostureTask(q)]],
+                      safety=hi.Safety(saturate=False))  # the law's own torque: no clip behind it
+
+    ctrl = make()
+    tau = ctrl.compute(0.0, q, v, np.zeros(3))
+    assert np.all(np.isfinite(tau))
+    assert np.all(np.abs(tau) <= panda.tau_max * (1 + 1e-9))  # the QP kept the torque rows
+    ex, events = ctrl.last.extras, ctrl.last.events
+    assert ex["qp_feasible"] == 0.0 and ex["qp_best_effort"] == 1.0
+    soft = [e for e in events if e.startswith("joint bounds softened")]
+    assert len(soft) == 1 and "panda_joint4 position q̈ <= " in soft[0] and "torque limits kept" in soft[0]
+    qdd = ctrl.last.extras["qdd"] if "qdd" in ctrl.last.extras else ctrl.last.extras["qdd_r"]
+    assert qdd[3] < -10.0  # it brakes joint 4 as hard as the torques allow
+
+    # bite: the former policy (the torque rows widened, the box kept) asks for far more than τ_max
+    monkeypatch.setattr(PriorityQP, "_soften_box", lambda self, L, Wm, cons: None)
+    old = make().compute(0.0, q, v, np.zeros(3))
+    assert np.abs(old).max() > 10 * panda.tau_max.max()
+
+
+def test_random_fast_states_stay_within_the_torque_limits(panda):
+    """The issue's check on a small scale: fast random states, every family, saturation on (the default)."""
+    rng = np.random.default_rng(5)
+    states = list(_fast_states(panda, rng, 12))
+    for family in FAMILIES:
+        ctrl = family(panda, T.HybridTask(panda, kind="pose"), [[T.PostureTask(PANDA_Q)]])
+        for i, (q, v) in enumerate(states):
+            tau = ctrl.compute(0.002 * i, q, v, np.zeros(3))
+            assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= panda.tau_max), family.__name__
