@@ -67,10 +67,30 @@ def _upper_position_bound(d, v, T):
     return end
 
 
-def joint_acceleration_bounds(q, v, q_min, q_max, v_max, T, Tv):
-    """docs/theory.md §9.2 in NumPy (the written-out oracle of ``qp.kernels.joint_bounds``): (lb, ub)."""
+def _viable_upper(d, v, T, a):
+    """The viability bound of docs/theory.md §9.2 per element, from the roots numpy finds (companion-matrix
+    eigenvalues, not the quadratic formula): max(−v/T, the larger real root of
+    T² x² + T(2v + aT) x + v² + 2a(Tv − d)); inf where a or d is inf."""
+    out = np.full(np.shape(d), np.inf)
+    for i in np.ndindex(out.shape):
+        if np.isinf(a[i]) or np.isinf(d[i]):  # no braking bound, or no limit
+            continue
+        stop = -v[i] / T
+        roots = np.roots([T * T, T * (2.0 * v[i] + a[i] * T), v[i] ** 2 + 2.0 * a[i] * (T * v[i] - d[i])])
+        real = roots[np.abs(roots.imag) <= 1e-9 * (1.0 + np.abs(roots.real))].real
+        out[i] = max(stop, real.max()) if real.size else stop
+    return out
+
+
+def joint_acceleration_bounds(q, v, q_min, q_max, v_max, T, Tv, brake=None):
+    """docs/theory.md §9.2 in NumPy (the written-out oracle of ``qp.kernels.joint_bounds``): (lb, ub); ``brake``
+    (n,) the viable bounds' braking deceleration (None: the horizon rule alone)."""
     ub_p = _upper_position_bound(q_max - q, v, T)
     lb_p = -_upper_position_bound(q - q_min, -v, T)  # the mirror image of the upper rule
+    if brake is not None:
+        with np.errstate(invalid="ignore"):
+            ub_p = np.minimum(ub_p, _viable_upper(q_max - q, v, T, brake))
+            lb_p = np.maximum(lb_p, -_viable_upper(q - q_min, -v, T, brake))
     cross = lb_p > ub_p
     if np.any(cross):
         up = np.where(v != 0.0, v > 0.0, (q_max - q) <= (q - q_min))

@@ -641,6 +641,60 @@ def test_fast_joint_is_stopped_before_its_limit():
     assert (q[0] + v[0] * t + 0.5 * a_end * t**2).max() > q_max[0] + 0.05
 
 
+def _push_to_the_limit(T, brake, q=0.0, v=3.0, steps=400):
+    """A joint at q moving at v towards q_max = 1 that always takes the largest q̈ its bounds allow (held
+    for T): (its positions, the q̈ it took)."""
+    qs, accs = [], []
+    for _ in range(steps):
+        _, ub = joint_acceleration_bounds([q], [v], [-5.0], [1.0], [10.0], T, brake=brake)
+        a = float(ub[0])
+        t = np.linspace(0.0, T, 51)
+        qs.append((q + v * t + 0.5 * a * t**2).max())  # inside the step too
+        accs.append(a)
+        q, v = q + v * T + 0.5 * a * T**2, v + a * T
+    return np.array(qs), np.array(accs)
+
+
+def test_viable_bounds_never_need_more_than_the_braking_capability():
+    """Del Prete's viability (docs/theory.md §9.2): from a state that can stop (3 rad/s, 1 rad from the limit:
+    0.45 rad at 10 rad/s²), a joint that always takes its largest allowed q̈ stays inside the limit and is
+    never asked to brake harder than 10 rad/s²; under the horizon rule alone the same joint is first let
+    run on and then asked for a deceleration its 10 rad/s² cannot give."""
+    for T in (0.002, 0.01, 0.05):
+        qs, accs = _push_to_the_limit(T, 10.0)
+        assert qs.max() <= 1.0 + 1e-9
+        assert accs.min() >= -10.0 * (1.0 + 1e-9)
+        assert qs[-1] > 0.999  # it does go to the limit (the bound is not merely conservative)
+    qs, accs = _push_to_the_limit(0.05, None)
+    assert accs.min() < -30.0  # the horizon rule waits, then brakes at three times the capability
+    # and with only 10 rad/s² to give, the joint it let run on passes its limit
+    q, v = 0.0, 3.0
+    for _ in range(400):
+        _, ub = joint_acceleration_bounds([q], [v], [-5.0], [1.0], [10.0], 0.05)
+        a = max(float(ub[0]), -10.0)
+        q, v = q + v * 0.05 + 0.5 * a * 0.05**2, v + a * 0.05
+        if q > 1.0 + 1e-3:
+            break
+    assert q > 1.0 + 1e-3
+
+
+def test_viable_bound_is_tight():
+    """The largest q̈ after which braking at a_b stops exactly at the limit: a little more does not."""
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        q, v, T, a_b = rng.uniform(-0.5, 0.8), rng.uniform(0.0, 4.0), rng.uniform(1e-3, 0.05), rng.uniform(1.0, 50.0)
+        _, ub = joint_acceleration_bounds([q], [v], [-1.0], [1.0], [np.inf], T, brake=a_b)
+        for a, inside in ((ub[0], True), (ub[0] + 1e-6 * (1.0 + abs(ub[0])), False)):
+            q1, v1 = q + v * T + 0.5 * a * T * T, v + a * T
+            stop = q1 + max(v1, 0.0) ** 2 / (2.0 * a_b)
+            if inside:
+                assert stop <= 1.0 + 1e-9
+            elif v1 > 0 and ub[0] > -v / T:  # the viability bound binds (not the stop-in-one-step branch)
+                horizon = joint_acceleration_bounds([q], [v], [-1.0], [1.0], [np.inf], T)[1][0]
+                if ub[0] < horizon:
+                    assert stop > 1.0
+
+
 def test_bounds_in_the_middle_of_the_range_are_the_velocity_limits():
     lb, ub = joint_acceleration_bounds([0.0], [0.5], [-10.0], [10.0], [1.0], 0.1)
     np.testing.assert_allclose([lb[0], ub[0]], [(-1.0 - 0.5) / 0.1, (1.0 - 0.5) / 0.1])
@@ -662,8 +716,12 @@ def joint_states(draw):
 @HYP
 @given(joint_states())
 def test_joint_bounds_are_always_consistent_and_safe(state):
-    q, v, q_min, q_max, v_max, T = state
-    lb, ub = joint_acceleration_bounds(q, v, q_min, q_max, v_max, T)
+    for brake in (None, 0.5, 20.0):  # the horizon rule, and the viable bounds for a weak and a strong joint
+        _consistent_and_safe(*state, brake)
+
+
+def _consistent_and_safe(q, v, q_min, q_max, v_max, T, brake):
+    lb, ub = joint_acceleration_bounds(q, v, q_min, q_max, v_max, T, brake=brake)
     assert np.all(np.isfinite(lb)) and np.all(np.isfinite(ub))
     assert np.all(lb <= ub)
     t = np.linspace(0.0, T, 201)[:, None]

@@ -170,12 +170,22 @@ def test_joint_bounds_kernel_equals_reference():
         Tv = float(rng.uniform(0.002, 0.2))
         ref_lb, ref_ub = oracles.joint_acceleration_bounds(q, v, lo, hi, vm, T, Tv)
         lb, ub = np.empty(n), np.empty(n)
-        kern.joint_bounds(q, v, lo, hi, vm, T, Tv, lb, ub)
+        kern.joint_bounds(q, v, lo, hi, vm, np.full(n, np.inf), T, Tv, lb, ub)  # the horizon rule: bit for bit
         np.testing.assert_array_equal(lb, ref_lb)
         np.testing.assert_array_equal(ub, ref_ub)
         public = joint_acceleration_bounds(q, v, lo, hi, vm, T, velocity_horizon=Tv)  # the kernel, validated
         np.testing.assert_array_equal(public.lb, ref_lb)
         np.testing.assert_array_equal(public.ub, ref_ub)
+        brake = rng.uniform(1.0, 100.0, n)  # viable bounds: the roots differ from the oracle's in rounding only
+        if rng.random() < 0.2:
+            brake[3] = np.inf
+        ref_lb, ref_ub = oracles.joint_acceleration_bounds(q, v, lo, hi, vm, T, Tv, brake)
+        kern.joint_bounds(q, v, lo, hi, vm, brake, T, Tv, lb, ub)
+        np.testing.assert_allclose(lb, ref_lb, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ub, ref_ub, rtol=1e-9, atol=1e-9)
+        public = joint_acceleration_bounds(q, v, lo, hi, vm, T, velocity_horizon=Tv, brake=brake)
+        np.testing.assert_array_equal(public.lb, lb)
+        np.testing.assert_array_equal(public.ub, ub)
 
 
 # -- the controllers' compiled pieces against their reference computations ---------------------------

@@ -47,8 +47,8 @@ def ahic_step(state, target, task, stack, ws):
             and 1 for a gradient computed by the caller.
         stack: (offs, metric_H, limits, solver): offs (K+1,) int64 the levels' row offsets (main task
             first, then n rows per gradient task); metric_H: W = H (else I); limits
-            :meth:`~hybrid_impedance.tasks.TaskStack.kernel_limits` as (has_box, bounds (3, n) =
-            (q_min, q_max, v_max), horizon [s], has_tau, tau_hi (n,)): the box of :func:`joint_bounds`
+            :meth:`~hybrid_impedance.tasks.TaskStack.kernel_limits` as (has_box, bounds (4, n) =
+            (q_min, q_max, v_max, brake), horizon [s], has_tau, tau_hi (n,)): the box of :func:`joint_bounds`
             and the rows −τ_hi − c ≤ H q̈ ≤ τ_hi − c with c = nle + J_eᵀF_e; solver
             :meth:`~hybrid_impedance.qp.PriorityQP.kernel_params` (damping, settings, SVD cache).
         ws: the controller's workspace (tau_out (n,), out, o, ar): into ``out`` (the step's diagnostics
@@ -107,7 +107,7 @@ def ahic_step(state, target, task, stack, ws):
     lb = take(ar, n)
     ub = take(ar, n)
     if has_box:
-        joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
+        joint_bounds(q, v, bounds[0], bounds[1], bounds[2], bounds[3], horizon, horizon, lb, ub)
     G, lo, up = torque_rows(H, c, tau_hi, has_tau, ar)
     st = closed_form_stack((A, b, w, offs), (L, metric_H), damping, (has_box, lb, ub, G, lo, up), settings,
                            (qdd_out, eps_out, res_out), cache, ar)

@@ -380,7 +380,7 @@ def _task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar
     if not ok:
         return NOT_POSITIVE_DEFINITE, H, L, rows, J, Jd, ff, lb, ub
     if has_box:
-        joint_bounds(q, v, bounds[0], bounds[1], bounds[2], horizon, horizon, lb, ub)
+        joint_bounds(q, v, bounds[0], bounds[1], bounds[2], bounds[3], horizon, horizon, lb, ub)
     lo = take(ar, n)
     for i in range(n):
         lo[i] = -vmax[i]

@@ -38,7 +38,7 @@ from ..status import FALLBACK, INCONSISTENT, OK
 
 __all__ = ["FALLBACK", "INCONSISTENT", "OK", "auto_damping", "closed_form_stack", "joint_bounds", "level_kept",
            "level_rank", "level_residual", "level_rows", "level_step", "torque_rows", "torque_rows_between",
-           "violation"]
+           "velocity_bound", "velocity_bounds", "viable_upper", "violation"]
 
 
 _BIG = np.finfo(np.float64).max
@@ -297,6 +297,25 @@ def _upper(d, v, T):
 
 
 @njit(cache=True, nogil=True)
+def viable_upper(d, v, T, a):
+    r"""Largest constant q̈ over the next T [s] after which a joint braking at a [rad/s²] still stops before its
+    limit (d = q_max − q; docs/theory.md §9.2, Del Prete 2018): the state after T must satisfy
+    q̇' ≤ 0 or q̇'² ≤ 2a (d − T q̇ − ½T² q̈) with q̇' = q̇ + T q̈, i.e. q̈ ≤ max(−q̇/T, r₊) with r₊ the larger
+    root of T² q̈² + T(2q̇ + aT) q̈ + q̇² + 2a(T q̇ − d) = 0, or −q̇/T when there is none (a state moving too
+    fast to stop: brake in one step). +inf for a = inf (no viability bound: the horizon rule alone)."""
+    if a == math.inf:
+        return math.inf
+    stop = -v / T
+    B = T * (2.0 * v + a * T)
+    C = v * v + 2.0 * a * (T * v - d)
+    disc = B * B - 4.0 * T * T * C
+    if disc < 0.0:
+        return stop
+    root = (math.sqrt(disc) - B) / (2.0 * T * T)
+    return root if root > stop else stop
+
+
+@njit(cache=True, nogil=True)
 def velocity_bound(v, v_max, Tv):
     """(lower, upper) bound on q̈ [rad/s²] of one joint that keeps |q̇ + q̈ T_v| ≤ v_max (docs/theory.md §9.2):
     ((−v_max − q̇)/T_v, (v_max − q̇)/T_v)."""
@@ -312,14 +331,18 @@ def velocity_bounds(v, v_max, Tv, lb, ub):
 
 
 @njit(cache=True, nogil=True)
-def joint_bounds(q, v, q_min, q_max, v_max, T, Tv, lb, ub):
+def joint_bounds(q, v, q_min, q_max, v_max, brake, T, Tv, lb, ub):
     """Fill lb, ub (n,) with the box of :func:`~hybrid_impedance.qp.joint_acceleration_bounds` (whose docstring
-    gives the rules; without ``a_max``) for trusted inputs: q, v, q_min, q_max, v_max (n,), horizons T, Tv [s]."""
+    gives the rules; without ``a_max``) for trusted inputs: q, v, q_min, q_max, v_max, brake (n,) (the braking
+    capability of :func:`viable_upper` [rad/s²], inf: the horizon rule alone), horizons T, Tv [s]."""
     n = q.shape[0]
     for i in range(n):
-        qi, vi, lo, hi = q[i], v[i], q_min[i], q_max[i]
+        qi, vi, lo, hi, a = q[i], v[i], q_min[i], q_max[i], brake[i]
         ub_p = _upper(hi - qi, vi, T)
         lb_p = -_upper(qi - lo, -vi, T)
+        if a != math.inf:  # viable: the joint can still stop before the limit it moves towards
+            ub_p = min(ub_p, viable_upper(hi - qi, vi, T, a))
+            lb_p = max(lb_p, -viable_upper(qi - lo, -vi, T, a))
         if lb_p > ub_p:
             up = vi > 0.0 if vi != 0.0 else (hi - qi) <= (qi - lo)
             if up:

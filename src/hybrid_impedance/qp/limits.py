@@ -71,6 +71,7 @@ def joint_acceleration_bounds(
     *,
     velocity_horizon: float | None = None,
     a_max: object | None = None,
+    brake: object | None = None,
 ) -> AccelerationBounds:
     r"""Box bounds on q̈ that keep q and q̇ within their limits over a horizon (docs/theory.md §9.2).
 
@@ -87,6 +88,13 @@ def joint_acceleration_bounds(
 
     mirrored for the lower limit, and
     :math:`(-v_{\max} - \dot q)/T_v \le \ddot q \le (v_{\max} - \dot q)/T_v`.
+
+    **Viable bounds** (``brake`` given, Del Prete 2018): the position bounds also keep the state
+    after T *viable*, i.e. able to stop before the limit by braking at ``brake`` [rad/s²]:
+    :math:`\dot q' \le 0` or :math:`\dot q'^2 \le 2\,a_b\,(d - T\dot q - \tfrac12T^2\ddot q)` with
+    :math:`\dot q' = \dot q + T\ddot q` (``qp.kernels.viable_upper``). The horizon rule alone starts
+    braking only when the joint must stop inside T; the viable bound starts as early as a braking
+    capability ``brake`` needs, so a joint whose torques can give that deceleration never overshoots.
 
     **When these cannot all hold** (a state moving too fast towards a limit, or
     already outside it) the bounds are made consistent in this order of safety,
@@ -115,6 +123,8 @@ def joint_acceleration_bounds(
         horizon: T > 0 [s] for the position limits, e.g. a few control periods.
         velocity_horizon: T_v > 0 [s] for the velocity limits (default T).
         a_max: (n,) or scalar > 0, optional acceleration capability [rad/s²].
+        brake: (n,) or scalar > 0 [rad/s²], the braking deceleration of the viable bounds (inf for a
+            joint: the horizon rule alone); ``None`` (default): the horizon rule alone.
 
     Returns:
         :class:`AccelerationBounds` ``(lb, ub)``, each (n,) [rad/s²], ``lb <= ub``.
@@ -122,7 +132,7 @@ def joint_acceleration_bounds(
     Raises:
         DimensionError: an argument of the wrong shape.
         NonFiniteError: NaN anywhere, or inf in q or v.
-        InvalidParameter: q_min ≥ q_max, v_max < 0, a_max ≤ 0, or T ≤ 0.
+        InvalidParameter: q_min ≥ q_max, v_max < 0, a_max ≤ 0, brake ≤ 0, or T ≤ 0.
     """
     qv = _vec("q", q, None)
     n = qv.shape[0]
@@ -139,8 +149,15 @@ def joint_acceleration_bounds(
         i = int(np.flatnonzero(vm < 0.0)[0])
         raise InvalidParameter(f"v_max[{i}]", float(vm[i]), "a number >= 0")
 
+    if brake is None:
+        ab = np.full(n, np.inf)
+    else:
+        ab = _vec("brake", brake, n, allow_inf=True)
+        if np.any(~(ab > 0.0)):
+            i = int(np.flatnonzero(~(ab > 0.0))[0])
+            raise InvalidParameter(f"brake[{i}]", float(ab[i]), "a number > 0 (inf: no viability bound)")
     lb, ub = np.empty(n), np.empty(n)
-    joint_bounds(qv, vv, lo, hi, vm, T, Tv, lb, ub)  # the one definition (compiled)
+    joint_bounds(qv, vv, lo, hi, vm, ab, T, Tv, lb, ub)  # the one definition (compiled)
     if a_max is not None:
         am = _vec("a_max", a_max, n, allow_inf=True)
         if np.any(~(am > 0.0)):

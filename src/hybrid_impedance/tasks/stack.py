@@ -33,12 +33,30 @@ class Limits:
         torques: |τ| ≤ τ_max as rows linear in q̈.
         horizon: look-ahead of the joint-limit bounds [s].
         tau_scale: fraction of the URDF torque limits used (≤ 1).
+        rule: ``"viable"`` (default): the position bounds also keep each joint able to stop before its
+            limit braking at ``brake`` (Del Prete's viability bounds, docs/theory.md §9.2);
+            ``"horizon"``: the horizon rule alone (braking starts only when the joint must stop
+            within ``horizon``: a fast joint can then need more than its torques give, and overshoot).
+        brake: the braking deceleration of the viable bounds [rad/s²], a number or one per joint;
+            ``None`` (default): half what each joint's own torque limit gives it in the worst of 64
+            seeded configurations within the limits, ½·tau_scale·τ_max,i / max_q H_ii(q) (the other
+            half left to gravity, Coriolis and the coupling of the joints).
     """
 
     joints: bool = True
     torques: bool = True
     horizon: float = 0.05
     tau_scale: float = 1.0
+    rule: str = "viable"
+    brake: object = None
+
+    def __post_init__(self) -> None:
+        if self.rule not in ("viable", "horizon"):
+            raise InvalidParameter("Limits.rule", self.rule, "'viable' or 'horizon'")
+        if self.brake is not None:
+            b = np.asarray(self.brake, dtype=float)
+            if b.ndim > 1 or np.any(~(b > 0.0)):
+                raise InvalidParameter("Limits.brake", self.brake, "a number > 0 or one per joint, or None")
 
 
 #: Joint and torque limits over a 50 ms horizon.
@@ -92,7 +110,8 @@ class TaskStack(Revisioned):
         self.solver = PriorityQP(robot.nv, specs, on_infeasible=on_infeasible)  # type: ignore[arg-type]
         self._bounds_key: tuple | None = None
         self._bounds_args: tuple = ()
-        self._bounds_pack = np.zeros((3, robot.nv))  # the same, (3, n)
+        self._bounds_pack = np.zeros((4, robot.nv))  # the same, (4, n)
+        self._brake_cache: tuple | None = None  # (limits, τ_max, the default braking capability)
         self._tau_box: tuple = (None, None, None, None)  # (tau_max, tau_scale, −hi, hi)
         self._inputs: tuple | None = None  # _limit_inputs' last answer and what it was for
         self._kernel_limits: tuple | None = None  # kernel_limits' last answer and what it was for
@@ -132,7 +151,7 @@ class TaskStack(Revisioned):
         lim = self.limits
         if lim is not None and lim.joints:
             b = joint_acceleration_bounds(st.q, st.v, self.robot.q_min, self.robot.q_max, self.robot.v_max,
-                                          horizon=lim.horizon)
+                                          horizon=lim.horizon, brake=self._brake())
             v_lb, v_ub = np.empty(n), np.empty(n)
             qp_kernels.velocity_bounds(st.v, np.ascontiguousarray(self.robot.v_max, dtype=float), float(lim.horizon),
                                        v_lb, v_ub)
@@ -183,11 +202,14 @@ class TaskStack(Revisioned):
         public function the first time (and whenever the limits change), then the compiled kernel."""
         R = self.robot
         old = self._bounds_key
-        if old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max or old[3] != horizon:
-            b = joint_acceleration_bounds(q, v, R.q_min, R.q_max, R.v_max, horizon=horizon)
+        if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max or old[3] != horizon
+                or old[4] is not self.limits):
+            brake = self._brake()
+            b = joint_acceleration_bounds(q, v, R.q_min, R.q_max, R.v_max, horizon=horizon, brake=brake)
             c = np.ascontiguousarray
-            self._bounds_key = (R.q_min, R.q_max, R.v_max, horizon)
-            self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float))
+            self._bounds_key = (R.q_min, R.q_max, R.v_max, horizon, self.limits)
+            self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float),
+                                 np.full(R.nv, np.inf) if brake is None else c(brake, dtype=float))
             self._bounds_pack = np.vstack(self._bounds_args)
             return b.lb, b.ub
         T = float(horizon)
@@ -230,7 +252,7 @@ class TaskStack(Revisioned):
         return box[3]
 
     def _limit_inputs(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray | None, float, np.ndarray | None]:
-        """What a compiled step needs to form :meth:`limit_args` itself: ((3, n) rows q_min, q_max,
+        """What a compiled step needs to form :meth:`limit_args` itself: ((4, n) rows q_min, q_max,
         v_max or ``None`` without joint limits, the horizon [s], τ_hi or ``None``). The limits are
         validated by the public function the first time and whenever they change (as
         :meth:`_joint_bounds`)."""
@@ -244,20 +266,20 @@ class TaskStack(Revisioned):
         else:
             old = self._bounds_key
             if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max
-                    or old[3] != lim.horizon):
+                    or old[3] != lim.horizon or old[4] is not lim):
                 self._joint_bounds(q, v, lim.horizon)
             out = (self._bounds_pack, float(lim.horizon), self._tau_hi())
         self._inputs = (lim, R.q_min, R.q_max, R.v_max, R.tau_max, out)  # Limits is frozen: its identity suffices
         return out
 
     def kernel_limits(self, q: np.ndarray, v: np.ndarray) -> tuple:
-        """This step's limits as the compiled steps take them: (has_box, bounds (3, n) = (q_min, q_max,
+        """This step's limits as the compiled steps take them: (has_box, bounds (4, n) = (q_min, q_max,
         v_max), horizon [s], has_tau, τ_hi (n,) = tau_scale · τ_max), with zeros in place of what is
         off. The same tuple while the limits and the robot's bounds stay (validated when they change)."""
         box, horizon, hi = self._limit_inputs(q, v)
         c = self._kernel_limits
         if c is None or c[0] is not box or c[1] != horizon or c[2] is not hi:
-            zeros = np.zeros((3, self.robot.nv))
+            zeros = np.zeros((4, self.robot.nv))
             out = (box is not None, zeros if box is None else box, float(horizon), hi is not None,
                    zeros[0] if hi is None else hi)
             c = self._kernel_limits = (box, horizon, hi, out)
@@ -275,6 +297,23 @@ class TaskStack(Revisioned):
         return solver.solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u,
                                     None if lb is None else self._velocity_box(st.v))
 
+    def _brake(self) -> np.ndarray | None:
+        """The braking deceleration (n,) [rad/s²] of the viable joint bounds (:class:`Limits`), ``None`` under
+        the horizon rule. The default, ½·tau_scale·τ_max,i / max_q H_ii(q) over 64 seeded configurations
+        within the limits, is computed once per robot and limits."""
+        lim, R = self.limits, self.robot
+        if lim is None or lim.rule == "horizon":
+            return None
+        cache = self._brake_cache
+        if cache is not None and cache[0] is lim and cache[1] is R.tau_max:
+            return cache[2]
+        if lim.brake is not None:
+            brake = np.broadcast_to(np.asarray(lim.brake, dtype=float), (R.nv,)).copy()
+        else:
+            brake = 0.5 * lim.tau_scale * R.tau_max / _max_inertia_diagonal(R)
+        self._brake_cache = (lim, R.tau_max, brake)
+        return brake
+
     def _velocity_box(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The velocity part (lb_v, ub_v) of this step's joint box (``qp.kernels.velocity_bounds``): what best
         effort gives up only after the position bounds (``PriorityQP.solve``'s outer box)."""
@@ -291,3 +330,16 @@ class TaskStack(Revisioned):
         parts = [f"{names[b.index]} {'position' if b.box == 'inner' else 'velocity'} "
                  f"{'q̈ >= ' if b.side == 'lower' else 'q̈ <= '}{b.bound:.4g} -> {b.value:.4g} rad/s²" for b in softened]
         return f"joint bounds softened at t = {t:.4f} s (torque limits kept): " + ", ".join(parts)
+
+
+def _max_inertia_diagonal(robot: RobotModel, samples: int = 64) -> np.ndarray:
+    """max_q H_ii(q) (nv,) [kg·m²] over ``samples`` configurations drawn (seeded) within the joint limits
+    (unbounded joints: ±π), the start of the viable bounds' default braking capability."""
+    rng = np.random.default_rng(0)
+    lo = np.where(np.isfinite(robot.q_min), robot.q_min, -np.pi)
+    hi = np.where(np.isfinite(robot.q_max), robot.q_max, np.pi)
+    worst = np.zeros(robot.nv)
+    for _ in range(samples):
+        st = robot.state(rng.uniform(lo, hi))
+        worst = np.maximum(worst, np.diag(st.H))
+    return worst
