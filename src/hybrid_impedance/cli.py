@@ -1,4 +1,4 @@
-"""Command line: ``python -m hybrid_impedance list | run NAME | view LOG | demo``."""
+"""Command line: ``python -m hybrid_impedance list | run NAME | view LOG | demo | fuzz``."""
 
 from __future__ import annotations
 
@@ -40,6 +40,13 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--loop", action="store_true", help="keep the server running after the replay")
     d = sub.add_parser("demo", help="run the demo scenario and write its outputs")
     d.add_argument("--out", type=Path, default=Path("out"))
+    f = sub.add_parser("fuzz", help="feed every controller random, singular and faulty states; print a table "
+                                    "(exit 0 = no non-finite torque, no foreign exception, |τ| <= τ_max)")
+    f.add_argument("--states", type=int, default=1000, help="states per controller and robot (default 1000)")
+    f.add_argument("--robots", nargs="+", help="registered robots (default: scenarios.fuzz.ROBOTS)")
+    f.add_argument("--controllers", nargs="+", help="controller families (default: all four)")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--json", type=Path, help="write the rows as JSON")
     return p
 
 
@@ -52,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args)
         if args.command == "view":
             return _view(args)
+        if args.command == "fuzz":
+            return _fuzz(args)
         if args.command == "demo":
             out: Path = args.out
             ns = argparse.Namespace(
@@ -110,6 +119,25 @@ def _run(args: argparse.Namespace) -> int:
     if args.log:
         print(f"wrote {args.log}")
     return 0 if result.passed else 1
+
+
+def _fuzz(args: argparse.Namespace) -> int:
+    from .scenarios import fuzz
+
+    rows = []
+    for robot in args.robots or fuzz.ROBOTS:
+        for family in args.controllers or fuzz.FAMILIES:
+            rows.append(fuzz.fuzz(robot, family, args.states, seed=args.seed,
+                                  progress=lambda i, r=robot, c=family: print(f"  {c} on {r}: {i}/{args.states}",
+                                                                              end="\r", file=sys.stderr,
+                                                                              flush=True)))
+    print(fuzz.table(rows))
+    if args.json:
+        with atomic_write(args.json, "w", encoding="utf-8") as fh:
+            fh.write(json.dumps([r.as_dict() for r in rows], indent=2))
+        print(f"wrote {args.json}")
+    ok = all(r.non_finite == 0 and r.foreign == 0 and r.tau_ratio_max <= 1.0 for r in rows)
+    return 0 if ok else 1
 
 
 def _default_plot(result: Any, path: Path) -> None:
