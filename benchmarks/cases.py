@@ -31,6 +31,8 @@ import hybrid_impedance as hi
 from hybrid_impedance import tasks as T
 
 __all__ = [
+    "BOUND_KINDS",
+    "BOUND_STATES_PER_KIND",
     "CONTROL_PERIOD",
     "JOINT_COUNTS",
     "LEVELS_ARM_JOINTS",
@@ -39,7 +41,9 @@ __all__ = [
     "STEP_CASES",
     "Setup",
     "StateCycle",
+    "bound_states",
     "make_adaptive_step",
+    "make_bounded_step",
     "make_ahic_levels_step",
     "make_ahic_self_motion_step",
     "make_ahic_step",
@@ -47,6 +51,7 @@ __all__ = [
     "make_floor",
     "make_sim_step",
     "make_state",
+    "make_unbounded_reset_step",
     "make_wipe_run",
     "planar_setup",
     "qp_usage",
@@ -306,6 +311,84 @@ STEP_CASES: dict[str, Callable[[str | Setup], Step]] = {
     "ahic_self_motion_step": make_ahic_self_motion_step,
     "adaptive_step": make_adaptive_step,
 }
+
+
+# -- steps with active bounds (issue 18, point 6) ------------------------------------------
+
+#: The kinds of state of the active-bound benchmark, in the order they are cycled.
+BOUND_KINDS = ("one bound", "several bounds", "torque saturation", "infeasible level")
+#: States per kind in the active-bound benchmark.
+BOUND_STATES_PER_KIND = 16
+
+
+def bound_states(robot: str | Setup = "panda") -> list[tuple[str, float, np.ndarray, np.ndarray, np.ndarray]]:
+    """A fixed, seeded set of (kind, t, q, q̇, F) around the benchmark posture where the AHIC family's bounds
+    are active (:data:`BOUND_KINDS`): one joint 2 cm from a limit moving towards it at 1 rad/s (its viable
+    bound active); three joints so; joint velocities of N(0, 1) rad/s (the torque rows active); a joint
+    1e-4 rad from its limit at 2 rad/s (no torque stops it in time: the level is infeasible, best effort)."""
+    s = setup(robot) if isinstance(robot, str) else robot
+    R = s.robot
+    rng = np.random.default_rng(18)
+    out = []
+    for kind in BOUND_KINDS:
+        for i in range(BOUND_STATES_PER_KIND):
+            q = s.q0 + rng.uniform(-0.02, 0.02, R.nq)
+            v = np.zeros(R.nv)
+            joints = {"one bound": 1, "several bounds": 3}.get(kind, 0)
+            for j in rng.choice(R.nv, size=joints, replace=False):
+                up = bool(rng.random() < 0.5)
+                q[j] = R.q_max[j] - 0.02 if up else R.q_min[j] + 0.02
+                v[j] = 1.0 if up else -1.0
+            if kind == "torque saturation":
+                v = rng.normal(0.0, 1.0, R.nv)
+            elif kind == "infeasible level":
+                j = int(rng.integers(R.nv))
+                q[j], v[j] = R.q_max[j] - 1e-4, 2.0
+            q = np.clip(q, R.q_min, R.q_max)
+            out.append((kind, CONTROL_PERIOD * len(out), q, v, np.array(s.force, dtype=float)))
+    return out
+
+
+def make_bounded_step(controller: str, robot: str | Setup = "panda") -> Step:
+    """One ``compute`` of ``controller`` (``"ahic"``, ``"ahic_self_motion"``, ``"adaptive"``; the stack of
+    :func:`make_ahic_step`) on the next state of :func:`bound_states`, each from a fresh start (``reset``:
+    no warm start from an unrelated state)."""
+    s = setup(robot) if isinstance(robot, str) else robot
+    cls = {"ahic": hi.AHIC, "ahic_self_motion": hi.AHICSelfMotion, "adaptive": hi.AdaptiveAHIC}[controller]
+    ctrl = cls(s.robot, _main_task(s), [[T.PostureTask(s.q0)]])
+    states = bound_states(s)
+    k = [0]
+
+    def step():
+        _, t, q, v, F = states[k[0] % len(states)]
+        k[0] += 1
+        ctrl.reset()
+        return ctrl.compute(t, q, v, F)
+
+    for _ in range(len(states)):  # primed: every kind once
+        step()
+    step.controller = ctrl  # type: ignore[attr-defined]
+    step.states = states  # type: ignore[attr-defined]
+    return step
+
+
+def make_unbounded_reset_step(controller: str, robot: str | Setup = "panda") -> Step:
+    """:func:`make_bounded_step`'s counterpart on the plain benchmark cycle (no bound active), also from a
+    fresh start each call: the "no-bound step" the active-bound medians are compared with."""
+    s = setup(robot) if isinstance(robot, str) else robot
+    cls = {"ahic": hi.AHIC, "ahic_self_motion": hi.AHICSelfMotion, "adaptive": hi.AdaptiveAHIC}[controller]
+    ctrl = cls(s.robot, _main_task(s), [[T.PostureTask(s.q0)]])
+    cyc = StateCycle(s)
+
+    def step():
+        t, q, v, F = cyc.next()
+        ctrl.reset()
+        return ctrl.compute(t, q, v, F)
+
+    for _ in range(3):
+        step()
+    step.controller = ctrl  # type: ignore[attr-defined]
+    return step
 
 
 # -- simulator ------------------------------------------------------------------------

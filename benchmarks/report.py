@@ -33,6 +33,9 @@ RATIO_TARGETS = {
 }
 #: Simulator: simulated time / wall time of the whole wipe run.
 RTF_TARGET = 40.0
+#: Steps with active bounds (issue "Torques a real arm can take", point 6): median ≤ this × the same
+#: controller's no-bound step (both from a fresh start), p99 and max ≤ these [s].
+BOUNDED_MEDIAN_RATIO, BOUNDED_P99, BOUNDED_MAX = 3.0, 300e-6, 1e-3
 TARGET_ROBOT = "panda"
 
 STEP_ROWS = ("test_floor", "test_state", "test_sim_step", "test_exhic_step", "test_ahic_step",
@@ -237,6 +240,30 @@ def render(runs: Sequence[Run], *, markdown: bool = False) -> str:
                        "target", "verdict", "controller share of wall", "criteria passed"], rows, markdown)
         if name != "panda_wipe":
             out.append("(panda_wipe is not registered: exhic_line was run instead)")
+        out.append("")
+
+    # -- steps with active bounds -------------------------------------------------------------
+    ctrls = [dict(k[1])["controller"] for r in runs for k in r.stats if k[0] == "test_bounded_step"]
+    if ctrls:
+        rows = []
+        for c in dict.fromkeys(ctrls):
+            p = (("controller", c),)
+            med = _med([float(x) for x in agg.extra("test_bounded_step", p, "median")])
+            p99 = _med([float(x) for x in agg.extra("test_bounded_step", p, "p99")])
+            mx = max(float(x) for x in agg.extra("test_bounded_step", p, "max"))
+            base = agg.extra("test_unbounded_reset_step", p, "median")
+            ref = _med([float(x) for x in base]) if base else float("nan")
+            ratio = med / ref if base else float("nan")
+            ok = ratio <= BOUNDED_MEDIAN_RATIO and p99 <= BOUNDED_P99 and mx <= BOUNDED_MAX
+            verdicts.append((f"{c} with bounds active: median {ratio:.1f}× its no-bound step (≤ "
+                             f"{BOUNDED_MEDIAN_RATIO:g}×), p99 {_fmt_us(p99)} µs (≤ {_fmt_us(BOUNDED_P99)}), max "
+                             f"{_fmt_us(mx)} µs (≤ {_fmt_us(BOUNDED_MAX)})", ok))
+            rows.append([c, _fmt_us(ref), _fmt_us(med), f"{ratio:.1f}", _fmt_us(p99), _fmt_us(mx),
+                         "PASS" if ok else "FAIL"])
+        out += ["Steps with active bounds (panda, fresh start each call; one bound, several, torque saturation, "
+                "infeasible level; per-call times)"]
+        out += _table(["controller", "no-bound median", "median", "×no-bound", "p99", "max", "verdict"], rows,
+                      markdown)
         out.append("")
 
     # -- scaling with joints ---------------------------------------------------------------

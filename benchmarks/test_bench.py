@@ -106,6 +106,40 @@ def test_wipe_rtf(benchmark):
     )
 
 
+# -- steps with active bounds (issue 18, point 6) ------------------------------------------
+
+BOUNDED = ("ahic", "ahic_self_motion", "adaptive")
+#: Passes over the fixed active-bound states (each state one timed round).
+BOUNDED_PASSES = 4
+
+
+def _per_call(benchmark, step, rounds: int) -> None:
+    """Time each call as one round; record the median, p99 and max [s] of the calls in ``extra_info``."""
+    benchmark.pedantic(step, rounds=rounds, iterations=1, warmup_rounds=0)
+    data = sorted(benchmark.stats.stats.data)
+    benchmark.extra_info.update(p99=data[min(len(data) - 1, int(0.99 * len(data)))], max=data[-1],
+                                median=statistics.median(data))
+
+
+@pytest.mark.parametrize("controller", BOUNDED)
+def test_bounded_step(benchmark, controller):
+    """One step from a fresh start on a fixed set of Panda states with active bounds (``cases.bound_states``)."""
+    step = C.make_bounded_step(controller)
+    benchmark.group = "bounds active (panda)"
+    benchmark.extra_info.update(kind="bounded", controller=controller, states=len(step.states))
+    _per_call(benchmark, step, BOUNDED_PASSES * len(step.states))
+
+
+@pytest.mark.parametrize("controller", BOUNDED)
+def test_unbounded_reset_step(benchmark, controller):
+    """The same controller's step from a fresh start on the plain cycle (no bound active): the reference of
+    the active-bound median target."""
+    step = C.make_unbounded_reset_step(controller)
+    benchmark.group = "bounds active (panda)"
+    benchmark.extra_info.update(kind="unbounded_reset", controller=controller)
+    _per_call(benchmark, step, 256)
+
+
 # -- scaling ------------------------------------------------------------------------
 
 

@@ -108,6 +108,10 @@ def _fake_json(tmp_path: Path) -> Path:
             benches.append(bench(fn, {"n": n}, n * 1e-5))
     for lv in C.LEVEL_COUNTS:
         benches.append(bench("test_ahic_levels", {"levels": lv}, lv * 1e-4, {"qp_fraction": 0.0}))
+    for c, med, p99, mx in (("ahic", 1.5e-4, 2.5e-4, 9e-4), ("adaptive", 9e-4, 2e-3, 3e-3)):
+        benches.append(bench("test_bounded_step", {"controller": c}, med, {"median": med, "p99": p99, "max": mx}))
+        benches.append(bench("test_unbounded_reset_step", {"controller": c}, 6e-5, {"median": 6e-5, "p99": 7e-5,
+                                                                                   "max": 8e-5}))
     path = tmp_path / "bench.json"
     path.write_text(json.dumps({"machine_info": {"hybrid_impedance_bench": {"cpu_model": "test cpu", "nproc": 2}},
                                 "benchmarks": benches}), encoding="utf-8")
@@ -123,8 +127,32 @@ def test_report_ratios_and_verdicts(tmp_path):
     assert "[FAIL] AdaptiveAHIC step ≤ 8× floor (panda): 9.0×" in text
     assert "[FAIL] simulator RTF ≥ 40 (panda_wipe): 30.00" in text
     assert "Scaling with joints" in text and "Scaling with priority levels" in text
+    assert "[PASS] ahic with bounds active: median 2.5× its no-bound step (≤ 3×), p99 250 µs (≤ 300), max 900 µs" \
+        in text
+    assert "[FAIL] adaptive with bounds active: median 15.0×" in text
     md = report.render([report.load(path)], markdown=True)
     assert "| test_exhic_step |" in md
+
+
+def test_bounded_bodies_press_their_bounds():
+    """The active-bound benchmark's states do what their kinds say (so its times are of the bounded path)."""
+    states = C.bound_states("panda")
+    assert [k for k, *_ in states[:: C.BOUND_STATES_PER_KIND]] == list(C.BOUND_KINDS)
+    step = C.make_bounded_step("ahic")
+    ctrl = step.controller
+    seen: dict[str, list] = {}
+    for kind, *_ in states:
+        step()
+        last = ctrl.last
+        sol = last.extras["solution"]
+        seen.setdefault(kind, []).append((any(lev.used_qp for lev in sol.levels) or sol.best_effort,
+                                          sol.best_effort, np.abs(last.tau).max()))
+    for kind in ("one bound", "several bounds", "torque saturation"):
+        assert np.mean([s[0] for s in seen[kind]]) >= 0.5, kind  # the closed form fails: a bound is active
+    assert all(s[1] for s in seen["infeasible level"])  # best effort on every one
+    base = C.make_unbounded_reset_step("ahic")
+    base()
+    assert not any(lev.used_qp for lev in base.controller.last.extras["solution"].levels)
 
 
 def test_report_ignores_a_zero_round_of_a_cpu_time_clock(tmp_path):

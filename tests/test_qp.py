@@ -493,7 +493,7 @@ def test_a_stalled_lower_level_is_retried_with_its_active_limits_held(monkeypatc
 
     monkeypatch.setattr(_backend.Slot, "solve", stall_once)
     rows = [(np.array([[1.0, 1.0]]), [10.0]), (np.eye(2), [-5.0, 5.0])]
-    solver = PriorityQP(2, [LevelSpec("sum", damping=1e-3), "spread"], closed_form=False)
+    solver = PriorityQP(2, [LevelSpec("sum", damping=1e-3), "spread"], closed_form=False, backend="proxqp")
     sol = solver.solve(rows, lb=-np.ones(2), ub=np.ones(2))
     assert stalled == [(1, 2)]
     assert sol.feasible and not sol.best_effort
@@ -545,7 +545,7 @@ def test_qp_objects_are_created_once_and_reused(rng, monkeypatch):
     n = 7
     H0 = spd(rng, n, floor=2.0)
     J0 = rng.standard_normal((3, n))
-    solver = PriorityQP(n, [LevelSpec("tip", damping="auto"), "elbow"], closed_form=False)
+    solver = PriorityQP(n, [LevelSpec("tip", damping="auto"), "elbow"], closed_form=False, backend="proxqp")
     iterations = []
     for step in range(100):
         t = 0.01 * step
@@ -573,7 +573,7 @@ def test_qp_objects_are_bounded_when_the_active_set_changes(rng, monkeypatch):
     n = 7
     H0 = spd(rng, n, floor=2.0)
     J0 = rng.standard_normal((4, n))
-    solver = PriorityQP(n, [LevelSpec("tip", damping="auto"), "posture"])
+    solver = PriorityQP(n, [LevelSpec("tip", damping="auto"), "posture"], backend="proxqp")
     counts = []
     for step in range(100):
         t = 0.01 * step
@@ -828,3 +828,26 @@ def test_results_are_frozen(rng):
     assert sol.levels[0].solve_time > 0.0
     with pytest.raises(KeyError):
         sol.level("b")
+
+
+def test_both_backends_give_the_same_stack_solution():
+    """DAQP (the default) and ProxQP solve the same levels to the tolerance (docs/theory.md §9.3), with the
+    box and the inequality rows active, on random 3-level stacks."""
+    rng = np.random.default_rng(21)
+    worst, active = 0.0, 0
+    for _ in range(60):
+        n = 6
+        rows = [(rng.standard_normal((2, n)), 3 * rng.standard_normal(2)),
+                (rng.standard_normal((3, n)), 3 * rng.standard_normal(3)), (np.eye(n), rng.standard_normal(n))]
+        M = rng.standard_normal((n, n))
+        W = M @ M.T + n * np.eye(n)
+        kw = {"lb": -np.ones(n), "ub": np.ones(n), "G": rng.standard_normal((3, n)), "l": -np.ones(3),
+              "u": np.ones(3)}
+        sols = [PriorityQP(n, ["a", "b", "c"], backend=b).solve(rows, W=W, **kw) for b in ("daqp", "proxqp")]
+        assert sols[0].feasible == sols[1].feasible and sols[0].best_effort == sols[1].best_effort
+        active += any(lev.used_qp for lev in sols[0].levels)
+        worst = max(worst, float(np.abs(sols[0].x - sols[1].x).max() / (1.0 + np.abs(sols[1].x).max())))
+    assert active >= 40  # the QPs did the work, not the closed form
+    assert worst < 1e-7, worst  # measured: 1.9e-8
+    with pytest.raises(InvalidParameter, match="backend"):
+        PriorityQP(3, ["a"], backend="osqp")

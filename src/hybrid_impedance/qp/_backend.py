@@ -188,12 +188,83 @@ class Slot:
         return solved, name, int(res.info.iter), x, np.array(res.z, dtype=float)
 
 
-class QPCache:
-    """The ProxQP objects of one solver, keyed by ``(stage, n_eq, n_in, box)``."""
+#: DAQP's flags (its ``exitflag``) as the statuses ProxQP's slots report.
+_DAQP_STATUS = {1: "solved", 2: "solved", -1: "primal_infeasible", -2: "cycling", -3: "dual_infeasible",
+                -4: "max_iter_reached", -5: "non_convex", -6: "overdetermined", -8: "time_limit_reached"}
+#: DAQP's primal feasibility tolerance: an inactive constraint may be violated by this much at its
+#: solution (its default, 1e-6, is looser than the solver's FEAS_TOL = 1e-8; the active ones hold exactly).
+DAQP_PRIMAL_TOL = 1e-10
+#: DAQP's bound for ±inf (its own "no bound").
+_DAQP_INF = 1e30
 
-    def __init__(self, *, eps_abs: float, max_iter: int):
+
+class DaqpSlot:
+    """One QP of a stage and size solved by DAQP (a dense active-set method, Arnström, Bemporad &
+    Axehill 2022): the same ``solve`` as :class:`Slot`. Equalities are rows of sense 5, the box is
+    DAQP's simple bounds; the last solution warm-starts the next solve of this slot (its active set), so
+    a step depends on its inputs and the slot's own history only."""
+
+    __slots__ = ("_daqp", "box", "iter_limit", "n", "n_eq", "n_in", "ready", "x_prev")
+
+    def __init__(self, n: int, n_eq: int, n_in: int, box: bool, iter_limit: int):
+        import daqp
+
+        self._daqp = daqp
+        self.iter_limit = iter_limit  # active-set changes per solve (the solver's max_iter)
+        self.n, self.n_eq, self.n_in, self.box = n, n_eq, n_in, box
+        self.ready = False
+        self.x_prev: np.ndarray | None = None
+
+    def solve(self, P, g, E, e, C, l, u, lb, ub) -> tuple[bool, str, int, np.ndarray, np.ndarray]:
+        """As :meth:`Slot.solve` (z: the n_in rows' multipliers, then the box's)."""
+        n, n_eq, n_in = self.n, self.n_eq, self.n_in
+        rows = [M for M in (E if n_eq else None, C if n_in else None) if M is not None]
+        A = np.vstack(rows) if rows else np.zeros((0, n))
+        hi_parts, lo_parts = [], []
+        if self.box:
+            hi_parts.append(ub)
+            lo_parts.append(lb)
+        if n_eq:
+            hi_parts.append(e)
+            lo_parts.append(e)
+        if n_in:
+            hi_parts.append(u)
+            lo_parts.append(l)
+        m_box = n if self.box else 0
+        bu = np.clip(np.concatenate(hi_parts), -_DAQP_INF, _DAQP_INF) if hi_parts else np.zeros(0)
+        bl = np.clip(np.concatenate(lo_parts), -_DAQP_INF, _DAQP_INF) if lo_parts else np.zeros(0)
+        sense = np.zeros(bu.shape[0], dtype=np.int32)
+        sense[m_box: m_box + n_eq] = 5
+        start = self.x_prev if self.ready else None
+        # (copies: DAQP's buffers must be writable, and the solver's identity matrices are read-only)
+        x, _, flag, info = self._daqp.solve(np.array(P, dtype=float, order="C"), np.array(g, dtype=float),
+                                            np.array(A, dtype=float, order="C"), bu, bl, sense,
+                                            iter_limit=self.iter_limit, primal_tol=DAQP_PRIMAL_TOL,
+                                            primal_start=start)
+        x = np.array(x, dtype=float)
+        solved = flag in (1, 2) and bool(np.all(np.isfinite(x)))
+        self.ready = solved
+        self.x_prev = x if solved else None
+        lam = np.asarray(info["lam"], dtype=float)
+        z = np.concatenate([lam[m_box + n_eq:], lam[:m_box]])  # ProxQP's order: the rows, then the box
+        name = _DAQP_STATUS.get(int(flag), f"daqp_{int(flag)}")
+        if flag in (1, 2) and not solved:
+            name = "non_finite"
+        return solved, name, int(info["iterations"]), x, z
+
+
+#: The QP backends a :class:`QPCache` can create slots of.
+BACKENDS = ("proxqp", "daqp")
+
+
+class QPCache:
+    """The QP objects of one solver, keyed by ``(stage, n_eq, n_in, box)``: ProxQP's (``"proxqp"``) or
+    DAQP's (``"daqp"``)."""
+
+    def __init__(self, *, eps_abs: float, max_iter: int, backend: str = "proxqp"):
         self.eps_abs = eps_abs
         self.max_iter = max_iter
+        self.backend = backend
         self.created = 0
         self._slots: dict[tuple[object, int, int, int, bool, bool], Slot] = {}
 
@@ -207,7 +278,11 @@ class QPCache:
         key = (stage, n, n_eq, n_in, box, detect)
         slot = self._slots.get(key)
         if slot is None:
-            slot = Slot(self._new(n, n_eq, n_in, box, detect), n, n_eq, n_in, box)
+            if self.backend == "daqp":
+                slot = DaqpSlot(n, n_eq, n_in, box, self.max_iter)
+                self.created += 1
+            else:
+                slot = Slot(self._new(n, n_eq, n_in, box, detect), n, n_eq, n_in, box)
             self._slots[key] = slot
         return slot
 

@@ -122,7 +122,7 @@ from ..linalg import eye
 from ..status import OK
 from ..subspaces.weighted import Metric, factor_metric
 from . import kernels as kern
-from ._backend import EPS_ABS, MAX_ITER, QPCache
+from ._backend import BACKENDS, EPS_ABS, MAX_ITER, QPCache
 from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, SoftenedBound, StackSolution
 
 __all__ = ["PriorityQP"]
@@ -264,7 +264,13 @@ class PriorityQP(Revisioned):
         rank_tol: relative singular-value threshold of the numerical rank.
         margin: closed-form points closer than this to a bound go to the QP.
         closed_form: try the closed form first (default); ``False`` solves every
-            level with ProxQP (slower; for cross-checking).
+            level with the QP backend (slower; for cross-checking).
+        backend: the QP solver of the levels the closed form cannot take: ``"daqp"`` (default; DAQP's
+            dense active-set method: exact active sets, a bounded number of iterations) or
+            ``"proxqp"`` (ProxSuite's ProxQP, the library's first backend). Chosen by measurement
+            (docs/theory.md §9.3): on 200 fuzz states of the Panda's AHIC with active bounds, a step took a
+            median 0.84 ms (p99 1.6 ms, max 2.6 ms) with DAQP and 41.6 ms (p99 139 ms, max 180 ms) with
+            ProxQP, and the two gave the same torques to 3.4e-7 (relative) where both were feasible.
 
     Raises:
         InvalidParameter: bad n, no level, duplicate names, or a bad setting.
@@ -289,6 +295,7 @@ class PriorityQP(Revisioned):
         rank_tol: float = RANK_TOL,
         margin: float = MARGIN,
         closed_form: bool = True,
+        backend: str = "daqp",
     ):
         if isinstance(n, bool) or int(n) != n or n < 1:
             raise InvalidParameter("n", n, "an integer >= 1")
@@ -313,7 +320,10 @@ class PriorityQP(Revisioned):
         self.rank_tol = float(rank_tol)
         self.margin = float(margin)
         self.closed_form = bool(closed_form)
-        self._cache = QPCache(eps_abs=float(eps_abs), max_iter=int(max_iter))
+        if backend not in BACKENDS:
+            raise InvalidParameter("backend", backend, f"one of {list(BACKENDS)}")
+        self.backend = backend
+        self._cache = QPCache(eps_abs=float(eps_abs), max_iter=int(max_iter), backend=backend)
         # The compiled closed-form cascade (``kernels``); False runs the Python reference stack only.
         self._use_kernel = True
         K = len(specs)
