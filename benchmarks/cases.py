@@ -43,10 +43,10 @@ __all__ = [
     "StateCycle",
     "bound_states",
     "make_adaptive_step",
-    "make_bounded_step",
     "make_ahic_levels_step",
     "make_ahic_self_motion_step",
     "make_ahic_step",
+    "make_bounded_step",
     "make_exhic_step",
     "make_floor",
     "make_sim_step",
@@ -331,7 +331,7 @@ def bound_states(robot: str | Setup = "panda") -> list[tuple[str, float, np.ndar
     rng = np.random.default_rng(18)
     out = []
     for kind in BOUND_KINDS:
-        for i in range(BOUND_STATES_PER_KIND):
+        for _i in range(BOUND_STATES_PER_KIND):
             q = s.q0 + rng.uniform(-0.02, 0.02, R.nq)
             v = np.zeros(R.nv)
             joints = {"one bound": 1, "several bounds": 3}.get(kind, 0)
