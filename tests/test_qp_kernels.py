@@ -775,7 +775,9 @@ def test_adapt_kernel_equals_python_update(sigma, dead_zone, gamma):
     hi, R, _q0, main, extra = _panda_case()
     from hybrid_impedance.controllers.adaptive import project_consistent
 
-    ctrl = hi.AdaptiveAHIC(R, main, extra, sigma=sigma, dead_zone=dead_zone, gamma=50.0)
+    # the law and the consistency projection (bounds=None: EstimateBounds has its own test, and these random
+    # estimates, 0.01 off in every parameter, lie outside the default bounds of the Panda's light wrist)
+    ctrl = hi.AdaptiveAHIC(R, main, extra, sigma=sigma, dead_zone=dead_zone, gamma=50.0, bounds=None)
     rng = np.random.default_rng(21)
     p, nb = ctrl.estimates.size, ctrl.a0.size
     if gamma == "full":

@@ -104,3 +104,92 @@ def test_random_fast_states_stay_within_the_torque_limits(panda):
         for i, (q, v) in enumerate(states):
             tau = ctrl.compute(0.002 * i, q, v, np.zeros(3))
             assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= panda.tau_max), family.__name__
+
+
+# -- bounded adaptive estimates (issue 18, point 3) ------------------------------------------------------
+
+
+def _body_values(pi):
+    """(masses, centres of mass (nb, 3), eigenvalues of the second moment about the CoM (nb, 3), whether each
+    pseudo-inertia is positive definite) of body parameters (10 nb,)."""
+    out_m, out_c, out_w, pd = [], [], [], []
+    for b in range(pi.size // 10):
+        m, h, (ixx, ixy, iyy, ixz, iyz, izz) = pi[10 * b], pi[10 * b + 1: 10 * b + 4], pi[10 * b + 4: 10 * b + 10]
+        I = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+        S = 0.5 * np.trace(I) * np.eye(3) - I
+        c = h / m
+        out_m.append(m)
+        out_c.append(c)
+        out_w.append(np.linalg.eigvalsh(S - m * np.outer(c, c)))
+        J = np.block([[S, h[:, None]], [h[None, :], np.array([[m]])]])
+        pd.append(np.linalg.eigvalsh(J).min() > 0)
+    return np.array(out_m), np.array(out_c), np.array(out_w), np.array(pd)
+
+
+def test_bound_bodies_keeps_every_body_inside_its_bounds(panda):
+    from hybrid_impedance.controllers import _adaptive_kernel as AK
+
+    a0 = panda.dynamic_parameters()
+    bounds = hi.EstimateBounds()
+    table = bounds.table(a0)
+    rng = np.random.default_rng(8)
+    m0, c0, _, _ = _body_values(a0)
+    for _ in range(200):
+        pi = a0 * np.exp(rng.normal(0.0, 1.5, a0.size)) + rng.normal(0.0, 0.5, a0.size)  # far outside, any sign
+        ok = np.empty(a0.size // 10, dtype=np.bool_)
+        AK.pseudo_inertia_above(pi, 1e-8, ok)
+        AK.project_bodies(pi, ok, 1e-8)
+        AK.bound_bodies(pi, table)
+        m, c, w, pd = _body_values(pi)
+        assert np.all(pd)  # still physically consistent
+        assert np.all(m >= 0.2 * m0 * (1 - 1e-12)) and np.all(m <= 5.0 * m0 * (1 + 1e-12))
+        assert np.all(np.linalg.norm(c - c0, axis=1) <= bounds.com * (1 + 1e-9))
+        assert np.all(w.min(axis=1) >= table[:, 6] * (1 - 1e-7)) and np.all(w.max(axis=1) <= table[:, 7] * (1 + 1e-7))
+    inside = a0.copy()
+    assert AK.bound_bodies(inside, table) == 0 and np.array_equal(inside, a0)  # the nominal model: untouched
+    with pytest.raises(hi.InvalidParameter, match="mass"):
+        hi.EstimateBounds(mass=(1.5, 2.0))
+
+
+def _pushed_estimates(panda, bounds, steps=150):
+    """AdaptiveAHIC fed fast random states with a large gain, saturation off (so it adapts every step): the
+    estimates after each step."""
+    rng = np.random.default_rng(2)
+    ctrl = hi.AdaptiveAHIC(panda, T.HybridTask(panda, kind="pose"), [[T.PostureTask(PANDA_Q)]], gamma=50.0,
+                           bounds=bounds, safety=hi.Safety(saturate=False))
+    out = []
+    for i in range(steps):
+        q = PANDA_Q + rng.normal(0.0, 0.3, panda.nq)
+        q = np.clip(q, panda.q_min, panda.q_max)
+        ctrl.compute(0.002 * i, q, rng.normal(0.0, 1.0, panda.nv), np.zeros(3))
+        out.append(ctrl.estimates[: ctrl.a0.size].copy())
+    return ctrl, np.array(out)
+
+
+def test_adaptive_estimates_stay_bounded_whatever_the_states(panda):
+    ctrl, est = _pushed_estimates(panda, hi.EstimateBounds())
+    m0 = ctrl.a0[::10]
+    masses = est[:, ::10]
+    assert np.all(masses >= 0.2 * m0 * (1 - 1e-12)) and np.all(masses <= 5.0 * m0 * (1 + 1e-12))
+    assert np.all(np.isfinite(est))
+    # bite: with the consistent set only, the same states drive some mass out of [0.2, 5] m₀
+    _, free = _pushed_estimates(panda, None)
+    assert (free[:, ::10] / m0).max() > 5.0 or (free[:, ::10] / m0).min() < 0.2
+
+
+def test_adaptation_pauses_while_the_torque_is_saturated(panda):
+    q, v = PANDA_Q.copy(), np.full(panda.nv, 1.5)  # asks for far more than τ_max (no torque rows: limits off)
+    ctrl = hi.AdaptiveAHIC(panda, T.HybridTask(panda, kind="pose"), [[T.PostureTask(PANDA_Q)]], gamma=10.0,
+                           limits=None)
+    ctrl.compute(0.0, q, v, np.zeros(3))
+    assert any(e.startswith("torque saturated") for e in ctrl.last.events)
+    assert any(e.startswith("adaptation paused") for e in ctrl.last.events)
+    before = ctrl.estimates.copy()
+    ctrl.compute(0.002, q, v, np.zeros(3))  # follows a saturated step: no update
+    np.testing.assert_array_equal(ctrl.estimates, before)
+    free = hi.AdaptiveAHIC(panda, T.HybridTask(panda, kind="pose"), [[T.PostureTask(PANDA_Q)]], gamma=10.0,
+                           limits=None, safety=hi.Safety(saturate=False))
+    free.compute(0.0, q, v, np.zeros(3))
+    first = free.estimates.copy()
+    free.compute(0.002, q, v, np.zeros(3))
+    assert not np.array_equal(free.estimates, first)  # unsaturated, the same step does adapt (the test bites)

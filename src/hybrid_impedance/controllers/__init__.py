@@ -6,7 +6,7 @@ Protocol ``compute(t, q, v, f_meas) -> tau``, ``reset()``, ``last``; baselines
 """
 
 from ..tasks.stack import Limits, TaskStack
-from .adaptive import AdaptiveAHIC, project_consistent
+from .adaptive import AdaptiveAHIC, EstimateBounds, project_consistent
 from .ahic import AHIC
 from .base import Controller, ControllerBase, ControlStep, DiagnosticsLayout, Safety, as_force_array
 from .baselines import GravityCompensation, JointPD
@@ -22,6 +22,7 @@ __all__ = [
     "Controller",
     "ControllerBase",
     "DiagnosticsLayout",
+    "EstimateBounds",
     "ExHIC",
     "ExHICGains",
     "GravityCompensation",

@@ -139,6 +139,91 @@ def project_bodies(pi, ok, eps, ar=None):
 
 
 @njit(cache=True, nogil=True)
+def _sym3_eig_clip(S, lo, hi, ar):
+    """S (3, 3) symmetric with its eigenvalues clipped into [lo, hi], in place; False when S already lies
+    within (nothing changed). Two 3×3 Cholesky tests first (S − lo·𝟙 ≻ 0, hi·𝟙 − S ≻ 0): the eigenvalues only
+    when one fails."""
+    T = take2(ar, 3, 3)
+    for r in range(3):
+        for c in range(3):
+            T[r, c] = S[r, c] - (lo if r == c else 0.0)
+    inside = cholesky_lower(T, ar)[1]
+    if inside:
+        for r in range(3):
+            for c in range(3):
+                T[r, c] = (hi if r == c else 0.0) - S[r, c]
+        inside = cholesky_lower(T, ar)[1]
+    if inside:
+        return False
+    w, U, conv = eigh_jacobi(S, ar)
+    if not conv:
+        w, U = np.linalg.eigh(S)
+    if w.min() >= lo and w.max() <= hi:
+        return False
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += U[r, k] * min(max(w[k], lo), hi) * U[c, k]
+            S[r, c] = acc
+    return True
+
+
+@njit(cache=True, nogil=True)
+def bound_bodies(pi, bounds, ar=None):
+    r"""In place: keep each body of ``pi`` (10 nb,) inside its bounds (docs/theory.md §7.4), a bounded subset
+    of the physically consistent set: the mass m in [m_lo, m_hi] (> 0), the centre of mass c = h/m within ρ
+    of the nominal c₀, and the eigenvalues of the second moment about the centre of mass,
+    Σ_c = ½ tr(I) 𝟙 − I − m c cᵀ (I about the body frame's origin), in [s_lo, s_hi] (> 0, so 𝒥 ≻ 0).
+    ``bounds`` (nb, 8) rows: m_lo, m_hi, c₀ (3), ρ, s_lo, s_hi. Returns how many bodies it moved."""
+    moved = 0
+    S = take2(ar, 3, 3)
+    for b in range(bounds.shape[0]):
+        o = 10 * b
+        m_lo, m_hi, rho, s_lo, s_hi = bounds[b, 0], bounds[b, 1], bounds[b, 5], bounds[b, 6], bounds[b, 7]
+        m = pi[o]
+        c = take(ar, 3)
+        for i in range(3):
+            c[i] = pi[o + 1 + i] / m if m > 0.0 else bounds[b, 2 + i]
+        ixx, ixy, iyy, ixz, iyz, izz = pi[o + 4], pi[o + 5], pi[o + 6], pi[o + 7], pi[o + 8], pi[o + 9]
+        half = 0.5 * (ixx + iyy + izz)
+        S[0, 0], S[0, 1], S[0, 2] = half - ixx, -ixy, -ixz
+        S[1, 0], S[1, 1], S[1, 2] = -ixy, half - iyy, -iyz
+        S[2, 0], S[2, 1], S[2, 2] = -ixz, -iyz, half - izz
+        mc = m if m > 0.0 else 0.0
+        for r in range(3):
+            for k in range(3):
+                S[r, k] -= mc * c[r] * c[k]  # Σ_c
+        change = False
+        m_new = min(max(m, m_lo), m_hi)
+        if m_new != m:
+            change = True
+        d = 0.0
+        for i in range(3):
+            d += (c[i] - bounds[b, 2 + i]) ** 2
+        d = math.sqrt(d)
+        if d > rho:
+            change = True
+            for i in range(3):
+                c[i] = bounds[b, 2 + i] + (c[i] - bounds[b, 2 + i]) * (rho / d)
+        if _sym3_eig_clip(S, s_lo, s_hi, ar):
+            change = True
+        if not change:
+            continue
+        moved += 1
+        for r in range(3):
+            for k in range(3):
+                S[r, k] += m_new * c[r] * c[k]  # back to the frame origin: Σ = Σ_c + m c cᵀ
+        tr = S[0, 0] + S[1, 1] + S[2, 2]
+        pi[o] = m_new
+        for i in range(3):
+            pi[o + 1 + i] = m_new * c[i]
+        pi[o + 4], pi[o + 5], pi[o + 6] = tr - S[0, 0], -S[0, 1], tr - S[1, 1]
+        pi[o + 7], pi[o + 8], pi[o + 9] = -S[0, 2], -S[1, 2], tr - S[2, 2]
+    return moved
+
+
+@njit(cache=True, nogil=True)
 def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, outs, caches, ar):
     r""":class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s acceleration stage and law given q̇_r
     (docs/theory.md §7.2): S = Y_SL(q̇_r, 0) = ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)] into S_out
@@ -182,12 +267,13 @@ def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, 
 
 
 @njit(cache=True, nogil=True)
-def adaptive_update(est, Yq, S, v, s, law, has_friction, outs, ar):
+def adaptive_update(est, Yq, S, v, s, law, has_friction, bounds, outs, ar):
     r""":func:`adapt_estimates` and the projection (:func:`project_bodies`) for the regressor
     Y = [Y_0(0, q̈_r) + S | diag(q̇) | diag(sign q̇)] (the friction columns when ``has_friction``),
     given Yq = Y_0(0, q̈_r) and S (n, p_b): outs = (out (p,) the new estimates, ok (nb,) whether each
     body was inside the consistent set before). Returns False (``out`` not to be used) when not finite.
-    ``law`` as :func:`adapt_estimates`. Continues on the arena ``ar`` of the step's stage kernels."""
+    ``law`` as :func:`adapt_estimates`, ``bounds`` as :func:`bound_bodies` (applied after the projection).
+    Continues on the arena ``ar`` of the step's stage kernels."""
     out, ok = outs
     n, pb = S.shape
     Yts = take(ar, est.shape[0])  # Yᵀ s with Y = [Y_SL | diag(q̇) | diag(sign q̇)]
@@ -203,4 +289,5 @@ def adaptive_update(est, Yq, S, v, s, law, has_friction, outs, ar):
     if not _adapt_from(est, Yts, s, law, pb // 10, out, ok, ar):
         return False
     project_bodies(out[:pb], ok, law[-1], ar)
+    bound_bodies(out[:pb], bounds, ar)
     return True

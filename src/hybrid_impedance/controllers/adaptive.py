@@ -8,22 +8,71 @@ with :math:`Y_{SL}` from Pinocchio's joint-torque regressor by polarisation
 (:meth:`~hybrid_impedance.model.RobotState.slotine_li_regressor`), the same
 references q̇_r, q̈_r and sliding variable s as :class:`AHICSelfMotion`, and
 the estimates projected after each update onto the physically consistent set
-(positive mass, positive-definite pseudo-inertia).
+(positive mass, positive-definite pseudo-inertia) and kept within per-body bounds of the
+nominal model (:class:`EstimateBounds`).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
 from .._validation import as_gain, positive
+from ..errors import InvalidParameter
 from ..linalg import fit_arena, symmetrize_upper
 from ..model import RobotModel, RobotState
 from ..model.kernels import slotine_li_sum, slotine_li_velocity_part
 from . import _adaptive_kernel
 from .self_motion import AHICSelfMotion, References
 
-__all__ = ["AdaptiveAHIC", "project_consistent"]
+__all__ = ["AdaptiveAHIC", "EstimateBounds", "project_consistent"]
+
+
+@dataclass(frozen=True)
+class EstimateBounds:
+    """Per-body bounds on :class:`AdaptiveAHIC`'s estimates, relative to the nominal model (docs/theory.md §7.4):
+    a bounded part of the physically consistent set, so that no sequence of states can make them diverge.
+    The defaults are a wide safety net, not a prior: a transient of the law on a model 30 % off reached 0.71–1.34
+    m₀, 0.105 m and 0.08–2.2 × the nominal second moment (planar 3R), all inside them; a bound that binds is
+    a projection that is not orthogonal in the Γ⁻¹ metric and can break the law's passivity (§7.4).
+
+    Attributes:
+        mass: (low, high) factors of each body's nominal mass m₀ (the low bound at least 1e-6 kg).
+        com: radius [m] around the nominal centre of mass within which the estimate's stays.
+        inertia: (low, high) factors of the extreme eigenvalues of the nominal second moment about the centre
+            of mass, Σ_c = ½ tr(I_c) 𝟙 − I_c, within which the estimate's eigenvalues stay (the low bound at
+            least 5e-9 kg·m², half the consistency projection's floor, which already implies Σ_c ⪰ 1e-8: the
+            pseudo-inertia stays positive definite and the two never contend).
+    """
+
+    mass: tuple[float, float] = (0.2, 5.0)
+    com: float = 0.25
+    inertia: tuple[float, float] = (0.01, 100.0)
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in (("mass", self.mass), ("inertia", self.inertia)):
+            if not (0.0 < lo <= 1.0 <= hi < np.inf):
+                raise InvalidParameter(f"EstimateBounds.{name}", (lo, hi), "factors 0 < low <= 1 <= high < inf")
+        positive("EstimateBounds.com", self.com)
+
+    def table(self, a0: np.ndarray) -> np.ndarray:
+        """The (nb, 8) rows m_lo, m_hi, c₀ (3), ρ, s_lo, s_hi of ``_adaptive_kernel.bound_bodies`` for the nominal
+        body parameters a0 (10 nb,)."""
+        nb = a0.size // 10
+        out = np.empty((nb, 8))
+        for b in range(nb):
+            m0, h0, I0 = a0[10 * b], a0[10 * b + 1: 10 * b + 4], a0[10 * b + 4: 10 * b + 10]
+            c0 = h0 / m0 if m0 > 0 else np.zeros(3)
+            ixx, ixy, iyy, ixz, iyz, izz = I0
+            I = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+            S_c = 0.5 * np.trace(I) * np.eye(3) - I - m0 * np.outer(c0, c0)
+            w = np.linalg.eigvalsh(S_c)
+            m_lo = max(self.mass[0] * m0, 1e-6)
+            s_lo = max(self.inertia[0] * w.min(), 0.5 * _EPS_CONSISTENT)
+            out[b] = (m_lo, max(self.mass[1] * m0, m_lo), *c0, self.com, s_lo, max(self.inertia[1] * w.max(), s_lo))
+        return out
 
 
 def project_consistent(pi: np.ndarray, *, eps: float = 1e-8) -> np.ndarray:
@@ -62,16 +111,25 @@ class AdaptiveAHIC(AHICSelfMotion):
         sigma: σ-modification leakage σ ≥ 0 [1/s] towards a₀ (robustness to force-sensor
             noise: bounds the estimates; 0 turns it off).
         dead_zone: no adaptation while ‖s‖ < dead_zone [rad/s] (0 turns it off).
+        bounds: :class:`EstimateBounds` (default: mass 0.2–5 m₀, centre of mass within 0.25 m, second
+            moment 0.01–100 × the nominal's), kept after each update; ``None``: the consistent set only.
 
     Estimates: ``estimates`` (p,), logged each step as ``extras["a_hat"]``; the
     masses as ``extras["masses"]``. Updated by explicit Euler at the control rate,
-    then projected with :func:`project_consistent`.
+    then projected with :func:`project_consistent` and into ``bounds``. The update pauses (no
+    change) on a step that follows one whose torque was saturated to τ_max, and in safe mode (no
+    law runs): the saturated torque is not the law's, so its error must not be learnt from.
     """
 
     def __init__(self, robot: RobotModel, main, tasks=(), *, gamma: object = 1.0, friction: bool = False,
-                 sigma: float = 0.0, dead_zone: float = 0.0, **kw) -> None:
+                 sigma: float = 0.0, dead_zone: float = 0.0, bounds: EstimateBounds | None = EstimateBounds(),
+                 **kw) -> None:
         super().__init__(robot, main, tasks, **kw)
         self.a0 = robot.dynamic_parameters()
+        if bounds is not None and not isinstance(bounds, EstimateBounds):
+            raise TypeError(f"bounds must be a hi.EstimateBounds or None, got {type(bounds).__name__}")
+        self.bounds = bounds
+        self._bounds_table = bounds.table(self.a0) if bounds is not None else np.zeros((0, 8))
         self.estimate_friction = bool(friction)
         p = self.a0.size + (2 * robot.nv if friction else 0)
         a0 = np.concatenate([self.a0, np.zeros(p - self.a0.size)])
@@ -104,6 +162,19 @@ class AdaptiveAHIC(AHICSelfMotion):
         if hasattr(self, "_a0_full"):
             self.estimates = self._a0_full.copy()
         self._t_adapt: float | None = None
+        self._saturated = False  # the last step's torque was clipped to τ_max: the next update pauses
+
+    def _limit(self, t: float, tau: np.ndarray, events: list[str]) -> np.ndarray:
+        """:meth:`ControllerBase._limit`, noting whether it saturated (the next update then pauses)."""
+        before = len(events)
+        out = super()._limit(t, tau, events)
+        was = self._saturated
+        self._saturated = any(e.startswith("torque saturated") for e in events[before:])
+        if self._saturated and not was:
+            events.append(f"adaptation paused at t = {t:.4f} s while the torque is saturated")
+        elif was and not self._saturated:
+            events.append(f"adaptation resumed at t = {t:.4f} s")
+        return out
 
     def _hat(self) -> tuple[pin.Model, pin.Data]:
         """The model with the body estimates â as its inertias (updated when they change)."""
@@ -194,12 +265,13 @@ class AdaptiveAHIC(AHICSelfMotion):
                                                 self.a0.size // 10, new, self._ok_buf):
             return  # never let one bad step poison the estimates
         _adaptive_kernel.project_bodies(new[: self.a0.size], self._ok_buf, _EPS_CONSISTENT)
+        _adaptive_kernel.bound_bodies(new[: self.a0.size], self._bounds_table)
         self.estimates = new
 
     def _law_params(self) -> tuple:
         """The ``law`` bundle of ``_adaptive_kernel.adapt_estimates`` for this step (its dt from the last update)."""
         t = self._t_now
-        dt = 0.0 if self._t_adapt is None else max(t - self._t_adapt, 0.0)
+        dt = 0.0 if self._t_adapt is None or self._saturated else max(t - self._t_adapt, 0.0)
         self._t_adapt = t
         gd = self._gamma_diagonal()
         full = self._no_gamma if gd is not None else np.ascontiguousarray(self.Gamma, dtype=float)
@@ -248,7 +320,8 @@ class AdaptiveAHIC(AHICSelfMotion):
         Yq = pin.computeJointTorqueRegressor(self._model_g0, self._data_g0, q, self._zero, qdd_r)
         new = np.empty(self._a0_full.size)
         if _adaptive_kernel.adaptive_update(self.estimates, Yq, self._S_buf, v, s, self._law_params(),
-                                            self.estimate_friction, (new, self._ok_buf), self._arena):
+                                            self.estimate_friction, self._bounds_table, (new, self._ok_buf),
+                                            self._arena):
             self.estimates = new  # (never let one bad step poison the estimates)
         if self._arena[1] > self._arena.shape[0]:
             self._arena = fit_arena(self._arena)
