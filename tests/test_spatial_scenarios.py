@@ -1,4 +1,4 @@
-"""The spatial-arm scenarios (panda_wipe, panda_obstacle, panda_singular): every pass criterion of
+"""The spatial-arm scenarios (panda_wipe, panda_obstacle, panda_singular, panda_brake): every pass criterion of
 SCENARIOS.md for every controller the library offers, placement on other arms, and the errors.
 
 Runs are cached per (scenario, robot, controller, overrides) so that each simulation happens once.
@@ -34,7 +34,7 @@ def check(res: hi.scenarios.ScenarioResult, name: str, op: str, limit: float) ->
     crit = {c.name: c for c in res.criteria}
     assert name in crit, f"{res.name}: no criterion {name!r} (has {sorted(crit)})"
     value = crit[name].value
-    ok = {"<=": value <= limit, ">=": value >= limit, "<": value < limit, "==": value == limit}[op]
+    ok = {"<=": value <= limit, ">=": value >= limit, "<": value < limit, ">": value > limit, "==": value == limit}[op]
     who = f"{res.name} on {res.robot.name} with {res.scenario.params.get('controller')}"
     assert ok, f"{who}: {name} = {value:.6g} {crit[name].unit}, expected {op} {limit}"
     return value
@@ -174,6 +174,38 @@ def test_exhic_torques_stay_bounded_through_the_exact_rank_drop():
     check(res, "velocity_peak_ratio", "<=", 1.0)
     check(res, "torque_peak_ratio", "<=", 1.0)
     check(res, "sigma_min_ratio", "<=", 1e-3)  # the rank drop is reached
+
+
+# -- panda_brake ------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_brake_criteria_and_the_horizon_rule_overshoots():
+    """Issue "Torques a real arm can take", point 4: the elbow at 0.8 v_max towards its limit while the stroke
+    asks to go on. With the viable bounds it stops at the limit within the torques; the horizon rule overshoots."""
+    res = run("panda_brake", "ahic")
+    check(res, "torque_peak_ratio", "<=", 1.0 + 1e-9)
+    check(res, "limit_overshoot", "<=", 0.1)  # mrad
+    check(res, "non_finite_samples", "==", 0.0)
+    check(res, "recovered_path_error", "<=", 2.0)  # mm
+    check(res, "recovered_force_rms_error", "<=", 0.5)  # N
+    check(res, "limit_overshoot_horizon_rule", ">", 1.0)  # mrad: the comparison bites
+    assert res.passed, res.summary()
+    p = res.scenario.params
+    v0 = p["v0"]
+    assert v0[p["joint"]] == pytest.approx(-0.8 * res.robot.v_max[p["joint"]])  # racing towards q_min
+    assert np.all(np.abs(v0) <= res.robot.v_max)
+    log = res.log
+    assert log.q[:, p["joint"]].min() < p["limit"] + 0.01  # it did reach the limit (the bound was needed)
+    events = log.meta.get("events", [])
+    assert not any(e.startswith("torque saturated") for e in events)  # the QP kept the torques itself
+
+
+def test_brake_is_refused_for_bad_arguments():
+    with pytest.raises(hi.InvalidParameter, match="joint"):
+        hi.scenarios.build("panda_brake", joint=9)
+    with pytest.raises(hi.InvalidParameter, match="rule"):
+        hi.scenarios.build("panda_brake", rule="nope")
 
 
 # -- placement and errors ---------------------------------------------------

@@ -44,7 +44,7 @@ from ..model import IKError, RobotModel, load_robot, solve_ik
 from ..qp import AutoDamping
 from ..sim import Log, Plane, Sphere
 from ..tasks import HybridTask, ObstacleTask, PostureTask, chain_segments
-from ..trajectories import Circle, Trajectory
+from ..trajectories import Circle, Polyline, Trajectory
 from .core import Criterion, Scenario, ScenarioResult, register, steady, steady_max, steady_rms
 
 __all__ = [
@@ -52,6 +52,7 @@ __all__ = [
     "Placement",
     "available_controllers",
     "find_start_posture",
+    "panda_brake",
     "panda_obstacle",
     "panda_singular",
     "panda_wipe",
@@ -913,6 +914,112 @@ def panda_singular(robot=None, q0=None, controller=None, *, duration: float = 6.
                     dt=1e-3, control_rate=500.0,
                     description="free motion into the stretched-elbow singularity and back",
                     params=params, evaluate=evaluate, plot=_plot)
+
+
+#: Start postures of ``panda_brake``: the hand down over a table close to the base, the elbow (joint 4) 0.32 rad
+#: from its lower limit.
+BRAKE_Q0: dict[str, tuple[float, ...]] = {
+    "panda": (0.0, 0.2, 0.0, -2.75, 0.0, 2.95, 0.785),
+}
+
+
+@register("panda_brake", family="spatial (Panda)",
+          description="the elbow races at 0.8 v_max towards its limit while the wipe stroke asks to go on")
+def panda_brake(robot=None, q0=None, controller=None, *, duration: float = 2.5, joint: int = 3,
+                speed_ratio: float = 0.8, out: float = 0.4, back: float = 0.8, horizon: float = 0.002,
+                rule: str = "viable", force: float = F_PRESS, stiffness: float = K_TABLE,
+                compare: bool = True) -> Scenario:
+    """A joint heading fast for its limit while the task asks to go on (issue "Torques a real arm can take").
+
+    The hand presses a table with 10 N; at t = 0 the arm already moves so that the tip slides along the
+    table towards the base with joint ``joint`` (the elbow) at ``speed_ratio`` · v_max towards its nearer
+    limit and the rest of the arm consistent with it (the minimum-norm joint velocity of that tip motion,
+    orientation held), and the wipe stroke goes on at that speed for ``out`` s, beyond what the joint's
+    limit allows, then returns to the start in ``back`` s. AHIC family, joint and torque limits as QP
+    inequalities with the joint bounds' horizon at the control period (2 ms, the discrete-time setting of
+    Del Prete's bounds). Criteria: |τ_i| ≤ τ_max,i throughout; the joint stops at its limit (beyond it by at
+    most 0.1 mrad, the simulator's integration); no non-finite sample; after the stroke has returned
+    (0.5 s later) the in-plane path error ≤ 2 mm and the normal force RMS error ≤ 0.5 N (the task resumes).
+    The comparison run (``compare``) uses the horizon rule (``Limits(rule="horizon")``) with the same horizon:
+    it brakes only when the joint must stop within 2 ms, too late for the torques it has, and overshoots the
+    limit by more than 1 mrad (measured 9.7 mrad; the viable bounds 0.02 mrad).
+    """
+    robot = _spatial_robot(robot, "panda_brake")
+    if q0 is None and robot.name in BRAKE_Q0:
+        q0 = np.array(BRAKE_Q0[robot.name])
+    pl = place(robot, q0, scenario="panda_brake")
+    if not (isinstance(joint, (int, np.integer)) and 0 <= joint < robot.nv):
+        raise InvalidParameter("joint", joint, f"a joint index in [0, {robot.nv})")
+    if not 0.0 < speed_ratio <= 1.0:
+        raise InvalidParameter("speed_ratio", speed_ratio, "a number in (0, 1]")
+    if rule not in ("viable", "horizon"):
+        raise InvalidParameter("rule", rule, "'viable' or 'horizon'")
+    u = pl.axes[0]
+    J = robot.state(pl.q0).tip_jacobian
+    d = np.linalg.pinv(J) @ np.concatenate([u, np.zeros(3)])  # joint velocity per m/s of tip motion along u
+    j = int(joint)
+    down = (pl.q0[j] - robot.q_min[j]) < (robot.q_max[j] - pl.q0[j])  # heading for the nearer limit
+    if abs(d[j]) < 1e-9:
+        raise InvalidParameter("joint", joint, "a joint that the tip's motion along the table moves")
+    s = (-1.0 if down else 1.0) * speed_ratio * robot.v_max[j] / d[j]  # tip speed along u [m/s]
+    v0 = s * d
+    table = Plane(point=pl.tip + (force / stiffness) * pl.up, normal=pl.up, stiffness=stiffness, name="table")
+    stroke = Polyline([pl.tip, pl.tip + s * out * u, pl.tip], [out, back])
+    gains = _spatial_gains(stiffness)
+
+    def main() -> HybridTask:
+        return HybridTask(robot, kind="pose", trajectory=stroke, frame=pl.frame, orientation=pl.rotation,
+                          selection=(1.0, 1.0, 0.0, 1.0, 1.0, 1.0), force=(0.0, 0.0, -force, 0.0, 0.0, 0.0),
+                          mass=gains["mass"], damping=gains["damping"], stiffness=gains["stiffness"])
+
+    def levels() -> list[list[Any]]:
+        return [[PostureTask(pl.q0, gain=20.0, damping=10.0)]]
+
+    options = _controller_factories(robot, exhic=None, main=main, levels=levels,
+                                    limits=Limits(joints=True, torques=True, horizon=horizon, rule=rule))
+    ctrl = _choose(controller, options, "ahic", "panda_brake")
+    name = _name(controller, "ahic")
+    limit = robot.q_min[j] if down else robot.q_max[j]
+    params = {"force": force, "stiffness": stiffness, "q0": pl.q0, "v0": v0, "controller": name, "joint": j,
+              "joint_name": robot.joint_names[j], "limit": float(limit), "speed_ratio": speed_ratio,
+              "tip_speed": float(s), "out": out, "back": back, "horizon": horizon, "rule": rule,
+              "_trajectory": stroke, "_placement": pl, "_table": table}
+    settle = out + back + 0.5
+
+    def overshoot(log: Log) -> float:
+        qj = log.q[:, j]
+        return float((limit - qj).max() if down else (qj - limit).max())
+
+    def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
+        series = spatial_series(log, sc)
+        late = log.t >= settle
+        ferr = series["normal_force"][late] - force
+        finite = np.isfinite(log.tau).all(axis=1) & np.isfinite(log.q).all(axis=1)
+        crit = [
+            Criterion("torque_peak_ratio", float(np.max(np.abs(log.tau) / robot.tau_max)), 1.0 + 1e-9,
+                      description="largest |τ_i| / τ_max,i over the run"),
+            Criterion("limit_overshoot", 1e3 * overshoot(log), 0.1, unit="mrad",
+                      description=f"how far {robot.joint_names[j]} passes its limit (≤ the integration)"),
+            Criterion("non_finite_samples", float(np.sum(~finite)), 0.0, description="steps with NaN or inf"),
+            Criterion("recovered_path_error", 1e3 * float(series["path_error"][late].max()), 2.0, unit="mm",
+                      description=f"in-plane path error from t = {settle:g} s"),
+            Criterion("recovered_force_rms_error", float(np.sqrt(np.mean(ferr**2))), 0.5, unit="N",
+                      description=f"normal force RMS error from t = {settle:g} s"),
+        ]
+        if "horizon" in others:
+            crit.append(Criterion("limit_overshoot_horizon_rule", 1e3 * overshoot(others["horizon"]), 1.0, op=">",
+                                  unit="mrad", description="the horizon rule brakes too late and overshoots"))
+        return crit
+
+    comparisons = {}
+    if compare and rule == "viable" and isinstance(controller, (str, type(None))):
+        comparisons["horizon"] = lambda: panda_brake(
+            robot=robot, q0=pl.q0, controller=name, duration=duration, joint=j, speed_ratio=speed_ratio, out=out,
+            back=back, horizon=horizon, rule="horizon", force=force, stiffness=stiffness, compare=False)
+    return Scenario(name="panda_brake", robot=robot, controller=ctrl, q0=pl.q0, v0=v0, duration=duration,
+                    contacts=[table], dt=1e-3, control_rate=500.0,
+                    description=f"{robot.joint_names[j]} at {speed_ratio:g} v_max towards its limit, stroke on",
+                    params=params, evaluate=evaluate, plot=_plot, comparisons=comparisons)
 
 
 def _plot(result: ScenarioResult, path: Path) -> None:
