@@ -45,6 +45,10 @@ def test_every_family_survives_the_fuzz_on_the_planar_arm(family):
     assert row.states == 60 and row.non_finite == 0 and row.foreign == 0, row.first_foreign
     assert row.tau_ratio_max <= 1.0  # saturation (the default) and the torque rows
     assert row.saturated + row.softened > 0  # the states do press the limits
+    if family == "adaptive":  # the estimates stay within EstimateBounds' masses
+        assert 0.2 - 1e-12 <= row.mass_ratio[0] <= row.mass_ratio[1] <= 5.0 + 1e-12
+    else:
+        assert np.isnan(row.mass_ratio[0])
 
 
 def test_fuzz_command_prints_the_table_and_writes_json(tmp_path, capsys):
@@ -60,3 +64,15 @@ def test_fuzz_command_prints_the_table_and_writes_json(tmp_path, capsys):
         F.fuzz("planar_3r", "nope", 5)
     with pytest.raises(hi.InvalidParameter, match="states"):
         F.fuzz("planar_3r", "exhic", 0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", F.ROBOTS)
+@pytest.mark.parametrize("family", F.FAMILIES)
+def test_ten_thousand_fuzz_states_give_safe_torques(family, robot):
+    """Issue "Torques a real arm can take", point 5: 10⁴ fuzz states per controller and robot, saturation on (the
+    default): no non-finite torque, no exception that is not the library's, |τ| ≤ τ_max."""
+    row = F.fuzz(robot, family, 10_000, seed=7)
+    assert row.non_finite == 0 and row.foreign == 0, row.first_foreign
+    assert row.tau_ratio_max <= 1.0
+    assert row.saturated + row.softened > 0  # the states did press the limits

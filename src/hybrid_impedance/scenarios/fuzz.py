@@ -15,11 +15,13 @@ r"""Fuzzing the controllers: random, singular and faulty inputs, one table per c
 Each row of the table: the states, the non-finite torques, the exceptions that are not the library's
 (a bug), the library's own errors (documented refusals), the largest |τ_i|/τ_max,i, the largest ‖q̈‖
 the torque gives the free arm (``pin.aba``), how many steps softened a joint bound or saturated the
-torque (their events), and the slowest step. Everything is seeded: the same call gives the same table.
+torque (their events), the slowest step and, for AdaptiveAHIC, the range of its estimated masses relative to
+the nominal ones. Everything is seeded: the same call gives the same table (but the times).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -57,6 +59,7 @@ class FuzzRow:
     saturated: int  # steps whose torque was clipped to τ_max
     step_time_max: float  # the slowest step [s]
     first_foreign: str = ""  # the first foreign exception, for the report
+    mass_ratio: tuple[float, float] = (math.nan, math.nan)  # AdaptiveAHIC: min, max of m̂_b / m₀,b over the run
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -160,6 +163,9 @@ def fuzz(robot: str, controller: str, states: int, *, seed: int = 0,
     non_finite = foreign = library = softened = saturated = 0
     tau_ratio = qdd = slowest = 0.0
     first = ""
+    m0 = getattr(ctrl, "a0", None)
+    m0 = None if m0 is None else m0[::10]
+    m_lo, m_hi = math.inf, -math.inf
     for i, (t, q, v, f) in enumerate(fuzz_states(R, int(states), seed, singular_postures(robot))):
         t0 = time.perf_counter()
         try:
@@ -181,10 +187,14 @@ def fuzz(robot: str, controller: str, states: int, *, seed: int = 0,
         events = ctrl.last.events if ctrl.last is not None else ()
         softened += any(e.startswith("joint bounds softened") for e in events)
         saturated += any(e.startswith("torque saturated") for e in events)
+        if m0 is not None:
+            ratio = ctrl.estimates[: m0.size * 10 : 10] / m0  # type: ignore[attr-defined]
+            m_lo, m_hi = min(m_lo, float(ratio.min())), max(m_hi, float(ratio.max()))
         if progress is not None and (i + 1) % 100 == 0:
             progress(i + 1)
+    masses = (m_lo, m_hi) if m0 is not None and m_lo <= m_hi else (math.nan, math.nan)
     return FuzzRow(controller, robot, int(states), non_finite, foreign, library, tau_ratio, qdd, softened, saturated,
-                   slowest, first)
+                   slowest, first, masses)
 
 
 def table(rows: list[FuzzRow]) -> str:
@@ -198,6 +208,8 @@ def table(rows: list[FuzzRow]) -> str:
                      f"{r.saturated:9d} {1e3 * r.step_time_max:7.2f}ms")
         if r.first_foreign:
             lines.append(f"    first foreign exception: {r.first_foreign}")
+        if math.isfinite(r.mass_ratio[0]):
+            lines.append(f"    estimated masses over the run: {r.mass_ratio[0]:.3f}–{r.mass_ratio[1]:.3f} × nominal")
     return "\n".join(lines)
 
 
