@@ -76,3 +76,35 @@ def test_ten_thousand_fuzz_states_give_safe_torques(family, robot):
     assert row.non_finite == 0 and row.foreign == 0, row.first_foreign
     assert row.tau_ratio_max <= 1.0
     assert row.saturated + row.softened > 0  # the states did press the limits
+
+
+_DIGEST = """
+import hashlib, sys
+from hybrid_impedance.scenarios import fuzz as F
+R = F.load_robot("panda")
+h = hashlib.sha256()
+c = F.controller_for(sys.argv[1], R)
+for s in F.fuzz_states(R, 40, 3, F.singular_postures("panda")):
+    h.update(c.compute(*s).tobytes())
+print(h.hexdigest())
+"""
+
+
+@pytest.mark.parametrize("family", ["ahic", "ahic_self_motion"])
+def test_bound_active_steps_are_bit_identical_across_instances_and_processes(family):
+    """The QP path (DAQP, best effort, softened bounds) is as deterministic as the compiled one: the same fuzz
+    states give the same torque bits in two fresh instances and in a fresh process."""
+    import hashlib
+    import subprocess
+    import sys
+
+    robot = hi.load_robot("panda")
+    digests = []
+    for _ in range(2):
+        h = hashlib.sha256()
+        c = F.controller_for(family, robot)
+        for s in F.fuzz_states(robot, 40, 3, F.singular_postures("panda")):
+            h.update(c.compute(*s).tobytes())
+        digests.append(h.hexdigest())
+    out = subprocess.run([sys.executable, "-c", _DIGEST, family], capture_output=True, text=True, check=True)
+    assert digests[0] == digests[1] == out.stdout.strip()
