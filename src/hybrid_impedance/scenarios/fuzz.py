@@ -15,8 +15,9 @@ r"""Fuzzing the controllers: random, singular and faulty inputs, one table per c
 Each row of the table: the states, the non-finite torques, the exceptions that are not the library's
 (a bug), the library's own errors (documented refusals), the largest |τ_i|/τ_max,i, the largest ‖q̈‖
 the torque gives the free arm (``pin.aba``), how many steps softened a joint bound or saturated the
-torque (their events), the slowest step and, for AdaptiveAHIC, the range of its estimated masses relative to
-the nominal ones. Everything is seeded: the same call gives the same table (but the times).
+torque (their events), the 99th percentile and the slowest step time (the slowest includes the first use
+of each compiled piece: numba's cache load) and, for AdaptiveAHIC, the range of its estimated masses
+relative to the nominal ones. Everything is seeded: the same call gives the same table (but the times).
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ class FuzzRow:
     qdd_max: float  # the largest ‖q̈‖ the torque gives the free arm [rad/s²]
     softened: int  # steps that softened a joint bound
     saturated: int  # steps whose torque was clipped to τ_max
-    step_time_max: float  # the slowest step [s]
+    step_time_max: float  # the slowest step [s] (with the first use of each compiled piece: numba's cache load)
+    step_time_p99: float  # the 99th percentile of the step times [s]
     first_foreign: str = ""  # the first foreign exception, for the report
     mass_ratio: tuple[float, float] = (math.nan, math.nan)  # AdaptiveAHIC: min, max of m̂_b / m₀,b over the run
 
@@ -161,7 +163,8 @@ def fuzz(robot: str, controller: str, states: int, *, seed: int = 0,
     ctrl.compute(0.0, 0.5 * (lo + hi), np.zeros(R.nv), np.zeros(3))  # warm-up: a process's first call loads
     ctrl.reset()  # the compiled kernels (≈ 0.3 s), which is not the controller's step time
     non_finite = foreign = library = softened = saturated = 0
-    tau_ratio = qdd = slowest = 0.0
+    tau_ratio = qdd = 0.0
+    times: list[float] = []
     first = ""
     m0 = getattr(ctrl, "a0", None)
     m0 = None if m0 is None else m0[::10]
@@ -178,7 +181,7 @@ def fuzz(robot: str, controller: str, states: int, *, seed: int = 0,
             first = first or f"{type(err).__name__}: {err}"
             continue
         finally:
-            slowest = max(slowest, time.perf_counter() - t0)
+            times.append(time.perf_counter() - t0)
         if not np.all(np.isfinite(tau)):
             non_finite += 1
             continue
@@ -194,18 +197,18 @@ def fuzz(robot: str, controller: str, states: int, *, seed: int = 0,
             progress(i + 1)
     masses = (m_lo, m_hi) if m0 is not None and m_lo <= m_hi else (math.nan, math.nan)
     return FuzzRow(controller, robot, int(states), non_finite, foreign, library, tau_ratio, qdd, softened, saturated,
-                   slowest, first, masses)
+                   max(times), float(np.percentile(times, 99)), first, masses)
 
 
 def table(rows: list[FuzzRow]) -> str:
     """The rows as a fixed-width text table."""
     head = (f"{'controller':18s} {'robot':10s} {'states':>7s} {'non-finite':>10s} {'foreign':>7s} {'lib err':>7s} "
-            f"{'|τ|/τmax':>9s} {'max‖q̈‖':>10s} {'softened':>8s} {'saturated':>9s} {'slowest':>9s}")
+            f"{'|τ|/τmax':>9s} {'max‖q̈‖':>10s} {'softened':>8s} {'saturated':>9s} {'p99':>9s} {'slowest':>9s}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(f"{r.controller:18s} {r.robot:10s} {r.states:7d} {r.non_finite:10d} {r.foreign:7d} "
                      f"{r.library_errors:7d} {r.tau_ratio_max:9.4f} {r.qdd_max:10.3g} {r.softened:8d} "
-                     f"{r.saturated:9d} {1e3 * r.step_time_max:7.2f}ms")
+                     f"{r.saturated:9d} {1e3 * r.step_time_p99:7.2f}ms {1e3 * r.step_time_max:7.2f}ms")
         if r.first_foreign:
             lines.append(f"    first foreign exception: {r.first_foreign}")
         if math.isfinite(r.mass_ratio[0]):
