@@ -193,3 +193,25 @@ def test_adaptation_pauses_while_the_torque_is_saturated(panda):
     first = free.estimates.copy()
     free.compute(0.002, q, v, np.zeros(3))
     assert not np.array_equal(free.estimates, first)  # unsaturated, the same step does adapt (the test bites)
+
+
+def test_the_stack_uses_the_viable_bounds_by_default(panda):
+    """Limits() is the viable rule with the derived braking capability; rule="horizon" is the former box."""
+    from hybrid_impedance.qp import joint_acceleration_bounds
+
+    q, v = _racing_state(panda)
+    q[3] = panda.q_max[3] - 0.1  # 0.1 rad from the limit at 2 rad/s: the viable bound brakes, the horizon rule not yet
+    viable = hi.AHIC(panda, T.HybridTask(panda, kind="pose"), [[T.PostureTask(q)]])
+    horizon = hi.AHIC(panda, T.HybridTask(panda, kind="pose"), [[T.PostureTask(q)]],
+                      limits=hi.Limits(rule="horizon"))
+    brake = viable.stack._brake()
+    assert brake is not None and np.all(brake > 0) and horizon.stack._brake() is None
+    _, ub, _ = viable.stack.limit_args(q, v)
+    ref = joint_acceleration_bounds(q, v, panda.q_min, panda.q_max, panda.v_max, 0.05, brake=brake)
+    np.testing.assert_array_equal(ub, ref.ub)
+    ub_h = horizon.stack.limit_args(q, v)[1]
+    assert ub[3] < ub_h[3] - 1.0  # the viable bound starts braking joint 4 earlier
+    with pytest.raises(hi.InvalidParameter, match="rule"):
+        hi.Limits(rule="late")
+    with pytest.raises(hi.InvalidParameter, match="brake"):
+        hi.Limits(brake=-1.0)
