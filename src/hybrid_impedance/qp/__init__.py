@@ -1,6 +1,7 @@
-r"""Prioritised QP on q̈ over ProxSuite: level k minimises ½‖A_k q̈ − b_k‖²_{D_k} + ½ε_k‖q̈‖²_W
+r"""Prioritised QP on q̈: level k minimises ½‖A_k q̈ − b_k‖²_{D_k} + ½ε_k‖q̈‖²_W
 while keeping what levels 1..k−1 achieved, under hard box and inequality rows
-(joint, velocity and torque limits), with one reusable, warm-started QP per level (docs/theory.md §9).
+(joint, velocity and torque limits), with one reusable, warm-started QP per level of a dense backend
+(DAQP by default, or ProxSuite's ProxQP; docs/theory.md §9).
 """
 
 from .limits import AccelerationBounds, TorqueLimitRows, joint_acceleration_bounds, torque_limit_rows

@@ -1,4 +1,5 @@
-r"""Reusable ProxSuite dense QPs: settings, one object per stage and size, warm start (private).
+r"""Reusable dense QPs, ProxSuite's (below) or DAQP's (:class:`DaqpSlot`): settings, one object per stage and
+size, warm start (private).
 
 Every QP object is created once per key ``(stage, n, n_eq, n_in, box, detect)``,
 initialised (``init``) on its first use and afterwards only ``update``-d and

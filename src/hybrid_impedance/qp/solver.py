@@ -1,4 +1,4 @@
-r"""Lexicographic (prioritised) least squares on q̈ over ProxSuite dense QPs (docs/theory.md §5.3, §9).
+r"""Lexicographic (prioritised) least squares on q̈ over dense QPs (DAQP or ProxQP; docs/theory.md §5.3, §9).
 
 Level k of K (highest priority first) solves
 
@@ -42,7 +42,9 @@ independent, and this basis is better conditioned when they are not.)
 a weighted damped least-squares step in the null space of the higher levels
 (docs/theory.md §5.3). It is always computed first; if it lies inside every bound
 and inequality row by more than ``margin``, it is the exact optimum of the
-constrained level too and is taken. Otherwise ProxQP solves the *same* truncated
+constrained level too and is taken. Otherwise the QP backend (``backend``: DAQP's
+active-set method by default, or ProxSuite's ProxQP; "ProxQP" below stands for either)
+solves the *same* truncated
 objective in q̈ with the equality rows above and the box and rows as
 inequalities: Hessian :math:`B^TB + \varepsilon_kW`, :math:`B = S_rV_r^TZ^TL^T`,
 linear term :math:`-B^TU_r^T(\hat b_k - \hat A_ky_0)`.
@@ -93,14 +95,18 @@ feasible point. With ``on_infeasible="raise"`` an
 * a level k ≥ 2 that fails, while the levels above were solved under the true
   constraints, is dropped together with every level below it; q̈ is the
   (feasible) solution of levels 1..k−1;
-* if the constraints themselves have no solution, they are relaxed by a slack:
-  crossed bounds are replaced by their midpoints, then the inequality rows are
-  widened by the least-squares-smallest amount that makes them consistent with
-  the box (a phase-1 QP :math:`\min \tfrac12\|s\|^2 + \tfrac12\mu\|\ddot q\|_W^2`
-  s.t. :math:`l \le G\ddot q - s \le u`, box kept hard, μ = 1e-12 only as a
-  tie-break), and the whole stack is solved again under the relaxed constraints,
-  starting from the phase-1 point. Every level is then reported
-  ``feasible=False``; the first one carries the original failure status.
+* if the constraints themselves have no solution, the **box** gives way and the
+  inequality rows (the torque limits) stay: crossed bounds are replaced by their
+  midpoints, then the box is widened by the least-squares-smallest amount that makes
+  it consistent with the rows (``_soften_box``: a QP
+  :math:`\min \tfrac12\|s\|^2 + \tfrac12\mu\|\ddot q\|_W^2` s.t.
+  :math:`lb \le \ddot q - s \le ub`, rows hard, μ = 1e-12 only as a tie-break; first
+  with the outer box ``outer_lb``/``outer_ub`` hard, e.g. the velocity bounds when the
+  box also holds the position bounds, then with it softened too), and the whole stack
+  is solved again under the widened box, starting from that point; the softened bounds
+  are ``StackSolution.softened``. Only rows that contradict each other are widened
+  themselves (the phase-1 QP :math:`l \le G\ddot q - s \le u`, box hard). Every level is
+  then reported ``feasible=False``; the first one carries the original failure status.
 
 Either way the result is flagged ``best_effort=True`` and its x is finite.
 """
@@ -259,8 +265,9 @@ class PriorityQP(Revisioned):
             names (undamped).
         on_infeasible: ``"best_effort"`` (default) or ``"raise"``; see the module
             docstring.
-        eps_abs: ProxQP's absolute tolerance [rad/s²] (eps_rel is always 0).
-        max_iter: ProxQP's iteration limit per solve.
+        eps_abs: ProxQP's absolute tolerance [rad/s²] (eps_rel is always 0; DAQP's active sets are exact).
+        max_iter: the backend's iteration limit per solve (ProxQP's outer iterations, DAQP's
+            active-set changes).
         rank_tol: relative singular-value threshold of the numerical rank.
         margin: closed-form points closer than this to a bound go to the QP.
         closed_form: try the closed form first (default); ``False`` solves every
