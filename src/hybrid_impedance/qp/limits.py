@@ -113,7 +113,8 @@ def joint_acceleration_bounds(
 
     The resulting box is then always non-empty; if it still contradicts the
     torque limits, :class:`~hybrid_impedance.qp.PriorityQP` reports the first
-    level infeasible (or relaxes the torque rows under ``"best_effort"``).
+    level infeasible (or, under ``"best_effort"``, softens this box by the least violation and keeps
+    the torque rows).
 
     Args:
         q: (n,) joint positions [rad or m].
