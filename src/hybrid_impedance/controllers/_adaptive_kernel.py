@@ -30,6 +30,43 @@ def _pseudo_inertia(pi, o, J):
 
 
 @njit(cache=True, nogil=True)
+def _from_pseudo_inertia(J, pi, o):
+    """The inverse of :func:`_pseudo_inertia`: body parameters pi[o:o+10] from a 4×4 pseudo-inertia J:
+    m = J₄₄, h = J₁:₃,₄, I = tr(Σ) 𝟙 − Σ (as ``pinocchio.PseudoInertia.FromMatrix(...).toDynamicParameters()``)."""
+    tr = J[0, 0] + J[1, 1] + J[2, 2]
+    pi[o], pi[o + 1], pi[o + 2], pi[o + 3] = J[3, 3], J[0, 3], J[1, 3], J[2, 3]
+    pi[o + 4], pi[o + 5], pi[o + 6] = tr - J[0, 0], -J[0, 1], tr - J[1, 1]
+    pi[o + 7], pi[o + 8], pi[o + 9] = -J[0, 2], -J[1, 2], tr - J[2, 2]
+
+
+@njit(cache=True, nogil=True)
+def _centroidal(pi, o, J, S, c, c_fallback):
+    """Body o's pseudo-inertia into J (4×4) (:func:`_pseudo_inertia`), its centre of mass c = h/m (3,)
+    (``c_fallback`` when m ≤ 0) and its second moment about it, Σ_c = Σ − m c cᵀ, into S (3×3); returns m."""
+    _pseudo_inertia(pi, o, J)
+    m = J[3, 3]
+    for i in range(3):
+        c[i] = J[i, 3] / m if m > 0.0 else c_fallback[i]
+    mc = m if m > 0.0 else 0.0
+    for r in range(3):
+        for k in range(3):
+            S[r, k] = J[r, k] - mc * c[r] * c[k]
+    return m
+
+
+@njit(cache=True, nogil=True)
+def centroidal_moments(pi):
+    """(m (nb,), c (nb, 3), Σ_c (nb, 3, 3)) of the bodies of ``pi`` (10 nb,) (:func:`_centroidal`): the nominal
+    values :class:`~hybrid_impedance.controllers.EstimateBounds` sets its bounds around."""
+    nb = pi.shape[0] // 10
+    m, c, S = np.empty(nb), np.empty((nb, 3)), np.empty((nb, 3, 3))
+    J = np.empty((4, 4))
+    for b in range(nb):
+        m[b] = _centroidal(pi, 10 * b, J, S[b], c[b], np.zeros(3))
+    return m, c, S
+
+
+@njit(cache=True, nogil=True)
 def pseudo_inertia_above(pi, eps, ok, ar=None):
     r"""ok[b] = whether body b's pseudo-inertia 𝒥 − eps·I is positive definite (Cholesky of the 4×4).
 
@@ -132,10 +169,7 @@ def project_bodies(pi, ok, eps, ar=None):
             for r in range(4):
                 for c in range(4):
                     Jc[r, c] += U[r, k] * lam * U[c, k]
-        tr = Jc[0, 0] + Jc[1, 1] + Jc[2, 2]
-        pi[o], pi[o + 1], pi[o + 2], pi[o + 3] = Jc[3, 3], Jc[0, 3], Jc[1, 3], Jc[2, 3]
-        pi[o + 4], pi[o + 5], pi[o + 6] = tr - Jc[0, 0], -Jc[0, 1], tr - Jc[1, 1]
-        pi[o + 7], pi[o + 8], pi[o + 9] = -Jc[0, 2], -Jc[1, 2], tr - Jc[2, 2]
+        _from_pseudo_inertia(Jc, pi, o)
 
 
 @njit(cache=True, nogil=True)
@@ -178,22 +212,12 @@ def bound_bodies(pi, bounds, ar=None):
     ``bounds`` (nb, 8) rows: m_lo, m_hi, c₀ (3), ρ, s_lo, s_hi. Returns how many bodies it moved."""
     moved = 0
     S = take2(ar, 3, 3)
+    J = take2(ar, 4, 4)
+    c = take(ar, 3)
     for b in range(bounds.shape[0]):
         o = 10 * b
         m_lo, m_hi, rho, s_lo, s_hi = bounds[b, 0], bounds[b, 1], bounds[b, 5], bounds[b, 6], bounds[b, 7]
-        m = pi[o]
-        c = take(ar, 3)
-        for i in range(3):
-            c[i] = pi[o + 1 + i] / m if m > 0.0 else bounds[b, 2 + i]
-        ixx, ixy, iyy, ixz, iyz, izz = pi[o + 4], pi[o + 5], pi[o + 6], pi[o + 7], pi[o + 8], pi[o + 9]
-        half = 0.5 * (ixx + iyy + izz)
-        S[0, 0], S[0, 1], S[0, 2] = half - ixx, -ixy, -ixz
-        S[1, 0], S[1, 1], S[1, 2] = -ixy, half - iyy, -iyz
-        S[2, 0], S[2, 1], S[2, 2] = -ixz, -iyz, half - izz
-        mc = m if m > 0.0 else 0.0
-        for r in range(3):
-            for k in range(3):
-                S[r, k] -= mc * c[r] * c[k]  # Σ_c
+        m = _centroidal(pi, o, J, S, c, bounds[b, 2:5])
         change = False
         m_new = min(max(m, m_lo), m_hi)
         if m_new != m:
@@ -211,15 +235,12 @@ def bound_bodies(pi, bounds, ar=None):
         if not change:
             continue
         moved += 1
-        for r in range(3):
+        for r in range(3):  # back to the frame origin: Σ = Σ_c + m c cᵀ, h = m c
             for k in range(3):
-                S[r, k] += m_new * c[r] * c[k]  # back to the frame origin: Σ = Σ_c + m c cᵀ
-        tr = S[0, 0] + S[1, 1] + S[2, 2]
-        pi[o] = m_new
-        for i in range(3):
-            pi[o + 1 + i] = m_new * c[i]
-        pi[o + 4], pi[o + 5], pi[o + 6] = tr - S[0, 0], -S[0, 1], tr - S[1, 1]
-        pi[o + 7], pi[o + 8], pi[o + 9] = -S[0, 2], -S[1, 2], tr - S[2, 2]
+                J[r, k] = S[r, k] + m_new * c[r] * c[k]
+            J[r, 3] = J[3, r] = m_new * c[r]
+        J[3, 3] = m_new
+        _from_pseudo_inertia(J, pi, o)
     return moved
 
 

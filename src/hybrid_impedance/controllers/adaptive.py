@@ -60,15 +60,10 @@ class EstimateBounds:
     def table(self, a0: np.ndarray) -> np.ndarray:
         """The (nb, 8) rows m_lo, m_hi, c₀ (3), ρ, s_lo, s_hi of ``_adaptive_kernel.bound_bodies`` for the nominal
         body parameters a0 (10 nb,)."""
-        nb = a0.size // 10
-        out = np.empty((nb, 8))
-        for b in range(nb):
-            m0, h0, I0 = a0[10 * b], a0[10 * b + 1: 10 * b + 4], a0[10 * b + 4: 10 * b + 10]
-            c0 = h0 / m0 if m0 > 0 else np.zeros(3)
-            ixx, ixy, iyy, ixz, iyz, izz = I0
-            I = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
-            S_c = 0.5 * np.trace(I) * np.eye(3) - I - m0 * np.outer(c0, c0)
-            w = np.linalg.eigvalsh(S_c)
+        m, c, S_c = _adaptive_kernel.centroidal_moments(np.ascontiguousarray(a0, dtype=float))
+        out = np.empty((m.size, 8))
+        for b in range(m.size):
+            m0, c0, w = m[b], c[b], np.linalg.eigvalsh(S_c[b])
             m_lo = max(self.mass[0] * m0, 1e-6)
             s_lo = max(self.inertia[0] * w.min(), 0.5 * _EPS_CONSISTENT)
             out[b] = (m_lo, max(self.mass[1] * m0, m_lo), *c0, self.com, s_lo, max(self.inertia[1] * w.max(), s_lo))
