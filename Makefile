@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: demo test test-fast bench lint venv clean
+.PHONY: demo test test-fast bench lint venv clean docs gallery
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,8 +17,9 @@ $(VENV)/.installed-core: $(VENV)/bin/python pyproject.toml
 # The browser tests (tests/test_browser.py) drive Debian's chromium with Playwright
 # (the `test` extra); Playwright's own browser download is not used.
 # The notebook extra lets tests/test_notebooks.py execute notebooks/*.ipynb in a kernel of this venv.
+# The docs extra lets tests/test_docs.py build the documentation with warnings as errors.
 $(VENV)/.installed-test: $(VENV)/.installed-core
-	$(PIP) install -e '.[test,notebooks]'
+	$(PIP) install -e '.[test,notebooks,docs]'
 	@command -v /usr/bin/chromium >/dev/null || { \
 	  echo "installing Debian's chromium for the browser tests"; \
 	  if [ "$$(id -u)" -eq 0 ]; then SUDO=; elif command -v sudo >/dev/null; then SUDO=sudo; \
@@ -60,8 +61,22 @@ bench: $(VENV)/.installed-bench
 	  --benchmark-timer=$(BENCH_TIMER) --benchmark-columns=min,median,iqr,rounds $(BENCH_ARGS)
 	$(PY) -m benchmarks.report out/bench.json
 
+# Documentation (docs/): Sphinx + MyST, HTML in out/docs; warnings are errors, as in tests/test_docs.py.
+# `make gallery` reruns every scenario once and redraws docs/_static/gallery/ (a few minutes); the build
+# warns about a registered scenario without a figure there.
+$(VENV)/.installed-docs: $(VENV)/.installed-core
+	$(PIP) install -e '.[docs]'
+	touch $@
+
+docs: $(VENV)/.installed-docs
+	MPLBACKEND=Agg $(PY) -m sphinx -W --keep-going -q -b html docs out/docs
+	@echo "open out/docs/index.html"
+
+gallery: $(VENV)/.installed-core
+	MPLBACKEND=Agg $(PY) docs/gallery.py
+
 lint: $(VENV)/.installed-dev
-	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff check src tests benchmarks docs
 	$(VENV)/bin/mypy
 
 clean:

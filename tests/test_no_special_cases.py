@@ -4,6 +4,7 @@ Every file under ``src/hybrid_impedance/`` is searched (case-insensitive) for ``
 ``planar_3r``. Allowed, and nothing else:
 
 * ``model/loaders.py`` — the robot registry (names, tip frames, locked fingers);
+* files under ``robots/`` — the registry's own robot descriptions (the URDFs the wheel ships);
 * files under ``scenarios/`` — scenario defaults (start postures, default robots) and the
   scenario names SCENARIOS.md fixes (``panda_wipe``, ...);
 * in ``cli.py``, the ``DEMO_SCENARIO = "..."`` assignment (a scenario name);
@@ -25,7 +26,7 @@ import hybrid_impedance
 PACKAGE = Path(hybrid_impedance.__file__).resolve().parent
 WORDS = re.compile(r"panda|planar_3r", re.IGNORECASE)
 ALLOWED_FILES = {"model/loaders.py"}
-ALLOWED_DIRS = ("scenarios/",)
+ALLOWED_DIRS = ("scenarios/", "robots/")
 ALLOWED_LINES = {"cli.py": re.compile(r"^DEMO_SCENARIO\s*(:\s*\w+\s*)?=\s*[\"'][\w-]+[\"']\s*$")}
 
 
@@ -82,6 +83,7 @@ def test_no_line_special_cases_a_reference_robot():
     ("cli.py", 'DEMO_SCENARIO = "panda_wipe"\n', 0),
     ("cli.py", 'if name == "panda_wipe":\n    pass\n', 1),
     ("py.typed", "panda\n", 1),
+    ("robots/planar_3r.urdf", '<robot name="planar_3r">\n', 0),
 ])
 def test_the_check_bites(rel, text, bad):
     assert len(offending_lines(rel, text)) == bad

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
-from ._atomic import atomic_write
+from ._atomic import write_json
+from ._version import __version__
 from .errors import HybridImpedanceError
 
 __all__ = ["DEMO_SCENARIO", "main"]
@@ -20,6 +20,7 @@ DEMO_SCENARIO = "panda_wipe"
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m hybrid_impedance",
                                 description="Hybrid motion/force impedance control: scenarios and views.")
+    p.add_argument("--version", action="version", version=f"hybrid_impedance {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="list the scenarios")
     r = sub.add_parser("run", help="run a scenario and check its pass criteria (exit 0 = passed)")
@@ -27,7 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--robot", help="robot name or URDF path (default: the scenario's)")
     r.add_argument("--controller", help="controller name (default: the scenario's)")
     r.add_argument("--duration", type=float, help="override the simulated time [s]")
-    r.add_argument("--json", type=Path, help="write the criteria summary as JSON")
+    r.add_argument("--json", type=Path,
+                   help="write the criteria summary as JSON (strict: a NaN or inf number is null)")
     r.add_argument("--plot", type=Path, help="write the scenario's figure (PNG)")
     r.add_argument("--html", type=Path, help="write a self-contained Meshcat recording (HTML)")
     r.add_argument("--log", type=Path, help="write the log (.npz)")
@@ -46,7 +48,7 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--robots", nargs="+", help="registered robots (default: scenarios.fuzz.ROBOTS)")
     f.add_argument("--controllers", nargs="+", help="controller families (default: all four)")
     f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--json", type=Path, help="write the rows as JSON")
+    f.add_argument("--json", type=Path, help="write the rows as JSON (strict: a NaN number is null)")
     return p
 
 
@@ -105,8 +107,7 @@ def _run(args: argparse.Namespace) -> int:
     log = result.log
     print(result.summary())
     if args.json:
-        with atomic_write(args.json, "w", encoding="utf-8") as fh:
-            fh.write(json.dumps(result.to_json(), indent=2))
+        write_json(args.json, result.to_json())
         print(f"wrote {args.json}")
     if args.plot:
         (sc.plot or _default_plot)(result, args.plot)
@@ -133,8 +134,7 @@ def _fuzz(args: argparse.Namespace) -> int:
                                                                               flush=True)))
     print(fuzz.table(rows))
     if args.json:
-        with atomic_write(args.json, "w", encoding="utf-8") as fh:
-            fh.write(json.dumps([r.as_dict() for r in rows], indent=2))
+        write_json(args.json, [r.as_dict() for r in rows])
         print(f"wrote {args.json}")
     ok = all(r.non_finite == 0 and r.foreign == 0 and r.tau_ratio_max <= 1.0 for r in rows)
     return 0 if ok else 1

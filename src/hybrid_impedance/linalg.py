@@ -556,7 +556,7 @@ def symmetrize_upper(M, ar=None):
 
 @njit(**_JIT)
 def log3(R, ar=None):
-    r"""SO(3) logarithm ω (3,) with exp([ω]×) = R, |ω| ≤ π (as ``pinocchio.log3``)."""
+    r"""SO(3) logarithm ω (3,) with exp([ω]×) = R, ``|ω| ≤ π`` (as ``pinocchio.log3``)."""
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     c = min(max(0.5 * (tr - 1.0), -1.0), 1.0)
     theta = np.arccos(c)

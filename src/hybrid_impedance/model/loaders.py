@@ -25,7 +25,7 @@ STANDARD_GRAVITY = 9.81  # m/s^2
 class _Entry:
     """Defaults of a registered robot."""
 
-    source: str  # "file:<name in robots/>" or "erd:<example-robot-data name>"
+    source: str  # "file:<name in robots_dir()>" or "erd:<example-robot-data name>"
     tip: str | None = None
     locked: tuple[str, ...] = ()
     gravity: tuple[float, float, float] = (0.0, 0.0, -STANDARD_GRAVITY)
@@ -43,14 +43,16 @@ _REGISTRY: dict[str, _Entry] = {
 
 
 def robots_dir() -> Path:
-    """Folder holding the library's own URDFs (``robots/`` at the repository root).
+    """Folder holding the library's own URDFs: ``hybrid_impedance/robots/`` inside the installed
+    package (the wheel ships them, so any install finds them).
 
-    ``HYBRID_IMPEDANCE_ROBOTS`` overrides it (for installs outside the repository).
+    A non-empty ``HYBRID_IMPEDANCE_ROBOTS`` environment variable overrides it (a folder with URDFs of
+    the same names, e.g. edited copies).
     """
     env = os.environ.get("HYBRID_IMPEDANCE_ROBOTS")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[3] / "robots"
+    return Path(__file__).resolve().parents[1] / "robots"
 
 
 def _erd_names() -> list[str]:
@@ -245,7 +247,8 @@ def planar_arm(
     mass ``masses[i]`` [kg], centre of mass at its middle, inertia about the
     centre of mass :math:`I_{zz} = m l^2 / 12`. Gravity is −y. The tip frame
     ``"tip"`` sits at the end of the last link. With the defaults this is the
-    same arm as ``robots/planar_3r.urdf`` (same H, g and tip position).
+    same arm as the registered ``planar_3r`` (``hybrid_impedance/robots/planar_3r.urdf``):
+    same H, g and tip position.
 
     Args:
         lengths: (n,) link lengths [m], > 0.

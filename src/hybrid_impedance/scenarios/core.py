@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from .._atomic import json_safe
 from ..errors import ScenarioNotFound
 from ..model import RobotModel
 from ..sim import ContactPoint, ForceSensor, Log, Simulator, Surface
@@ -33,7 +34,7 @@ class Criterion:
     Attributes:
         name: short identifier (JSON key); description: what is measured.
         value: the measured number; limit: the bound; op: one of ``<= >= < > ==``
-            (a limit of ``inf`` with ``<=`` marks a value that is only reported).
+            (a limit of ``inf`` with ``<=`` marks a value that is only reported; JSON writes it ``null``).
         unit: unit of value and limit.
     """
 
@@ -131,7 +132,11 @@ class ScenarioResult:
         return "\n".join(lines)
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        """The criteria summary as strict-JSON data (what ``run --json`` writes): the verdict, each
+        criterion's value, limit, op, unit and verdict, the parameters, the wall time. A non-finite
+        number is ``None``: a criterion without a bound (limit ``inf``) has ``"limit": None``, a value
+        the run could not measure (NaN) ``"value": None``."""
+        return json_safe({
             "scenario": self.name,
             "robot": self.robot.name,
             "passed": self.passed,
@@ -139,7 +144,7 @@ class ScenarioResult:
             "params": _plain(self.scenario.params),
             "wall_time": self.log.meta.get("wall_time"),
             "duration": self.scenario.duration,
-        }
+        })
 
 
 @dataclass(frozen=True)

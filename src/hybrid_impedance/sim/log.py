@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .._atomic import atomic_write
+from .._atomic import atomic_write, json_dumps
 from ..errors import LogFormatError
 
 __all__ = ["LOG_FORMAT_VERSION", "Log", "LogRecorder"]
@@ -48,7 +48,8 @@ class Log:
         step_time: (T,) wall time of each controller call [s].
         errors: named task-error series from ``controller.last`` (each (T, ...)).
         extras: other named series (QP status, obstacle centres, estimates, ...).
-        meta: JSON-serialisable metadata: library version, robot, scenario, parameters, status.
+        meta: JSON-serialisable metadata: library version, robot, scenario, parameters, status
+            (saved as strict JSON: a non-finite number reads back as None).
     """
 
     t: np.ndarray
@@ -89,7 +90,8 @@ class Log:
         for k, arr in self.extras.items():
             payload[f"extras/{k}"] = np.asarray(arr)
         meta = {**self.meta, "format_version": LOG_FORMAT_VERSION}
-        payload["meta"] = np.frombuffer(json.dumps(meta, default=_jsonable).encode(), dtype=np.uint8)
+        # strict JSON: a non-finite number in the metadata reads back as None
+        payload["meta"] = np.frombuffer(json_dumps(meta, default=_jsonable).encode(), dtype=np.uint8)
         with atomic_write(path) as fh:
             np.savez_compressed(fh, **payload)
         return path

@@ -30,7 +30,7 @@ class Limits:
 
     Attributes:
         joints: joint position and velocity limits as bounds on q̈ over ``horizon`` [s].
-        torques: |τ| ≤ τ_max as rows linear in q̈.
+        torques: ``|τ| ≤ τ_max`` as rows linear in q̈.
         horizon: look-ahead of the joint-limit bounds [s].
         tau_scale: fraction of the URDF torque limits used (≤ 1).
         rule: ``"viable"`` (default): the position bounds also keep each joint able to stop before its
