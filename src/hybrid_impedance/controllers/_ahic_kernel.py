@@ -34,7 +34,8 @@ def ahic_step(state, target, task, stack, ws):
     Args:
         state: this step's (H, nle, J6, dJ6, q, v, x, R, f0): H (n, n) the inertia (its upper triangle is
             read); nle (n,) C q̇ + g; J6, dJ6 (6, n) the tip Jacobian and its derivative
-            (LOCAL_WORLD_ALIGNED); q, v (n,); x (3,), R (3, 3) the tip pose; f0 (3,) the measured tip
+            (LOCAL_WORLD_ALIGNED); q (n,) the joints' coordinates (``RobotModel.joint_positions``), v (n,);
+            x (3,), R (3, 3) the tip pose; f0 (3,) the measured tip
             force (its Jᵀ F feed-forward only when finite).
         target: this step's (pva, R_d, theta_d, Fd, grad): pva (3, 3) the desired tip position, velocity
             and acceleration; R_d (3, 3) or ``theta_d`` the orientation target; Fd (m,) the desired

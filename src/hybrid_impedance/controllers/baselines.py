@@ -48,7 +48,7 @@ class GravityCompensation(ControllerBase):
 
 
 class JointPD(ControllerBase):
-    r"""τ = g(q) + K_p (q_d − q) − K_d q̇.
+    r"""τ = g(q) + K_p (q_d ⊖ q) − K_d q̇ (q_d ⊖ q = q_d − q when nq = nv).
 
     Args:
         robot: the arm; q_desired: (nq,) target posture [rad].
@@ -66,7 +66,7 @@ class JointPD(ControllerBase):
 
     def _compute(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray) -> np.ndarray:
         st = self._state(q, v)
-        err = self.q_desired - st.q
+        err = self.robot.difference(st.q, self.q_desired)  # q_d ⊖ q (q_d − q when nq = nv)
         tau = st.g + self.kp @ err - self.kd @ st.v
         self._last = ControlStep(t=t, tau=tau, errors={"joint": err})
         return tau

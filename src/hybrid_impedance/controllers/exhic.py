@@ -142,7 +142,7 @@ class ExHIC(ControllerBase):
             in the library's sign convention λ_Fd = −f_d (docs/theory.md §2.3).
         gains: :class:`ExHICGains`.
         null_objective: ``"manipulability"`` (gradient of √det(J Jᵀ) of the task
-            rows), ``"posture"`` (gradient of −½‖q − q_posture‖²), ``None``, or a callable
+            rows), ``"posture"`` (gradient of −½‖q_posture ⊖ q‖²), ``None``, or a callable
             ``(state, t) -> ∇w`` (nv,) of your own objective w(q, t) (e.g. a repulsion from an obstacle).
         posture: (nq,) posture for ``"posture"`` (default: q at the first step).
         metric: ``"H"`` (dynamically consistent, default) or ``"I"`` (comparison).
@@ -205,6 +205,7 @@ class ExHIC(ControllerBase):
                                    "'manipulability', 'posture', None or a callable (state, t) -> ∇w (nv,)")
         self.null_objective = null_objective
         self._posture_arg = None if posture is None else as_vector("posture", posture, robot.nq)
+        self._flat = robot.nq == robot.nv  # configurations are vectors: q_posture ⊖ q = q_posture − q
         if metric not in ("H", "I"):
             raise InvalidParameter("metric", metric, "'H' or 'I'")
         self.metric = metric
@@ -408,8 +409,8 @@ class ExHIC(ControllerBase):
         has_grad = self._r > 0 and self.null_objective is not None
         if not has_grad:
             grad = self._zeros_n
-        elif st is None:  # the posture objective (the stateless case): −(q − q_posture), exactly
-            grad = self._posture - q
+        elif st is None:  # the posture objective (the stateless case): q_posture ⊖ q (q_posture − q when nq = nv)
+            grad = self._posture - q if self._flat else self.robot.difference(q, self._posture)
         else:
             grad = self._objective_gradient(st, t)
         f = self.force
@@ -494,7 +495,7 @@ class ExHIC(ControllerBase):
             return as_vector("null_objective gradient", self.null_objective(st, t), self.robot.nv)
         if self.null_objective == "manipulability":
             return st.manipulability_gradient(self._manip_rows())
-        return self._posture - st.q  # −(q − q_posture), exactly
+        return self._posture - st.q if self._flat else self.robot.difference(st.q, self._posture)  # q_posture ⊖ q
 
     @property
     def null_space_basis(self) -> np.ndarray | None:

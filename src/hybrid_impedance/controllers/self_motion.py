@@ -536,7 +536,7 @@ class AHICSelfMotion(AHIC):
             qd_r, qdd_r = np.empty(n), np.empty(n)
             err, ferr, gval = np.empty(m), np.empty(m), np.empty(P)
         f0 = forces[0] if forces.size else _NO_FORCE
-        state = (H, C, g, J6, dJ6, q, v, x, R, f0)
+        state = (H, C, g, J6, dJ6, self.robot.joint_positions(q), v, x, R, f0)  # the joints' coordinates (bounds)
         target = (pva, pva_prev, R_d, theta_d, Fd, Fd_prev, mode, float(dt), self.reference_gain, zt, zdt)
         grads, has_L = (plan.gkind, grad, plan.offs), stack.metric == "H"
         ar = self._arena

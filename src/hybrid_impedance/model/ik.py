@@ -69,7 +69,7 @@ def solve_ik(
             return q
         mu = 1e-6 + 1e-2 * err_norm**2
         dq = J.T @ np.linalg.solve(J @ J.T + mu * np.eye(J.shape[0]), e)
-        null = (np.eye(robot.nv) - np.linalg.pinv(J) @ J) @ (q0 - q)
+        null = (np.eye(robot.nv) - np.linalg.pinv(J) @ J) @ robot.difference(q, q0)  # q0 ⊖ q
         q = pin.integrate(model, q, np.clip(dq + posture_weight * null, -0.3, 0.3))
         q = np.clip(q, robot.q_min, robot.q_max)
     raise IKError(f"inverse kinematics did not reach the target {p.tolist()} "

@@ -13,8 +13,8 @@ import numpy as np
 import pinocchio as pin
 
 from .._validation import as_vector, positive
-from ..errors import DimensionError, FrameNotFound, ModelError, RobotNotFound
-from .robot import RobotModel
+from ..errors import DimensionError, FrameNotFound, InvalidParameter, ModelError, RobotNotFound
+from .robot import RobotModel, _frame_index
 
 __all__ = ["STANDARD_GRAVITY", "load_robot", "planar_arm", "registered_robots", "robots_dir"]
 
@@ -29,6 +29,11 @@ class _Entry:
     tip: str | None = None
     locked: tuple[str, ...] = ()
     gravity: tuple[float, float, float] = (0.0, 0.0, -STANDARD_GRAVITY)
+    chain_only: bool = False  # lock every joint that does not move the tip (one arm of several)
+    #: velocity [rad/s] and torque [N·m] limits of the joints whose URDF gives none (inf): ``None`` refuses such
+    #: a robot
+    missing_v_max: float | None = None
+    missing_tau_max: float | None = None
 
 
 _REGISTRY: dict[str, _Entry] = {
@@ -39,6 +44,19 @@ _REGISTRY: dict[str, _Entry] = {
     "ur3": _Entry("erd:ur3", tip="tool0"),
     "ur5": _Entry("erd:ur5", tip="tool0"),
     "ur10": _Entry("erd:ur10", tip="tool0"),
+    "xarm7": _Entry("erd:xarm7", tip="link_eef"),
+    "kinova": _Entry("erd:kinova", tip="j2s6s200_end_effector"),
+    "talos_arm": _Entry("erd:talos_arm", tip="gripper_left_base_link", locked=("gripper_left_joint",)),
+    "z1": _Entry("erd:z1", tip="gripperStator", locked=("jointGripper",)),
+    # its URDF gives no velocity or effort limit for the continuous joints 1, 4 and 6: its other joints'
+    # 0.5 rad/s and 9 N·m
+    "bravo7_no_ee": _Entry("erd:bravo7_no_ee", tip="contact_point", missing_v_max=0.5, missing_tau_max=9.0),
+    # so100 and so101 ship with a free-flyer root: an arm is bolted down (the root locked at the origin)
+    "so100": _Entry("erd:so100", tip="gripper", locked=("root_joint", "gripper")),
+    "so101": _Entry("erd:so101", tip="gripper_frame_link", locked=("root_joint", "gripper")),
+    # baxter has two arms and a head: one arm, the chain from the base to its gripper
+    "baxter": _Entry("erd:baxter", tip="left_gripper", chain_only=True),
+    "baxter_right": _Entry("erd:baxter", tip="right_gripper", chain_only=True),
 }
 
 
@@ -81,6 +99,7 @@ def load_robot(
     q_max: object = None,
     v_max: object = None,
     tau_max: object = None,
+    chain_only: bool | None = None,
 ) -> RobotModel:
     """Load an arm by registry name or URDF path.
 
@@ -89,17 +108,22 @@ def load_robot(
             example-robot-data (``"ur5"``, ``"xarm7"``, ...), or a path to a URDF.
         tip: tip frame name (default: the registry's, else the last frame of the model).
         locked_joints: joints fixed at their neutral value (clipped into their
-            limits) and removed from the model, e.g. gripper fingers. Default:
-            the registry's (the Panda's fingers), else none.
+            limits) and removed from the model, e.g. gripper fingers, or a free-flyer
+            ``"root_joint"`` (the arm bolted down at the origin). Default: the registry's
+            (the Panda's fingers, so100's and so101's root and gripper, ...), else none.
         package_dirs: folders to resolve ``package://`` URIs of meshes.
         gravity: (3,) gravity vector in the world [m/s²]; default (0, 0, −9.81),
             or (0, −9.81, 0) for ``planar_3r`` (a URDF cannot state gravity).
         q_min, q_max, v_max, tau_max: override the URDF's limits.
+        chain_only: keep only the joints that move the tip (the chain from the base to it) and lock
+            every other one: one arm of a robot with several (``load_robot("baxter", tip="right_gripper",
+            chain_only=True)``). Default: the registry's (``"baxter"``: its left arm), else ``False``.
 
     Raises:
         RobotNotFound: neither a registered name nor an existing file (lists the names).
         ModelError: the URDF does not parse (message names the file and the
-            parser's line), or the robot has a floating base.
+            parser's line), the robot has a floating base that is not locked, or a joint
+            type a :class:`RobotModel` does not take (the message names it).
         FrameNotFound: ``tip`` or a locked joint does not exist.
     """
     key = os.fspath(name_or_path)
@@ -120,6 +144,8 @@ def load_robot(
         tip = tip or entry.tip
         locked = tuple(entry.locked if locked_joints is None else locked_joints)
         grav = entry.gravity if gravity is None else gravity
+        chain = entry.chain_only if chain_only is None else bool(chain_only)
+        missing_v, missing_tau = entry.missing_v_max, entry.missing_tau_max
     else:
         path = Path(key).expanduser()
         if not path.is_file():
@@ -128,11 +154,19 @@ def load_robot(
         source, name = path, model.name or path.stem
         locked = tuple(locked_joints or ())
         grav = (0.0, 0.0, -STANDARD_GRAVITY) if gravity is None else gravity
-    _refuse_floating_base(model, name)
+        chain = bool(chain_only)
+        missing_v = missing_tau = None
+    if chain:
+        locked = tuple(dict.fromkeys(locked + _off_chain(model, tip, name)))
+    _refuse_floating_base(model, name, locked)
     if locked:
         model, visual, collision = _lock_joints(model, visual, collision, locked)
     model.gravity = pin.Motion(np.concatenate([as_vector("gravity", grav, 3), np.zeros(3)]))
     tip = tip or model.frames[len(model.frames) - 1].name
+    if v_max is None:
+        v_max = _joint_limits(model.velocityLimit, "velocity", "v_max", "rad/s or m/s", model, name, missing_v)
+    if tau_max is None:
+        tau_max = _joint_limits(model.effortLimit, "effort", "tau_max", "N·m or N", model, name, missing_tau)
     return RobotModel(
         model,
         tip=tip,
@@ -208,13 +242,42 @@ def _load_erd(name: str):
     return wrapper.model, wrapper.visual_model, wrapper.collision_model, source, pkg
 
 
-def _refuse_floating_base(model: pin.Model, name: str) -> None:
+def _refuse_floating_base(model: pin.Model, name: str, locked: Sequence[str] = ()) -> None:
     root = model.joints[1].shortname() if model.njoints > 1 else ""
-    if re.search(r"FreeFlyer|Planar|Spherical", root):
+    if re.search(r"FreeFlyer|Planar|Spherical", root) and model.names[1] not in locked:
         raise ModelError(
-            f"robot {name!r} has a {root} root joint: hybrid_impedance controls fixed-base arms; "
-            "load a fixed-base variant or lock the base"
+            f"robot {name!r} has a {root} root joint ({model.names[1]!r}): hybrid_impedance controls fixed-base "
+            f"arms; bolt it down with locked_joints=[{model.names[1]!r}, ...] or load a fixed-base variant"
         )
+
+
+def _joint_limits(limits: np.ndarray, what: str, arg: str, unit: str, model: pin.Model, name: str,
+                  missing: float | None) -> np.ndarray:
+    """The URDF's ``what`` limits (nv,), ``missing`` where it gives none; without ``missing`` a joint
+    without one is refused (the message names the joints and the argument that gives the limits)."""
+    v = np.array(limits, dtype=float)
+    bad = ~np.isfinite(v) | (v <= 0)
+    if bad.any():
+        if missing is None:
+            names = [model.names[j] for j in range(1, model.njoints)
+                     if bad[model.joints[j].idx_v: model.joints[j].idx_v + model.joints[j].nv].any()]
+            raise ModelError(f"robot {name!r}: the URDF gives no (finite, positive) {what} limit for the joints "
+                             f"{names}; pass {arg}=(nv,) [{unit}] to load_robot")
+        v[bad] = missing
+    return v
+
+
+def _off_chain(model: pin.Model, tip: str | None, name: str) -> tuple[str, ...]:
+    """The joints (names) that do not move the frame ``tip``: every joint but the tip's ancestors."""
+    if tip is None:
+        raise InvalidParameter("chain_only", True, f"a tip frame named with it (robot {name!r})")
+    if not model.existFrame(tip):
+        raise FrameNotFound(tip, [f.name for f in model.frames])
+    chain, j = set(), int(model.frames[_frame_index(model, tip)].parentJoint)
+    while j > 0:
+        chain.add(j)
+        j = int(model.parents[j])
+    return tuple(model.names[i] for i in range(1, model.njoints) if i not in chain)
 
 
 def _lock_joints(model, visual, collision, locked: Sequence[str]):
@@ -224,10 +287,26 @@ def _lock_joints(model, visual, collision, locked: Sequence[str]):
             raise FrameNotFound(jn, [model.names[i] for i in range(1, model.njoints)])
         ids.append(model.getJointId(jn))
     q_ref = np.clip(pin.neutral(model), model.lowerPositionLimit, model.upperPositionLimit)
+    # Pinocchio 3–4's buildReducedModel refuses to lock a joint whose name a link's frame also has (so100's
+    # "gripper"): such frames are renamed for the reduction and their names given back afterwards
+    model = pin.Model(model)
+    for i, frame in enumerate(model.frames):
+        if frame.name in locked and frame.type != pin.FrameType.JOINT:
+            frame.name += _HIDDEN
+            model.frames[i] = frame
     if visual is not None and collision is not None:
         model_r, (visual_r, collision_r) = pin.buildReducedModel(model, [visual, collision], ids, q_ref)
-        return model_r, visual_r, collision_r
-    return pin.buildReducedModel(model, ids, q_ref), visual, collision
+    else:
+        model_r, visual_r, collision_r = pin.buildReducedModel(model, ids, q_ref), visual, collision
+    for i, frame in enumerate(model_r.frames):
+        if frame.name.endswith(_HIDDEN):
+            frame.name = frame.name[: -len(_HIDDEN)]
+            model_r.frames[i] = frame
+    return model_r, visual_r, collision_r
+
+
+#: Suffix of a frame name hidden from ``buildReducedModel`` by :func:`_lock_joints`.
+_HIDDEN = "\x00locked"
 
 
 def planar_arm(

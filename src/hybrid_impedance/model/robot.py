@@ -39,7 +39,13 @@ class RobotModel(Revisioned):
         planar: True when every joint moves the arm in the world x–y plane
             (revolute about z or prismatic in the plane); tasks then use the
             rows (x, y, angle about z) of spatial quantities.
-        q_min, q_max: (nq,) joint position limits [rad or m].
+        q_min, q_max: (nq,) configuration limits [rad or m] (Pinocchio's; a continuous joint's
+            (cos θ, sin θ) entries have ±1.01).
+        joint_min, joint_max: (nv,) limits of each joint's coordinate (:meth:`joint_positions`):
+            ±inf for a continuous joint or a URDF joint without limits; the arrays q_min and
+            q_max themselves when nq = nv. The joint-limit bounds and tasks read these.
+        continuous_joints: names of the continuous joints (nq = nv + their number).
+        q_index: (nv,) where each joint's coordinate lies in q.
         v_max: (nv,) joint velocity limits [rad/s or m/s].
         tau_max: (nv,) joint torque limits [Nm or N], symmetric.
         source: URDF path, or ``None`` for a programmatic model.
@@ -65,12 +71,7 @@ class RobotModel(Revisioned):
             raise ModelError(f"model must be a pinocchio.Model, got {type(model).__name__}")
         if model.nv == 0:
             raise ModelError(f"model {model.name!r} has no degree of freedom")
-        if model.nq != model.nv:
-            kinds = sorted({model.joints[i].shortname() for i in range(1, model.njoints)})
-            raise ModelError(
-                f"model {model.name!r} has nq = {model.nq} != nv = {model.nv} (joint types {kinds}); "
-                "hybrid_impedance supports fixed-base arms with revolute or prismatic joints"
-            )
+        _check_joint_types(model)
         self.model = model
         self._nq, self._nv = int(model.nq), int(model.nv)  # the model is constant
         self.name = name or model.name
@@ -83,6 +84,12 @@ class RobotModel(Revisioned):
         self.planar = _is_planar(model)
         self.task_rows = PLANAR_ROWS if self.planar else SPATIAL_ROWS
         self.joint_names = [model.names[i] for i in range(1, model.njoints)]
+        joints = [model.joints[i] for i in range(1, model.njoints)]
+        #: Names of the continuous (unbounded revolute) joints: q holds (cos θ, sin θ) for each.
+        self.continuous_joints = tuple(name for name, j in zip(self.joint_names, joints, strict=True) if j.nq == 2)
+        #: (nv,) int: where each joint's coordinate (its cos θ for a continuous joint) lies in q.
+        self.q_index = np.array([j.idx_q for j in joints], dtype=np.int64)
+        self._continuous = tuple(i for i, j in enumerate(joints) if j.nq == 2)
         self._data = model.createData()
         self.q_min = self.q_max = self.v_max = self.tau_max = np.zeros(0)
         self.set_limits(
@@ -117,7 +124,7 @@ class RobotModel(Revisioned):
         """
         if not isinstance(name, str) or not self.model.existFrame(name):
             raise FrameNotFound(str(name), self.frame_names)
-        return int(self.model.getFrameId(name))
+        return _frame_index(self.model, name)
 
     def create_data(self) -> pin.Data:
         """A new ``pinocchio.Data`` workspace for this model."""
@@ -159,6 +166,8 @@ class RobotModel(Revisioned):
             self.q_min = _limit_vector("q_min", q_min, self.nq)
         if q_max is not None:
             self.q_max = _limit_vector("q_max", q_max, self.nq)
+        if q_min is not None or q_max is not None:
+            self._joint_limits()
         if v_max is not None:
             self.v_max = as_vector("v_max", v_max, self.nv)
         if tau_max is not None:
@@ -172,6 +181,66 @@ class RobotModel(Revisioned):
             if np.any(arr <= 0):
                 i = int(np.argmax(arr <= 0))
                 raise InvalidParameter(f"{label}[{i}] ({self.joint_names[i]})", float(arr[i]), "> 0")
+
+    def _joint_limits(self) -> None:
+        """joint_min, joint_max (nv,) from q_min, q_max: the same arrays when nq = nv; else each joint's
+        entry, ±inf for a continuous joint."""
+        if self.nq == self.nv:
+            self.joint_min, self.joint_max = self.q_min, self.q_max
+            return
+        lo, hi = np.full(self.nv, -np.inf), np.full(self.nv, np.inf)
+        for i, j in enumerate(self.q_index):
+            if self.model.joints[i + 1].nq == 1:
+                lo[i], hi[i] = self.q_min[j], self.q_max[j]
+        self.joint_min, self.joint_max = lo, hi
+
+    # -- configurations (docs/theory.md §0: q has nq entries, q̇, q̈ and τ have nv) ------------
+
+    def joint_positions(self, q: np.ndarray) -> np.ndarray:
+        """Each joint's coordinate (nv,) [rad or m] at the configuration q (nq,): q itself (the same array)
+        when nq = nv; a continuous joint's angle atan2(sin θ, cos θ) ∈ (−π, π] otherwise. The coordinates
+        :attr:`joint_min` and :attr:`joint_max` bound (trusted q: no check)."""
+        if self.nq == self.nv:
+            return q
+        out = q[self.q_index].copy()
+        for i in self._continuous:
+            j = self.q_index[i]
+            out[i] = np.arctan2(q[j + 1], q[j])
+        return out
+
+    def configuration(self, positions: object) -> np.ndarray:
+        """The configuration q (nq,) with the joint coordinates ``positions`` (nv,) [rad or m]: the inverse
+        of :meth:`joint_positions` (a continuous joint's angle θ becomes (cos θ, sin θ))."""
+        p = as_vector("positions", positions, self.nv)
+        if self.nq == self.nv:
+            return p.copy()
+        q = np.zeros(self.nq)
+        q[self.q_index] = p
+        for i in self._continuous:
+            j = self.q_index[i]
+            q[j], q[j + 1] = np.cos(p[i]), np.sin(p[i])
+        return q
+
+    def difference(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+        """q1 ⊖ q0 (nv,): the velocity that takes q0 to q1 in unit time (``pinocchio.difference``; q1 − q0
+        when nq = nv, a continuous joint's angle difference wrapped into (−π, π])."""
+        if self.nq == self.nv:
+            return q1 - q0
+        return pin.difference(self.model, q0, q1)
+
+    def integrate(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """q ⊕ dq (nq,): the configuration reached from q (nq,) with the velocity dq (nv,) in unit time
+        (``pinocchio.integrate``; q + dq when nq = nv)."""
+        if self.nq == self.nv:
+            return q + dq
+        return pin.integrate(self.model, q, dq)
+
+    def random_configuration(self, rng: np.random.Generator, unbounded: float = np.pi) -> np.ndarray:
+        """A configuration (nq,) with each joint coordinate uniform within its limits, or within ±``unbounded``
+        where a joint has none (continuous joints; URDF joints without limits)."""
+        lo = np.where(np.isfinite(self.joint_min), self.joint_min, -unbounded)
+        hi = np.where(np.isfinite(self.joint_max), self.joint_max, unbounded)
+        return self.configuration(rng.uniform(lo, hi))
 
     # -- kinematics -------------------------------------------------------
 
@@ -194,7 +263,7 @@ class RobotModel(Revisioned):
     def neutral(self) -> np.ndarray:
         """The model's neutral configuration, clipped into the position limits."""
         q = pin.neutral(self.model)
-        return np.clip(q, self.q_min, self.q_max)
+        return np.clip(q, self.q_min, self.q_max)  # a continuous joint's (1, 0) is inside its ±1.01
 
     def create_workspace(self) -> Workspace:
         """A new :class:`Workspace` (two ``pinocchio.Data``) for building states."""
@@ -243,7 +312,43 @@ def _limit_vector(name: str, value: object, size: int) -> np.ndarray:
     if np.any(np.isnan(arr)):
         raise InvalidParameter(name, arr.tolist(), "no NaN (use ±inf for unlimited joints)")
     # URDF continuous joints come in as ±DBL_MAX: treat as unlimited.
-    return np.where(np.abs(arr) > 1e300, np.sign(arr) * np.inf, arr)
+    return np.where(np.abs(arr) > 1e300, np.copysign(np.inf, arr), arr)
+
+
+#: Which frame a name means when several share it (a URDF link and the joint that carries it often do):
+#: an operational frame first, then the body, a fixed joint, a joint.
+_FRAME_PREFERENCE = (pin.FrameType.OP_FRAME, pin.FrameType.BODY, pin.FrameType.FIXED_JOINT, pin.FrameType.JOINT,
+                     pin.FrameType.SENSOR)
+
+
+def _frame_index(model: pin.Model, name: str) -> int:
+    """Index of the frame ``name`` (an existing name): the only one, or by :data:`_FRAME_PREFERENCE`."""
+    found = [i for i, f in enumerate(model.frames) if f.name == name]
+    if len(found) == 1:
+        return found[0]
+    for kind in _FRAME_PREFERENCE:
+        for i in found:
+            if model.frames[i].type == kind:
+                return i
+    return found[0]
+
+
+#: Joint types a :class:`RobotModel` takes: one degree of freedom each, bounded or continuous.
+JOINT_TYPES = frozenset(f"JointModel{k}" for k in (
+    "RX", "RY", "RZ", "RevoluteUnaligned", "PX", "PY", "PZ", "PrismaticUnaligned",
+    "RUBX", "RUBY", "RUBZ", "RevoluteUnboundedUnaligned"))
+
+
+def _check_joint_types(model: pin.Model) -> None:
+    """Refuse a joint that is not one of :data:`JOINT_TYPES` (a floating base, a spherical joint, ...)."""
+    for i in range(1, model.njoints):
+        kind = model.joints[i].shortname()
+        if kind not in JOINT_TYPES:
+            raise ModelError(
+                f"model {model.name!r}: joint {model.names[i]!r} is a {kind} ({model.joints[i].nv} degrees of "
+                f"freedom); hybrid_impedance controls fixed-base arms whose joints each have one degree of freedom "
+                f"(revolute, prismatic or continuous: {', '.join(sorted(JOINT_TYPES))}); lock that joint "
+                "(load_robot(..., locked_joints=[...])) or load a fixed-base variant")
 
 
 def _is_planar(model: pin.Model) -> bool:

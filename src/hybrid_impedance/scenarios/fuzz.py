@@ -74,7 +74,11 @@ def _task_kind(robot: RobotModel) -> str:
 def controller_for(family: str, robot: RobotModel) -> ExHIC | AHIC:
     """A default controller of the family for any arm: the main task on the tip (``"xy"`` for a planar
     arm, ``"pose"`` otherwise), a posture task (or null objective) at the limits' middle, defaults otherwise."""
-    mid = np.where(np.isfinite(robot.q_min) & np.isfinite(robot.q_max), 0.5 * (robot.q_min + robot.q_max), 0.0)
+    lo, hi = robot.joint_min, robot.joint_max
+    both = np.isfinite(lo) & np.isfinite(hi)
+    mid = np.zeros(robot.nv)
+    mid[both] = 0.5 * (lo[both] + hi[both])
+    mid = robot.configuration(mid)
     kind = _task_kind(robot)
     if family == "exhic":
         return ExHIC(robot, task=kind, null_objective="posture", posture=mid)
@@ -85,8 +89,9 @@ def controller_for(family: str, robot: RobotModel) -> ExHIC | AHIC:
 
 
 def _bounded(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
-    lo = np.where(np.isfinite(robot.q_min), robot.q_min, -np.pi)
-    hi = np.where(np.isfinite(robot.q_max), robot.q_max, np.pi)
+    """The box (nv,) the fuzz draws each joint's coordinate from: its limits, or ±π where it has none."""
+    lo = np.where(np.isfinite(robot.joint_min), robot.joint_min, -np.pi)
+    hi = np.where(np.isfinite(robot.joint_max), robot.joint_max, np.pi)
     return lo, hi
 
 
@@ -100,7 +105,7 @@ def _singular(name: str, starts: int = 12) -> tuple[np.ndarray, ...]:
     rng = np.random.default_rng(1)
 
     def sigma(q: np.ndarray) -> float:
-        J = robot.state(np.clip(q, lo, hi)).tip_jacobian[rows]
+        J = robot.state(robot.configuration(np.clip(q, lo, hi))).tip_jacobian[rows]
         return float(np.linalg.svd(J, compute_uv=False)[-1])
 
     found: list[np.ndarray] = []
@@ -109,7 +114,7 @@ def _singular(name: str, starts: int = 12) -> tuple[np.ndarray, ...]:
                        options={"xtol": 1e-12, "ftol": 1e-14, "maxfev": 4000})
         q = np.clip(res.x, lo, hi)
         if sigma(q) < 1e-6:
-            found.append(q)
+            found.append(robot.configuration(q))
     return tuple(found)
 
 
@@ -137,6 +142,8 @@ def fuzz_states(robot: RobotModel, count: int, seed: int = 0, singular: tuple[np
             up = rng.random() < 0.5
             q[j] = hi[j] - 1e-4 if up else lo[j] + 1e-4
             v[j] = (1.0 if up else -1.0) * rng.uniform(0.0, 1.5) * vmax[j]
+        if not r < 0.125 or not singular:
+            q = robot.configuration(q)  # the joint coordinates drawn, as a configuration (nq,)
         f: np.ndarray | None = rng.normal(0.0, 10.0, 3)
         u = rng.random()
         if u < 1 / 12:
@@ -160,7 +167,7 @@ def fuzz(robot: str, controller: str, states: int, *, seed: int = 0,
     ctrl = controller_for(controller, R)
     model, data = R.model, R.model.createData()
     lo, hi = _bounded(R)
-    ctrl.compute(0.0, 0.5 * (lo + hi), np.zeros(R.nv), np.zeros(3))  # warm-up: a process's first call loads
+    ctrl.compute(0.0, R.configuration(0.5 * (lo + hi)), np.zeros(R.nv), np.zeros(3))  # warm-up: a process's first call loads
     ctrl.reset()  # the compiled kernels (≈ 0.3 s), which is not the controller's step time
     non_finite = foreign = library = softened = saturated = 0
     tau_ratio = qdd = 0.0

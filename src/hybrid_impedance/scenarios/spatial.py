@@ -158,8 +158,9 @@ def _sigma_min(robot: RobotModel, q: np.ndarray, length: float) -> float:
 
 def _joint_margin(robot: RobotModel, q: np.ndarray) -> float:
     """Smallest distance to a finite joint limit [rad] (inf when every joint is unlimited)."""
-    lo = np.where(np.isfinite(robot.q_min), q - robot.q_min, np.inf)
-    hi = np.where(np.isfinite(robot.q_max), robot.q_max - q, np.inf)
+    p = robot.joint_positions(q)
+    lo = np.where(np.isfinite(robot.joint_min), p - robot.joint_min, np.inf)
+    hi = np.where(np.isfinite(robot.joint_max), robot.joint_max - p, np.inf)
     return float(np.min(np.minimum(lo, hi)))
 
 
@@ -214,23 +215,23 @@ def find_start_posture(robot: RobotModel, *, scenario: str = "scenario", seeds: 
     Raises:
         IKError: no target admits such a posture (the message says what was tried).
     """
-    narrow = np.flatnonzero(robot.q_max - robot.q_min < 2 * _MIN_MARGIN)
+    narrow = np.flatnonzero(robot.joint_max - robot.joint_min < 2 * _MIN_MARGIN)
     if narrow.size:
         j = int(narrow[0])
         raise IKError(f"{scenario}: no start posture can be found for robot {robot.name!r}: joint "
-                      f"{robot.joint_names[j]!r} has a range of {robot.q_max[j] - robot.q_min[j]:.3g} rad, "
+                      f"{robot.joint_names[j]!r} has a range of {robot.joint_max[j] - robot.joint_min[j]:.3g} rad, "
                       f"less than twice the {_MIN_MARGIN} rad margin kept from each limit")
     up = _up(robot)
     L = _reach(robot)
     base = _chain_points(robot, robot.neutral())[1][0]
     fwd = _horizontal(np.array([1.0, 0.0, 0.0]), up, np.array([0.0, 1.0, 0.0]))
     side = np.cross(up, fwd)
-    lo = np.where(np.isfinite(robot.q_min), robot.q_min, -np.pi)
-    hi = np.where(np.isfinite(robot.q_max), robot.q_max, np.pi)
+    lo = np.where(np.isfinite(robot.joint_min), robot.joint_min, -np.pi)
+    hi = np.where(np.isfinite(robot.joint_max), robot.joint_max, np.pi)
     lo, hi = np.maximum(lo, -np.pi), np.minimum(hi, np.pi)
     rng = np.random.default_rng(0)
-    starts = [robot.neutral(), np.clip(0.5 * (lo + hi), robot.q_min, robot.q_max)]
-    starts += [rng.uniform(lo, hi) for _ in range(seeds)]
+    starts = [robot.neutral(), np.clip(robot.configuration(0.5 * (lo + hi)), robot.q_min, robot.q_max)]
+    starts += [robot.configuration(rng.uniform(lo, hi)) for _ in range(seeds)]
     yaws = [_down_rotation(up, x) for x in (fwd, side, -fwd, -side)]
     names, _ = _chain_points(robot, robot.neutral())
     moving = _moving_points(robot, names)
@@ -266,10 +267,8 @@ def find_start_posture(robot: RobotModel, *, scenario: str = "scenario", seeds: 
 def _moving_points(robot: RobotModel, names: list[str]) -> np.ndarray:
     """Indices of the chain points (not the tip) whose position depends on q."""
     rng = np.random.default_rng(1)
-    lo = np.where(np.isfinite(robot.q_min), robot.q_min, -np.pi)
-    hi = np.where(np.isfinite(robot.q_max), robot.q_max, np.pi)
-    _, P1 = _chain_points(robot, np.clip(rng.uniform(lo, hi), robot.q_min, robot.q_max))
-    _, P2 = _chain_points(robot, np.clip(rng.uniform(lo, hi), robot.q_min, robot.q_max))
+    _, P1 = _chain_points(robot, robot.random_configuration(rng))
+    _, P2 = _chain_points(robot, robot.random_configuration(rng))
     moved = np.linalg.norm(P1 - P2, axis=1) > 1e-6
     moved &= np.linalg.norm(P1 - P1[-1], axis=1) > _HAND  # the tip and the hand touch the table
     return np.flatnonzero(moved)
@@ -416,8 +415,9 @@ def _rotation_angles(log: Log, R_d: np.ndarray) -> np.ndarray:
 
 def _joint_margins(robot: RobotModel, log: Log) -> np.ndarray:
     """(T, nv) distance to the nearer joint limit [rad] (negative: violated; inf: unlimited)."""
-    lo = np.where(np.isfinite(robot.q_min), log.q - robot.q_min, np.inf)
-    hi = np.where(np.isfinite(robot.q_max), robot.q_max - log.q, np.inf)
+    p = log.q if robot.nq == robot.nv else np.array([robot.joint_positions(q) for q in log.q])
+    lo = np.where(np.isfinite(robot.joint_min), p - robot.joint_min, np.inf)
+    hi = np.where(np.isfinite(robot.joint_max), robot.joint_max - p, np.inf)
     return np.minimum(lo, hi)
 
 

@@ -51,8 +51,8 @@ class JointLimitTask(Task):
     margin :math:`z^* = q_{lo} + q_m` (unit inertia).
 
     Args:
-        robot: the arm; joint: joint name or velocity index.
-        lower, upper: limits to avoid [rad] (default: the robot's).
+        robot: the arm; joint: joint name or velocity index (a bounded joint: a continuous one is refused).
+        lower, upper: limits to avoid [rad] (default: the robot's ``joint_min``, ``joint_max``).
         margin: activation margin q_m [rad]; stiffness K [1/s²]; damping B [1/s].
     """
 
@@ -67,10 +67,15 @@ class JointLimitTask(Task):
             idx = int(joint)
             if not 0 <= idx < robot.nv:
                 raise TaskDefinitionError(f"joint index {idx} out of range 0..{robot.nv - 1}")
+        if robot.joint_names[idx] in robot.continuous_joints:
+            raise TaskDefinitionError(
+                f"joint {robot.joint_names[idx]!r} is continuous (no position limits): a JointLimitTask needs a "
+                f"bounded joint; the continuous ones are {list(robot.continuous_joints)}")
         super().__init__(name or f"jla_{robot.joint_names[idx]}", weight=weight)
         self.index = idx
-        self.lower = float(robot.q_min[idx] if lower is None else lower)
-        self.upper = float(robot.q_max[idx] if upper is None else upper)
+        self._q = int(robot.q_index[idx])  # where the joint's coordinate lies in q
+        self.lower = float(robot.joint_min[idx] if lower is None else lower)
+        self.upper = float(robot.joint_max[idx] if upper is None else upper)
         self.margin = positive("margin", margin)
         self.K = positive("stiffness", stiffness)
         self.B = positive("damping", damping, allow_zero=True)
@@ -78,8 +83,8 @@ class JointLimitTask(Task):
         self._e[0, idx] = 1.0
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
-        i = self.index
-        return TaskKinematics(z=state.q[i : i + 1].copy(), J=self._e, drift=np.zeros(1), zdot=state.v[i : i + 1].copy())
+        i, j = self.index, self._q
+        return TaskKinematics(z=state.q[j : j + 1].copy(), J=self._e, drift=np.zeros(1), zdot=state.v[i : i + 1].copy())
 
     def active(self, kin: TaskKinematics, t: float) -> bool:
         z = float(kin.z[0])
@@ -333,7 +338,10 @@ class CompatibilityTask(GradientTask):
 
 
 class PostureTask(GradientTask):
-    """Pull towards a posture: w(q) = −½ ‖q − q_ref‖², i.e. q̈₀ = H⁻¹(κ (q_ref − q)) − D₀ q̇."""
+    """Pull towards a posture: w(q) = −½ ‖q_ref ⊖ q‖², i.e. q̈₀ = H⁻¹(κ (q_ref ⊖ q)) − D₀ q̇.
+
+    ``posture`` is a configuration (nq,); q_ref ⊖ q = ``RobotModel.difference(q, q_ref)`` (nv,) is
+    q_ref − q when nq = nv, and takes a continuous joint the short way round."""
 
     def __init__(self, posture: object, *, gain: float = 1.0, damping: float = 0.0, name: str = "posture",
                  weight: float = 1.0):
@@ -341,10 +349,12 @@ class PostureTask(GradientTask):
         self.posture = np.asarray(posture, dtype=float)
 
     def gradient(self, state: RobotState) -> np.ndarray:
-        return self.posture - state.q
+        if state.robot.nq == state.robot.nv:
+            return self.posture - state.q
+        return state.robot.difference(state.q, self.posture)
 
     def value(self, state: RobotState) -> float:
-        d = state.q - self.posture
+        d = self.gradient(state)
         return -0.5 * float(d @ d)
 
     def _kinematics_chol(self, state: RobotState, t: float, L: np.ndarray) -> TaskKinematics:

@@ -150,8 +150,9 @@ class TaskStack(Revisioned):
         kw: dict[str, object] = {}
         lim = self.limits
         if lim is not None and lim.joints:
-            b = joint_acceleration_bounds(st.q, st.v, self.robot.q_min, self.robot.q_max, self.robot.v_max,
-                                          horizon=lim.horizon, brake=self._brake())
+            b = joint_acceleration_bounds(self.robot.joint_positions(st.q), st.v, self.robot.joint_min,
+                                          self.robot.joint_max, self.robot.v_max, horizon=lim.horizon,
+                                          brake=self._brake())
             v_lb, v_ub = np.empty(n), np.empty(n)
             qp_kernels.velocity_bounds(st.v, np.ascontiguousarray(self.robot.v_max, dtype=float), float(lim.horizon),
                                        v_lb, v_ub)
@@ -198,17 +199,20 @@ class TaskStack(Revisioned):
         return np.concatenate(As), np.concatenate(bs), np.concatenate(ws), np.array(offs, dtype=np.int64)
 
     def _joint_bounds(self, q: np.ndarray, v: np.ndarray, horizon: float) -> tuple[np.ndarray, np.ndarray]:
-        """(lb, ub) of :func:`joint_acceleration_bounds` for the robot's limits: validated by the
-        public function the first time (and whenever the limits change), then the compiled kernel."""
+        """(lb, ub) of :func:`joint_acceleration_bounds` for the robot's limits at the configuration q (nq,):
+        validated by the public function the first time (and whenever the limits change), then the compiled
+        kernel. The bounds are on each joint's coordinate (``RobotModel.joint_positions``: none on a
+        continuous joint)."""
         R = self.robot
+        q = R.joint_positions(q)
         old = self._bounds_key
-        if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max or old[3] != horizon
-                or old[4] is not self.limits):
+        if (old is None or old[0] is not R.joint_min or old[1] is not R.joint_max or old[2] is not R.v_max
+                or old[3] != horizon or old[4] is not self.limits):
             brake = self._brake()
-            b = joint_acceleration_bounds(q, v, R.q_min, R.q_max, R.v_max, horizon=horizon, brake=brake)
+            b = joint_acceleration_bounds(q, v, R.joint_min, R.joint_max, R.v_max, horizon=horizon, brake=brake)
             c = np.ascontiguousarray
-            self._bounds_key = (R.q_min, R.q_max, R.v_max, horizon, self.limits)
-            self._bounds_args = (c(R.q_min, dtype=float), c(R.q_max, dtype=float), c(R.v_max, dtype=float),
+            self._bounds_key = (R.joint_min, R.joint_max, R.v_max, horizon, self.limits)
+            self._bounds_args = (c(R.joint_min, dtype=float), c(R.joint_max, dtype=float), c(R.v_max, dtype=float),
                                  np.full(R.nv, np.inf) if brake is None else c(brake, dtype=float))
             self._bounds_pack = np.vstack(self._bounds_args)
             return b.lb, b.ub
@@ -258,18 +262,18 @@ class TaskStack(Revisioned):
         :meth:`_joint_bounds`)."""
         lim, R = self.limits, self.robot
         c = self._inputs
-        if (c is not None and c[0] is lim and c[1] is R.q_min and c[2] is R.q_max and c[3] is R.v_max
+        if (c is not None and c[0] is lim and c[1] is R.joint_min and c[2] is R.joint_max and c[3] is R.v_max
                 and c[4] is R.tau_max):
             return c[5]
         if lim is None or not lim.joints:
             out = (None, 0.0, self._tau_hi())
         else:
             old = self._bounds_key
-            if (old is None or old[0] is not R.q_min or old[1] is not R.q_max or old[2] is not R.v_max
+            if (old is None or old[0] is not R.joint_min or old[1] is not R.joint_max or old[2] is not R.v_max
                     or old[3] != lim.horizon or old[4] is not lim):
                 self._joint_bounds(q, v, lim.horizon)
             out = (self._bounds_pack, float(lim.horizon), self._tau_hi())
-        self._inputs = (lim, R.q_min, R.q_max, R.v_max, R.tau_max, out)  # Limits is frozen: its identity suffices
+        self._inputs = (lim, R.joint_min, R.joint_max, R.v_max, R.tau_max, out)  # Limits is frozen: its identity suffices
         return out
 
     def kernel_limits(self, q: np.ndarray, v: np.ndarray) -> tuple:
@@ -336,10 +340,8 @@ def _max_inertia_diagonal(robot: RobotModel, samples: int = 64) -> np.ndarray:
     """max_q H_ii(q) (nv,) [kg·m²] over ``samples`` configurations drawn (seeded) within the joint limits
     (unbounded joints: ±π), the start of the viable bounds' default braking capability."""
     rng = np.random.default_rng(0)
-    lo = np.where(np.isfinite(robot.q_min), robot.q_min, -np.pi)
-    hi = np.where(np.isfinite(robot.q_max), robot.q_max, np.pi)
     worst = np.zeros(robot.nv)
     for _ in range(samples):
-        st = robot.state(rng.uniform(lo, hi))
+        st = robot.state(robot.random_configuration(rng))
         worst = np.maximum(worst, np.diag(st.H))
     return worst
