@@ -177,3 +177,19 @@ def test_kinova_loads_with_its_continuous_joints_and_every_controller_steps():
         for k in range(3):
             tau = ctrl.compute(0.001 * k, q, v, np.zeros(3))
         assert tau.shape == (6,) and np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= R.tau_max + 1e-9)
+
+
+def test_a_continuous_arms_log_saves_loads_and_draws_in_meshcat(tmp_path):
+    """The log keeps q (T, nq) and q̇ (T, nv) through save/load, and the Meshcat recording takes it."""
+    from hybrid_impedance.viz.meshcat import export_html
+
+    R = hi.load_robot("kinova")
+    q0 = R.configuration([3.0, 2.9, 1.0, 3.1, 2.5, -3.1])  # continuous joints near ±π
+    log = hi.Simulator(R).run(hi.JointPD(R, q0), q0, np.full(6, 0.2), duration=0.1, progress=False)
+    path = tmp_path / "kinova.npz"
+    log.save(path)
+    back = hi.sim.Log.load(path)
+    assert back.q.shape == (log.q.shape[0], 9) and back.v.shape[1] == 6
+    np.testing.assert_array_equal(back.q, log.q)
+    html = export_html(back, tmp_path / "kinova.html", robot=R)
+    assert html.stat().st_size > 10_000

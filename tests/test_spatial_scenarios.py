@@ -245,7 +245,8 @@ def test_unplaceable_scenario_raises_a_library_error():
 def test_arm_without_a_start_posture_raises_a_library_error():
     """Joints within ±0.4 rad of zero (the UR5 stretched out): its tool cannot point down anywhere."""
     robot = hi.load_robot("ur5", q_min=np.full(6, -0.4), q_max=np.full(6, 0.4))
-    with pytest.raises(IKError, match="panda_wipe: no start posture found for robot 'ur5' with the tool z-axis"):
+    with pytest.raises(IKError, match=r"panda_wipe: no start posture found for robot 'ur5' with the tool axis "
+                                      r"\(the tip frame's z-axis\) pointing down.*and 4000 sampled postures"):
         hi.scenarios.build("panda_wipe", robot=robot)
     narrow = hi.load_robot("ur5", q_min=np.full(6, -0.1), q_max=np.full(6, 0.1))
     with pytest.raises(IKError, match=r"joint 'shoulder_pan_joint' has a range of 0\.2 rad"):

@@ -1,4 +1,4 @@
-"""Command line: ``python -m hybrid_impedance list | run NAME | view LOG | demo | fuzz``."""
+"""Command line: ``python -m hybrid_impedance list | run NAME | view LOG | demo | fuzz | info ROBOT``."""
 
 from __future__ import annotations
 
@@ -49,6 +49,12 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("--controllers", nargs="+", help="controller families (default: all four)")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--json", type=Path, help="write the rows as JSON (strict: a NaN number is null)")
+    i = sub.add_parser("info", help="print an arm's chain (joints, types, limits, frames, masses) and its URDF's "
+                                    "meshes found or missing (exit 0 = it loads)")
+    i.add_argument("robot", help="registered robot name or URDF path")
+    i.add_argument("--tip", help="tip frame (default: the registry's, else the URDF's last frame)")
+    i.add_argument("--package-dir", action="append", default=[], dest="package_dirs",
+                   help="folder holding the packages of package:// mesh URIs (repeatable)")
     return p
 
 
@@ -63,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
             return _view(args)
         if args.command == "fuzz":
             return _fuzz(args)
+        if args.command == "info":
+            return _info(args)
         if args.command == "demo":
             out: Path = args.out
             ns = argparse.Namespace(
@@ -138,6 +146,76 @@ def _fuzz(args: argparse.Namespace) -> int:
         print(f"wrote {args.json}")
     ok = all(r.non_finite == 0 and r.foreign == 0 and r.tau_ratio_max <= 1.0 for r in rows)
     return 0 if ok else 1
+
+
+_JOINT_KINDS = {"R": "revolute", "P": "prismatic", "RUB": "continuous"}
+
+
+def _joint_kind(shortname: str) -> str:
+    """'revolute', 'prismatic' or 'continuous' (and the axis) from a Pinocchio joint type."""
+    kind = shortname.removeprefix("JointModel")
+    for prefix, name in (("RevoluteUnboundedUnaligned", "continuous"), ("RevoluteUnaligned", "revolute"),
+                         ("PrismaticUnaligned", "prismatic")):
+        if kind == prefix:
+            return name
+    base, axis = kind[:-1], kind[-1:]
+    return f"{_JOINT_KINDS.get(base, kind)} {axis.lower()}" if base in _JOINT_KINDS else kind
+
+
+def _info(args: argparse.Namespace) -> int:
+    from .model import check_urdf, load_robot
+
+    target = Path(args.robot).expanduser()
+    check = None
+    if target.is_file():  # a user's URDF: its check first (a missing mesh is listed even if it does not load)
+        check = check_urdf(target, args.package_dirs or [str(target.parent)])
+    try:
+        robot = load_robot(args.robot, tip=args.tip, package_dirs=args.package_dirs)
+    except HybridImpedanceError as err:
+        if check is not None:
+            _print_check(check)
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if check is None and robot.source is not None and robot.source.suffix == ".urdf":
+        check = check_urdf(robot.source, robot.package_dirs)
+    m = robot.model
+    print(f"robot {robot.name}: nq {robot.nq}, nv {robot.nv}, tip {robot.tip!r} (one of {m.nframes} frames), "
+          f"planar: {'yes' if robot.planar else 'no'}")
+    print(f"  source: {robot.source}" if robot.source else "  source: built in code")
+    g = m.gravity.linear
+    print(f"  gravity [m/s²]: ({g[0]:g}, {g[1]:g}, {g[2]:g}); total mass {sum(Y.mass for Y in m.inertias):.3f} kg")
+    rows = [("#", "joint", "type", "q_min", "q_max", "v_max", "tau_max", "body mass [kg]")]
+    for i, name in enumerate(robot.joint_names):
+        jid = i + 1
+        rows.append((str(i), name, _joint_kind(m.joints[jid].shortname()), f"{robot.joint_min[i]:.4g}",
+                     f"{robot.joint_max[i]:.4g}", f"{robot.v_max[i]:.4g}", f"{robot.tau_max[i]:.4g}",
+                     f"{m.inertias[jid].mass:.4g}"))
+    widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]))]
+    for r in rows:
+        print("  " + "  ".join(cell.rjust(w) if c >= 3 or c == 0 else cell.ljust(w)
+                               for c, (cell, w) in enumerate(zip(r, widths, strict=True))))
+    if robot.continuous_joints:
+        print(f"  continuous joints (q holds cos θ, sin θ; no position limits): {', '.join(robot.continuous_joints)}")
+    if check is not None:
+        _print_check(check)
+    return 0
+
+
+def _print_check(check: Any) -> None:
+    """The URDF check's summary: the tree, the links' masses, the meshes found and missing."""
+    moving = sum(1 for j in check.joints if j.type != "fixed")
+    print(f"URDF {check.path}: robot {check.name!r}, {len(check.joints)} joints ({moving} moving), "
+          f"{len(check.masses)} links, root {', '.join(check.roots)}")
+    heavy = sorted(check.masses.items(), key=lambda kv: -kv[1])
+    print("  link masses [kg]: " + ", ".join(f"{k} {v:.4g}" for k, v in heavy if v > 0))
+    for problem in check.problems:
+        print(f"  problem: {problem}")
+    missing = check.missing
+    print(f"  meshes: {len(check.meshes) - len(missing)} found, missing: {len(missing)}")
+    for mesh in missing:
+        print(f"    missing: {mesh.filename} ({mesh.link}, {mesh.use})")
+    if missing:
+        print(f"  package folders searched: {list(check.searched)} and the URDF's folder and its parents")
 
 
 def _default_plot(result: Any, path: Path) -> None:

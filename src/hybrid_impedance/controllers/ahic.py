@@ -337,7 +337,8 @@ class AHIC(ControllerBase):
         tau, values, ar = np.empty(self.robot.nv), plan.layout.new_values(), self._arena
         k0 = time.perf_counter()
         status = _ahic_kernel.ahic_step(
-            (H, nle, J6, dJ6, self.robot.joint_positions(q), v, x, R, f0), (main.desired_pva(t), R_d, theta_d, Fd, grad), consts, stack_args,
+            (H, nle, J6, dJ6, self.robot.joint_positions(q), v, x, R, f0),
+            (main.desired_pva(t), R_d, theta_d, Fd, grad), consts, stack_args,
             (tau, values, plan.out, ar))
         k1 = time.perf_counter()
         if ar[1] > ar.shape[0]:

@@ -92,7 +92,8 @@ class JointReference:
     (docs/theory.md §6.6) — for tests of passivity and joint-space tracking.
 
     Args:
-        trajectory: ``f(t) -> (q_d, q̇_d, q̈_d)`` (nv,) each [rad, rad/s, rad/s²].
+        trajectory: ``f(t) -> (q_d, q̇_d, q̈_d)``: q_d a configuration (nq,) [rad], q̇_d, q̈_d (nv,) [rad/s, rad/s²]
+            (q − q_d is ``RobotModel.difference(q_d, q)``: the vector difference when nq = nv).
         gain: Λ > 0 [1/s], scalar or (nv,).
     """
 
@@ -103,7 +104,8 @@ class JointReference:
     def __call__(self, t: float, st: RobotState) -> References:
         qd, qd_dot, qd_ddot = (np.asarray(x, dtype=float) for x in self.trajectory(t))
         lam = as_gain("gain", self.gain, st.robot.nv)
-        return References(qd_r=qd_dot - lam @ (st.q - qd), qdd_r=qd_ddot - lam @ (st.v - qd_dot))
+        e = st.q - qd if st.robot.nq == st.robot.nv else st.robot.difference(qd, st.q)
+        return References(qd_r=qd_dot - lam @ e, qdd_r=qd_ddot - lam @ (st.v - qd_dot))
 
 
 def _vec(x: object) -> np.ndarray:

@@ -9,16 +9,21 @@ from .ik import IKError, solve_ik
 from .loaders import STANDARD_GRAVITY, load_robot, planar_arm, registered_robots, robots_dir
 from .robot import PLANAR_ROWS, SPATIAL_ROWS, RobotModel
 from .state import PointKinematics, RobotState, Workspace, skew
+from .urdf import JointInfo, MeshInfo, UrdfCheck, check_urdf
 
 __all__ = [
     "PLANAR_ROWS",
     "SPATIAL_ROWS",
     "STANDARD_GRAVITY",
     "IKError",
+    "JointInfo",
+    "MeshInfo",
     "PointKinematics",
     "RobotModel",
     "RobotState",
+    "UrdfCheck",
     "Workspace",
+    "check_urdf",
     "load_robot",
     "planar_arm",
     "registered_robots",

@@ -15,6 +15,7 @@ import pinocchio as pin
 from .._validation import as_vector, positive
 from ..errors import DimensionError, FrameNotFound, InvalidParameter, ModelError, RobotNotFound
 from .robot import RobotModel, _frame_index
+from .urdf import check_urdf
 
 __all__ = ["STANDARD_GRAVITY", "load_robot", "planar_arm", "registered_robots", "robots_dir"]
 
@@ -122,7 +123,9 @@ def load_robot(
     Raises:
         RobotNotFound: neither a registered name nor an existing file (lists the names).
         ModelError: the URDF does not parse (message names the file and the
-            parser's line), the robot has a floating base that is not locked, or a joint
+            parser's line), its links do not form one tree or a mesh file it names does not
+            exist (the message names them and the package folders searched: :func:`check_urdf`),
+            the robot has a floating base that is not locked, or a joint
             type a :class:`RobotModel` does not take (the message names it).
         FrameNotFound: ``tip`` or a locked joint does not exist.
     """
@@ -187,6 +190,7 @@ def _parse_urdf(path: Path, package_dirs: list[str]):
         raise ModelError(f"URDF file {str(path)!r} does not exist")
     text = path.read_text(errors="replace")
     _check_xml(path, text)
+    check_urdf(path, package_dirs).raise_for_problems()  # a broken tree, a mesh file that is not there
     try:
         model = pin.buildModelFromXML(text)
     except (RuntimeError, ValueError) as err:
@@ -194,9 +198,9 @@ def _parse_urdf(path: Path, package_dirs: list[str]):
     try:
         visual = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.VISUAL, package_dirs=package_dirs)
         collision = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.COLLISION, package_dirs=package_dirs)
-    except (RuntimeError, ValueError):
-        # meshes that cannot be found: the dynamics do not need them
-        visual = collision = None
+    except (RuntimeError, ValueError) as err:  # every mesh file exists (checked above): one did not load
+        raise ModelError(f"URDF {str(path)!r}: Pinocchio could not load its geometry ({err}); package folders "
+                         f"searched: {package_dirs}") from err
     return model, visual, collision
 
 
@@ -287,11 +291,12 @@ def _lock_joints(model, visual, collision, locked: Sequence[str]):
             raise FrameNotFound(jn, [model.names[i] for i in range(1, model.njoints)])
         ids.append(model.getJointId(jn))
     q_ref = np.clip(pin.neutral(model), model.lowerPositionLimit, model.upperPositionLimit)
-    # Pinocchio 3–4's buildReducedModel refuses to lock a joint whose name a link's frame also has (so100's
+    # Pinocchio 3–4's buildReducedModel fails on a model where a link's frame has a joint's name (so100's
     # "gripper"): such frames are renamed for the reduction and their names given back afterwards
     model = pin.Model(model)
+    joint_names = set(model.names)
     for i, frame in enumerate(model.frames):
-        if frame.name in locked and frame.type != pin.FrameType.JOINT:
+        if frame.name in joint_names and frame.type != pin.FrameType.JOINT:
             frame.name += _HIDDEN
             model.frames[i] = frame
     if visual is not None and collision is not None:

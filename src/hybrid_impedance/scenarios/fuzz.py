@@ -167,8 +167,9 @@ def fuzz(robot: str, controller: str, states: int, *, seed: int = 0,
     ctrl = controller_for(controller, R)
     model, data = R.model, R.model.createData()
     lo, hi = _bounded(R)
-    ctrl.compute(0.0, R.configuration(0.5 * (lo + hi)), np.zeros(R.nv), np.zeros(3))  # warm-up: a process's first call loads
-    ctrl.reset()  # the compiled kernels (≈ 0.3 s), which is not the controller's step time
+    # warm-up: a process's first call loads the compiled kernels (≈ 0.3 s), which is not the controller's step time
+    ctrl.compute(0.0, R.configuration(0.5 * (lo + hi)), np.zeros(R.nv), np.zeros(3))
+    ctrl.reset()
     non_finite = foreign = library = softened = saturated = 0
     tau_ratio = qdd = 0.0
     times: list[float] = []

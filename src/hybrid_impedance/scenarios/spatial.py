@@ -198,7 +198,7 @@ _IK_ITER = 150
 
 
 def find_start_posture(robot: RobotModel, *, scenario: str = "scenario", seeds: int = 4) -> np.ndarray:
-    r"""A non-singular posture with the tool z-axis along gravity and the tip in front of the base.
+    r"""A non-singular posture with the tool axis along gravity and the tip in front of the base.
 
     The generic method for arms without a scenario default: targets at a
     fraction of the reach L in front of the first joint (world x projected on the
@@ -211,6 +211,10 @@ def find_start_posture(robot: RobotModel, *, scenario: str = "scenario", seeds: 
     angular rows scaled by L; m: the smallest joint margin [rad]) is returned; a
     solution qualifies when every joint is at least 0.15 rad from its limits and
     every moving joint origin (but those within 5 cm of the tip) is 2 cm above the tip.
+    The tool axis is the tip frame's z-axis; when no posture qualifies with it, the
+    tip frame's axis along which the wrist approaches the tip (:func:`_approach_axis`:
+    Kinova's and Unitree Z1's tool frames point along x, TALOS's along −z) is tried too,
+    and last, postures sampled over the whole workspace (:func:`_sampled_start_posture`).
 
     Raises:
         IKError: no target admits such a posture (the message says what was tried).
@@ -232,36 +236,106 @@ def find_start_posture(robot: RobotModel, *, scenario: str = "scenario", seeds: 
     rng = np.random.default_rng(0)
     starts = [robot.neutral(), np.clip(robot.configuration(0.5 * (lo + hi)), robot.q_min, robot.q_max)]
     starts += [robot.configuration(rng.uniform(lo, hi)) for _ in range(seeds)]
-    yaws = [_down_rotation(up, x) for x in (fwd, side, -fwd, -side)]
     names, _ = _chain_points(robot, robot.neutral())
     moving = _moving_points(robot, names)
+    axes = [np.array([0.0, 0.0, 1.0])]
+    approach = _approach_axis(robot)
+    if not np.allclose(approach, axes[0]):
+        axes.append(approach)
     tried = []
-    for a in _FORWARD:
-        for h in _HEIGHT:
-            target = base + a * L * fwd + h * L * up
-            tried.append(target.round(3).tolist())
-            best, best_score = None, -np.inf
-            for R in yaws:
-                for q_init in starts:
-                    try:
-                        q = solve_ik(robot, target, q_init, rotation=R, tol=_IK_TOL, max_iter=_IK_ITER)
-                    except IKError:
-                        continue
-                    margin = _joint_margin(robot, q)
-                    _, P = _chain_points(robot, q)
-                    height = (P[moving] - target) @ up
-                    if margin < _MIN_MARGIN or (height.size and height.min() < _MIN_CLEARANCE):
-                        continue
-                    score = _sigma_min(robot, q, L) * min(1.0, margin / 0.5)
-                    if score > best_score:
-                        best, best_score = q, score
-            if best is not None:
-                return best
+    for k, tool in enumerate(axes):  # the tip frame's z-axis first, then the axis its wrist approaches it along
+        turn = None if k == 0 else pin.Quaternion.FromTwoVectors(tool, axes[0]).matrix()  # turn @ tool = e_z
+        yaws = [_down_rotation(up, x) if turn is None else _down_rotation(up, x) @ turn
+                for x in (fwd, side, -fwd, -side)]
+        for a in _FORWARD:
+            for h in _HEIGHT:
+                target = base + a * L * fwd + h * L * up
+                tried.append(target.round(3).tolist())
+                best, best_score = None, -np.inf
+                for R in yaws:
+                    for q_init in starts:
+                        try:
+                            q = solve_ik(robot, target, q_init, rotation=R, tol=_IK_TOL, max_iter=_IK_ITER)
+                        except IKError:
+                            continue
+                        margin = _joint_margin(robot, q)
+                        _, P = _chain_points(robot, q)
+                        height = (P[moving] - target) @ up
+                        if margin < _MIN_MARGIN or (height.size and height.min() < _MIN_CLEARANCE):
+                            continue
+                        score = _sigma_min(robot, q, L) * min(1.0, margin / 0.5)
+                        if score > best_score:
+                            best, best_score = q, score
+                if best is not None:
+                    return best
+    sampled = _sampled_start_posture(robot, axes[-1], up, moving, L)
+    if sampled is not None:
+        return sampled
     raise IKError(
-        f"{scenario}: no start posture found for robot {robot.name!r} with the tool z-axis pointing down, "
-        f"the tip in front of the base, every joint {_MIN_MARGIN} rad inside its limits and the arm above "
-        f"the tip (targets tried [m]: {tried})"
+        f"{scenario}: no start posture found for robot {robot.name!r} with the tool axis (the tip frame's z-axis"
+        f"{'' if len(axes) == 1 else f', then {np.round(approach, 3).tolist()}'}) pointing down, the tip in front "
+        f"of the base within its reach "
+        f"({L:.3g} m), every joint {_MIN_MARGIN} rad inside its limits and the arm above the tip (targets tried "
+        f"[m]: {tried[: len(tried) // len(axes)]}, and {_SAMPLES} sampled postures)"
     )
+
+
+#: Seeded random configurations the last stage of :func:`find_start_posture` samples.
+_SAMPLES = 4000
+
+
+def _sampled_start_posture(robot: RobotModel, tool: np.ndarray, up: np.ndarray, moving: np.ndarray,
+                           L: float) -> np.ndarray | None:
+    """The last stage of :func:`find_start_posture`, for arms whose workspace in front of the base has no such
+    posture (TALOS's arm reaches down and to its side): :data:`_SAMPLES` seeded configurations within the limits;
+    those with the tool axis within 10° of down, the margins and the clearance are turned exactly down by the IK
+    at their own tip position, and the best score wins (``None``: none qualifies)."""
+    rng = np.random.default_rng(2)
+    lo = np.maximum(np.where(np.isfinite(robot.joint_min), robot.joint_min, -np.pi), -np.pi)
+    hi = np.minimum(np.where(np.isfinite(robot.joint_max), robot.joint_max, np.pi), np.pi)
+    down = -up
+    best, best_score, refined = None, -np.inf, 0
+    for _ in range(_SAMPLES):
+        q0 = robot.configuration(rng.uniform(lo, hi))
+        pose = robot.tip_pose(q0)
+        a = pose.rotation @ tool
+        if a @ down < np.cos(np.radians(10.0)) or _joint_margin(robot, q0) < _MIN_MARGIN:
+            continue
+        R_d = pin.Quaternion.FromTwoVectors(a, down).matrix() @ pose.rotation  # the nearest exactly-down hand
+        try:
+            q = solve_ik(robot, pose.translation, q0, rotation=R_d, tol=_IK_TOL, max_iter=_IK_ITER)
+        except IKError:
+            continue
+        margin = _joint_margin(robot, q)
+        _, P = _chain_points(robot, q)
+        height = (P[moving] - pose.translation) @ up
+        if margin < _MIN_MARGIN or (height.size and height.min() < _MIN_CLEARANCE):
+            continue
+        score = _sigma_min(robot, q, L) * min(1.0, margin / 0.5)
+        if score > best_score:
+            best, best_score = q, score
+        refined += 1
+        if refined >= 20:
+            break
+    return best
+
+
+def _approach_axis(robot: RobotModel) -> np.ndarray:
+    """The tip frame's axis (a unit ±e_x, ±e_y or ±e_z) closest to the direction from the last joint origin
+    before the tip to the tip, at the neutral posture: the tool's axis of an arm whose tip frame's z is not."""
+    model, data = robot.model, robot.model.createData()
+    pin.framesForwardKinematics(model, data, robot.neutral())
+    tip = data.oMf[robot.tip_id]
+    j = int(model.frames[robot.tip_id].parentJoint)
+    while j > 0 and np.linalg.norm(data.oMi[j].translation - tip.translation) < 1e-3:
+        j = int(model.parents[j])
+    d = tip.rotation.T @ (tip.translation - data.oMi[j].translation)
+    if j == 0 or np.linalg.norm(d) < 1e-6:
+        return np.array([0.0, 0.0, 1.0])
+    i = int(np.argmax(np.abs(d)))
+    axis = np.zeros(3)
+    axis[i] = np.sign(d[i])
+    return axis
 
 
 def _moving_points(robot: RobotModel, names: list[str]) -> np.ndarray:

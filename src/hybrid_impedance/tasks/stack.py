@@ -273,7 +273,7 @@ class TaskStack(Revisioned):
                     or old[3] != lim.horizon or old[4] is not lim):
                 self._joint_bounds(q, v, lim.horizon)
             out = (self._bounds_pack, float(lim.horizon), self._tau_hi())
-        self._inputs = (lim, R.joint_min, R.joint_max, R.v_max, R.tau_max, out)  # Limits is frozen: its identity suffices
+        self._inputs = (lim, R.joint_min, R.joint_max, R.v_max, R.tau_max, out)  # Limits is frozen: identity suffices
         return out
 
     def kernel_limits(self, q: np.ndarray, v: np.ndarray) -> tuple:
