@@ -254,3 +254,30 @@ def test_live_server_in_browser(page, panda):
         )
         _assert_robot_drawn(page, "live")
     assert proc.poll() is not None, "the live server is still running"
+
+
+def test_study_report_in_browser(page, tmp_path):
+    """A study's report renders offline: every embedded figure decodes, the table holds every row."""
+    from hybrid_impedance.study.report import write_report
+    from test_study_report import BOLD, synthetic_study
+
+    _, rows = synthetic_study(tmp_path)
+    html = write_report(tmp_path)
+    page.goto(html.as_uri(), wait_until="load")
+    images = page.evaluate(
+        "() => Array.from(document.images).map(i => [i.complete, i.naturalWidth, i.dataset.kind])"
+    )
+    assert [k for _, _, k in images] == ["heatmap", "heatmap", "pass", "distribution", "distribution"]
+    assert all(done and width > 0 for done, width, _ in images), images
+    assert page.evaluate("() => document.querySelectorAll('#rows tbody tr').length") == len(rows)
+    failed = page.evaluate(
+        "() => Array.from(document.querySelectorAll('#rows tbody tr.failed td.error'))"
+        ".map(td => td.textContent)"
+    )
+    assert len(failed) == sum(r.failed for r in rows) and BOLD in failed  # escaped: shown as text
+    assert page.evaluate("() => document.querySelectorAll('#rows b').length") == 0
+    assert page.refused == [] and [u for u in page.requests if not _is_local(u)] == []
+    top = _shot(page, "study_report")
+    assert np.ptp(top) > 100  # not a blank page
+    page.evaluate("() => document.images[0].scrollIntoView()")
+    _shot(page, "study_report_maps")

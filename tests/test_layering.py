@@ -3,7 +3,7 @@
 Layers, bottom to top (a module may import its own layer and those below, never above)::
 
     base (errors, _validation, _atomic, _blas, _version, _revision, linalg, geometry, status, trajectories)
-      → model → subspaces → qp → tasks → controllers → sim, viz → scenarios → cli
+      → model → subspaces → qp → tasks → controllers → sim, viz → scenarios → study → cli
 
 and no module imports another package's underscore module or underscore name (``qp._backend``
 from ``controllers``, ``tasks.base._context``...): what crosses a package boundary is public. The
@@ -36,7 +36,8 @@ LAYERS: dict[str, int] = {
     "controllers": 5,
     "sim": 6, "viz": 6,
     "scenarios": 7,
-    "cli": 8,
+    "study": 8,
+    "cli": 9,
 }
 UNCHECKED = {"__init__", "__main__"}
 

@@ -1,4 +1,4 @@
-"""Command line: ``python -m hybrid_impedance list | run NAME | view LOG | demo | fuzz | info ROBOT``."""
+"""Command line: ``python -m hybrid_impedance list | run NAME | view LOG | demo | fuzz | info ROBOT | study SPEC``."""
 
 from __future__ import annotations
 
@@ -55,6 +55,16 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--tip", help="tip frame (default: the registry's, else the URDF's last frame)")
     i.add_argument("--package-dir", action="append", default=[], dest="package_dirs",
                    help="folder holding the packages of package:// mesh URIs (repeatable)")
+    s = sub.add_parser("study", help="run a study (SPEC.toml) on Dask, resumable; or 'study report DIR' "
+                                     "(exit 0 = no run raised)")
+    s.add_argument("spec", help="the study's TOML file, or 'report'")
+    s.add_argument("folder", nargs="?", type=Path, help="with 'report': the study's folder")
+    s.add_argument("--workers", type=int, help="worker processes of the local cluster (default: one per core; "
+                                               "0: in this process)")
+    s.add_argument("--scheduler", help="address of an existing Dask scheduler (tcp://host:8786)")
+    s.add_argument("--out", type=Path, help="the study's folder (default: out/studies/<name>)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--no-report", action="store_true", help="do not write the report after the runs")
     return p
 
 
@@ -71,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
             return _fuzz(args)
         if args.command == "info":
             return _info(args)
+        if args.command == "study":
+            return _study(args)
         if args.command == "demo":
             out: Path = args.out
             ns = argparse.Namespace(
@@ -146,6 +158,34 @@ def _fuzz(args: argparse.Namespace) -> int:
         print(f"wrote {args.json}")
     ok = all(r.non_finite == 0 and r.foreign == 0 and r.tau_ratio_max <= 1.0 for r in rows)
     return 0 if ok else 1
+
+
+def _study(args: argparse.Namespace) -> int:
+    from .errors import InvalidParameter
+    from .study import StudySpec, run_study
+
+    if args.spec == "report":
+        if args.folder is None:
+            raise InvalidParameter("study report", None, "a study folder: python -m hybrid_impedance study report DIR")
+        from .study.report import write_report
+
+        print(f"wrote {write_report(args.folder)}")
+        return 0
+    if args.folder is not None:
+        raise InvalidParameter("study", str(args.folder), "no second argument (the folder is --out DIR)")
+    spec = StudySpec.load(args.spec)
+    out = args.out or Path("out") / "studies" / spec.name
+    res = run_study(spec, out, workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+    passed = sum(1 for r in res.rows if r.passed)
+    print(f"study {spec.name}: {len(res.rows)} rows in {out} ({res.ran} run now, {res.skipped} already there), "
+          f"{passed} passed, {len(res.failed)} raised; table: {out / 'rows.csv'}")
+    for row in res.failed[:5]:
+        print(f"  raised: {row.params} seed {row.seed}: {row.error}")
+    if not args.no_report:
+        from .study.report import write_report
+
+        print(f"wrote {write_report(out)}")
+    return 0 if not res.failed else 1
 
 
 _JOINT_KINDS = {"R": "revolute", "P": "prismatic", "RUB": "continuous"}

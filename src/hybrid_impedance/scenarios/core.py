@@ -181,6 +181,18 @@ def describe() -> list[tuple[str, str, str]]:
     return [(n, e.family, e.description) for n, e in _REGISTRY.items()]
 
 
+def keywords(name: str) -> list[str]:
+    """The keyword overrides the builder of scenario ``name`` takes (``build(name, **overrides)``), sorted.
+
+    Raises:
+        ScenarioNotFound: unknown name (the message lists the scenarios).
+    """
+    import inspect
+
+    sig = inspect.signature(_entry(name).builder)
+    return sorted(n for n, p in sig.parameters.items() if p.kind is p.KEYWORD_ONLY)
+
+
 def _entry(name: str) -> _Entry:
     _load_all()
     if name not in _REGISTRY:

@@ -9,6 +9,7 @@ hysteresis thresholds) the values are ours and stated in each docstring.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -53,7 +54,8 @@ def _robot(robot) -> RobotModel:
 @register("exhic_line", family="seed001 (ExHIC)",
           description="compliant motion along a stiff line y = 0 with 20 N (Oh et al. Fig. 3)")
 def exhic_line(robot=None, q0=None, controller=None, *, kappa: float = 1.0, metric: str = "H",
-               duration: float = 4.0, force: float = 20.0, stiffness: float = 2e5) -> Scenario:
+               duration: float = 4.0, force: float = 20.0, stiffness: float = 2e5,
+               gains: dict[str, Any] | None = None) -> Scenario:
     """Compliant motion on a flat stiff surface (Oh et al. §5.1, Fig. 3).
 
     Surface y = 0 (normal +y), K_s = 2·10⁵ N/m; the tip starts in contact with a
@@ -64,9 +66,12 @@ def exhic_line(robot=None, q0=None, controller=None, *, kappa: float = 1.0, metr
     Criteria (steady after 0.5 s): |F_n − 20| ≤ 0.2 N, RMS ≤ 0.05 N; tangential
     error ≤ 0.1 mm; Λ_E off-diagonal blocks ≤ 1e-9 ‖Λ_E‖ at every step;
     manipulability at the end higher than with κ = 0.
+
+    ``gains``: :class:`~hybrid_impedance.ExHICGains` fields that replace the defaults (e.g. ``{"K_F": 2.0}``).
     """
     robot = _robot(robot)
     preload = 5.0 / stiffness
+    gain_args = {"kappa": kappa, **(gains or {})}
     wall = Plane(point=(0.0, 0.0, 0.0), normal=(0.0, 1.0, 0.0), stiffness=stiffness, name="line")
     if q0 is None:
         q_guess = np.array([-0.2, -1.2, -1.0])
@@ -77,13 +82,14 @@ def exhic_line(robot=None, q0=None, controller=None, *, kappa: float = 1.0, metr
     q0 = as_q0(robot, q0, q0)
     path = Polyline([(0.2, 0.0), (0.6, 0.0)], [3.0], start=0.5)
 
-    def make(kappa_: float = kappa, metric_: str = metric) -> ExHIC:
+    def make(kappa_: float = gain_args["kappa"], metric_: str = metric) -> ExHIC:
         return ExHIC(robot, trajectory=path, task="xy", surface=wall, force=force,
-                     gains=ExHICGains(kappa=kappa_), metric=metric_, contact=ContactSwitch(mode="force"),
-                     diagnostics=True)
+                     gains=ExHICGains(**{**gain_args, "kappa": kappa_}), metric=metric_,
+                     contact=ContactSwitch(mode="force"), diagnostics=True)
 
     ctrl = choose_controller(controller, {"exhic": make}, "exhic")
-    params = {"kappa": kappa, "metric": metric, "force": force, "stiffness": stiffness, "preload": 5.0}
+    params = {"kappa": kappa, "metric": metric, "force": force, "stiffness": stiffness, "preload": 5.0,
+              **({"gains": dict(gains)} if gains else {})}
 
     def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
         st = steady(log, 0.5)
@@ -98,6 +104,11 @@ def exhic_line(robot=None, q0=None, controller=None, *, kappa: float = 1.0, metr
                       description="steady tangential path error"),
             Criterion("coupling_max", float(np.nanmax(coupling)) if coupling.size else np.nan, 1e-9,
                       description="max ‖off-diagonal Λ_E‖ / ‖Λ_E‖ over all steps"),
+            # reported (no bound): what a study of the force loop's stability reads
+            Criterion("force_swing_last", float(np.ptp(fn[log.t >= log.t[-1] - 0.5])) if fn.size else np.nan,
+                      float("inf"), unit="N", description="peak-to-peak normal force over the last 0.5 s (reported)"),
+            Criterion("contact_lost", float(np.mean(fn[st] <= 0.0)) if st.any() else np.nan, float("inf"),
+                      description="share of the steady steps out of contact (reported)"),
         ]
         m_end = float(log.extras["manipulability"][-1])
         if "kappa0" in others:
@@ -109,7 +120,8 @@ def exhic_line(robot=None, q0=None, controller=None, *, kappa: float = 1.0, metr
     comparisons = {}
     if kappa != 0.0:
         comparisons["kappa0"] = lambda: exhic_line(robot=robot, q0=q0, kappa=0.0, metric=metric,
-                                                   duration=duration, force=force, stiffness=stiffness)
+                                                   duration=duration, force=force, stiffness=stiffness,
+                                                   gains=gains)
     return Scenario(
         name="exhic_line", robot=robot, controller=ctrl, q0=q0, duration=duration, contacts=[wall],
         dt=1e-3, control_rate=500.0, description="ExHIC compliant motion on a line, 20 N",
