@@ -231,6 +231,52 @@ def test_recording_in_browser(page, run, panda, tmp_path):
     _assert_robot_drawn(page, "recording")
 
 
+JS_MATRIX = """(path) => {
+    const o = viewer.scene_tree.find(path).object;
+    o.updateWorldMatrix(true, false);
+    return o.matrixWorld.toArray(); }"""
+# meshcat's z-up scene in three.js' y-up world: (x, y, z) -> (x, z, -y)
+Y_UP = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, -1.0, 0, 0], [0, 0, 0, 1.0]])
+
+
+def test_obstacles_in_recording(page, panda, tmp_path):
+    """A moving, turning box and a fixed capsule (hi.Obstacle) in a recording: their shapes are in the scene
+    tree, seeking the animation puts the box where the log has it, and hiding them changes the picture."""
+    from hybrid_impedance.sim.obstacles import pose_matrix
+    from test_sim_obstacles import DURATION, controller, obstacles
+
+    log = hi.Simulator(panda, obstacles=obstacles()).run(controller(panda), Q0_PANDA, duration=DURATION,
+                                                          progress=False)
+    html = hv.export_html(log, tmp_path / "obstacles.html", robot=panda)
+    page.goto(html.as_uri())
+    _wait_for_scene(page, 11)
+    parts = [("box", "shape"), ("capsule", "shape"), ("capsule", "cap_top"), ("capsule", "cap_bottom")]
+    kinds = page.evaluate(
+        "(paths) => paths.map(p => { const o = viewer.scene_tree.find(p).object; "
+        "return [o.isMesh === true, o.geometry.type]; })",
+        [node("obstacles", name, part, "<object>") for name, part in parts],
+    )
+    assert kinds == [[True, "BoxGeometry"], [True, "CylinderGeometry"], [True, "SphereGeometry"],
+                     [True, "SphereGeometry"]]
+    duration = page.evaluate("() => viewer.animator.duration")
+    assert duration == pytest.approx(log.t[-1], abs=1e-3)
+    box, capsule = (log.extras[f"obstacle_pose:{n}"] for n in ("box", "capsule"))
+    seen = []
+    for t, row in ((0.0, box[0]), (duration, box[-1])):
+        page.evaluate(JS_SEEK, t)
+        M = np.array(page.evaluate(JS_MATRIX, node("obstacles", "box"))).reshape(4, 4).T  # column-major
+        np.testing.assert_allclose(M, Y_UP @ pose_matrix(row), atol=1e-5)  # keyframes are float32
+        seen.append(M)
+        fixed = np.array(page.evaluate(JS_MATRIX, node("obstacles", "capsule"))).reshape(4, 4).T
+        np.testing.assert_allclose(fixed, Y_UP @ pose_matrix(capsule[0]), atol=1e-6)
+    assert np.linalg.norm(seen[1][:3, 3] - seen[0][:3, 3]) > 0.1, seen
+    shown = _shot(page, "recording_obstacles")
+    page.evaluate(JS_VISIBLE, [node("obstacles"), False])
+    hidden = _shot(page, "recording_obstacles_hidden")
+    changed = int(np.any(shown != hidden, axis=2).sum())
+    assert changed > 500, f"hiding the obstacles changed only {changed} pixels"
+
+
 def test_live_server_in_browser(page, panda):
     tip = panda.tip_pose(Q0_PANDA).translation
     table = hi.Plane(point=tip, normal=(0, 0, 1), stiffness=5e4, name="table")

@@ -217,3 +217,22 @@ def test_cli_runs_a_study_in_process_reports_it_and_exits_1_when_a_run_raised(tm
     assert main(["study", "report"]) == 2  # no folder: a clear error
     assert "a study folder" in capsys.readouterr().err
     assert main(["study", "report", str(tmp_path)]) == 2  # not a study's folder
+
+
+@pytest.mark.slow
+def test_a_study_sent_to_an_existing_scheduler(tmp_path):
+    """--scheduler ADDRESS: the same runs on a cluster the study did not start (here a LocalCluster of the
+    test's), with the plain loop's rows."""
+    import logging
+
+    from distributed import LocalCluster
+
+    spec = StudySpec.from_dict({**SHORT, "seeds": 1})
+    plain = run_study(spec, tmp_path / "loop", workers=0, progress=False)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=":0",
+                      silence_logs=logging.ERROR) as cluster:
+        res = run_study(spec, tmp_path / "remote", scheduler=cluster.scheduler_address, progress=False)
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+    assert res.ran == 4 and not res.failed
+    ref = {r.key: r for r in plain.rows}
+    assert all(r.same_result(ref[r.key]) for r in res.rows)

@@ -47,6 +47,8 @@ from .errors import (
     UnstableStepError,
 )
 from .model import (
+    CollisionModel,
+    Obstacle,
     PointKinematics,
     RobotModel,
     RobotState,
@@ -61,6 +63,7 @@ __all__ = [
     "AHIC",
     "AHICSelfMotion",
     "AdaptiveAHIC",
+    "CollisionModel",
     "ContactPoint",
     "ContactSwitch",
     "ControlStep",
@@ -88,6 +91,7 @@ __all__ = [
     "ModelError",
     "NonFiniteError",
     "NotWithinLimits",
+    "Obstacle",
     "Plane",
     "PointKinematics",
     "RobotModel",

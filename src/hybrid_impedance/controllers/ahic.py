@@ -285,7 +285,8 @@ class AHIC(ControllerBase):
         if (cls._feedforward is not AHIC._feedforward or cls._diagnostics is not AHIC._diagnostics
                 or cls._state is not ControllerBase._state or type(stack) is not TaskStack
                 or type(stack.solver) is not PriorityQP or type(main) is not HybridTask
-                or not levels or levels[0][0] is not main):
+                or not levels or levels[0][0] is not main
+                or (stack.limits is not None and stack.limits.collisions is not None)):  # rows the kernel lacks
             return None
         gradient, offs, m = [], [0], main.m
         for k, level in enumerate(levels):
@@ -496,7 +497,7 @@ class AHIC(ControllerBase):
                 keys = self._task_keys.get(task.name)
                 if keys is None:
                     keys = self._task_keys[task.name] = (f"task:{task.name}", f"active:{task.name}")
-                errors[keys[0]] = np.array(kin.z, dtype=float, ndmin=1)
+                errors[keys[0]] = np.array(task.report(kin), dtype=float, ndmin=1)
                 errors[keys[1]] = _ONE if r is not None else _ZERO
                 idx = getattr(task, "sensor_index", None)
                 if idx is not None:

@@ -26,6 +26,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from .._validation import as_gain, positive
+from ..errors import InvalidParameter
 from ..linalg import ARENA_HEAD, cholesky, fit_arena, mv, new_arena
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics
@@ -149,6 +150,10 @@ class AHICSelfMotion(AHIC):
                  K_D: object = 50.0, reference_gain: float = 20.0, damping: object = "auto", metric: str = "H",
                  limits: Limits | None = DEFAULT_LIMITS, friction: tuple[object, object] | None = None,
                  reference=None, on_infeasible: str = "best_effort", safety=None) -> None:
+        if limits is not None and limits.collisions is not None:
+            raise InvalidParameter("limits.collisions", "a CollisionModel",
+                                   f"None for {type(self).__name__} (its stacks bound q̈_r; the collision rows act on "
+                                   "AHIC's q̈: use hi.AHIC, or a CollisionTask on a level)")
         super().__init__(robot, main, tasks, damping=damping, metric=metric, limits=limits,
                          on_infeasible=on_infeasible, safety=safety)
         if isinstance(K_D, tuple) and len(K_D) == 2 and K_D[0] == "H":

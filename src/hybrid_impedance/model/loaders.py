@@ -101,6 +101,7 @@ def load_robot(
     v_max: object = None,
     tau_max: object = None,
     chain_only: bool | None = None,
+    srdf: str | os.PathLike[str] | None = None,
 ) -> RobotModel:
     """Load an arm by registry name or URDF path.
 
@@ -116,6 +117,7 @@ def load_robot(
         gravity: (3,) gravity vector in the world [m/s²]; default (0, 0, −9.81),
             or (0, −9.81, 0) for ``planar_3r`` (a URDF cannot state gravity).
         q_min, q_max, v_max, tau_max: override the URDF's limits.
+        srdf: the robot's SRDF (its disabled collision pairs; default: example-robot-data's for its robots).
         chain_only: keep only the joints that move the tip (the chain from the base to it) and lock
             every other one: one arm of a robot with several (``load_robot("baxter", tip="right_gripper",
             chain_only=True)``). Default: the registry's (``"baxter"``: its left arm), else ``False``.
@@ -141,8 +143,9 @@ def load_robot(
             model, visual, collision = _parse_urdf(path, pkg or [str(path.parent)])
             source: Path | None = path
         else:
-            model, visual, collision, source, erd_pkg = _load_erd(ident)
+            model, visual, collision, source, erd_pkg, erd_srdf = _load_erd(ident)
             pkg = pkg or erd_pkg
+            srdf = srdf if srdf is not None else erd_srdf
         name = key
         tip = tip or entry.tip
         locked = tuple(entry.locked if locked_joints is None else locked_joints)
@@ -182,6 +185,7 @@ def load_robot(
         q_max=q_max,
         v_max=v_max,
         tau_max=tau_max,
+        srdf=srdf,
     )
 
 
@@ -233,17 +237,18 @@ def _load_erd(name: str):
         ) from err
     wrapper = erd.load(name)
     loader_cls = erd.robots_loader.ROBOTS[name]
-    source = None
+    source = srdf = None
     pkg: list[str] = []
     try:
         loader = loader_cls()
         source = Path(loader.df_path) if getattr(loader, "df_path", None) else None
+        srdf = Path(loader.srdf_path) if getattr(loader, "srdf_path", None) else None
         model_path = getattr(loader, "model_path", None)
         if model_path:
             pkg = [str(Path(model_path).parent)]
     except Exception:
         source = None
-    return wrapper.model, wrapper.visual_model, wrapper.collision_model, source, pkg
+    return wrapper.model, wrapper.visual_model, wrapper.collision_model, source, pkg, srdf
 
 
 def _refuse_floating_base(model: pin.Model, name: str, locked: Sequence[str] = ()) -> None:

@@ -49,6 +49,8 @@ class RobotModel(Revisioned):
         v_max: (nv,) joint velocity limits [rad/s or m/s].
         tau_max: (nv,) joint torque limits [Nm or N], symmetric.
         source: URDF path, or ``None`` for a programmatic model.
+        srdf: the SRDF whose disabled collision pairs a :class:`~hybrid_impedance.model.CollisionModel` drops
+            (example-robot-data's, or ``load_robot(..., srdf=)``), or ``None``.
         package_dirs: directories used to resolve ``package://`` meshes.
     """
 
@@ -66,6 +68,7 @@ class RobotModel(Revisioned):
         q_max: object = None,
         v_max: object = None,
         tau_max: object = None,
+        srdf: str | Path | None = None,
     ) -> None:
         if not isinstance(model, pin.Model):
             raise ModelError(f"model must be a pinocchio.Model, got {type(model).__name__}")
@@ -78,6 +81,7 @@ class RobotModel(Revisioned):
         self.visual_model = visual_model
         self.collision_model = collision_model
         self.source = None if source is None else Path(source)
+        self.srdf = None if srdf is None else Path(srdf)
         self.package_dirs = tuple(str(p) for p in package_dirs)
         self.tip_id = self.frame_id(tip)
         self.tip = tip
@@ -296,7 +300,7 @@ class RobotModel(Revisioned):
             model.inertias[i] = pin.Inertia(Y.mass * s[i - 1], Y.lever.copy(), Y.inertia * s[i - 1])
         return RobotModel(model, tip=self.tip, name=name or f"{self.name}_scaled", visual_model=self.visual_model,
                           collision_model=self.collision_model, source=self.source, package_dirs=self.package_dirs,
-                          q_min=self.q_min, q_max=self.q_max, v_max=self.v_max, tau_max=self.tau_max)
+                          q_min=self.q_min, q_max=self.q_max, v_max=self.v_max, tau_max=self.tau_max, srdf=self.srdf)
 
     def __repr__(self) -> str:
         return (

@@ -77,7 +77,8 @@ class Scenario:
     q0: np.ndarray
     duration: float
     contacts: list[Surface] = field(default_factory=list)
-    obstacles: list[Surface] = field(default_factory=list)
+    obstacles: list[Any] = field(default_factory=list)  # Sphere surfaces or hi.Obstacle (not physical: views)
+    collisions: Any = None  # a hi.CollisionModel: the simulator logs its clearance series
     contact_points: list[ContactPoint] | None = None
     dt: float = 1e-3
     control_rate: float = 500.0
@@ -93,6 +94,7 @@ class Scenario:
         return Simulator(
             self.robot, self.contacts, dt=self.dt, control_rate=self.control_rate,
             contact_points=self.contact_points, sensor=self.sensor, obstacles=self.obstacles,
+            collisions=self.collisions,
         )
 
 

@@ -16,8 +16,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 
 from ..controllers import AHIC
+from ..errors import InvalidParameter
 from ..model import RobotModel, solve_ik
 from ..sim import ContactPoint, Log, Plane, Sphere
 from ..tasks import (
@@ -149,9 +151,28 @@ def _clearance(robot: RobotModel, log: Log, obstacle: Sphere) -> np.ndarray:
 
 
 def _obstacle_scenario(name: str, robot, q0, controller, *, obstacle: Sphere, drift: np.ndarray, duration: float,
-                       with_task: bool, description: str, x_tol_mm: float = 2.0, f_tol: float = 3.0) -> Scenario:
+                       with_task: bool, description: str, x_tol_mm: float = 2.0, f_tol: float = 3.0,
+                       via: str = "segments") -> Scenario:
+    if via not in ("segments", "coal"):
+        raise InvalidParameter("via", via, "'segments' (ObstacleTask) or 'coal' (CollisionTask)")
+
     def make(with_avoid: bool) -> AHIC:
-        avoid = [ObstacleTask(robot, obstacle, influence=0.1, stiffness=400.0, damping=40.0)]
+        if via == "coal":  # the same task through coal: the links as segments (capsules of radius 0)
+            from ..model import CollisionModel, Obstacle
+            from ..tasks import CollisionTask
+
+            try:
+                import coal
+            except ImportError:  # pragma: no cover
+                import hppfcl as coal  # type: ignore[no-redef]
+            c0, vel = np.asarray(obstacle.center, dtype=float), np.asarray(obstacle.velocity, dtype=float)
+            ball = Obstacle(obstacle.name or "obstacle", coal.Sphere(obstacle.radius),
+                            lambda t: (pin.SE3(np.eye(3), c0 + vel * t), np.concatenate([vel, np.zeros(3)])))
+            cm = CollisionModel.capsules(robot, 0.0, [ball], self_collision=False)
+            avoid = [CollisionTask(cm, influence=0.1, stiffness=400.0, damping=40.0, closest=True,
+                                   name=f"obstacle_{obstacle.name or 'sphere'}")]
+        else:
+            avoid = [ObstacleTask(robot, obstacle, influence=0.1, stiffness=400.0, damping=40.0)]
         return _ahic(robot, [avoid if with_avoid else [], [PostureTask(drift, gain=60.0, damping=8.0)]])
 
     def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
@@ -171,36 +192,39 @@ def _obstacle_scenario(name: str, robot, q0, controller, *, obstacle: Sphere, dr
 
 
 @register("ahic_soca", family="seed000 (AHIC)", description="static obstacle avoidance (Patel & Shadpey Fig. 4.9)")
-def ahic_soca(robot=None, q0=None, controller=None, *, duration: float = 2.0, with_task: bool = True) -> Scenario:
+def ahic_soca(robot=None, q0=None, controller=None, *, duration: float = 2.0, with_task: bool = True,
+              via: str = "segments") -> Scenario:
     """Static circular obstacle near the links (Fig. 4.9).
 
     Start (ours): tip at (1.5, 0) m, last link at −60°; a posture drift (q₃ → −120°)
     swings link 2 into a circle of radius 0.08 m at (1.30, 0.60) m. SOCA: influence
     0.1 m. Criteria: clearance ≥ 0 with SOCA; steady x error ≤ 2 mm, force error ≤ 3 N;
-    without SOCA the arm enters the circle.
+    without SOCA the arm enters the circle. ``via="coal"``: the same avoidance with coal's distances
+    (``CollisionTask`` on the links as segments).
     """
     robot = resolve_robot(robot, "planar_3r")
     q0 = start_posture(robot, -60.0) if q0 is None else robot.check_configuration(q0, "q0")
     ob = Sphere(center=(1.30, 0.60, 0.0), radius=0.08, name="obstacle")
     return _obstacle_scenario("ahic_soca", robot, q0, controller, obstacle=ob,
                               drift=np.array([q0[0], q0[1], np.deg2rad(-120.0)]), duration=duration,
-                              with_task=with_task, description="AHIC with static obstacle avoidance")
+                              with_task=with_task, description="AHIC with static obstacle avoidance", via=via)
 
 
 @register("ahic_moca", family="seed000 (AHIC)", description="moving obstacle avoidance (Patel & Shadpey Fig. 4.10)")
-def ahic_moca(robot=None, q0=None, controller=None, *, duration: float = 2.0, with_task: bool = True) -> Scenario:
+def ahic_moca(robot=None, q0=None, controller=None, *, duration: float = 2.0, with_task: bool = True,
+              via: str = "segments") -> Scenario:
     """A circle moving across the arm (Fig. 4.10).
 
     Start (ours): tip at (1.5, 0) m, last link at −60°; posture drift holds the start
     posture; a circle of radius 0.08 m starts at (0.55, 1.1) m and moves at
     (0, −0.3) m/s down through link 1. MOCA: influence 0.1 m, the obstacle's velocity
-    in ż and the drift. Criteria as SOCA.
+    in ż and the drift. Criteria as SOCA; ``via="coal"`` as SOCA's.
     """
     robot = resolve_robot(robot, "planar_3r")
     q0 = start_posture(robot, -60.0) if q0 is None else robot.check_configuration(q0, "q0")
     ob = Sphere(center=(0.55, 1.1, 0.0), radius=0.08, velocity=(0.0, -0.3, 0.0), name="moving")
     return _obstacle_scenario("ahic_moca", robot, q0, controller, obstacle=ob, drift=q0.copy(), duration=duration,
-                              with_task=with_task, description="AHIC with moving obstacle avoidance")
+                              with_task=with_task, description="AHIC with moving obstacle avoidance", via=via)
 
 
 @register("ahic_tc", family="seed000 (AHIC)",

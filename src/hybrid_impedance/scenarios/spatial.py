@@ -52,6 +52,7 @@ __all__ = [
     "Placement",
     "available_controllers",
     "find_start_posture",
+    "panda_box_obstacle",
     "panda_brake",
     "panda_obstacle",
     "panda_singular",
@@ -579,7 +580,7 @@ def _table_and_circle(robot: RobotModel, pl: Placement, *, scenario: str, force:
 
 def _contact_controllers(robot: RobotModel, pl: Placement, table: Plane, circle: Circle, *, force: float,
                          stiffness: float, null: str, extra_levels: Callable[[], list[Any]] = list,
-                         with_exhic: bool = True) -> dict[str, Callable[[], Any]]:
+                         with_exhic: bool = True, limits: Limits | None = None) -> dict[str, Callable[[], Any]]:
     if null not in ("posture", "manipulability"):
         raise InvalidParameter("null", null, "'posture' or 'manipulability'")
     gains = _spatial_gains(stiffness)
@@ -602,7 +603,7 @@ def _contact_controllers(robot: RobotModel, pl: Placement, table: Plane, circle:
         return [lev for lev in (extra_levels(), [lowest]) if lev]
 
     return _controller_factories(robot, exhic=exhic if with_exhic else None, main=main, levels=levels,
-                                 limits=Limits(joints=True, torques=True))
+                                 limits=Limits(joints=True, torques=True) if limits is None else limits)
 
 
 _CONTACT_DEFAULTS = {"force": F_PRESS, "stiffness": K_TABLE, "radius": 0.05, "frequency": 0.2, "ramp": 1.0}
@@ -776,6 +777,89 @@ def panda_obstacle(robot=None, q0=None, controller=None, *, duration: float = 6.
     return Scenario(name="panda_obstacle", robot=robot, controller=ctrl, q0=pl.q0, duration=duration,
                     contacts=[table], obstacles=[ball], dt=1e-3, control_rate=500.0,
                     description="wipe with a sphere passing the elbow" + ("" if with_task else " (no avoidance)"),
+                    params=params, evaluate=evaluate, plot=_plot, comparisons=comparisons)
+
+
+@register("panda_box_obstacle", family="spatial (Panda)",
+          description="panda_wipe plus a 20 cm box crossing the path of the elbow; coal distances, safety rows")
+def panda_box_obstacle(robot=None, q0=None, controller=None, *, duration: float = 6.0, force: float = F_PRESS,
+                       stiffness: float = K_TABLE, radius: float = 0.05, frequency: float = 0.2, ramp: float = 1.0,
+                       friction: float = 0.0, side: float = 0.2, offset: float = 0.2, speed: float = 0.1,
+                       t_pass: float = 3.5, safety_distance: float = 0.02, influence: float = 0.08,
+                       avoid: bool = True, compare: bool = True) -> Scenario:
+    """``panda_wipe`` plus a box of side 20 cm moving past the elbow, avoided through coal (issue 20, point 4).
+
+    The box moves like ``panda_obstacle``'s sphere (along the base → tip direction at 0.1 m/s, past the elbow at
+    t = 3.5 s), its centre 20 cm from the elbow's joint origin along −u (u: the elbow's self-motion direction at
+    q₀), turning slowly about the vertical (0.2 rad/s). The arm is its URDF collision geometry (the meshes'
+    convex hulls); the distances are coal's (:class:`~hybrid_impedance.model.CollisionModel`). Avoidance: the
+    safety rows of ``Limits(collisions=...)`` keep every link ≥ d_s = 2 cm from the box on every level, and a
+    :class:`~hybrid_impedance.tasks.CollisionTask` (influence 8 cm) between the contact task and the posture
+    moves the elbow away early. Without them (comparison run) the arm enters the box.
+
+    Controller: AHIC (the collision rows bound its q̈). Criteria: the smallest arm–box distance ≥ d_s − 1 mm, the
+    ``panda_wipe`` criteria; without avoidance the smallest distance is negative.
+    """
+    from ..model import CollisionModel, Obstacle
+    from ..tasks import CollisionTask
+
+    try:
+        import coal
+    except ImportError:  # pragma: no cover
+        import hppfcl as coal  # type: ignore[no-redef]
+
+    robot = _spatial_robot(robot, "panda_box_obstacle")
+    pl = place(robot, q0, scenario="panda_box_obstacle")
+    table, circle = _table_and_circle(robot, pl, scenario="panda_box_obstacle", force=force, stiffness=stiffness,
+                                      friction=friction, radius=radius, frequency=frequency, ramp=ramp)
+    path = _elbow_obstacle(robot, pl, radius=side / 2, link_radius=0.0, offset=offset, speed=speed, t_pass=t_pass,
+                           scenario="panda_box_obstacle")
+    c0, vel, spin = np.asarray(path.center, dtype=float), np.asarray(path.velocity, dtype=float), 0.2
+
+    def box_pose(t: float):
+        return pin.SE3(pin.utils.rotate("z", spin * t), c0 + vel * t), np.concatenate([vel, [0.0, 0.0, spin]])
+
+    box = Obstacle("box", coal.Box(side, side, side), box_pose)
+    collisions = CollisionModel(robot, [box], self_collision=False)
+    if controller not in (None, "ahic") and isinstance(controller, str):
+        raise InvalidParameter("controller", controller, "'ahic' for panda_box_obstacle (its collision rows bound "
+                               "AHIC's q̈)")
+    limits = Limits(joints=True, torques=True, collisions=collisions if avoid else None,
+                    safety_distance=safety_distance)
+
+    def levels() -> list[Any]:
+        return [CollisionTask(collisions, influence=influence, stiffness=400.0, damping=40.0, name="avoid")] \
+            if avoid else []
+
+    options = _contact_controllers(robot, pl, table, circle, force=force, stiffness=stiffness, null="posture",
+                                   extra_levels=levels, with_exhic=False, limits=limits)
+    ctrl = _choose(controller, {"ahic": options["ahic"]}, "ahic", "panda_box_obstacle")
+    params = {"force": force, "stiffness": stiffness, "radius": radius, "frequency": frequency, "ramp": ramp,
+              "friction": friction, "q0": pl.q0, "controller": "ahic", "side": side, "offset": offset,
+              "speed": speed, "t_pass": t_pass, "safety_distance": safety_distance, "influence": influence,
+              "avoid": avoid, "_trajectory": circle, "_placement": pl, "_table": table, "_collisions": collisions}
+
+    def clearance(log: Log) -> float:
+        return float(np.min(log.extras["clearance_obstacle"]))  # the simulator's, at every logged step
+
+    def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
+        crit = [Criterion("box_distance_min", 1e3 * clearance(log), 1e3 * (safety_distance - 1e-3), op=">=",
+                          unit="mm", description="smallest arm–box distance (coal, convex hulls) over the run")]
+        crit += _contact_criteria(log, spatial_series(log, sc), force)
+        if "without" in others:
+            crit.append(Criterion("box_distance_min_without", 1e3 * clearance(others["without"]), 0.0, op="<",
+                                  unit="mm", description="without avoidance the arm enters the box"))
+        return crit
+
+    comparisons = {}
+    if avoid and compare:
+        comparisons["without"] = lambda: panda_box_obstacle(
+            robot=robot, q0=pl.q0, controller="ahic", duration=duration, force=force, stiffness=stiffness,
+            radius=radius, frequency=frequency, ramp=ramp, friction=friction, side=side, offset=offset, speed=speed,
+            t_pass=t_pass, safety_distance=safety_distance, influence=influence, avoid=False, compare=False)
+    return Scenario(name="panda_box_obstacle", robot=robot, controller=ctrl, q0=pl.q0, duration=duration,
+                    contacts=[table], obstacles=[box], collisions=collisions, dt=1e-3, control_rate=500.0,
+                    description="wipe with a 20 cm box passing the elbow" + ("" if avoid else " (no avoidance)"),
                     params=params, evaluate=evaluate, plot=_plot, comparisons=comparisons)
 
 

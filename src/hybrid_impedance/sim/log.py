@@ -47,7 +47,8 @@ class Log:
         force_desired: (T, k, 3) desired forces reported by the controller (NaN if none).
         step_time: (T,) wall time of each controller call [s].
         errors: named task-error series from ``controller.last`` (each (T, ...)).
-        extras: other named series (QP status, obstacle centres, estimates, ...).
+        extras: other named series (QP status, obstacle centres and poses, clearances, estimates, ...;
+            the simulator's own: :class:`~hybrid_impedance.sim.Simulator`'s ``obstacles`` and ``collisions``).
         meta: JSON-serialisable metadata: library version, robot, scenario, parameters, status
             (saved as strict JSON: a non-finite number reads back as None).
     """

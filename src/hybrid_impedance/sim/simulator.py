@@ -31,10 +31,11 @@ from .._validation import finite_vectors as _all_finite2
 from .._version import __version__
 from ..controllers.base import ControllerBase
 from ..errors import HybridImpedanceError, InvalidParameter, NonFiniteError, UnstableStepError
-from ..model import RobotModel
+from ..model import CollisionModel, Obstacle, RobotModel
 from ..model.kernels import point_jacobian
 from .contacts import ContactPoint, Plane, Surface, force_law
 from .log import Log, LogRecorder
+from .obstacles import describe_obstacle, pose_series_key, pose_vector
 from .sensor import ForceSensor
 
 __all__ = ["STEP_SAFETY", "Simulator", "StepEstimate"]
@@ -177,11 +178,25 @@ class Simulator:
         substeps: ``"refuse"`` (default): a ``dt`` too large for the stiffest
             contact raises :class:`UnstableStepError`; ``"auto"``: the step is
             divided until it is stable.
-        obstacles: spheres that are *not* physical but logged (their centres) for views
-            and clearance metrics.
+        obstacles: things that are *not* physical (the robot touches only ``contacts``) but logged, for views
+            and clearance metrics: sphere surfaces (:class:`Sphere`; their centres, ``extras["obstacle<j>_center"]``
+            (T, 3) [m], j their index in this list) and :class:`~hybrid_impedance.Obstacle` objects of any coal
+            shape (their poses, ``extras["obstacle_pose:<name>"]`` (T, 7): position [m] and quaternion (x, y, z, w),
+            world frame; see :mod:`hybrid_impedance.sim.obstacles`). ``log.meta["obstacles"]`` describes each, in
+            this order (a sphere's centre, radius, velocity; an ``Obstacle``'s shape, its dimensions and pose at
+            t = 0), so that a saved log is drawn again without the objects.
+        collisions: a :class:`~hybrid_impedance.CollisionModel` of this robot (the same ``RobotModel`` object)
+            whose clearances are logged at every control instant, as ``extras`` (T,) [m]: ``"clearance"``, the
+            smallest signed distance over all its pairs, ``"clearance_obstacle"`` over its arm–obstacle pairs and
+            ``"clearance_self"`` over its self pairs (NaN where it has no pair of that kind): the minima of
+            :meth:`CollisionModel.distances` at the logged (q, t) (computed without its Jacobians), against the
+            model's own obstacles, which need not be those of ``obstacles``. ``log.meta["collisions"]`` counts its
+            pairs. These and the obstacle series replace a controller's ``extras`` of the same names.
 
     Raises:
-        InvalidParameter: dt or control_rate out of range.
+        InvalidParameter: dt or control_rate out of range; an obstacle neither a :class:`Surface` nor an
+            ``Obstacle``, two ``Obstacle`` objects with one name; ``collisions`` not a ``CollisionModel`` of
+            ``robot``.
     """
 
     def __init__(
@@ -195,7 +210,8 @@ class Simulator:
         sensor: ForceSensor | None = None,
         joint_damping: object = 0.0,
         substeps: str = "refuse",
-        obstacles: Sequence[Surface] = (),
+        obstacles: Sequence[Surface | Obstacle] = (),
+        collisions: CollisionModel | None = None,
     ) -> None:
         self.robot = robot
         self.contacts = list(contacts)
@@ -203,6 +219,23 @@ class Simulator:
             if not isinstance(c, Surface):
                 raise TypeError(f"contacts must be hi.Plane or hi.Sphere objects, got {type(c).__name__}")
         self.obstacles = list(obstacles)
+        names = []
+        for j, ob in enumerate(self.obstacles):
+            if isinstance(ob, Obstacle):
+                ob.at(0.0)  # a bad pose function fails here, not in the run
+                names.append(ob.name)
+            elif not isinstance(ob, Surface):
+                raise InvalidParameter(f"obstacles[{j}]", type(ob).__name__, "a hi.Sphere (a Surface) or a hi.Obstacle")
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise InvalidParameter("obstacles", dup, "Obstacle objects with unique names")
+        if collisions is not None:
+            if not isinstance(collisions, CollisionModel):
+                raise InvalidParameter("collisions", type(collisions).__name__, "a hi.CollisionModel or None")
+            if collisions.robot is not robot:
+                raise InvalidParameter("collisions", f"a CollisionModel of robot {collisions.robot.name!r}",
+                                       f"one built on this simulator's robot {robot.name!r} (the same RobotModel)")
+        self.collisions = collisions
         self.dt = positive("dt", dt, upper=1e-2)
         rate = positive("control_rate", control_rate, upper=1e5)
         ratio = 1.0 / (rate * self.dt)
@@ -535,7 +568,8 @@ class Simulator:
             "duration": T,
             "contact_points": [cp.label() for cp in self.contact_points],
             "contacts": [_describe(s) for s in self.contacts],
-            "obstacles": [_describe(s) for s in self.obstacles],
+            "obstacles": [describe_obstacle(s) if isinstance(s, Obstacle) else _describe(s) for s in self.obstacles],
+            **({} if self.collisions is None else {"collisions": _describe_collisions(self.collisions)}),
             **(meta or {}),
         }, capacity=n_control)
         self.sensor.reset()
@@ -646,6 +680,9 @@ class Simulator:
         fd = nan_fd.copy()
         fd_shape = fd.shape
         centers = [(f"obstacle{j}_center", ob) for j, ob in enumerate(self.obstacles) if hasattr(ob, "center_at")]
+        poses = [(pose_series_key(ob.name), ob.at) for ob in self.obstacles if isinstance(ob, Obstacle)]
+        clearances = None if self.collisions is None else _clearances(self.collisions)
+        own = bool(centers or poses or clearances)  # the simulator's own series (decided once per run)
         events = None
 
         def record(t: float, q: np.ndarray, v: np.ndarray, tau: np.ndarray, f_meas: np.ndarray, F: np.ndarray,
@@ -656,7 +693,7 @@ class Simulator:
             force_desired = nan_fd
             errors = extras = None
             packed = getattr(last, "_packed", None)
-            if packed is not None and not centers:  # the diagnostics as one vector (ControlStep.packed)
+            if packed is not None and not own:  # the diagnostics as one vector (ControlStep.packed)
                 given = last.force_desired
                 if given is not None:
                     force_desired = given if type(given) is np.ndarray and given.shape == fd_shape else _rows(
@@ -683,10 +720,14 @@ class Simulator:
                         events = rec.meta.setdefault("events", [])
                     events.append(event)
                 extras = getattr(last, "extras", None)
-            if centers:
+            if own:
                 extras = dict(extras or {})
                 for key, ob in centers:
                     extras[key] = ob.center_at(t)
+                for key, at in poses:
+                    extras[key] = pose_vector(at(t)[0])
+                if clearances is not None:
+                    extras.update(clearances(t, q, v))
             rec.record(t, q, v, tau, pose.translation, pose.rotation, f_meas, F, force_desired, step_time,
                        errors, extras, numeric_extras=True)
 
@@ -705,6 +746,39 @@ def _make_bar(total: int, initial: int = 0):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, initial=initial, unit="step", desc="simulating", leave=False)
+
+
+def _clearances(cm: CollisionModel) -> Callable[[float, np.ndarray, np.ndarray], dict[str, float]]:
+    """``clearances(t, q, v)`` → {"clearance", "clearance_obstacle", "clearance_self"} [m]: the smallest signed
+    distance of ``cm`` at (q, t) over all its pairs, its arm–obstacle pairs, its self pairs (NaN: none).
+
+    The distances are those of :meth:`CollisionModel.distances` (the same geometry, pairs and requests, its
+    obstacles placed at t), without their Jacobians and drifts (a tenth of the time)."""
+    model, gm, gd = cm.robot.model, cm.geometry, cm.data
+    data = model.createData()
+    placed = [(o.at, gm.geometryObjects[gm.getGeometryId(o.name)]) for o in cm.obstacles]
+    kinds = np.array(cm.kinds, dtype=object)
+    groups = [("clearance", np.ones(len(kinds), dtype=bool)), ("clearance_obstacle", kinds == "obstacle"),
+              ("clearance_self", kinds == "self")]
+    nan = float("nan")
+    results = list(gd.distanceResults)  # references into gd, refreshed by each computeDistances
+    d = np.empty(len(kinds))
+
+    def clearances(t: float, q: np.ndarray, v: np.ndarray) -> dict[str, float]:
+        for at, go in placed:
+            go.placement = at(t)[0]
+        pin.computeDistances(model, data, gm, gd, q)
+        for k, res in enumerate(results):
+            d[k] = res.min_distance
+        return {key: float(d[mask].min()) if mask.any() else nan for key, mask in groups}
+
+    return clearances
+
+
+def _describe_collisions(cm: CollisionModel) -> dict[str, Any]:
+    """``log.meta["collisions"]``: the pairs' count by kind, the model's link geometries and obstacles' names."""
+    return {"pairs": len(cm.kinds), "obstacle_pairs": cm.kinds.count("obstacle"), "self_pairs": cm.kinds.count("self"),
+            "links": list(cm.links), "obstacles": [o.name for o in cm.obstacles]}
 
 
 def _describe(s: Surface) -> dict[str, Any]:

@@ -6,6 +6,7 @@ to one level of the prioritised QP (docs/theory.md §5, §9). Subclass
 """
 
 from .additional import (
+    CollisionTask,
     CompatibilityTask,
     ContactForceTask,
     GradientTask,
@@ -27,6 +28,7 @@ Task._trusted_types = frozenset({HybridTask, JointLimitTask, PostureTask})
 __all__ = [
     "DEFAULT_LIMITS",
     "TASK_ROWS",
+    "CollisionTask",
     "CompatibilityTask",
     "ContactForceTask",
     "GradientTask",

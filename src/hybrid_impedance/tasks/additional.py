@@ -19,17 +19,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import pairwise
+from typing import Any
 
 import numpy as np
 
 from .._validation import as_vector, positive
-from ..errors import DimensionError, FrameNotFound, TaskDefinitionError
+from ..errors import DimensionError, FrameNotFound, InvalidParameter, TaskDefinitionError
 from ..geometry import Plane, Sphere
 from ..model import RobotModel, RobotState
 from . import kernels
 from .base import Task, TaskKinematics, trusted_kinematics
 
 __all__ = [
+    "CollisionTask",
     "CompatibilityTask",
     "ContactForceTask",
     "GradientTask",
@@ -195,6 +197,63 @@ class ObstacleTask(Task):
 
     def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
         return np.array([self.K * (self.influence - float(kin.z[0])) - self.B * float(kin.zdot[0])])
+
+
+class CollisionTask(Task):
+    r"""Collision avoidance on a priority level (SOCA / MOCA for any shapes): the book's obstacle task with the
+    distances of a :class:`~hybrid_impedance.model.CollisionModel` (coal's witness points).
+
+    z = (d_k) over the pairs closer than ``influence`` (each such pair is a row; the closest pair alone when none
+    is, then inactive; with ``closest`` always the closest pair alone, as the book's task), with J_c, ż and the
+    drift of :meth:`CollisionModel.distances` (docs/theory.md §5.5);
+    target :math:`\ddot z_t = K(d_i - z) - B\dot z`: each near pair pushed back to d_i.
+
+    Args:
+        collisions: the arm's :class:`~hybrid_impedance.model.CollisionModel` (its obstacles and self pairs).
+        influence: d_i [m]; stiffness K [1/s²]; damping B [1/s].
+        kinds: which pairs: ``("obstacle", "self")`` (default) or one of them.
+    """
+
+    def __init__(self, collisions: Any, *, influence: float = 0.1, stiffness: float = 400.0, damping: float = 40.0,
+                 kinds: Sequence[str] = ("obstacle", "self"), closest: bool = False, name: str = "collisions",
+                 weight: float = 1.0):
+        from ..model import CollisionModel
+
+        super().__init__(name, weight=weight)
+        if not isinstance(collisions, CollisionModel):
+            raise TypeError(f"collisions must be a hi.model.CollisionModel, got {type(collisions).__name__}")
+        bad = set(kinds) - {"obstacle", "self"}
+        if bad or not kinds:
+            raise InvalidParameter("kinds", list(kinds), "a non-empty subset of ('obstacle', 'self')")
+        self.collisions = collisions
+        self.kinds = tuple(kinds)
+        self.closest = bool(closest)
+        self._rows = np.array([k in self.kinds for k in collisions.kinds], dtype=bool)
+        if not self._rows.any():
+            raise InvalidParameter("kinds", list(kinds),
+                                   f"kinds the model has pairs of ({sorted(set(collisions.kinds))})")
+        self.influence = positive("influence", influence)
+        self.K = positive("stiffness", stiffness)
+        self.B = positive("damping", damping, allow_zero=True)
+
+    def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
+        D = self.collisions.distances(state.q, state.v, t)
+        idx = np.flatnonzero(self._rows & (D.d < self.influence))
+        if idx.size == 0 or self.closest:
+            sel = np.flatnonzero(self._rows)
+            idx = sel[[int(np.argmin(D.d[sel]))]]
+        return TaskKinematics(z=D.d[idx].copy(), J=D.J[idx], drift=D.drift[idx].copy(), zdot=D.d_dot[idx].copy(),
+                              extras={"pairs": [D.pairs[i] for i in idx], "distances": D})
+
+    def active(self, kin: TaskKinematics, t: float) -> bool:
+        return bool(np.any(kin.z < self.influence))
+
+    def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
+        return self.K * (self.influence - kin.z) - self.B * kin.zdot
+
+    def report(self, kin: TaskKinematics) -> np.ndarray:
+        """The smallest distance of the pairs watched [m] (the rows vary in number; this does not)."""
+        return np.array([float(kin.z.min())])
 
 
 class ContactForceTask(Task):

@@ -156,6 +156,10 @@ class Task(Revisioned):
         """(3,) measured force at the task's contact point for the Jᵀ F feed-forward (default: none)."""
         return None
 
+    def report(self, kin: TaskKinematics) -> np.ndarray:
+        """What the controller logs of this task as ``task:<name>`` (a fixed size from step to step): z."""
+        return kin.z
+
     def reset(self) -> None:
         """Clear any internal state (targets, activation memory)."""
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -41,6 +42,13 @@ class Limits:
             ``None`` (default): half what each joint's own torque limit gives it in the worst of 64
             seeded configurations within the limits, ½·tau_scale·τ_max,i / max_q H_ii(q) (the other
             half left to gravity, Coriolis and the coupling of the joints).
+        collisions: a :class:`~hybrid_impedance.model.CollisionModel` of the arm: every pair closer than
+            ``safety_distance + collision_watch`` becomes a row on every level keeping its distance above
+            ``safety_distance`` (docs/theory.md §9.2): J_c q̈ + h ≥ the bound of :func:`joint_acceleration_bounds`
+            on the distance (d ≥ d_s over ``horizon``, braking at ``collision_brake``).
+        safety_distance: d_s [m]; collision_watch: the band above d_s whose pairs get rows [m].
+        collision_brake: the deceleration [m/s²] the distance bound keeps in reserve (the viable rule); ``None``:
+            the horizon rule, J_c q̈ + h ≥ 2(d_s − d − ḋT)/T².
     """
 
     joints: bool = True
@@ -49,6 +57,10 @@ class Limits:
     tau_scale: float = 1.0
     rule: str = "viable"
     brake: object = None
+    collisions: Any = None
+    safety_distance: float = 0.02
+    collision_watch: float = 0.2
+    collision_brake: float | None = None
 
     def __post_init__(self) -> None:
         if self.rule not in ("viable", "horizon"):
@@ -57,6 +69,17 @@ class Limits:
             b = np.asarray(self.brake, dtype=float)
             if b.ndim > 1 or np.any(~(b > 0.0)):
                 raise InvalidParameter("Limits.brake", self.brake, "a number > 0 or one per joint, or None")
+        if self.collisions is not None:
+            from ..model import CollisionModel
+
+            if not isinstance(self.collisions, CollisionModel):
+                raise InvalidParameter("Limits.collisions", type(self.collisions).__name__,
+                                       "a hi.model.CollisionModel or None")
+            if not (self.safety_distance >= 0.0 and self.collision_watch > 0.0):
+                raise InvalidParameter("Limits.safety_distance, collision_watch",
+                                       (self.safety_distance, self.collision_watch), ">= 0 and > 0 [m]")
+            if self.collision_brake is not None and not self.collision_brake > 0.0:
+                raise InvalidParameter("Limits.collision_brake", self.collision_brake, "> 0 [m/s²] or None")
 
 
 #: Joint and torque limits over a 50 ms horizon.
@@ -97,10 +120,14 @@ class TaskStack(Revisioned):
         names = [t.name for g in groups for t in g]
         if len(set(names)) != len(names):
             raise InvalidParameter("task names", names, "unique names")
+        if limits is not None and limits.collisions is not None and limits.collisions.robot is not robot:
+            raise InvalidParameter("Limits.collisions", limits.collisions.robot.name,
+                                   f"a CollisionModel of this stack's robot {robot.name!r}")
         self.robot = robot
         self.levels = groups
         self.metric = metric
         self.limits = limits
+        self._time = 0.0  # the time of the rows last made (moving obstacles' pose in the collision rows)
         self.formulation = formulation
         damp = list(damping) if isinstance(damping, (list, tuple)) else [damping] * len(groups)
         if len(damp) != len(groups):
@@ -126,6 +153,7 @@ class TaskStack(Revisioned):
 
     def rows(self, ctx: TaskContext) -> list[list[tuple[Task, TaskRows | None, object]]]:
         """Per level, per task: (task, rows or None if inactive, kinematics)."""
+        self._time = float(ctx.t)
         out = []
         for g in self.levels:
             level = []
@@ -160,7 +188,31 @@ class TaskStack(Revisioned):
         if lim is not None and lim.torques:
             tr = torque_limit_rows(st.H, st.nle + extra_torque, lim.tau_scale * self.robot.tau_max)
             kw.update(G=tr.G, l=tr.l, u=tr.u)
+        rows = self.collision_rows(st.q, st.v, ctx.t)
+        if rows is not None:
+            G0, l0, u0 = kw.get("G"), kw.get("l"), kw.get("u")
+            kw.update(G=rows[0] if G0 is None else np.vstack([G0, rows[0]]),
+                      l=rows[1] if l0 is None else np.concatenate([l0, rows[1]]),
+                      u=rows[2] if u0 is None else np.concatenate([u0, rows[2]]))
         return self.solver.solve(levels, W=W, **kw)  # type: ignore[arg-type]
+
+    def collision_rows(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple[np.ndarray, ...] | None:
+        """The safety rows of ``Limits.collisions`` at (q, q̇, t): (G (p, nv), l (p,), u (p,) = +inf) with
+        l ≤ G q̈ for every pair closer than d_s + watch (docs/theory.md §9.2), or ``None`` without collision limits.
+        The distances are ``last_distances``."""
+        lim = self.limits
+        if lim is None or lim.collisions is None:
+            return None
+        D = self.last_distances = lim.collisions.distances(q, v, t)
+        near = np.flatnonzero(D.d < lim.safety_distance + lim.collision_watch)
+        p = near.size
+        lb, ub = np.empty(p), np.empty(p)
+        brake = np.full(p, np.inf if lim.collision_brake is None else float(lim.collision_brake))
+        T = float(lim.horizon)
+        qp_kernels.joint_bounds(np.ascontiguousarray(D.d[near]), np.ascontiguousarray(D.d_dot[near]),
+                                np.full(p, float(lim.safety_distance)), np.full(p, np.inf), np.full(p, np.inf), brake,
+                                T, T, lb, ub)
+        return D.J[near], lb - D.drift[near], np.full(p, np.inf)
 
 
     # -- the controllers' hot path (trusted inputs) ---------------------------
@@ -170,6 +222,7 @@ class TaskStack(Revisioned):
         """:meth:`rows` given the lower Cholesky factor L of H (the gradient tasks' rows are Lᵀ);
         ``targets=False``: the library's tasks without their targets (``Task._rows_fast``)."""
         st, t = ctx.state, ctx.t
+        self._time = float(t)
         out = []
         for g in self.levels:
             level = []
@@ -297,6 +350,11 @@ class TaskStack(Revisioned):
         Gm = l = u = None
         if hi is not None:
             Gm, l, u = qp_kernels.torque_rows(G, c, hi, True)  # the rows −τ_hi − c ≤ G q̈ ≤ τ_hi − c
+        rows = self.collision_rows(st.q, st.v, self._time)
+        if rows is not None:
+            Gm = rows[0] if Gm is None else np.vstack([Gm, rows[0]])
+            l = rows[1] if l is None else np.concatenate([l, rows[1]])
+            u = rows[2] if u is None else np.concatenate([u, rows[2]])
         solver = self.solver if solver is None else solver
         return solver.solve_trusted(A, b, w, offs, L if self.metric == "H" else None, lb, ub, Gm, l, u,
                                     None if lb is None else self._velocity_box(st.v))

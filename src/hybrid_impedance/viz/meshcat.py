@@ -17,7 +17,12 @@ Scene layout — the paths under the Meshcat root (``vis["hybrid_impedance/robot
     hybrid_impedance/ghost              see-through copy of the arm at q(0) (null-space motion)
     hybrid_impedance/contacts/<name|i>  Plane: 0.6 m square, 4 mm thick box under the tip's start;
                                         Sphere: a sphere (a flat disc for planar arms)
-    hybrid_impedance/obstacles/<j>      obstacle spheres, moving as in the run
+    hybrid_impedance/obstacles/<j>      obstacle spheres (``hi.Sphere``, j its index), moving as in the run
+    hybrid_impedance/obstacles/<name>   an ``hi.Obstacle`` (its name, path-safe), at its pose, moving as in the
+                                        run; its geometry in the child ``shape`` (a capsule: also ``cap_top``,
+                                        ``cap_bottom``): Box, Sphere, Ellipsoid, Cylinder, Cone, Capsule (a
+                                        cylinder and two spheres), Halfspace (a 2 m square, 1 cm thick,
+                                        translucent box under its plane), Convex (a triangle mesh)
     hybrid_impedance/path/tip           the tip trajectory (a line)
     hybrid_impedance/path/desired       a desired tip path, when the log has one
     hybrid_impedance/force/measured     force-sensor reading at the tip (red arrow)
@@ -56,11 +61,14 @@ from ..errors import (
     DimensionError,
     FrameNotFound,
     HybridImpedanceError,
+    InvalidParameter,
     MissingOptionalDependency,
     ModelError,
     RobotNotFound,
 )
+from ..model.collision import Obstacle
 from ..model.robot import RobotModel
+from ..sim.obstacles import describe_obstacle, pose_matrix, pose_series_key
 
 __all__ = [
     "FORCE_SCALE",
@@ -93,6 +101,10 @@ _HEAD_RADIUS = 0.012  # m
 _HEAD_LENGTH = 0.025  # m (at most half the arrow)
 _MIN_ARROW = 1e-4  # m: shorter arrows are hidden
 _DISC_THICKNESS = 0.01  # m, circles of planar arms
+_HALFSPACE_SIZE = 2.0  # m, side of the square drawn for a half-space
+_HALFSPACE_THICKNESS = 0.01  # m
+_OBSTACLE_OPACITY = 0.5
+_HALFSPACE_OPACITY = 0.25
 _GHOST_COLOR = (0.55, 0.75, 1.0, 0.3)
 _LOOP = 1_000_000  # repetitions of an exported recording: it loops
 _PATH_POINTS = 2000  # at most this many points in a path line
@@ -375,6 +387,34 @@ def _vec3(value: object, default: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarr
     return arr[:3]
 
 
+def _is_shaped(d: Mapping[str, Any]) -> bool:
+    """Whether an obstacle description is an ``hi.Obstacle``'s (:func:`~hybrid_impedance.sim.obstacles.
+    describe_obstacle`), not a sphere surface's."""
+    return d.get("type") == "Obstacle"
+
+
+def _obstacle_node_names(descriptions: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Unique path-safe node names of obstacles: a sphere's index j, an ``hi.Obstacle``'s name (with ``_j``
+    appended where it is taken)."""
+    names = [None if _is_shaped(d) else str(j) for j, d in enumerate(descriptions)]
+    for j, d in enumerate(descriptions):
+        if names[j] is None:
+            name = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(d.get("name") or "")).strip("_") or f"obstacle_{j}"
+            names[j] = f"{name}_{j}" if name in names else name
+    return [str(n) for n in names]
+
+
+def _outward(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``faces`` (M, 3) of a convex polyhedron with ``points`` (N, 3), each turned counter-clockwise seen from
+    outside (three.js draws front faces only)."""
+    centre = points.mean(axis=0)
+    a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a - centre) < 0
+    out = faces.copy()
+    out[inward] = out[inward][:, [0, 2, 1]]
+    return out
+
+
 def _node_names(descriptions: Sequence[Mapping[str, Any]]) -> list[str]:
     """Unique path-safe names: the surface's name, else its index."""
     names: list[str] = []
@@ -426,7 +466,9 @@ class MeshcatScene:
         contacts: surfaces the robot touches: ``hi.Plane``/``hi.Sphere`` or the dicts of
             ``log.meta["contacts"]``.
         obstacles: obstacle spheres (same forms); their centre at time t is
-            ``center + velocity * t`` unless a centre series is given to :meth:`show`.
+            ``center + velocity * t`` unless a centre series is given to :meth:`show`; and
+            ``hi.Obstacle`` objects (or the dicts of ``log.meta["obstacles"]``), placed at the pose given to
+            :meth:`show`, else at ``Obstacle.at(t)``, else (a dict) at its pose at t = 0.
         q0: (nq,) start posture: the ghost is drawn there and planes are centred
             under the tip there. ``None``: the first posture shown.
         tip_path: (N, 3) tip positions [m] drawn as a line (world).
@@ -458,7 +500,11 @@ class MeshcatScene:
         self.robot = robot
         self.force_scale = positive("force_scale", force_scale)
         self.contacts = [_surface_dict(c) for c in contacts]
-        self.obstacles = [_surface_dict(o) for o in obstacles]
+        obstacles = list(obstacles)
+        self.obstacles = [describe_obstacle(o) if isinstance(o, Obstacle) else _surface_dict(o) for o in obstacles]
+        self._obstacle_objects = [o if isinstance(o, Obstacle) else None for o in obstacles]
+        #: the node name of each obstacle, under ``hybrid_impedance/obstacles/``
+        self.obstacle_names = _obstacle_node_names(self.obstacles)
         self.contact_names = _node_names(self.contacts)
         self.data = robot.create_data()
         self.visual_model = robot.visual_model
@@ -528,12 +574,64 @@ class MeshcatScene:
         return mg.Sphere(radius)
 
     def _build_obstacles(self) -> None:
-        for j, d in enumerate(self.obstacles):
-            node = self.vis[f"{SCENE_ROOT}/obstacles/{j}"]
-            node.set_object(
-                self._round(float(d.get("radius", 0.05))), self._material(_COLORS["obstacle"], 0.5)
-            )
-        self._place_obstacles(_Target(self.vis, False), 0.0, None)
+        for d, name in zip(self.obstacles, self.obstacle_names, strict=True):
+            node = self.vis[f"{SCENE_ROOT}/obstacles/{name}"]
+            if not _is_shaped(d):
+                node.set_object(
+                    self._round(float(d.get("radius", 0.05))), self._material(_COLORS["obstacle"], 0.5)
+                )
+                continue
+            for part, geometry, T, opacity in self._shape_parts(d):
+                node[part].set_object(geometry, self._material(_COLORS["obstacle"], opacity))
+                node[part].set_transform(T)
+        self._place_obstacles(_Target(self.vis, False), 0.0, None, None)
+
+    def _shape_parts(self, d: Mapping[str, Any]) -> list[tuple[str, Any, np.ndarray, float]]:
+        """(child name, meshcat geometry, fixed (4, 4) placement in the obstacle's frame, opacity) of the parts
+        that draw an ``hi.Obstacle``'s shape (:func:`~hybrid_impedance.sim.obstacles.describe_shape`'s dict).
+
+        Raises:
+            InvalidParameter: a shape this module cannot draw.
+        """
+        mg = self._mg
+        kind, eye, alpha = d.get("shape"), np.eye(4), _OBSTACLE_OPACITY
+        if kind == "Sphere":
+            return [("shape", mg.Sphere(float(d["radius"])), eye, alpha)]
+        if kind == "Box":
+            return [("shape", mg.Box([float(x) for x in d["sides"]]), eye, alpha)]
+        if kind == "Ellipsoid":
+            return [("shape", mg.Ellipsoid(np.asarray(d["radii"], dtype=float)), eye, alpha)]
+        if kind in ("Cylinder", "Cone", "Capsule"):
+            r, length = float(d["radius"]), float(d["length"])
+            along_z = _homogeneous(_R_DISC, np.zeros(3))  # three.js cylinders lie along y, coal's along z
+            if kind == "Cone":  # apex at +z, as coal's
+                return [("shape", mg.Cylinder(length, radiusTop=0.0, radiusBottom=r), along_z, alpha)]
+            parts = [("shape", mg.Cylinder(length, r), along_z, alpha)]
+            if kind == "Capsule":
+                parts += [(name, mg.Sphere(r), _homogeneous(None, (0.0, 0.0, z)), alpha)
+                          for name, z in (("cap_top", 0.5 * length), ("cap_bottom", -0.5 * length))]
+            return parts
+        if kind == "Halfspace":  # the solid is n·x <= d: a thin box under the plane
+            n = np.asarray(d["normal"], dtype=float)
+            norm = float(np.linalg.norm(n))
+            n, offset = n / norm, float(d["offset"]) / norm
+            T = _homogeneous(_rotation_from(_EZ, n), (offset - 0.5 * _HALFSPACE_THICKNESS) * n)
+            box = mg.Box([_HALFSPACE_SIZE, _HALFSPACE_SIZE, _HALFSPACE_THICKNESS])
+            return [("shape", box, T, _HALFSPACE_OPACITY)]
+        if kind == "Convex":
+            points = np.asarray(d["points"], dtype=float).reshape(-1, 3)
+            faces = d.get("faces")
+            if faces is None:
+                from scipy.spatial import ConvexHull
+
+                faces = ConvexHull(points).simplices
+            faces = _outward(points, np.asarray(faces, dtype=np.int64).reshape(-1, 3))
+            # three vertices per face: flat shading (three.js averages the normals of shared vertices)
+            vertices = points[faces].reshape(-1, 3)
+            return [("shape", mg.TriangularMeshGeometry(vertices, np.arange(len(vertices)).reshape(-1, 3)), eye,
+                     alpha)]
+        raise InvalidParameter(f"obstacle {d.get('name')!r}: shape", kind, "Sphere, Box, Ellipsoid, Cylinder, "
+                               "Cone, Capsule, Halfspace or Convex")
 
     def _build_paths(self, tip_path: object, desired_path: object) -> None:
         mg = self._mg
@@ -612,13 +710,29 @@ class MeshcatScene:
                 node.put(_homogeneous(_R_DISC if self.robot.planar else None, c))
 
     def _place_obstacles(
-        self, target: _Target, t: float, centers: Sequence[np.ndarray | None] | None
+        self,
+        target: _Target,
+        t: float,
+        centers: Sequence[np.ndarray | None] | None,
+        poses: Sequence[np.ndarray | None] | None = None,
     ) -> None:
-        for j, d in enumerate(self.obstacles):
+        for j, (d, name) in enumerate(zip(self.obstacles, self.obstacle_names, strict=True)):
+            if _is_shaped(d):
+                if target.animated and not d.get("moving", True):
+                    continue  # a fixed obstacle keeps the placement of the scene: no track
+                x = poses[j] if poses is not None and j < len(poses) else None
+                if x is not None and np.all(np.isfinite(x)):
+                    T = pose_matrix(x)
+                elif self._obstacle_objects[j] is not None:
+                    T = self._obstacle_objects[j].at(t)[0].homogeneous
+                else:
+                    T = pose_matrix(d["pose"])
+                target[f"{SCENE_ROOT}/obstacles/{name}"].put(T)
+                continue
             c = centers[j] if centers is not None and j < len(centers) else None
             if c is None or not np.all(np.isfinite(c)):
                 c = _vec3(d.get("center")) + _vec3(d.get("velocity")) * t
-            target[f"{SCENE_ROOT}/obstacles/{j}"].put(
+            target[f"{SCENE_ROOT}/obstacles/{name}"].put(
                 _homogeneous(_R_DISC if self.robot.planar else None, _vec3(c))
             )
 
@@ -647,6 +761,7 @@ class MeshcatScene:
         force_desired: object,
         t: float,
         obstacle_centers: Sequence[np.ndarray | None] | None,
+        obstacle_poses: Sequence[np.ndarray | None] | None = None,
     ) -> None:
         model, data = self.robot.model, self.data
         pin.forwardKinematics(model, data, q)
@@ -673,7 +788,7 @@ class MeshcatScene:
             tip,
             None if force_desired is None else np.asarray(force_desired),
         )
-        self._place_obstacles(target, t, obstacle_centers)
+        self._place_obstacles(target, t, obstacle_centers, obstacle_poses)
         self._place_surfaces(target, t, moving_only=True)
 
     def show(
@@ -684,6 +799,7 @@ class MeshcatScene:
         force_desired: object = None,
         t: float = 0.0,
         obstacle_centers: Sequence[np.ndarray | None] | None = None,
+        obstacle_poses: Sequence[np.ndarray | None] | None = None,
         anchor: bool = True,
     ) -> None:
         """Draw the arm at ``q`` now (live).
@@ -693,7 +809,10 @@ class MeshcatScene:
             force: (3,) force the tip exerts on the environment (world) [N], or None (no arrow).
             force_desired: (3,) desired force [N], or None / NaN (no arrow).
             t: time [s] of moving obstacles and spheres.
-            obstacle_centers: per obstacle, its (3,) centre [m] (overrides centre + velocity·t).
+            obstacle_centers: per obstacle, its (3,) centre [m] (overrides centre + velocity·t); None for an
+                ``hi.Obstacle``.
+            obstacle_poses: per obstacle, the (7,) pose of an ``hi.Obstacle`` (position [m], quaternion x, y, z,
+                w; world), overriding ``Obstacle.at(t)``; None for a sphere.
             anchor: the first posture shown becomes the start posture (see ``q0``) unless False.
 
         Raises:
@@ -702,7 +821,7 @@ class MeshcatScene:
         qv = self.robot.check_configuration(q)
         if anchor and not self._anchored:
             self.anchor(qv)
-        self._place(_Target(self.vis, False), qv, force, force_desired, t, obstacle_centers)
+        self._place(_Target(self.vis, False), qv, force, force_desired, t, obstacle_centers, obstacle_poses)
 
     def add_keyframe(
         self,
@@ -714,11 +833,12 @@ class MeshcatScene:
         force_desired: object = None,
         t: float = 0.0,
         obstacle_centers: Sequence[np.ndarray | None] | None = None,
+        obstacle_poses: Sequence[np.ndarray | None] | None = None,
     ) -> None:
         """Record the state of :meth:`show` as keyframe ``frame`` (in frames of the animation)."""
         qv = self.robot.check_configuration(q)
         target = _Target(animation.at_frame(self.vis, frame), True)
-        self._place(target, qv, force, force_desired, t, obstacle_centers)
+        self._place(target, qv, force, force_desired, t, obstacle_centers, obstacle_poses)
 
 
 # -- from logs ---------------------------------------------------------------------
@@ -785,9 +905,27 @@ def _desired_path(log: Any) -> np.ndarray | None:
     return None
 
 
-def _obstacle_series(log: Any) -> list[np.ndarray | None]:
-    n = len((log.meta or {}).get("obstacles", []) or [])
-    return [_series(log, f"obstacle{j}_center", len(log.t)) for j in range(n)]
+def _obstacle_series(log: Any) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
+    """(centres, poses): per obstacle of ``log.meta["obstacles"]``, a sphere's centre series (T, 3) or an
+    ``hi.Obstacle``'s pose series (T, 7) (``extras["obstacle_pose:<name>"]``), None where the log has none."""
+    T = len(log.t)
+    centers: list[np.ndarray | None] = []
+    poses: list[np.ndarray | None] = []
+    for j, d in enumerate((log.meta or {}).get("obstacles", []) or []):
+        if isinstance(d, Mapping) and _is_shaped(d):
+            centers.append(None)
+            key = d.get("series") or pose_series_key(str(d.get("name")))
+            arr = (getattr(log, "extras", {}) or {}).get(key)
+            arr = None if arr is None else np.asarray(arr, dtype=float)
+            poses.append(arr if arr is not None and arr.shape == (T, 7) else None)
+        else:
+            centers.append(_series(log, f"obstacle{j}_center", T))
+            poses.append(None)
+    return centers, poses
+
+
+def _row(series: list[np.ndarray | None], i: int) -> list[np.ndarray | None]:
+    return [None if s is None else s[i] for s in series]
 
 
 def _tip_force(arr: np.ndarray | None, i: int) -> np.ndarray | None:
@@ -834,13 +972,15 @@ def build_scene(
     return scene
 
 
-def _show_row(scene: MeshcatScene, log: Any, i: int, obstacles: list[np.ndarray | None]) -> None:
+def _show_row(scene: MeshcatScene, log: Any, i: int, obstacles: tuple[list, list]) -> None:
+    centers, poses = obstacles
     scene.show(
         log.q[i],
         force=_tip_force(log.force, i),
         force_desired=_tip_force(log.force_desired, i),
         t=float(log.t[i]),
-        obstacle_centers=[None if s is None else s[i] for s in obstacles],
+        obstacle_centers=_row(centers, i),
+        obstacle_poses=_row(poses, i),
     )
 
 
@@ -856,8 +996,9 @@ def build_animation(scene: MeshcatScene, log: Any, *, fps: float = 30.0) -> Any:
     """A ``meshcat.animation.Animation`` of a log: every moving node, ``fps`` frames per second.
 
     Keyframes hold the robot links' placements (``pinocchio.updateGeometryPlacements``
-    per frame), both force arrows and the obstacles' centres; keyframe times are the
-    log's times, so the clip plays in simulated time.
+    per frame), both force arrows, the obstacle spheres' centres and the moving ``hi.Obstacle``
+    poses (their logged series); keyframe times are the log's times, so the clip plays in
+    simulated time.
 
     Raises:
         InvalidParameter: ``fps`` ≤ 0; DimensionError: the log does not fit the scene's robot.
@@ -866,7 +1007,7 @@ def build_animation(scene: MeshcatScene, log: Any, *, fps: float = 30.0) -> Any:
     fps = positive("fps", fps)
     _check_log(log, scene.robot)
     anim = meshcat.animation.Animation(default_framerate=fps)
-    obstacles = _obstacle_series(log)
+    centers, poses = _obstacle_series(log)
     t0 = float(log.t[0])
     for i in _frame_indices(np.asarray(log.t, dtype=float), fps):
         scene.add_keyframe(
@@ -876,7 +1017,8 @@ def build_animation(scene: MeshcatScene, log: Any, *, fps: float = 30.0) -> Any:
             force=_tip_force(log.force, i),
             force_desired=_tip_force(log.force_desired, i),
             t=float(log.t[i]),
-            obstacle_centers=[None if s is None else s[i] for s in obstacles],
+            obstacle_centers=_row(centers, i),
+            obstacle_poses=_row(poses, i),
         )
     return anim
 
@@ -1052,8 +1194,6 @@ class LiveViewer:
         rate = positive("rate", rate)
         stride = int(np.ceil(rate / self.max_rate)) if every is None else int(every)
         if stride < 1:
-            from ..errors import InvalidParameter
-
             raise InvalidParameter("every", every, "an integer >= 1")
         period = 1.0 / self.max_rate
         state = {"n": 0, "last": -np.inf}
