@@ -213,6 +213,7 @@ class CollisionModel:
         for req in self.data.distanceRequests:
             req.gjk_tolerance = req.epa_tolerance = 1e-10  # witness points to rounding (their FD checks need it)
         self._pin = robot.model.createData()
+        self._last: tuple | None = None  # (q, t, q̇, Distances) of the last distances() call
         self.pairs = tuple((gm.geometryObjects[a].name, gm.geometryObjects[b].name) for a, b in self._pairs)
         # each pair's two bodies: a joint index, or njoints + i for obstacle i
         body = {gid: robot.model.njoints + i for i, gid in enumerate(self._obstacle_ids)}
@@ -256,20 +257,45 @@ class CollisionModel:
     def __len__(self) -> int:
         return len(self._pairs)
 
+    def _place(self, t: float) -> list[tuple[pin.SE3, np.ndarray, np.ndarray]]:
+        """Put every obstacle where it is at t; its (pose, twist, twist rate)."""
+        out = []
+        for o, gid in zip(self.obstacles, self._obstacle_ids, strict=True):
+            M, twist, rate = o.at(t)
+            self.geometry.geometryObjects[gid].placement = M
+            out.append((M, twist, rate))
+        return out
+
+    def signed_distances(self, q: np.ndarray, t: float = 0.0) -> np.ndarray:
+        """(P,) every pair's signed distance [m] at (q, t), without Jacobians or drifts: those of the last
+        :meth:`distances` call when it had the same q and t (a controller's and a simulator's view of one
+        control step share one computation)."""
+        q = np.asarray(q, dtype=float)
+        last = self._last
+        if last is not None and last[1] == float(t) and np.array_equal(last[0], q):
+            return last[3].d
+        self._place(t)
+        pin.computeDistances(self.robot.model, self._pin, self.geometry, self.data, q)
+        return np.array([res.min_distance for res in self.data.distanceResults])
+
     def distances(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0) -> Distances:
         """Every pair's distance, witness points, normal, Jacobian, ḋ and drift at (q, q̇, t) (module docstring).
+        A second call with the same (q, q̇, t) (the safety rows and a :class:`CollisionTask` of one step) returns
+        the first one's (read-only) result.
 
         q: (nq,) configuration; v: (nv,) velocity (zeros by default); t: time [s] (moving obstacles)."""
         robot, gm, gd, model, data = self.robot, self.geometry, self.data, self.robot.model, self._pin
         nv, nj = robot.nv, model.njoints
+        q = np.asarray(q, dtype=float)
         v = np.zeros(nv) if v is None else np.asarray(v, dtype=float)
+        last = self._last
+        if last is not None and last[1] == float(t) and np.array_equal(last[0], q) and np.array_equal(last[2], v):
+            return last[3]
         # the motion of every body: joints (LWA at their origin, q̈ = 0), then the obstacles
         nb = nj + len(self.obstacles)
         O, V, W, A, AL = (np.zeros((nb, 3)) for _ in range(5))
         Jl, Ja = np.zeros((nb, 3, nv)), np.zeros((nb, 3, nv))
-        for i, (o, gid) in enumerate(zip(self.obstacles, self._obstacle_ids, strict=True)):
-            M, twist, rate = o.at(t)
-            gm.geometryObjects[gid].placement = M
+        for i, (M, twist, rate) in enumerate(self._place(t)):
             b = nj + i
             O[b], V[b], W[b], A[b], AL[b] = M.translation, twist[:3], twist[3:], rate[:3], rate[3:]
         pin.forwardKinematics(model, data, q, v, np.zeros(nv))
@@ -310,7 +336,11 @@ class CollisionModel:
         inv = np.where(curved, 1.0 / np.where(curved, gap, 1.0), 0.0)
         n_dot_rel = (np.einsum("pi,pi->p", rel, rel) - d_dot**2) * inv
         drift = np.einsum("pi,pi->p", n, a2 - a1) + n_dot_rel
-        return Distances(self.pairs, self.kinds, d, p1, p2, n, J, d_dot, drift)
+        for arr in (d, p1, p2, n, J, d_dot, drift):
+            arr.flags.writeable = False  # shared by the callers of one step
+        out = Distances(self.pairs, self.kinds, d, p1, p2, n, J, d_dot, drift)
+        self._last = (q.copy(), float(t), v.copy(), out)
+        return out
 
 
 def _rounding(shape: Any) -> float | None:

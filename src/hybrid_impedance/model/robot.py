@@ -239,12 +239,25 @@ class RobotModel(Revisioned):
             return q + dq
         return pin.integrate(self.model, q, dq)
 
-    def random_configuration(self, rng: np.random.Generator, unbounded: float = np.pi) -> np.ndarray:
-        """A configuration (nq,) with each joint coordinate uniform within its limits, or within ±``unbounded``
-        where a joint has none (continuous joints; URDF joints without limits)."""
+    def sampling_box(self, unbounded: float = np.pi, clip: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) (nv,): each joint coordinate's limits, ±``unbounded`` where a joint has none (continuous
+        joints; URDF joints without limits); with ``clip`` also within ±``unbounded`` everywhere."""
         lo = np.where(np.isfinite(self.joint_min), self.joint_min, -unbounded)
         hi = np.where(np.isfinite(self.joint_max), self.joint_max, unbounded)
-        return self.configuration(rng.uniform(lo, hi))
+        if clip:
+            lo, hi = np.maximum(lo, -unbounded), np.minimum(hi, unbounded)
+        return lo, hi
+
+    def joint_margins(self, positions: np.ndarray) -> np.ndarray:
+        """Distance of joint coordinates (..., nv) to the nearer finite limit [rad or m] (negative: beyond it;
+        inf: a joint without limits)."""
+        lo = np.where(np.isfinite(self.joint_min), positions - self.joint_min, np.inf)
+        hi = np.where(np.isfinite(self.joint_max), self.joint_max - positions, np.inf)
+        return np.minimum(lo, hi)
+
+    def random_configuration(self, rng: np.random.Generator, unbounded: float = np.pi) -> np.ndarray:
+        """A configuration (nq,) with each joint coordinate uniform within :meth:`sampling_box` (``unbounded``)."""
+        return self.configuration(rng.uniform(*self.sampling_box(unbounded)))
 
     # -- kinematics -------------------------------------------------------
 

@@ -90,9 +90,7 @@ def controller_for(family: str, robot: RobotModel) -> ExHIC | AHIC:
 
 def _bounded(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
     """The box (nv,) the fuzz draws each joint's coordinate from: its limits, or ±π where it has none."""
-    lo = np.where(np.isfinite(robot.joint_min), robot.joint_min, -np.pi)
-    hi = np.where(np.isfinite(robot.joint_max), robot.joint_max, np.pi)
-    return lo, hi
+    return robot.sampling_box(np.pi)
 
 
 @cache

@@ -159,10 +159,7 @@ def _sigma_min(robot: RobotModel, q: np.ndarray, length: float) -> float:
 
 def _joint_margin(robot: RobotModel, q: np.ndarray) -> float:
     """Smallest distance to a finite joint limit [rad] (inf when every joint is unlimited)."""
-    p = robot.joint_positions(q)
-    lo = np.where(np.isfinite(robot.joint_min), p - robot.joint_min, np.inf)
-    hi = np.where(np.isfinite(robot.joint_max), robot.joint_max - p, np.inf)
-    return float(np.min(np.minimum(lo, hi)))
+    return float(np.min(robot.joint_margins(robot.joint_positions(q))))
 
 
 def _down_rotation(up: np.ndarray, x_axis: np.ndarray) -> np.ndarray:
@@ -231,9 +228,7 @@ def find_start_posture(robot: RobotModel, *, scenario: str = "scenario", seeds: 
     base = _chain_points(robot, robot.neutral())[1][0]
     fwd = _horizontal(np.array([1.0, 0.0, 0.0]), up, np.array([0.0, 1.0, 0.0]))
     side = np.cross(up, fwd)
-    lo = np.where(np.isfinite(robot.joint_min), robot.joint_min, -np.pi)
-    hi = np.where(np.isfinite(robot.joint_max), robot.joint_max, np.pi)
-    lo, hi = np.maximum(lo, -np.pi), np.minimum(hi, np.pi)
+    lo, hi = robot.sampling_box(np.pi, clip=True)
     rng = np.random.default_rng(0)
     starts = [robot.neutral(), np.clip(robot.configuration(0.5 * (lo + hi)), robot.q_min, robot.q_max)]
     starts += [robot.configuration(rng.uniform(lo, hi)) for _ in range(seeds)]
@@ -292,8 +287,7 @@ def _sampled_start_posture(robot: RobotModel, tool: np.ndarray, up: np.ndarray, 
     those with the tool axis within 10° of down, the margins and the clearance are turned exactly down by the IK
     at their own tip position, and the best score wins (``None``: none qualifies)."""
     rng = np.random.default_rng(2)
-    lo = np.maximum(np.where(np.isfinite(robot.joint_min), robot.joint_min, -np.pi), -np.pi)
-    hi = np.minimum(np.where(np.isfinite(robot.joint_max), robot.joint_max, np.pi), np.pi)
+    lo, hi = robot.sampling_box(np.pi, clip=True)
     down = -up
     best, best_score, refined = None, -np.inf, 0
     for _ in range(_SAMPLES):
@@ -491,9 +485,7 @@ def _rotation_angles(log: Log, R_d: np.ndarray) -> np.ndarray:
 def _joint_margins(robot: RobotModel, log: Log) -> np.ndarray:
     """(T, nv) distance to the nearer joint limit [rad] (negative: violated; inf: unlimited)."""
     p = log.q if robot.nq == robot.nv else np.array([robot.joint_positions(q) for q in log.q])
-    lo = np.where(np.isfinite(robot.joint_min), p - robot.joint_min, np.inf)
-    hi = np.where(np.isfinite(robot.joint_max), robot.joint_max - p, np.inf)
-    return np.minimum(lo, hi)
+    return robot.joint_margins(p)
 
 
 def spatial_series(log: Log, sc: Scenario) -> dict[str, np.ndarray]:

@@ -752,24 +752,15 @@ def _clearances(cm: CollisionModel) -> Callable[[float, np.ndarray, np.ndarray],
     """``clearances(t, q, v)`` → {"clearance", "clearance_obstacle", "clearance_self"} [m]: the smallest signed
     distance of ``cm`` at (q, t) over all its pairs, its arm–obstacle pairs, its self pairs (NaN: none).
 
-    The distances are those of :meth:`CollisionModel.distances` (the same geometry, pairs and requests, its
-    obstacles placed at t), without their Jacobians and drifts (a tenth of the time)."""
-    model, gm, gd = cm.robot.model, cm.geometry, cm.data
-    data = model.createData()
-    placed = [(o.at, gm.geometryObjects[gm.getGeometryId(o.name)]) for o in cm.obstacles]
+    The distances are :meth:`CollisionModel.signed_distances` (those the controller's collision rows computed
+    at this q and t, when it used the same model)."""
     kinds = np.array(cm.kinds, dtype=object)
     groups = [("clearance", np.ones(len(kinds), dtype=bool)), ("clearance_obstacle", kinds == "obstacle"),
               ("clearance_self", kinds == "self")]
     nan = float("nan")
-    results = list(gd.distanceResults)  # references into gd, refreshed by each computeDistances
-    d = np.empty(len(kinds))
 
     def clearances(t: float, q: np.ndarray, v: np.ndarray) -> dict[str, float]:
-        for at, go in placed:
-            go.placement = at(t)[0]
-        pin.computeDistances(model, data, gm, gd, q)
-        for k, res in enumerate(results):
-            d[k] = res.min_distance
+        d = cm.signed_distances(q, t)
         return {key: float(d[mask].min()) if mask.any() else nan for key, mask in groups}
 
     return clearances
