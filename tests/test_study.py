@@ -236,3 +236,26 @@ def test_a_study_sent_to_an_existing_scheduler(tmp_path):
     assert res.ran == 4 and not res.failed
     ref = {r.key: r for r in plain.rows}
     assert all(r.same_result(ref[r.key]) for r in res.rows)
+
+
+def test_knobs_apply_to_the_built_scenario_and_builder_keywords_win():
+    """The study's knobs (control rate, physics step, sensor noise with the run's seed, the surfaces' stiffness,
+    damping and friction μ) set the scenario built; a keyword of the builder with a knob's name goes to the builder."""
+    from hybrid_impedance.study import apply_parameters
+
+    sc = apply_parameters("exhic_line", {"control_rate": 250, "dt": 5e-4, "noise": 0.7, "friction": 0.3,
+                                         "surface_damping": 12.0, "gains.K_F": 2.0}, seed=5)
+    assert sc.control_rate == 250.0 and sc.dt == 5e-4
+    assert sc.sensor.noise_std == 0.7 and sc.sensor.seed == 5
+    wall = sc.contacts[0]
+    assert (wall.friction, wall.damping, wall.stiffness) == (0.3, 12.0, 2e5)  # stiffness: the builder's default
+    assert sc.controller.gains.K_F == 2.0
+    stiff = apply_parameters("exhic_line", {"stiffness": 5e4}, seed=0)  # exhic_line's own keyword (its pre-load)
+    assert stiff.contacts[0].stiffness == 5e4 and stiff.params["stiffness"] == 5e4
+    # a scenario whose builder has no such keyword: the knob
+    adaptive = apply_parameters("ahic_adaptive", {"stiffness": 3e4, "model_error": 0.5, "noise": 1.0}, seed=3)
+    assert all(c.stiffness == 3e4 for c in adaptive.contacts)
+    assert adaptive.sensor.noise_std == 1.0 and adaptive.sensor.seed == 3  # the builder's noise, the run's seed
+    assert adaptive.controller.robot.name.endswith("_x0.5")  # model_error: the builder's wrong model
+    with pytest.raises(InvalidParameter, match="gains of scenario 'ahic_adaptive'"):
+        apply_parameters("ahic_adaptive", {"gains.K_F": 1.0}, seed=0)
