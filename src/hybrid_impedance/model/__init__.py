@@ -5,7 +5,7 @@ A constant :class:`RobotModel` (model, tip, limits) and a per-step
 regressors and manipulability at one (q, q̇), each computed once.
 """
 
-from .collision import CollisionModel, Distances, Obstacle
+from .collision import Closest, CollisionModel, Distances, Obstacle
 from .ik import IKError, solve_ik
 from .loaders import STANDARD_GRAVITY, load_robot, planar_arm, registered_robots, robots_dir
 from .robot import PLANAR_ROWS, SPATIAL_ROWS, RobotModel
@@ -16,6 +16,7 @@ __all__ = [
     "PLANAR_ROWS",
     "SPATIAL_ROWS",
     "STANDARD_GRAVITY",
+    "Closest",
     "CollisionModel",
     "Distances",
     "IKError",

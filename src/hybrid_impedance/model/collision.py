@@ -45,7 +45,7 @@ try:
 except ImportError:  # pragma: no cover - older pinocchio ships hppfcl
     import hppfcl as coal  # type: ignore[no-redef]
 
-__all__ = ["SHAPES", "CollisionModel", "Distances", "Obstacle"]
+__all__ = ["SHAPES", "Closest", "CollisionModel", "Distances", "Obstacle"]
 
 #: The coal shapes an :class:`Obstacle` (or a user's geometry) may have: convex, so that distances are fast and
 #: signed. A raw mesh (``coal.BVHModelBase``) is turned into its convex hull once.
@@ -143,6 +143,24 @@ class Distances:
         """Index of the smallest distance (of ``kind`` pairs only if given); -1 without pairs."""
         idx = [i for i, k in enumerate(self.kinds) if kind is None or k == kind]
         return -1 if not idx else idx[int(np.argmin(self.d[idx]))]
+
+
+@dataclass(frozen=True)
+class Closest:
+    """The closest pair of a :class:`CollisionModel` at one (q, t) (:meth:`CollisionModel.closest`).
+
+    Attributes:
+        index: the pair's index in ``CollisionModel.pairs``; pair: its (first, second) names; kind: "obstacle"
+            or "self"; d: its signed distance [m]; p1, p2: (3,) its witness points on the first and the second
+            object (world frame [m]).
+    """
+
+    index: int
+    pair: tuple[str, str]
+    kind: str
+    d: float
+    p1: np.ndarray
+    p2: np.ndarray
 
 
 class CollisionModel:
@@ -277,6 +295,25 @@ class CollisionModel:
         self._place(t)
         pin.computeDistances(self.robot.model, self._pin, self.geometry, self.data, q)
         return np.array([res.min_distance for res in self.data.distanceResults])
+
+    def closest(self, q: np.ndarray, t: float = 0.0, kind: str | None = None) -> Closest | None:
+        """The closest pair at (q, t) (of ``kind`` pairs only, "obstacle" or "self", if given) with its witness
+        points (world frame [m]); ``None`` when the model has no such pair. Shares :meth:`signed_distances`'
+        computation."""
+        if kind not in (None, "obstacle", "self"):
+            raise InvalidParameter("kind", kind, "None, 'obstacle' or 'self'")
+        d = self.signed_distances(q, t)
+        idx = [i for i, k in enumerate(self.kinds) if kind is None or k == kind]
+        if not idx:
+            return None
+        k = idx[int(np.argmin(d[idx]))]
+        last = self._last
+        if last is not None and last[1] == float(t) and np.array_equal(last[0], np.asarray(q, dtype=float)):
+            p1, p2 = last[3].p1[k].copy(), last[3].p2[k].copy()
+        else:
+            res = self.data.distanceResults[k]
+            p1, p2 = np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2())
+        return Closest(k, self.pairs[k], self.kinds[k], float(d[k]), p1, p2)
 
     def distances(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0) -> Distances:
         """Every pair's distance, witness points, normal, Jacobian, ḋ and drift at (q, q̇, t) (module docstring).
