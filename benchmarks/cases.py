@@ -20,6 +20,7 @@ small-matrix operations 10–50× slower.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
@@ -33,6 +34,7 @@ from hybrid_impedance import tasks as T
 __all__ = [
     "BOUND_KINDS",
     "BOUND_STATES_PER_KIND",
+    "COLLISION_BOXES",
     "CONTROL_PERIOD",
     "JOINT_COUNTS",
     "LEVELS_ARM_JOINTS",
@@ -42,7 +44,10 @@ __all__ = [
     "Setup",
     "StateCycle",
     "bound_states",
+    "collision_boxes",
+    "collision_usage",
     "make_adaptive_step",
+    "make_ahic_collision_step",
     "make_ahic_levels_step",
     "make_ahic_self_motion_step",
     "make_ahic_step",
@@ -245,6 +250,73 @@ def make_ahic_step(robot: str | Setup) -> Step:
     """One ``AHIC.compute``: two levels (hybrid task, posture) + joint and torque limits."""
     s = setup(robot) if isinstance(robot, str) else robot
     return _controller_step(hi.AHIC(s.robot, _main_task(s), [[T.PostureTask(s.q0)]]), s)
+
+
+#: Box obstacles of the collision benchmark (issue 20, point 6).
+COLLISION_BOXES = (1, 4, 16)
+#: The first four boxes' centres [m]: beside the elbow (within the watch band: its rows are in the QP), in front
+#: and to the right of the hand, behind the base, to the left (the Panda at ``PANDA_Q0``).
+_BOX_CENTRES = ((0.0, 0.35, 0.65), (0.55, -0.3, 0.3), (-0.4, 0.0, 0.4), (0.3, 0.5, 0.2))
+
+
+def collision_boxes(count: int) -> list[hi.Obstacle]:
+    """``count`` fixed 20 cm boxes around the Panda's bench posture: the four of ``_BOX_CENTRES``, then on a ring
+    of radius 0.75 m about the base at heights 0.2 and 0.6 m."""
+    import coal
+
+    centres = list(_BOX_CENTRES[:count])
+    for i in range(count - len(centres)):
+        a = 2 * np.pi * i / max(1, count - len(_BOX_CENTRES))
+        centres.append((0.75 * np.cos(a), 0.75 * np.sin(a), 0.2 if i % 2 else 0.6))
+    return [hi.Obstacle(f"box{i}", coal.Box(0.2, 0.2, 0.2), pin.SE3(np.eye(3), np.array(c, dtype=float)))
+            for i, c in enumerate(centres)]
+
+
+def make_ahic_collision_step(boxes: int, self_collision: bool = True) -> Step:
+    """One ``AHIC.compute`` of :func:`make_ahic_step` on the Panda with collision rows (docs/theory.md §9.2): the
+    arm's convex hulls (``hi.CollisionModel``) against ``boxes`` boxes (:func:`collision_boxes`) and, with
+    ``self_collision``, against itself; default ``Limits`` (d_s = 2 cm, rows for the pairs within 22 cm)."""
+    s = setup("panda")
+    cm = hi.CollisionModel(s.robot, collision_boxes(boxes), self_collision=self_collision)
+    ctrl = hi.AHIC(s.robot, _main_task(s), [[T.PostureTask(s.q0)]], limits=hi.Limits(collisions=cm))
+    return _controller_step(ctrl, s)
+
+
+def collision_usage(step: Step, calls: int = CYCLE) -> dict[str, float]:
+    """Over ``calls`` more steps: the mean number of collision rows (pairs within the watch band), the share of
+    steps that needed them exact (``exact_share``: the bounds did not certify them), and ``distance_share``, the
+    share of the step's wall time in coal's ``pinocchio.computeDistances`` (timed around each call the collision
+    model makes)."""
+    from hybrid_impedance.model import collision
+
+    real = collision.pin
+    spent = [0.0]
+
+    class _Timed:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        @staticmethod
+        def computeDistances(*args):
+            t0 = time.perf_counter()
+            out = real.computeDistances(*args)
+            spent[0] += time.perf_counter() - t0
+            return out
+
+    stack = step.controller.stack  # type: ignore[attr-defined]
+    rows = exact = 0
+    collision.pin = _Timed()
+    try:
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            before = stack.last_distances
+            step()
+            rows += len(stack.last_bounds.d)
+            exact += stack.last_distances is not before
+        total = time.perf_counter() - t0
+    finally:
+        collision.pin = real
+    return {"collision_rows": rows / calls, "exact_share": exact / calls, "distance_share": spent[0] / total}
 
 
 def make_ahic_self_motion_step(robot: str | Setup) -> Step:

@@ -37,6 +37,9 @@ RTF_TARGET = 40.0
 #: controller's no-bound step (both from a fresh start), p99 and max ≤ these [s].
 BOUNDED_MEDIAN_RATIO, BOUNDED_P99, BOUNDED_MAX = 3.0, 300e-6, 1e-3
 TARGET_ROBOT = "panda"
+#: Collision avoidance (issue 20, point 6): the AHIC step with self-collision and this many boxes ≤ this × the
+#: AHIC step without a collision model (same run).
+COLLISION_TARGET_BOXES, COLLISION_TARGET_RATIO = 4, 2.0
 
 STEP_ROWS = ("test_floor", "test_state", "test_sim_step", "test_exhic_step", "test_ahic_step",
              "test_ahic_self_motion_step", "test_adaptive_step")
@@ -212,6 +215,32 @@ def render(runs: Sequence[Run], *, markdown: bool = False) -> str:
     if qp_notes:
         out += ["", "steps that needed ProxQP (over one 512-step state cycle): " + ", ".join(qp_notes)]
     out.append("")
+
+    # -- collision avoidance -------------------------------------------------------------
+    boxes = sorted({dict(k[1])["boxes"] for r in runs for k in r.stats if k[0] == "test_ahic_collision_step"})
+    base_p = (("robot", TARGET_ROBOT),)
+    if boxes and agg.has("test_ahic_step", base_p) and agg.has("test_floor", base_p):
+        base = agg.median("test_ahic_step", base_p)
+        floor = agg.median("test_floor", base_p)
+        rows = [["no collision model", _fmt_us(base), f"{base / floor:.1f}", "1.0", "—", "—", "—"]]
+        for nb in boxes:
+            p = (("boxes", nb),)
+            med = agg.median("test_ahic_collision_step", p)
+            share = agg.extra("test_ahic_collision_step", p, "distance_share")
+            nrows = agg.extra("test_ahic_collision_step", p, "collision_rows")
+            exact = agg.extra("test_ahic_collision_step", p, "exact_share")
+            rows.append([f"self-collision + {nb} boxes", _fmt_us(med), f"{med / floor:.1f}", f"{med / base:.2f}",
+                         f"{_med(nrows):.0f}" if nrows else "—", f"{100 * _med(exact):.0f} %" if exact else "—",
+                         f"{100 * _med(share):.0f} %" if share else "—"])
+            if nb == COLLISION_TARGET_BOXES:
+                ok = med / base <= COLLISION_TARGET_RATIO
+                verdicts.append((f"AHIC with self-collision and {nb} boxes ≤ {COLLISION_TARGET_RATIO:g}× AHIC without "
+                                 f"(panda): {med / base:.2f}×", ok))
+        out += ["Collision avoidance: AHIC on the panda with its convex hulls (medians; ×AHIC = / the AHIC step "
+                "without a collision model; rows: pairs within the watch band; exact: steps whose rows the bounds "
+                "could not certify; coal: computeDistances' share of the step)"]
+        out += _table(["case", "median", "×floor", "×AHIC", "rows", "exact", "coal"], rows, markdown)
+        out.append("")
 
     # -- real-time factor ----------------------------------------------------------------
     rtf_key = ("test_wipe_rtf", ())

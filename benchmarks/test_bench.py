@@ -60,6 +60,15 @@ def test_adaptive_step(benchmark, robot):
          controller="AdaptiveAHIC")
 
 
+@pytest.mark.parametrize("boxes", (0, *C.COLLISION_BOXES))
+def test_ahic_collision_step(benchmark, boxes):
+    """``AHIC.compute`` on the Panda with self-collision and ``boxes`` box obstacles (issue 20, point 6)."""
+    step = C.make_ahic_collision_step(boxes)
+    _run(benchmark, step, "collisions: AHIC (panda)", robot="panda", kind="controller", controller="AHIC",
+         boxes=boxes)
+    benchmark.extra_info.update(C.collision_usage(step))
+
+
 def test_sim_step(benchmark, robot):
     """One physics step (contact forces + ABA + semi-implicit Euler), as in ``Simulator.run``."""
     _run(benchmark, C.make_sim_step(robot), f"step: {robot}", robot=robot, kind="sim")

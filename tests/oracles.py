@@ -115,3 +115,65 @@ def adaptation_step(est, Y, s, Gamma, sigma, a0, dt, dead_zone):
     if sigma:
         rate = rate - sigma * (Gamma @ (est - a0))
     return est + dt * rate
+
+
+def collision_distance_terms(cm, q, v, t):
+    """(d, J, d_dot, drift) of every pair of the CollisionModel ``cm`` at (q, q̇, t) (docs/theory.md §5.5): coal's
+    witness points, then per body Pinocchio's LOCAL_WORLD_ALIGNED joint Jacobians, velocities and classical
+    accelerations (not the world-frame Jacobian and its derivative the library uses), written out per pair."""
+    import coal
+    import pinocchio as pin
+
+    R, model = cm.robot, cm.robot.model
+    data, lwa = model.createData(), pin.LOCAL_WORLD_ALIGNED
+    gm = cm.geometry.copy()
+    obstacles = {o.name: o for o in cm.obstacles}
+    for o in cm.obstacles:
+        gm.geometryObjects[gm.getGeometryId(o.name)].placement = o.at(t)[0]
+    gd = gm.createData()
+    for req in gd.distanceRequests:
+        req.gjk_tolerance = req.epa_tolerance = 1e-10
+    pin.forwardKinematics(model, data, q, v, np.zeros(R.nv))
+    pin.computeJointJacobians(model, data, q)
+    pin.computeDistances(model, data, gm, gd, q)
+
+    def body(name):
+        """(radius or None, point motion (c -> (J (3, nv), velocity, acceleration at q̈ = 0)))."""
+        go = gm.geometryObjects[gm.getGeometryId(name)]
+        shape = go.geometry
+        rho = float(shape.radius) if isinstance(shape, coal.Sphere | coal.Capsule) else None
+        if name in obstacles:
+            M, tw, rate = obstacles[name].at(t)
+            O, V, W, A, AL = M.translation, tw[:3], tw[3:], rate[:3], rate[3:]
+            Jl = Ja = np.zeros((3, R.nv))
+        else:
+            j = go.parentJoint
+            O = data.oMi[j].translation
+            vel, acc = pin.getVelocity(model, data, j, lwa), pin.getClassicalAcceleration(model, data, j, lwa)
+            V, W, A, AL = vel.linear, vel.angular, acc.linear, acc.angular
+            Jj = pin.getJointJacobian(model, data, j, lwa)
+            Jl, Ja = Jj[:3], Jj[3:]
+
+        def motion(c):
+            r = c - O
+            return (Jl - pin.skew(r) @ Ja, V + np.cross(W, r),
+                    A + np.cross(AL, r) + np.cross(W, np.cross(W, r)))
+        return rho, motion
+
+    P = len(cm.pairs)
+    d, J, d_dot, drift = np.empty(P), np.empty((P, R.nv)), np.empty(P), np.empty(P)
+    for k, (a, b) in enumerate(cm.pairs):
+        res = gd.distanceResults[k]
+        d[k], n = res.min_distance, np.asarray(res.normal)
+        p1, p2 = np.asarray(res.getNearestPoint1()), np.asarray(res.getNearestPoint2())
+        (rho1, m1), (rho2, m2) = body(a), body(b)
+        c1, c2 = p1 - (rho1 or 0.0) * n, p2 + (rho2 or 0.0) * n
+        (J1, v1, a1), (J2, v2, a2) = m1(c1), m2(c2)
+        J[k] = n @ (J2 - J1)
+        rel = v2 - v1
+        d_dot[k] = n @ rel
+        drift[k] = n @ (a2 - a1)
+        gap = d[k] + (rho1 or 0.0) + (rho2 or 0.0)
+        if rho1 is not None and rho2 is not None and gap > 1e-9:
+            drift[k] += (rel @ rel - d_dot[k] ** 2) / gap  # ṅᵀ(ċ₂ − ċ₁), ṅ = (I − nnᵀ)(ċ₂ − ċ₁)/|c₂ − c₁|
+    return d, J, d_dot, drift

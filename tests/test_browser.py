@@ -277,6 +277,50 @@ def test_obstacles_in_recording(page, panda, tmp_path):
     assert changed > 500, f"hiding the obstacles changed only {changed} pixels"
 
 
+def test_closest_pair_line_in_recording(page, panda, tmp_path):
+    """The closest collision pair of a run with collisions=: seeking the recording shows the line from p1 to p2
+    at a frame within the margin, hides it at one beyond, and the shown line changes the picture."""
+    from test_sim_obstacles import controller, obstacles, there_and_back
+
+    obs = obstacles()
+    log = there_and_back(hi.Simulator(panda, obstacles=obs, collisions=hi.CollisionModel(panda, obs)).run(
+        controller(panda), Q0_PANDA, duration=0.2, progress=False))
+    c = log.extras["clearance"]
+    margin = float(np.median(c))
+    html = hv.export_html(log, tmp_path / "closest.html", robot=panda, margin=margin)
+    page.goto(html.as_uri())
+    _wait_for_scene(page, 11)
+    line = node("closest")
+    assert page.evaluate(
+        "(p) => viewer.scene_tree.find(p).object.geometry.type", [*line, "segment", "<object>"]
+    ) == "CylinderGeometry"
+    rows = hv._frame_indices(log.t, 30.0)
+    within = rows[c[rows] < margin]
+    beyond = rows[c[rows] >= margin]
+    i_in = int(within[len(within) // 2])
+    pictures = {}
+    for i, flag in ((int(beyond[0]), False), (i_in, True), (int(beyond[-1]), False)):
+        page.evaluate(JS_SEEK, float(log.t[i]))
+        assert page.evaluate("(p) => viewer.scene_tree.find(p).object.visible", line) is flag, (i, flag)
+        pictures[flag] = _shot(page, f"closest_{'shown' if flag else 'hidden'}")
+    page.evaluate(JS_SEEK, float(log.t[i_in]))
+    p1, p2 = log.extras["closest_p1"][i_in], log.extras["closest_p2"][i_in]
+    M = np.array(page.evaluate(JS_MATRIX, line)).reshape(4, 4).T  # column-major
+    np.testing.assert_allclose(M[:3, 3], (Y_UP[:3, :3] @ p1), atol=1e-5)  # keyframes are float32
+    # the segment's far end (y = 1 of its unit cylinder, scaled to |p2 − p1|) is at p2
+    end = page.evaluate(
+        """(p) => { const o = viewer.scene_tree.find(p).object;
+        o.updateWorldMatrix(true, false);
+        return new MeshCat.THREE.Vector3(0, 0.5, 0).applyMatrix4(o.matrixWorld).toArray(); }""",
+        [*line, "segment", "<object>"],
+    )
+    np.testing.assert_allclose(end, Y_UP[:3, :3] @ p2, atol=1e-5)
+    page.evaluate(JS_VISIBLE, [line, False])
+    hidden = _shot(page, "closest_forced_hidden")
+    changed = int(np.any(pictures[True] != hidden, axis=2).sum())
+    assert changed > 20, f"hiding the line changed only {changed} pixels"
+
+
 def test_live_server_in_browser(page, panda):
     tip = panda.tip_pose(Q0_PANDA).translation
     table = hi.Plane(point=tip, normal=(0, 0, 1), stiffness=5e4, name="table")

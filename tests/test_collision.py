@@ -8,6 +8,7 @@ import pinocchio as pin
 import pytest
 
 import hybrid_impedance as hi
+import oracles
 from hybrid_impedance.errors import InvalidParameter, ModelError
 from hybrid_impedance.model.collision import SHAPES, CollisionModel, Obstacle
 
@@ -64,6 +65,112 @@ def test_distance_rate_is_the_derivative_of_the_distance(panda_model):
         # J alone (a fixed obstacle's pairs): ḋ = J q̇
         fixed = [i for i, (_, b) in enumerate(cm.pairs) if b == "ball"]
         np.testing.assert_allclose(D.J[fixed] @ v, D.d_dot[fixed], atol=1e-12)
+
+
+def test_distance_terms_match_the_per_body_oracle(panda_model):
+    """J, ḋ and h of ``model.kernels.distance_terms`` (world-frame Jacobian and its derivative) against the written-out
+    per-body version with LOCAL_WORLD_ALIGNED Jacobians and classical accelerations (tests/oracles.py), a moving and
+    turning box, a ball and the self pairs; and a capsule arm (round shapes: the ṅ term)."""
+    R, cm = panda_model
+    rng = np.random.default_rng(11)
+    for model in (cm, CollisionModel.capsules(R, 0.05, [Obstacle("ball", coal.Sphere(0.1),
+                                                                 pin.SE3(np.eye(3), np.array([0.4, 0.0, 0.5])))])):
+        for _ in range(3):
+            q, v, t = R.random_configuration(rng), rng.normal(0.0, 1.0, R.nv), float(rng.uniform(0.0, 0.5))
+            D = model.distances(q, v, t)
+            d, J, d_dot, drift = oracles.collision_distance_terms(model, q, v, t)
+            np.testing.assert_array_equal(D.index, np.arange(len(model)))
+            np.testing.assert_allclose(D.d, d, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(D.J, J, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(D.d_dot, d_dot, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(D.drift, drift, rtol=0, atol=1e-9 * (1 + np.abs(drift).max()))
+
+
+@pytest.mark.parametrize("step", [0.02, 0.3])
+def test_near_pairs_are_those_of_all_pairs_within_the_threshold_whatever_came_before(panda_model, step):
+    """``near`` (the broad phase's bound, coal on the pairs it keeps) gives exactly the pairs of ``distances`` with
+    d < threshold and their values, along a random walk of small and large joint steps with the box moving, and a
+    fresh model given the last state alone gives the same (the bound is conservative: no near pair is missed)."""
+    R, cm = panda_model
+    obstacles = list(cm.obstacles)
+    walker = CollisionModel(R, obstacles)
+    rng = np.random.default_rng(5)
+    q = R.random_configuration(rng)
+    computed, total = 0, 0
+    for i in range(40):
+        q = R.integrate(q, rng.normal(0.0, step, R.nv))
+        q = np.clip(q, R.model.lowerPositionLimit, R.model.upperPositionLimit)
+        v, t = rng.normal(0.0, 0.5, R.nv), 0.01 * i
+        thr = 0.15
+        N = walker.near(q, v, t, thr)
+        D = cm.distances(q, v, t)
+        want = np.flatnonzero(D.d < thr)
+        np.testing.assert_array_equal(N.index, want)
+        assert N.pairs == tuple(cm.pairs[k] for k in want)
+        np.testing.assert_allclose(N.d, D.d[want], rtol=0, atol=1e-12)  # (coal's GJK warm start: rounding)
+        np.testing.assert_allclose(N.p1, D.p1[want], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(N.n, D.n[want], rtol=0, atol=1e-8)
+        np.testing.assert_allclose(N.J, D.J[want], rtol=0, atol=1e-8)
+        np.testing.assert_allclose(N.drift, D.drift[want], rtol=0, atol=1e-7 * (1 + np.abs(D.drift).max()))
+        computed += int(walker._active.sum())
+        total += len(cm)
+    fresh = CollisionModel(R, obstacles).near(q, v, t, thr)
+    np.testing.assert_array_equal(fresh.index, N.index)
+    np.testing.assert_allclose(fresh.J, N.J, rtol=0, atol=1e-8)
+    if step == 0.02:
+        assert computed < 0.6 * total  # small steps: the broad phase skips most pairs
+
+
+def test_near_bounds_bound_the_rows_of_near(panda_model):
+    """``near_bounds`` gives the pairs and distances of ``near`` and bounds of their rows: |J| ≤ weights, |ḋ| ≤ rate,
+    |h| ≤ drift (fast random states, a moving and turning box, flat-faced hulls and round capsules)."""
+    R, cm = panda_model
+    capsules = CollisionModel.capsules(R, 0.04, list(cm.obstacles))
+    rng = np.random.default_rng(21)
+    for model in (cm, capsules):
+        for _ in range(25):
+            q, v, t = R.random_configuration(rng), rng.normal(0.0, 2.0, R.nv), float(rng.uniform(0.0, 0.5))
+            B = model.near_bounds(q, v, t, 0.3)
+            N = model.near(q, v, t, 0.3)
+            np.testing.assert_array_equal(B.index, N.index)
+            np.testing.assert_array_equal(B.d, N.d)
+            assert np.all(np.abs(N.J) <= B.weights + 1e-12)
+            assert np.all(np.abs(N.d_dot) <= B.rate + 1e-12)
+            assert np.all(np.abs(N.drift) <= B.drift + 1e-9), np.max(np.abs(N.drift) - B.drift)
+
+
+def test_certified_rows_bound_the_exact_rows():
+    """``qp.kernels.certified_clearance_rows``' l_max bounds ``clearance_rows``' l for every rate within ±rate and
+    drift within ±drift (the horizon and the viable rule), and is infinite within 1 mm."""
+    from hybrid_impedance.qp import kernels as K
+
+    rng = np.random.default_rng(3)
+    d = rng.uniform(0.0, 0.3, 400)
+    d[:5] = 1e-4
+    rate, drift = rng.uniform(0.0, 3.0, 400), rng.uniform(0.0, 50.0, 400)
+    for brake in (np.inf, 5.0):
+        l_max = K.certified_clearance_rows(d, rate, drift, 0.02, brake, 0.05, np.empty(400))
+        assert np.all(np.isinf(l_max[:5]))
+        for _ in range(20):
+            d_dot = rate * rng.uniform(-1.0, 1.0, 400)
+            h = drift * rng.uniform(-1.0, 1.0, 400)
+            l = K.clearance_rows(d, d_dot, h, 0.02, brake, 0.05, np.empty(400))
+            assert np.all(l <= l_max)
+
+
+def test_reach_weights_bound_the_distance_rate(panda_model):
+    """The broad phase's weight of each pair and joint bounds |∂d/∂q_i| (random configurations, every pair, the
+    fixed ball's pairs), and a joint that moves both of a self pair's bodies has weight 0."""
+    R, _ = panda_model
+    cm = CollisionModel(R, [Obstacle("ball", coal.Sphere(0.08), pin.SE3(np.eye(3), np.array([0.3, 0.3, 0.6])))])
+    w = cm._consts[:, : R.nv]
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        D = cm.distances(R.random_configuration(rng))
+        assert np.all(np.abs(D.J) <= w + 1e-12)
+    for k, kind in enumerate(cm.kinds):
+        if kind == "self":
+            assert w[k, 0] == 0.0  # joint 1 turns both links together
 
 
 def _radius(shape):

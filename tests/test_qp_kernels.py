@@ -69,7 +69,7 @@ def test_kernel_reports_fallback_and_inconsistency():
     A, b, w = np.eye(n), np.array([10.0, 0.0, 0.0]), np.ones(n)
     offs = np.array([0, n], dtype=np.int64)
     metric, damping = (np.zeros((1, 1)), False), (np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
-    rows = (np.zeros((0, n)), np.zeros(0), np.zeros(0))
+    rows = (np.zeros((0, n)), np.zeros(0), np.zeros(0), np.zeros((0, n)), np.zeros(0))
     from hybrid_impedance.qp.solver import svd_cache
 
     def run(lb, ub):
@@ -491,6 +491,15 @@ def _ahic_case(variant):
         kw = {"limits": hi.Limits(tau_scale=0.12)}
     elif variant == "panda manipulability":
         levels = [[T.ManipulabilityTask(gain=2.0, damping=1.0, weight=2.0)], levels[0]]
+    elif variant.startswith("panda collisions"):
+        import coal
+        import pinocchio as pin
+
+        box = hi.Obstacle("box", coal.Box(0.2, 0.2, 0.2),
+                          lambda t: (pin.SE3(np.eye(3), np.array([0.55, -0.25 + 0.5 * t, 0.3])),
+                                     np.array([0.0, 0.5, 0.0, 0.0, 0.0, 0.0])))
+        d_s = 0.1338 if variant.endswith("binding") else 0.02  # binding: the hand's pairs with link 5 are at 0.1338 m
+        kw = {"limits": hi.Limits(collisions=hi.CollisionModel(R, [box]), safety_distance=d_s)}
     elif variant == "panda position frame":
         c, s = np.cos(0.3), np.sin(0.3)
         main = T.HybridTask(R, kind="position", frame=[[1, 0, 0], [0, c, -s], [0, s, c]], selection=(1, 1, 0),
@@ -499,7 +508,8 @@ def _ahic_case(variant):
 
 
 _AHIC_VARIANTS = ["panda", "panda metric=I", "panda weighted", "panda no limits", "panda tight torques",
-                  "panda manipulability", "panda position frame", "planar xytheta", "planar xy frame"]
+                  "panda manipulability", "panda position frame", "planar xytheta", "planar xy frame",
+                  "panda collisions", "panda collisions binding"]
 
 
 class _KernelSpy:
@@ -543,9 +553,12 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
     _spy_on_kernels(monkeypatch, "ahic", "_ahic_kernel",
                     ahic_step=lambda *a: statuses.append(original(*a)) or statuses[-1])
     used_qp = []
+    rows_needed = []
     for t, q, v in _walk(q0, 5):
         tau_f = fast.compute(t, q, v, F)
         tau_r = ref.compute(t, q, v, F)
+        rows_needed.append(kern.ROWS_NEEDED in statuses)
+        statuses[:] = [s for s in statuses if s != kern.ROWS_NEEDED]  # (then called again with the exact rows)
         np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
         ef, er = fast.last.extras, ref.last.extras
         assert ef.keys() == er.keys()
@@ -558,7 +571,11 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
         np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
     assert len(statuses) == 40  # every step tried the compiled one
     assert [s != kern.OK for s in statuses] == used_qp  # and left it exactly where ProxQP was needed
-    if variant == "panda tight torques":
+    if variant == "panda collisions":
+        assert not any(rows_needed)  # the bounds certified the rows at every step
+    if variant == "panda collisions binding":
+        assert sum(rows_needed) > 0
+    if variant in ("panda tight torques", "panda collisions binding"):
         assert 0 < sum(used_qp) < 40
     else:
         assert sum(used_qp) <= 20  # the compiled step did most of them

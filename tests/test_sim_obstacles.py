@@ -5,6 +5,7 @@ and live views that draw them. A Panda run of 0.2 s with a moving, turning box a
 from __future__ import annotations
 
 import base64
+import itertools
 import json
 import re
 
@@ -193,7 +194,8 @@ def test_obstacles_are_not_physical_and_spheres_log_as_before(panda, setup):
 def test_save_load_round_trip(setup, tmp_path):
     _, _, log = setup
     back = hi.Log.load(log.save(tmp_path / "run.npz"))
-    for key in ("obstacle_pose:box", "obstacle_pose:capsule", "clearance", "clearance_obstacle", "clearance_self"):
+    for key in ("obstacle_pose:box", "obstacle_pose:capsule", "clearance", "clearance_obstacle", "clearance_self",
+                "closest_pair", "closest_p1", "closest_p2"):
         np.testing.assert_array_equal(back.extras[key], log.extras[key])
     assert back.meta["obstacles"] == json.loads(json.dumps(log.meta["obstacles"]))
     assert back.meta["collisions"] == log.meta["collisions"]
@@ -331,3 +333,229 @@ def test_paths_of_the_recording(recording):
     paths = {c.get("path", "") for c in recording if c.get("path", "").startswith(ROOT)}
     assert paths == {f"{ROOT}/box", f"{ROOT}/box/shape", f"{ROOT}/capsule", f"{ROOT}/capsule/shape",
                      f"{ROOT}/capsule/cap_top", f"{ROOT}/capsule/cap_bottom"}
+
+
+# -- the closest pair (issue 20, point 5) ---------------------------------------------------
+
+LINE = "/meshcat/hybrid_impedance/closest"
+CLOSEST_KEYS = ("closest_pair", "closest_p1", "closest_p2")
+
+
+def test_closest_pair_is_logged(setup):
+    """The logged pair and witness points are CollisionModel.closest at the logged (q, t), its distance the
+    clearance; the pairs are named in the metadata."""
+    _, cm, log = setup
+    T = len(log)
+    assert log.extras["closest_pair"].shape == (T,)
+    assert log.extras["closest_p1"].shape == log.extras["closest_p2"].shape == (T, 3)
+    meta = log.meta["collisions"]
+    assert meta["pair_names"] == [list(p) for p in cm.pairs] and meta["pair_kinds"] == list(cm.kinds)
+    assert "margin" not in meta  # JointPD has no Limits
+    for i in (0, 1, T // 2, T - 1):
+        c = cm.closest(log.q[i], float(log.t[i]))
+        assert log.extras["closest_pair"][i] == c.index
+        # to rounding: coal starts GJK from the last call's result
+        np.testing.assert_allclose(log.extras["closest_p1"][i], c.p1, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(log.extras["closest_p2"][i], c.p2, rtol=0, atol=1e-12)
+        assert log.extras["clearance"][i] == pytest.approx(c.d, abs=1e-12)
+        assert meta["pair_names"][c.index] == list(c.pair)
+        # a positive distance is the length of the witness segment
+        assert np.linalg.norm(c.p2 - c.p1) == pytest.approx(c.d, abs=1e-9)
+    assert len(np.unique(log.extras["closest_pair"])) > 1  # the closest pair changes during the run
+
+
+class LimitedPD(hi.JointPD):
+    """A JointPD whose ``stack.limits`` is a Limits with collisions (what the simulator reads for the margin)."""
+
+    def __init__(self, robot, limits):
+        super().__init__(robot, Q0, kp=60.0, kd=8.0)
+        self.stack = type("Stack", (), {"limits": limits})()
+
+
+def test_margin_of_the_line(setup, panda):
+    """The margin: the caller's, else the log's (the controller's Limits: d_s + watch), else 0.1 m."""
+    _, cm, log = setup
+    limits = hi.Limits(collisions=cm, safety_distance=0.03, collision_watch=0.05)
+    ctrl = LimitedPD(panda, limits)
+    limited = hi.Simulator(panda, collisions=cm).run(ctrl, Q0, duration=0.004, progress=False)
+    meta = limited.meta["collisions"]
+    assert (meta["safety_distance"], meta["collision_watch"], meta["margin"]) == (0.03, 0.05, 0.08)
+    assert hv.closest_margin(limited) == 0.08
+    assert hv.closest_margin(controller=ctrl) == 0.08
+    assert hv.closest_margin(limited, 0.2) == 0.2
+    assert hv.closest_margin(log) == hv.CLOSEST_MARGIN == 0.1
+    assert hv.closest_margin(controller=controller(panda)) == 0.1
+    no_collisions = LimitedPD(panda, hi.Limits())  # Limits without collisions: no safety rows, no margin
+    plain = hi.Simulator(panda, collisions=cm).run(no_collisions, Q0, duration=0.004, progress=False)
+    assert "margin" not in plain.meta["collisions"]
+    for bad in (0.0, -0.1, float("nan"), "far"):
+        with pytest.raises(hi.InvalidParameter, match="margin"):
+            hv.closest_margin(log, bad)
+
+
+def test_closest_pair_of_a_model_without_pairs(panda):
+    """A model without pairs: no pair (-1), NaN points and clearances."""
+    cm = hi.CollisionModel(panda, self_collision=False)
+    assert len(cm) == 0
+    log = hi.Simulator(panda, collisions=cm).run(controller(panda), Q0, duration=0.004, progress=False)
+    assert (log.extras["closest_pair"] == -1).all()
+    assert np.isnan(log.extras["closest_p1"]).all() and np.isnan(log.extras["closest_p2"]).all()
+    assert np.isnan(log.extras["clearance"]).all()
+
+
+def there_and_back(log: hi.Log) -> hi.Log:
+    """The rows of ``log`` forwards then backwards (the box comes and goes): every row a simulated state, the
+    clearance falling then rising again."""
+    rows = np.concatenate([np.arange(len(log)), np.arange(len(log) - 2, -1, -1)])
+    period = float(log.t[1] - log.t[0])
+    arrays = {name: getattr(log, name)[rows] for name in ("q", "v", "tau", "tip_position", "tip_rotation", "force",
+                                                          "force_true", "force_desired", "step_time")}
+    return hi.Log(t=np.arange(len(rows)) * period, **arrays, extras={k: v[rows] for k, v in log.extras.items()},
+                  meta=dict(log.meta))
+
+
+def line_tracks(cmds: list[dict]) -> dict[str, dict[str, list]]:
+    """path → track name → [(frame, value)] of the closest-pair line's animation."""
+    (anim,) = [c for c in cmds if c["type"] == "set_animation"]
+    return {a["path"]: {tr["name"]: [(k["time"], k["value"]) for k in tr["keys"]] for tr in a["clip"]["tracks"]}
+            for a in anim["animations"] if a["path"].startswith(LINE)}
+
+
+def test_recording_shows_the_line_within_the_margin(setup, panda, tmp_path):
+    """The line is visible exactly at the frames whose clearance is below the margin (off, on, off again),
+    from p1 to p2."""
+    _, _, log = setup
+    back = there_and_back(log)
+    c = back.extras["clearance"]
+    margin = float(np.median(c))
+    path = hv.export_html(back, tmp_path / "closest.html", robot=panda, margin=margin)
+    cmds = commands(path.read_text(encoding="utf-8"))
+    (line,) = [cm for cm in cmds if cm["type"] == "set_object" and cm["path"] == f"{LINE}/segment"]
+    geometry = line["object"]["geometries"][0]
+    assert geometry["type"] == "CylinderGeometry" and geometry["radiusTop"] == geometry["radiusBottom"] == 0.002
+    assert line["object"]["materials"][0]["color"] == hv._COLORS["closest"]
+    tracks = line_tracks(cmds)
+    rows = hv._frame_indices(back.t, 30.0)
+    visible = [v for _, v in tracks[LINE][".visible"]]
+    expected = (c[rows] < margin).tolist()
+    assert visible == expected
+    assert expected[0] is False and True in expected and expected[-1] is False  # off, on, off again
+    assert any(a and not b for a, b in itertools.pairwise(expected))  # it switches off
+    # placed at the shown frames only: the node at p1, turned so that its y axis is along p2 − p1, the segment
+    # |p2 − p1| long
+    frames = [f for f, _ in tracks[LINE][".visible"]]
+    shown = [k for k, flag in enumerate(expected) if flag]
+    position, quaternion = (dict(tracks[LINE][name]) for name in (".position", ".quaternion"))
+    scale = dict(tracks[f"{LINE}/segment"][".scale"])
+    assert sorted(position) == sorted(quaternion) == sorted(scale) == [frames[k] for k in shown]
+    for k in shown:
+        i, f = rows[k], frames[k]
+        p1, p2 = back.extras["closest_p1"][i], back.extras["closest_p2"][i]
+        np.testing.assert_allclose(position[f], p1, atol=1e-12)
+        x, y, z, w = quaternion[f]  # three.js order
+        u = (p2 - p1) / np.linalg.norm(p2 - p1)
+        np.testing.assert_allclose(pin.Quaternion(w, x, y, z).toRotationMatrix()[:, 1], u, atol=1e-9)
+        assert scale[f][1] == pytest.approx(np.linalg.norm(p2 - p1), abs=1e-12)
+    # the default margin: 0.1 m (JointPD has no Limits)
+    with hv.local_visualizer() as vis:
+        scene = hv.build_scene(vis, back, robot=panda, ghost=False)
+        anim = hv.build_animation(scene, back)
+    clip = anim.clips[vis.path.append("hybrid_impedance/closest")]
+    assert clip.tracks["visible"].values == (c[rows] < 0.1).tolist()
+    assert vis.window.server_proc.poll() is not None
+
+
+def test_old_log_records_without_the_line(setup, panda, tmp_path):
+    """A log without the closest-pair series (older, or without collisions=) still records, with no line."""
+    _, _, log = setup
+    old = hi.Log(**{**log.__dict__, "extras": {k: v for k, v in log.extras.items() if k not in CLOSEST_KEYS}})
+    cmds = commands(hv.export_html(old, tmp_path / "old.html", robot=panda).read_text(encoding="utf-8"))
+    paths = {c.get("path", "") for c in cmds}
+    assert f"{ROOT}/box" in paths and not any(p.startswith(LINE) for p in paths)
+    (anim,) = [c for c in cmds if c["type"] == "set_animation"]
+    assert not any(a["path"].startswith(LINE) for a in anim["animations"])
+
+
+def test_closest_pair_errors(setup, panda):
+    import meshcat.animation
+
+    _, cm, _ = setup
+    with pytest.raises(hi.InvalidParameter, match="collisions"):
+        hv.LiveViewer(panda, collisions=obstacles(), announce=None)  # refused before a server starts
+    with pytest.raises(hi.InvalidParameter, match="collisions"):
+        hv.LiveViewer(panda, collisions=hi.CollisionModel(hi.load_robot("panda"), obstacles()), announce=None)
+    with pytest.raises(hi.InvalidParameter, match="margin"):
+        hv.LiveViewer(panda, collisions=cm, margin=0.0, announce=None)
+    with hv.local_visualizer() as vis:
+        proc = vis.window.server_proc
+        scene = hv.MeshcatScene(vis, panda, ghost=False)
+        anim = meshcat.animation.Animation()
+        pair = (np.zeros(3), np.ones(3))
+        with pytest.raises(hi.InvalidParameter, match="closest_line=True"):
+            scene.add_keyframe(anim, 0, Q0, closest=pair)
+        with pytest.raises(hi.DimensionError, match="closest"):
+            scene.show(Q0, closest=(np.zeros(2), np.ones(3)))
+        with pytest.raises(hi.NonFiniteError, match="closest"):
+            scene.show(Q0, closest=(np.full(3, np.nan), np.ones(3)))
+        assert not scene.has_closest_line
+        scene.show(Q0, closest=pair)  # live: made at the first pair
+        assert scene.has_closest_line
+    assert proc.poll() is not None
+
+
+def _visible(cmds: list[dict], path: str) -> bool | None:
+    """The last ``visible`` property set on ``path``."""
+    flags = [c["value"] for c in cmds if c["type"] == "set_property" and c["path"] == path
+             and c["property"] == "visible"]
+    return flags[-1] if flags else None
+
+
+def test_live_view_draws_the_closest_pair(panda):
+    """A run with a live view given collisions=: the line from CollisionModel.closest at the last drawn (q, t),
+    shown within the margin and hidden beyond it."""
+    obs = obstacles()
+    cm = hi.CollisionModel(panda, obs)
+    sim = hi.Simulator(panda, obstacles=obs, collisions=cm)
+    with hv.LiveViewer(panda, obstacles=obs, collisions=cm, margin=0.5, q0=Q0, announce=None, max_rate=1e6) as live:
+        proc = live.server_process
+        log = sim.run(controller(panda), Q0, duration=0.02, progress=False, callback=live.callback(sim.control_rate))
+        cmds = commands(live.vis.static_html())
+        assert _visible(cmds, LINE) is True
+        c = cm.closest(log.q[-1], float(log.t[-1]))
+        np.testing.assert_allclose(log.extras["closest_p1"][-1], c.p1, rtol=0, atol=1e-12)
+        M = transforms(cmds)[LINE]
+        np.testing.assert_allclose(M[:3, 3], c.p1, atol=1e-12)
+        np.testing.assert_allclose(M[:3, 1], (c.p2 - c.p1) / np.linalg.norm(c.p2 - c.p1), atol=1e-9)
+        live.margin = 0.05  # the arm is farther than 5 cm from everything at q0: hidden
+        assert cm.closest(Q0, 0.0).d > 0.05
+        live.show(Q0, t=0.0)
+        assert _visible(commands(live.vis.static_html()), LINE) is False
+    assert proc.poll() is not None
+
+
+def test_replay_draws_the_logged_closest_pair(setup, panda, monkeypatch):
+    """A replay shows the logged witness points where the clearance is below the margin, nothing elsewhere."""
+    _, _, log = setup
+    margin = float(np.median(log.extras["clearance"]))
+    shown = []
+    real = hv.MeshcatScene.show
+
+    def spy(self, q, **kw):
+        shown.append((kw.get("t"), kw.get("closest")))
+        return real(self, q, **kw)
+
+    monkeypatch.setattr(hv.MeshcatScene, "show", spy)
+    hv.replay(log, robot=panda, speed=20.0, announce=None, margin=margin)
+    states = set()
+    for t, pair in shown:
+        if t is None:  # the viewer's first posture, before the replay
+            continue
+        i = int(np.argmin(np.abs(log.t - t)))
+        within = bool(log.extras["clearance"][i] < margin)
+        states.add(within)
+        if within:
+            np.testing.assert_array_equal(pair[0], log.extras["closest_p1"][i])
+            np.testing.assert_array_equal(pair[1], log.extras["closest_p2"][i])
+        else:
+            assert pair is None
+    assert states == {True, False}

@@ -116,9 +116,10 @@ def _run(args: argparse.Namespace) -> int:
     sc = scenarios.build(args.name, robot=args.robot, controller=args.controller, **overrides)
     progress = None if not args.no_progress else False
     if args.live:
-        from .viz.meshcat import LiveViewer
+        from .viz.meshcat import LiveViewer, closest_margin
 
         with LiveViewer(sc.robot, contacts=sc.contacts, obstacles=sc.obstacles, q0=sc.q0,
+                        collisions=sc.collisions, margin=closest_margin(controller=sc.controller),
                         announce=lambda url: print(f"Meshcat live view: {url}", flush=True)) as live:
             result = scenarios.run(sc, progress=progress, log_path=args.log,
                                    callback=live.callback(sc.control_rate))

@@ -18,6 +18,7 @@ __all__ = [
     "INCONSISTENT",
     "NOT_POSITIVE_DEFINITE",
     "OK",
+    "ROWS_NEEDED",
     "SELF_MOTION_FAILED",
     "VELOCITY_DECLINED",
     "describe",
@@ -45,6 +46,8 @@ ERR_NULL = 8
 VELOCITY_DECLINED = 9
 #: The acceleration stack of a self-motion step declined (q̇_r is valid).
 ACCELERATION_DECLINED = 10
+#: The closed form could not certify the collision rows it was given as bounds: it needs them exactly.
+ROWS_NEEDED = 11
 
 _NAMES = {v: k for k, v in dict(globals()).items() if k.isupper() and isinstance(v, int)}
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 from numba import njit
 
 from ..linalg import arena_reset, cholesky_lower, mv, mv_to, symmetrize_upper, take, take2
-from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
+from ..qp.kernels import certified_clearance_rows, closed_form_stack, joint_bounds, stacked_rows, torque_rows
 from ..status import NOT_POSITIVE_DEFINITE, OK
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, main_terms
 
@@ -46,24 +46,30 @@ def ahic_step(state, target, task, stack, ws):
             :func:`hybrid_target`, T_eye: T = I, B, K (m, m), w_main the row weight), ``gkind``
             (P,) int64: 0 for a posture (∇w = q_ref − q, its value −½‖∇w‖² into the diagnostics)
             and 1 for a gradient computed by the caller.
-        stack: (offs, metric_H, limits, solver): offs (K+1,) int64 the levels' row offsets (main task
+        stack: (offs, metric_H, limits, solver, clearance): offs (K+1,) int64 the levels' row offsets (main task
             first, then n rows per gradient task); metric_H: W = H (else I); limits
             :meth:`~hybrid_impedance.tasks.TaskStack.kernel_limits` as (has_box, bounds (4, n) =
             (q_min, q_max, v_max, brake), horizon [s], has_tau, tau_hi (n,)): the box of :func:`joint_bounds`
             and the rows −τ_hi − c ≤ H q̈ ≤ τ_hi − c with c = nle + J_eᵀF_e; solver
-            :meth:`~hybrid_impedance.qp.PriorityQP.kernel_params` (damping, settings, SVD cache).
+            :meth:`~hybrid_impedance.qp.PriorityQP.kernel_params` (damping, settings, SVD cache); clearance
+            (G_c (p, n), l_c (p,), bounded): the collision rows G_c q̈ ≥ l_c
+            (:meth:`~hybrid_impedance.tasks.TaskStack.collision_rows`; p may be 0), after the torque rows, and
+            bounded = (W (r, n), d, rate, drift (r,), d_s, a) rows known through bounds
+            (:meth:`~hybrid_impedance.tasks.TaskStack.certified_rows`; r may be 0), checked through
+            :func:`certified_clearance_rows` on the horizon.
         ws: the controller's workspace (tau_out (n,), out, o, ar): into ``out`` (the step's diagnostics
             vector) at the offsets ``o`` (6,) int64: err (m,) X_d − X, ferr (m,) F_d − F_e on the force
             axes (NaN on motion axes), gval (P,), qdd (n,), eps and res (K,) (each level's damping and
             residual); ``ar`` the arena (:mod:`hybrid_impedance.linalg`) of every intermediate array.
 
     Returns:
-        :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT` or :data:`NOT_POSITIVE_DEFINITE`.
+        :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT`, :data:`NOT_POSITIVE_DEFINITE` or :data:`ROWS_NEEDED`
+        (the bounded collision rows could not be certified: call again with them exact).
     """
     H, nle, J6, dJ6, q, v, x, R, f0 = state
     pva, R_d, theta_d, Fd, grad = target
     (rows, kind, main, T_eye, B, K, w_main), gkind = task
-    offs, metric_H, limits, solver = stack
+    offs, metric_H, limits, solver, clearance = stack
     has_box, bounds, horizon, has_tau, tau_hi = limits
     damping, settings, cache, _ = solver
     tau_out, out, o, ar = ws
@@ -110,7 +116,11 @@ def ahic_step(state, target, task, stack, ws):
     if has_box:
         joint_bounds(q, v, bounds[0], bounds[1], bounds[2], bounds[3], horizon, horizon, lb, ub)
     G, lo, up = torque_rows(H, c, tau_hi, has_tau, ar)
-    st = closed_form_stack((A, b, w, offs), (L, metric_H), damping, (has_box, lb, ub, G, lo, up), settings,
+    G_c, l_c, (W_c, d_c, rate_c, drift_c, d_s, brake) = clearance
+    if l_c.shape[0]:
+        G, lo, up = stacked_rows(G, lo, up, G_c, l_c, ar)
+    l_max = certified_clearance_rows(d_c, rate_c, drift_c, d_s, brake, horizon, take(ar, d_c.shape[0]))
+    st = closed_form_stack((A, b, w, offs), (L, metric_H), damping, (has_box, lb, ub, G, lo, up, W_c, l_max), settings,
                            (qdd_out, eps_out, res_out), cache, ar)
     if st != OK:
         return st

@@ -176,7 +176,8 @@ def acceleration_stage(qd_r, rows, level, sm, solver, box, torque, outs, caches,
         of[k] = offs[k]
     of[K] = m + r
     Gm, lo, up = torque_rows(G, c, tau_hi, has_tau, ar)
-    return closed_form_stack((Af, bf, wf, of), (L, has_L), damping, (box[0], box[1], box[2], Gm, lo, up), settings,
+    return closed_form_stack((Af, bf, wf, of), (L, has_L), damping,
+                             (box[0], box[1], box[2], Gm, lo, up, zeros2(ar, 0, n), zeros(ar, 0)), settings,
                              (x_out, bufs[0], bufs[1]), caches[0], ar)
 
 
@@ -210,7 +211,8 @@ def self_motion_step(rows, dyn, level, sm, vel, acc, box, law, torque, outs, cac
         lo[i] = -vmax[i]
     vbufs = vsolver[3]
     st = closed_form_stack((A, bv, w, offs), (L, has_L), vsolver[0],
-                           (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)), settings,
+                           (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0), zeros2(ar, 0, n),
+                            zeros(ar, 0)), settings,
                            (qd_out, vbufs[0], vbufs[1]), caches[0], ar)
     if st != OK:
         return VELOCITY_DECLINED
@@ -387,7 +389,8 @@ def _task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar
     A, bv, _, _, w, offs = rows
     vbufs = vsolver[3]
     st = closed_form_stack((A, bv, w, offs), (L, has_L), vsolver[0],
-                           (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)), settings,
+                           (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0), zeros2(ar, 0, n),
+                            zeros(ar, 0)), settings,
                            (qd_out, vbufs[0], vbufs[1]), caches[0], ar)
     return (OK if st == OK else VELOCITY_DECLINED), H, L, rows, J, Jd, ff, lb, ub
 

@@ -25,7 +25,7 @@ from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
 from ..qp import PriorityQP, StackSolution
 from ..qp.solver import closed_form_solution
-from ..status import OK
+from ..status import OK, ROWS_NEEDED
 from ..tasks import (
     CompatibilityTask,
     HybridTask,
@@ -71,6 +71,8 @@ class _CompiledPlan:
     layout: DiagnosticsLayout | None = None  # of the packed ControlStep (:func:`_stack_layout`)
     out: np.ndarray | None = None  # (6,) int64: where the kernel writes err, ferr, gval, q̈, ε, residuals
     slots: tuple[int, int] = (0, 0)  # the solve time's and the level time share's entries
+    no_rows: tuple = ()  # (G (0, n), l (0,)): no collision rows
+    no_bounds: tuple = ()  # no bounded collision rows (TaskStack.certified_rows' form)
 
 
 @dataclass(frozen=True, eq=False)
@@ -285,8 +287,7 @@ class AHIC(ControllerBase):
         if (cls._feedforward is not AHIC._feedforward or cls._diagnostics is not AHIC._diagnostics
                 or cls._state is not ControllerBase._state or type(stack) is not TaskStack
                 or type(stack.solver) is not PriorityQP or type(main) is not HybridTask
-                or not levels or levels[0][0] is not main
-                or (stack.limits is not None and stack.limits.collisions is not None)):  # rows the kernel lacks
+                or not levels or levels[0][0] is not main):
             return None
         gradient, offs, m = [], [0], main.m
         for k, level in enumerate(levels):
@@ -305,7 +306,9 @@ class AHIC(ControllerBase):
             gradient=tuple(gradient), offs=np.array(offs, dtype=np.int64),
             rows=np.array(main.task_rows, dtype=np.int64), kind=KIND_CODES[main.kind], keys=keys,
             grad=np.zeros((P, n + 3)), gkind=np.array([k for _, k in gradient], dtype=np.int64),
-            stateless=all(k == 0 for _, k in gradient), layout=layout, out=out, slots=slots)
+            stateless=all(k == 0 for _, k in gradient), layout=layout, out=out, slots=slots,
+            no_rows=(np.zeros((0, n)), np.zeros(0)),
+            no_bounds=(np.zeros((0, n)), np.zeros(0), np.zeros(0), np.zeros(0), 0.0, np.inf))
 
     def _compute_compiled(self, t: float, q: np.ndarray, v: np.ndarray, forces: np.ndarray, plan: _CompiledPlan,
                           t0: float) -> np.ndarray | None:
@@ -335,14 +338,25 @@ class AHIC(ControllerBase):
             stack_args = (plan.offs, stack.metric == "H", stack.kernel_limits(q, v), solver.kernel_params())
         f0 = forces[0] if forces.size else _NO_FORCE
         Fd = args.force if args.force is not None else main.desired_force(t)
+        # the collision rows through bounds first; exact where those do not certify them (ROWS_NEEDED)
+        bounded = stack.certified_rows(q, v, t)
+        no_rows, no_bounds = plan.no_rows, plan.no_bounds
+        clearance = (*no_rows, no_bounds if bounded is None else bounded)
         tau, values, ar = np.empty(self.robot.nv), plan.layout.new_values(), self._arena
+        state = (H, nle, J6, dJ6, self.robot.joint_positions(q), v, x, R, f0)
+        target = (main.desired_pva(t), R_d, theta_d, Fd, grad)
         k0 = time.perf_counter()
-        status = _ahic_kernel.ahic_step(
-            (H, nle, J6, dJ6, self.robot.joint_positions(q), v, x, R, f0),
-            (main.desired_pva(t), R_d, theta_d, Fd, grad), consts, stack_args,
-            (tau, values, plan.out, ar))
+        status = _ahic_kernel.ahic_step(state, target, consts, (*stack_args, clearance), (tau, values, plan.out, ar))
+        if status == ROWS_NEEDED:
+            G_c, l_c, _ = stack.collision_rows(q, v, t)  # type: ignore[misc]
+            status = _ahic_kernel.ahic_step(state, target, consts, (*stack_args, (G_c, l_c, no_bounds)),
+                                            (tau, values, plan.out, ar))
         k1 = time.perf_counter()
-        if ar[1] > ar.shape[0]:
+        if bounded is not None:  # room for a row per pair, however many come near later
+            room = int(ar[1]) + 2 * len(stack.limits.collisions) * (self.robot.nv + 3)  # type: ignore[union-attr]
+            if ar.shape[0] < room:
+                self._arena = new_arena(room)
+        elif ar[1] > ar.shape[0]:
             self._arena = fit_arena(ar)
         if status != OK:
             return None

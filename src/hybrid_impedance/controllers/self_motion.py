@@ -364,7 +364,8 @@ class AHICSelfMotion(AHIC):
             ar[0] = ARENA_HEAD  # rewind: the stages below continue on it
             status = qp_kernels.closed_form_stack(
                 (A, bv, w, offs), (Lm, H_metric), vparams[0],
-                (True, self._vbox[1], vmax, self._no_rows, self._no_vec, self._no_vec), aparams[1],
+                (True, self._vbox[1], vmax, self._no_rows, self._no_vec, self._no_vec, self._no_rows, self._no_vec),
+                aparams[1],
                 (qd_r, *vparams[3][:2]), self._svd_cache, ar)
             if status == OK:
                 G, c = self._torque_affine(st, qd_r)

@@ -33,26 +33,27 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
 from ..errors import InvalidParameter, ModelError
+from . import kernels
 
 try:
     import coal
 except ImportError:  # pragma: no cover - older pinocchio ships hppfcl
     import hppfcl as coal  # type: ignore[no-redef]
 
-__all__ = ["SHAPES", "Closest", "CollisionModel", "Distances", "Obstacle"]
+__all__ = ["SHAPES", "Closest", "CollisionModel", "Distances", "NearBounds", "Obstacle"]
 
 #: The coal shapes an :class:`Obstacle` (or a user's geometry) may have: convex, so that distances are fast and
 #: signed. A raw mesh (``coal.BVHModelBase``) is turned into its convex hull once.
 SHAPES = (coal.Sphere, coal.Box, coal.Capsule, coal.Cylinder, coal.Halfspace, coal.ConvexBase, coal.Cone,
           coal.Ellipsoid)
 
-_LWA = pin.LOCAL_WORLD_ALIGNED
+_NO_INDEX = np.zeros(0, dtype=np.intp)
 
 
 @dataclass(frozen=True)
@@ -119,14 +120,15 @@ def convex_hull(mesh: Any, name: str = "mesh") -> Any:
     return hull
 
 
-@dataclass(frozen=True)
-class Distances:
+class Distances(NamedTuple):
     """Every pair of a :class:`CollisionModel` at one (q, q̇, t) (P pairs, nv joints; world frame, metres).
 
     Attributes:
         pairs: (P,) (first, second) names; kinds: (P,) "obstacle" or "self".
         d: (P,) signed distances [m]; p1, p2: (P, 3) witness points; n: (P, 3) unit normals from p1 to p2.
         J: (P, nv) distance Jacobians (ḋ = J q̇ + nᵀ v₂); d_dot: (P,) ḋ [m/s]; drift: (P,) h with d̈ = J q̈ + h.
+        index: (P,) int the pairs' indices in ``CollisionModel.pairs`` (all of them from
+            :meth:`CollisionModel.distances`, the near ones from :meth:`CollisionModel.near`).
     """
 
     pairs: tuple[tuple[str, str], ...]
@@ -138,6 +140,7 @@ class Distances:
     J: np.ndarray
     d_dot: np.ndarray
     drift: np.ndarray
+    index: np.ndarray = _NO_INDEX
 
     def closest(self, kind: str | None = None) -> int:
         """Index of the smallest distance (of ``kind`` pairs only if given); -1 without pairs."""
@@ -161,6 +164,18 @@ class Closest:
     d: float
     p1: np.ndarray
     p2: np.ndarray
+
+
+class NearBounds(NamedTuple):
+    """The pairs of :meth:`CollisionModel.near_bounds` (k pairs, nv joints): ``index`` (k,) int64 in
+    ``CollisionModel.pairs``, ``d`` (k,) their distances [m], and bounds of what :meth:`CollisionModel.near` would
+    give: ``weights`` (k, nv) ≥ |J| entrywise, ``rate`` (k,) ≥ |ḋ| [m/s], ``drift`` (k,) ≥ |h| [m/s²]."""
+
+    index: np.ndarray
+    d: np.ndarray
+    weights: np.ndarray
+    rate: np.ndarray
+    drift: np.ndarray
 
 
 class CollisionModel:
@@ -227,20 +242,51 @@ class CollisionModel:
         for a, b in self._pairs:
             gm.addCollisionPair(pin.CollisionPair(a, b))
         self.geometry = gm
-        self.data = gm.createData()
-        for req in self.data.distanceRequests:
-            req.gjk_tolerance = req.epa_tolerance = 1e-10  # witness points to rounding (their FD checks need it)
+        self.data = _geometry_data(gm)
         self._pin = robot.model.createData()
         self._last: tuple | None = None  # (q, t, q̇, Distances) of the last distances() call
         self.pairs = tuple((gm.geometryObjects[a].name, gm.geometryObjects[b].name) for a, b in self._pairs)
         # each pair's two bodies: a joint index, or njoints + i for obstacle i
-        body = {gid: robot.model.njoints + i for i, gid in enumerate(self._obstacle_ids)}
+        nj = robot.model.njoints
+        body = {gid: nj + i for i, gid in enumerate(self._obstacle_ids)}
         radius = [_rounding(go.geometry) for go in gm.geometryObjects]
         self._rounding = np.array([[radius[a] or 0.0, radius[b] or 0.0] for a, b in self._pairs]).reshape(-1, 2)
         self._round = np.array([radius[a] is not None and radius[b] is not None for a, b in self._pairs], dtype=bool)
         self._bodies = np.array([[body.get(g, gm.geometryObjects[g].parentJoint) for g in pair]
                                  for pair in self._pairs], dtype=np.intp).reshape(-1, 2)
         self.kinds = tuple("obstacle" if b in self._obstacle_ids else "self" for _, b in self._pairs)
+        self._results = list(self.data.distanceResults)  # references into data (indexing it costs ~1 µs)
+        self._signed: tuple | None = None  # (q, t, d) of the last signed_distances() computation
+        self._data_at: tuple | None = None  # (q, t) of the results self.data holds
+        kinds = np.array(self.kinds, dtype=object)
+        self._kind_index = {None: np.arange(len(self.kinds)), "obstacle": np.flatnonzero(kinds == "obstacle"),
+                            "self": np.flatnonzero(kinds == "self")}
+        # the near pairs' own data: only the pairs the broad phase keeps are active in it (near())
+        self._near_data = _geometry_data(gm)
+        self._near_data.deactivateAllCollisionPairs()
+        self._near_results = list(self._near_data.distanceResults)
+        self._near_last: tuple | None = None  # ((q, v, t, threshold) key, Distances) of the last near() call
+        P, nv = len(self._pairs), robot.nv
+        self._active = np.zeros(P, dtype=bool)
+        self._work = np.zeros((2, P), dtype=np.int64)
+        self._refs = np.zeros((P, nv + 13))
+        self._refs[:, nv + kernels.REF_D] = -np.inf
+        obstacle = [b - nj if b >= nj else -1 for b in self._bodies[:, 1]]
+        self._consts = np.hstack([_reach_weights(robot, gm, self._pairs, self._bodies),
+                                  np.array(obstacle, dtype=float).reshape(-1, 1), self._rounding,
+                                  self._round.astype(float).reshape(-1, 1), self._bodies.astype(float)])
+        self._radius = np.array([_extent(o.shape) for o in self.obstacles]).reshape(-1)
+        self._shared = _shared_joints(robot, self._bodies)
+        self._coal_key: tuple | None = None  # (q bytes, t, threshold) of the near data's last coal computation
+        self._support = _support(robot.model, nv)
+        self._normals = np.zeros((P, 3))
+        self._scratch = np.zeros(6 * nv + 18)
+        self._zero_v = np.zeros(nv)
+        self._no_bounds = NearBounds(np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, nv)), np.zeros(0),
+                                     np.zeros(0))
+        self._no_pairs = _frozen(Distances((), (), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)),
+                                           np.zeros((0, nv)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.intp)))
+        self._fixed_state = None if any(o.moving for o in self.obstacles) else self._obstacle_state(0.0)
 
     @classmethod
     def capsules(cls, robot: Any, radius: float, obstacles: Sequence[Obstacle] = (), **kw: Any) -> CollisionModel:
@@ -284,100 +330,286 @@ class CollisionModel:
             out.append((M, twist, rate))
         return out
 
-    def signed_distances(self, q: np.ndarray, t: float = 0.0) -> np.ndarray:
-        """(P,) every pair's signed distance [m] at (q, t), without Jacobians or drifts: those of the last
-        :meth:`distances` call when it had the same q and t (a controller's and a simulator's view of one
-        control step share one computation)."""
+    def _obstacle_state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Place the obstacles at t: their poses (m, 12) [O, R row-major] and motions (m, 15) [O V W A α]
+        (world frame; the kernels' inputs). Computed once for fixed obstacles."""
+        fixed = getattr(self, "_fixed_state", None)
+        if fixed is not None:
+            return fixed
+        m = len(self.obstacles)
+        poses, motion = np.zeros((m, 12)), np.zeros((m, 15))
+        for i, (M, twist, rate) in enumerate(self._place(t)):
+            poses[i, :3], poses[i, 3:] = M.translation, M.rotation.reshape(-1)
+            motion[i, :3], motion[i, 3:9], motion[i, 9:] = M.translation, twist, rate
+        return poses, motion
+
+    def near(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0, threshold: float = 0.2) -> Distances:
+        """:meth:`distances` of the pairs closer than ``threshold`` [m] only (in the order of :attr:`pairs`;
+        ``Distances.index`` says which), at a cost that grows with their number, not with all pairs'.
+
+        A broad phase bounds every pair's distance from below by the last distance computed for it and how far its
+        points can have moved since (:func:`~hybrid_impedance.model.kernels.distance_bounds`); coal computes the
+        pairs whose bound is below ``threshold``, and their Jacobians and drifts follow for those whose distance is
+        (:func:`~hybrid_impedance.model.kernels.distance_rows`). The bound being conservative, the result is the
+        pairs of :meth:`distances` with d < threshold whatever came before. A second call with the same arguments
+        returns the first one's result (its arrays are shared by the callers of one step: read them, do not
+        write them; they are not flagged read-only, which would cost the control step more than the rest of this
+        bookkeeping)."""
+        robot = self.robot
+        nv = robot.nv
         q = np.asarray(q, dtype=float)
+        v = self._zero_v if v is None else np.asarray(v, dtype=float)
+        key = (q.tobytes(), v.tobytes(), float(t), float(threshold))
+        last = self._near_last
+        if last is not None and last[0] == key:
+            return last[1]
+        t, threshold = key[2], key[3]
+        qj = np.ascontiguousarray(robot.joint_positions(q))
+        poses, motion = self._obstacle_state(t)
+        work = self._work
+        nc, nt = kernels.distance_bounds(qj, poses, self._refs, self._consts, self._radius, threshold, self._active,
+                                         work)
+        gd = self._near_data
+        if nt:
+            active = self._active
+            for k in work[1, :nt].tolist():
+                (gd.activateCollisionPair if active[k] else gd.deactivateCollisionPair)(k)
+        if nc == 0:
+            out = self._no_pairs
+        else:
+            model, data, gm = robot.model, self._pin, self.geometry
+            pin.computeJointJacobiansTimeVariation(model, data, q, v)
+            coal_key = (key[0], key[2], key[3])
+            if self._coal_key != coal_key:  # (near_bounds at this q, t computed every candidate already)
+                pin.updateGeometryPlacements(model, data, gm, gd)
+                pin.computeDistances(gm, gd)
+                self._coal_key = coal_key
+            res = self._near_results
+            cand = work[0, :nc]
+            sub = [res[k] for k in cand.tolist()]
+            d_all = [r.min_distance for r in sub]
+            pts = []
+            for r in sub:
+                pts.append(r.getNearestPoint1())
+                pts.append(r.getNearestPoint2())
+            normals = self._normals
+            if min(d_all) <= 1e-3:
+                for a, dist in enumerate(d_all):
+                    if dist <= 1e-3:  # close or penetrating: coal's normal (EPA's when penetrating)
+                        normals[a] = sub[a].normal
+            arrays = (np.empty(nc, dtype=np.int64), np.empty(nc), np.empty((nc, 3)), np.empty((nc, 3)),
+                      np.empty((nc, 3)), np.empty((nc, nv)), np.empty(nc), np.empty(nc))
+            k = kernels.distance_rows(cand, (np.array(d_all), np.array(pts), normals),
+                                      (qj, poses, v, (self._support, data.J, data.dJ, motion)),
+                                      (self._refs, self._consts), threshold, arrays, self._scratch)
+            if k < nc:
+                arrays = tuple([a[:k] for a in arrays])
+            il = arrays[0].tolist()
+            pairs, kinds = self.pairs, self.kinds
+            out = Distances(tuple([pairs[i] for i in il]), tuple([kinds[i] for i in il]), *arrays[1:], arrays[0])
+        self._near_last = (key, out)
+        return out
+
+    def near_bounds(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0,
+                    threshold: float = 0.2) -> NearBounds:
+        """The pairs of :meth:`near` (closer than ``threshold`` [m]) with their distances and, instead of their
+        witness points, Jacobians and drifts, bounds of them (:func:`~hybrid_impedance.model.kernels.rate_bounds`,
+        ``near_bound_rows``): |J_i| ≤ ``weights[:, i]``, |ḋ| ≤ ``rate``, |h| ≤ ``drift``. Costs coal's distances of
+        the broad phase's candidates only; a following :meth:`near` at the same q and t reuses them."""
+        robot = self.robot
+        q = np.asarray(q, dtype=float)
+        v = self._zero_v if v is None else np.asarray(v, dtype=float)
+        t, threshold = float(t), float(threshold)
+        qj = np.ascontiguousarray(robot.joint_positions(q))
+        poses, motion = self._obstacle_state(t)
+        work = self._work
+        nc, nt = kernels.distance_bounds(qj, poses, self._refs, self._consts, self._radius, threshold, self._active,
+                                         work)
+        gd = self._near_data
+        if nt:
+            active = self._active
+            for k in work[1, :nt].tolist():
+                (gd.activateCollisionPair if active[k] else gd.deactivateCollisionPair)(k)
+        if nc == 0:
+            return self._no_bounds
+        pin.computeDistances(robot.model, self._pin, self.geometry, gd, q)
+        self._coal_key = (q.tobytes(), t, threshold)
+        res = self._near_results
+        cand = work[0, :nc]
+        d_all = np.array([res[k].min_distance for k in cand.tolist()])
+        nv = robot.nv
+        arrays = (np.empty(nc, dtype=np.int64), np.empty(nc), np.empty((nc, nv)), np.empty(nc), np.empty(nc))
+        k = kernels.near_bound_rows(cand, d_all, (qj, poses, v, motion, self._radius),
+                                    (self._refs, self._consts, self._shared), threshold, arrays)
+        if k < nc:
+            arrays = tuple([a[:k] for a in arrays])
+        return NearBounds(*arrays)
+
+    def signed_distances(self, q: np.ndarray, t: float = 0.0) -> np.ndarray:
+        """(P,) every pair's signed distance [m] at (q, t), without Jacobians or drifts (read-only). A second call
+        at the same q and t, or one after :meth:`distances` there, shares the first one's computation (a
+        controller's and a simulator's view of one control step)."""
+        q = np.asarray(q, dtype=float)
+        t = float(t)
         last = self._last
-        if last is not None and last[1] == float(t) and np.array_equal(last[0], q):
+        if last is not None and last[1] == t and np.array_equal(last[0], q):
             return last[3].d
+        signed = self._signed
+        if signed is not None and signed[1] == t and np.array_equal(signed[0], q):
+            return signed[2]
         self._place(t)
         pin.computeDistances(self.robot.model, self._pin, self.geometry, self.data, q)
-        return np.array([res.min_distance for res in self.data.distanceResults])
+        d = np.array([res.min_distance for res in self._results])
+        d.flags.writeable = False
+        self._signed = (q.copy(), t, d)
+        self._data_at = self._signed
+        return d
 
     def closest(self, q: np.ndarray, t: float = 0.0, kind: str | None = None) -> Closest | None:
         """The closest pair at (q, t) (of ``kind`` pairs only, "obstacle" or "self", if given) with its witness
         points (world frame [m]); ``None`` when the model has no such pair. Shares :meth:`signed_distances`'
-        computation."""
-        if kind not in (None, "obstacle", "self"):
+        computation (one per (q, t) whatever the kinds asked)."""
+        idx = self._kind_index.get(kind)
+        if idx is None:
             raise InvalidParameter("kind", kind, "None, 'obstacle' or 'self'")
         d = self.signed_distances(q, t)
-        idx = [i for i, k in enumerate(self.kinds) if kind is None or k == kind]
-        if not idx:
+        if not idx.size:
             return None
-        k = idx[int(np.argmin(d[idx]))]
+        k = int(idx[int(np.argmin(d[idx]))])
+        at = self._data_at  # the (q, t) whose results self.data holds
         last = self._last
         if last is not None and last[1] == float(t) and np.array_equal(last[0], np.asarray(q, dtype=float)):
             p1, p2 = last[3].p1[k].copy(), last[3].p2[k].copy()
-        else:
-            res = self.data.distanceResults[k]
+        elif at is not None and at[1] == float(t) and np.array_equal(at[0], np.asarray(q, dtype=float)):
+            res = self._results[k]
             p1, p2 = np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2())
+        else:  # (self.data was overwritten since: compute again)
+            self._signed = None
+            return self.closest(q, t, kind)
         return Closest(k, self.pairs[k], self.kinds[k], float(d[k]), p1, p2)
 
     def distances(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0) -> Distances:
-        """Every pair's distance, witness points, normal, Jacobian, ḋ and drift at (q, q̇, t) (module docstring).
-        A second call with the same (q, q̇, t) (the safety rows and a :class:`CollisionTask` of one step) returns
-        the first one's (read-only) result.
+        """Every pair's distance, witness points, normal, Jacobian, ḋ and drift at (q, q̇, t) (module docstring;
+        :func:`~hybrid_impedance.model.kernels.distance_terms`). A second call with the same (q, q̇, t) returns the
+        first one's (read-only) result; :meth:`near` computes only the pairs closer than a threshold.
 
         q: (nq,) configuration; v: (nv,) velocity (zeros by default); t: time [s] (moving obstacles)."""
         robot, gm, gd, model, data = self.robot, self.geometry, self.data, self.robot.model, self._pin
-        nv, nj = robot.nv, model.njoints
         q = np.asarray(q, dtype=float)
-        v = np.zeros(nv) if v is None else np.asarray(v, dtype=float)
+        v = np.zeros(robot.nv) if v is None else np.asarray(v, dtype=float)
         last = self._last
         if last is not None and last[1] == float(t) and np.array_equal(last[0], q) and np.array_equal(last[2], v):
             return last[3]
-        # the motion of every body: joints (LWA at their origin, q̈ = 0), then the obstacles
-        nb = nj + len(self.obstacles)
-        O, V, W, A, AL = (np.zeros((nb, 3)) for _ in range(5))
-        Jl, Ja = np.zeros((nb, 3, nv)), np.zeros((nb, 3, nv))
-        for i, (M, twist, rate) in enumerate(self._place(t)):
-            b = nj + i
-            O[b], V[b], W[b], A[b], AL[b] = M.translation, twist[:3], twist[3:], rate[:3], rate[3:]
-        pin.forwardKinematics(model, data, q, v, np.zeros(nv))
-        pin.computeJointJacobians(model, data, q)
-        pin.computeDistances(model, data, gm, gd, q)
-        for j in range(1, nj):
-            O[j] = data.oMi[j].translation
-            vel = pin.getVelocity(model, data, j, _LWA)
-            acc = pin.getClassicalAcceleration(model, data, j, _LWA)
-            V[j], W[j], A[j], AL[j] = vel.linear, vel.angular, acc.linear, acc.angular
-            Jj = pin.getJointJacobian(model, data, j, _LWA)
-            Jl[j], Ja[j] = Jj[:3], Jj[3:]
+        _, motion = self._obstacle_state(t)
+        pin.computeJointJacobiansTimeVariation(model, data, q, v)
+        pin.updateGeometryPlacements(model, data, gm, gd)
+        pin.computeDistances(gm, gd)
         P = len(self._pairs)
         d, p1, p2, n = np.empty(P), np.empty((P, 3)), np.empty((P, 3)), np.empty((P, 3))
-        for k in range(P):
-            res = gd.distanceResults[k]
+        for k, res in enumerate(self._results):
             d[k] = res.min_distance
             p1[k], p2[k] = res.getNearestPoint1(), res.getNearestPoint2()
             n[k] = res.normal
-        b1, b2 = self._bodies[:, 0], self._bodies[:, 1]
-        # the centre points c₁ = p₁ − ρ₁n, c₂ = p₂ + ρ₂n (ρ: a sphere's or capsule's radius, 0 for the others),
-        # held fixed in their bodies: their velocities and accelerations at q̈ = 0
-        rho1, rho2 = self._rounding[:, 0], self._rounding[:, 1]
-        r1, r2 = p1 - rho1[:, None] * n - O[b1], p2 + rho2[:, None] * n - O[b2]
-        v1 = V[b1] + _cross(W[b1], r1)
-        v2 = V[b2] + _cross(W[b2], r2)
-        a1 = A[b1] + _cross(AL[b1], r1) + _cross(W[b1], _cross(W[b1], r1))
-        a2 = A[b2] + _cross(AL[b2], r2) + _cross(W[b2], _cross(W[b2], r2))
-        # J_p = J_lin − [r]× J_ang; J = nᵀ (J_p2 − J_p1)
-        Jp1 = Jl[b1] - _skew_times(r1, Ja[b1])
-        Jp2 = Jl[b2] - _skew_times(r2, Ja[b2])
-        J = np.einsum("pi,pij->pj", n, Jp2 - Jp1)
-        rel = v2 - v1
-        d_dot = np.einsum("pi,pi->p", n, rel)
-        # ṅᵀ(ċ₂ − ċ₁) with ṅ = (I − nnᵀ)(ċ₂ − ċ₁)/|c₂ − c₁| for two round shapes; 0 when one is flat-faced
-        gap = d + rho1 + rho2
-        curved = self._round & (gap > 1e-9)
-        inv = np.where(curved, 1.0 / np.where(curved, gap, 1.0), 0.0)
-        n_dot_rel = (np.einsum("pi,pi->p", rel, rel) - d_dot**2) * inv
-        drift = np.einsum("pi,pi->p", n, a2 - a1) + n_dot_rel
-        for arr in (d, p1, p2, n, J, d_dot, drift):
-            arr.flags.writeable = False  # shared by the callers of one step
-        out = Distances(self.pairs, self.kinds, d, p1, p2, n, J, d_dot, drift)
+        idx = np.arange(P, dtype=np.int64)
+        J, d_dot, drift = np.empty((P, robot.nv)), np.empty(P), np.empty(P)
+        kernels.distance_terms(idx, d, (p1, p2), self._consts, (self._support, data.J, data.dJ, motion), v,
+                               (J, d_dot, drift, n), self._scratch)
+        out = _frozen(Distances(self.pairs, self.kinds, d, p1, p2, n, J, d_dot, drift, idx))
         self._last = (q.copy(), float(t), v.copy(), out)
+        self._data_at = (self._last[0], self._last[1])
         return out
+
+
+def _geometry_data(gm: pin.GeometryModel) -> pin.GeometryData:
+    """The geometry data of gm, with each pair's witness points to rounding (GJK and EPA tolerances 1e-10, which
+    their finite-difference checks need). coal starts each pair's GJK from where its last call ended (about half
+    the cost on the arms' convex hulls): a distance depends on the placements and, at rounding level (~1e-16 m),
+    on that pair's previous call, the same for the same sequence of calls."""
+    gd = gm.createData()
+    for req in gd.distanceRequests:
+        req.gjk_tolerance = req.epa_tolerance = 1e-10
+    return gd
+
+
+def _frozen(D: Distances) -> Distances:
+    """D with its arrays read-only (shared by the callers of one step)."""
+    for arr in (D.d, D.p1, D.p2, D.n, D.J, D.d_dot, D.drift, D.index):
+        arr.flags.writeable = False
+    return D
+
+
+def _support(model: pin.Model, nv: int) -> np.ndarray:
+    """(njoints, nv): 1.0 where velocity column j moves joint body b (b's supporting joints)."""
+    out = np.zeros((model.njoints, nv))
+    for b in range(1, model.njoints):
+        for j in model.supports[b]:
+            if j > 0:
+                out[b, model.joints[j].idx_v : model.joints[j].idx_v + model.joints[j].nv] = 1.0
+    return out
+
+
+def _shared_joints(robot: Any, bodies: np.ndarray) -> np.ndarray:
+    """(P, nv): 1.0 where a revolute (or continuous) joint moves both bodies of a pair (their common ancestors;
+    none for an obstacle pair)."""
+    model = robot.model
+    nj = model.njoints
+    out = np.zeros((bodies.shape[0], robot.nv))
+    for k, (b1, b2) in enumerate(bodies):
+        if b1 >= nj or b2 >= nj:
+            continue
+        for j in set(int(a) for a in model.supports[int(b1)]) & set(int(a) for a in model.supports[int(b2)]):
+            if j > 0 and "P" not in model.joints[j].shortname().replace("JointModel", ""):
+                out[k, model.joints[j].idx_v] = 1.0
+    return out
+
+
+def _extent(shape: Any) -> float:
+    """How far a shape's points reach from its origin [m] (its local AABB's bounding sphere; inf for a
+    half-space)."""
+    shape.computeLocalAABB()
+    r = float(np.linalg.norm(np.asarray(shape.aabb_center)) + shape.aabb_radius)
+    return r if np.isfinite(r) else np.inf
+
+
+def _reach_weights(robot: Any, gm: pin.GeometryModel, pairs: list[tuple[int, int]], bodies: np.ndarray) -> np.ndarray:
+    """(P, nv) the broad phase's weights: how far [m per rad, or 1 per m] a point of either of a pair's bodies can
+    move per unit of each joint that moves one body and not the other (a joint moving both changes nothing).
+
+    For a revolute joint i and a geometry g on joint b: the lengths of the joint placements from i to b (a
+    prismatic joint between them adds its largest |q|) plus g's reach from b's origin (its placement and
+    extent); 1 for a prismatic joint i; inf where it cannot be bounded (an unbounded prismatic joint on the way)."""
+    model = robot.model
+    nj, nv = model.njoints, robot.nv
+    qmin, qmax = robot.joint_min, robot.joint_max
+
+    def prismatic(j: int) -> bool:
+        return "P" in model.joints[j].shortname().replace("JointModel", "")
+
+    def chain(j: int) -> list[int]:
+        return [int(a) for a in model.supports[j] if a > 0]
+
+    def reach(i: int, b: int, g: int) -> float:
+        """A point of geometry g (on joint b) per unit of joint i (an ancestor of b)."""
+        if prismatic(i):
+            return 1.0
+        path = chain(b)
+        length = 0.0
+        for k in path[path.index(i) + 1 :]:
+            length += float(np.linalg.norm(model.jointPlacements[k].translation))
+            if prismatic(k):
+                iv = model.joints[k].idx_v
+                length += float(max(abs(qmin[iv]), abs(qmax[iv])))
+        go = gm.geometryObjects[g]
+        return length + float(np.linalg.norm(go.placement.translation)) + _extent(go.geometry)
+
+    out = np.zeros((len(pairs), nv))
+    for k, ((g1, g2), (b1, b2)) in enumerate(zip(pairs, bodies, strict=True)):
+        s1 = set(chain(int(b1))) if b1 < nj else set()
+        s2 = set(chain(int(b2))) if b2 < nj else set()
+        for g, b, own, other in ((g1, b1, s1, s2), (g2, b2, s2, s1)):
+            for i in own - other:
+                out[k, model.joints[i].idx_v] += reach(i, int(b), g)
+    return out
 
 
 def _rounding(shape: Any) -> float | None:
@@ -386,21 +618,3 @@ def _rounding(shape: Any) -> float | None:
     if isinstance(shape, coal.Sphere | coal.Capsule):
         return float(shape.radius)
     return None
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a × b of (P, 3) arrays (numpy's ``cross`` costs tens of µs per call at these sizes)."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
-def _skew_times(r: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """[r]× M row-wise: r (P, 3), M (P, 3, nv) → (P, 3, nv)."""
-    out = np.empty_like(M)
-    out[:, 0] = r[:, 1, None] * M[:, 2] - r[:, 2, None] * M[:, 1]
-    out[:, 1] = r[:, 2, None] * M[:, 0] - r[:, 0, None] * M[:, 2]
-    out[:, 2] = r[:, 0, None] * M[:, 1] - r[:, 1, None] * M[:, 0]
-    return out

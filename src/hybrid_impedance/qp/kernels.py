@@ -34,11 +34,33 @@ import numpy as np
 from numba import njit
 
 from ..linalg import mm, mtv, mv, solve_lower_t_vec, svd, svd_cached, take, take2, whiten, zeros, zeros2
-from ..status import FALLBACK, INCONSISTENT, OK
+from ..status import FALLBACK, INCONSISTENT, OK, ROWS_NEEDED
 
-__all__ = ["FALLBACK", "INCONSISTENT", "OK", "auto_damping", "closed_form_stack", "joint_bounds", "level_kept",
-           "level_rank", "level_residual", "level_rows", "level_step", "torque_rows", "torque_rows_between",
-           "velocity_bound", "velocity_bounds", "viable_upper", "violation"]
+__all__ = [
+    "FALLBACK",
+    "INCONSISTENT",
+    "OK",
+    "ROWS_NEEDED",
+    "auto_damping",
+    "certified_clearance_rows",
+    "certified_violation",
+    "clearance_rows",
+    "closed_form_stack",
+    "joint_bounds",
+    "level_kept",
+    "level_rank",
+    "level_residual",
+    "level_rows",
+    "level_step",
+    "lower_position_bound",
+    "stacked_rows",
+    "torque_rows",
+    "torque_rows_between",
+    "velocity_bound",
+    "velocity_bounds",
+    "viable_upper",
+    "violation",
+]
 
 
 _BIG = np.finfo(np.float64).max
@@ -81,6 +103,21 @@ def violation(x, has_box, lb, ub, G, l, u):
         m = a if a > b else b
         if m > worst:
             worst = m
+    return worst
+
+
+@njit(cache=True, nogil=True)
+def certified_violation(x, W, l_max):
+    r"""An upper bound of the violation of rows J q̈ ≥ l known only through bounds, |J_i| ≤ W_i and l ≤ l_max:
+    max_k (l_max,k + Σ_i W_ki |x_i|) ≥ l_k − J_k x (−inf without rows). The closed form's check of the collision
+    rows it is given as bounds (``TaskStack.certified_rows``): below a tolerance, the rows hold exactly."""
+    worst = -math.inf
+    for k in range(l_max.shape[0]):
+        s = l_max[k]
+        for i in range(x.shape[0]):
+            s += W[k, i] * abs(x[i])
+        if not s <= worst:
+            worst = s
     return worst
 
 
@@ -165,7 +202,9 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
         metric: (L, has_L): L (n, n) lower Cholesky factor of the metric (ignored unless ``has_L``).
         damping: (dkind, dthr, dmax): dkind (K,) int64, 0 fixed damping ``dthr[k]``, 1 auto
             (threshold ``dthr[k]``, maximum ``dmax[k]``, :func:`auto_damping`).
-        limits: (has_box, lb, ub, G, l, u): the box; G (p, n), l, u (p,) the inequality rows (p may be 0).
+        limits: (has_box, lb, ub, G, l, u, W, l_max): the box; G (p, n), l, u (p,) the inequality rows (p may be
+            0); W (r, n), l_max (r,) rows J q̈ ≥ l known through bounds only (:func:`certified_violation`; r may be
+            0): where they cannot be certified the status is :data:`ROWS_NEEDED` (the caller gives them exactly).
         settings: (3,) rank_tol, margin, feas_tol as ``PriorityQP`` (``PriorityQP._qp_params``).
         out: (x_out (n,), eps_out (K,), res (K,)): filled with q̈, each level's ε and its
             unweighted residual ‖A_k q̈ − b_k‖ (valid when the status is :data:`OK`).
@@ -173,13 +212,14 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
         ar: the caller's arena (:mod:`hybrid_impedance.linalg`) for the intermediate arrays.
 
     Returns:
-        status: :data:`OK`, :data:`FALLBACK` (some point needs ProxQP) or
-        :data:`INCONSISTENT` (crossed bounds).
+        status: :data:`OK`, :data:`FALLBACK` (some point needs ProxQP), :data:`INCONSISTENT` (crossed bounds) or
+        :data:`ROWS_NEEDED`. Where the bounded rows are certified at every point the exact rows are checked, the
+        result is the one the exact rows give, bit for bit (rows enter the cascade through its checks only).
     """
     A, b, w, offs = rows
     L, has_L = metric
     dkind, dthr, dmax = damping
-    has_box, lb, ub, G, l, u = limits
+    has_box, lb, ub, G, l, u, W_c, l_c = limits
     rank_tol, margin, feas_tol = settings[0], settings[1], settings[2]
     x_out, eps_out, res = out
     cA, cU, cs, cV, meta = cache
@@ -204,6 +244,8 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
         Z[i, i] = 1.0
     whole = True
     x_ok = violation(x, has_box, lb, ub, G, l, u) <= feas_tol
+    if x_ok and not certified_violation(x, W_c, l_c) <= feas_tol:
+        return ROWS_NEEDED
     for k in range(K):
         r0, r1 = offs[k], offs[k + 1]
         d = Z.shape[1]
@@ -239,6 +281,8 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
         x_c = solve_lower_t_vec(L, y_c, ar) if has_L else y_c
         if not violation(x_c, has_box, lb, ub, G, l, u) < -margin:
             return FALLBACK
+        if not certified_violation(x_c, W_c, l_c) < -margin:
+            return ROWS_NEEDED
         y, x = y_c, x_c
         Zp_all[:, p : p + rank] = ZV
         p += rank
@@ -265,6 +309,8 @@ def closed_form_stack(rows, metric, damping, limits, settings, out, cache, ar=No
         x_f = solve_lower_t_vec(L, y_f, ar) if has_L else y_f
         if not violation(x_f, has_box, lb, ub, G, l, u) < -margin:
             return FALLBACK
+        if not certified_violation(x_f, W_c, l_c) < -margin:
+            return ROWS_NEEDED
         x = x_f
     for i in range(n):
         if not math.isfinite(x[i]):
@@ -331,6 +377,43 @@ def velocity_bounds(v, v_max, Tv, lb, ub):
 
 
 @njit(cache=True, nogil=True)
+def lower_position_bound(d, v, T, a):
+    """The smallest constant q̈ [rad/s²] that keeps a coordinate above its lower limit over the horizon T [s]
+    (d = q − q_min, v its rate): the horizon rule −:func:`_upper` (d, −v, T) and, for a finite braking capability
+    a, the viable rule −:func:`viable_upper` (d, −v, T, a) (docs/theory.md §9.2). A joint's lower bound in
+    :func:`joint_bounds`, a pair's distance in :func:`clearance_rows`."""
+    lb = -_upper(d, -v, T)
+    if a != math.inf:
+        lb = max(lb, -viable_upper(d, -v, T, a))
+    return lb
+
+
+@njit(cache=True, nogil=True)
+def clearance_rows(d, d_dot, drift, d_s, brake, T, l):
+    r"""Fill l (k,) with the collision rows' lower bounds (docs/theory.md §9.2): J_c q̈ ≥ l = b − h with
+    b = :func:`lower_position_bound` (d − d_s, ḋ, T, a) on each pair's distance d (k,) [m], rate ḋ (k,) and drift
+    h (k,) (``CollisionModel.near``), the safety distance d_s [m], braking a [m/s²] (inf: the horizon rule) and the
+    horizon T [s]. Returns l."""
+    for i in range(d.shape[0]):
+        l[i] = lower_position_bound(d[i] - d_s, d_dot[i], T, brake) - drift[i]
+    return l
+
+
+@njit(cache=True, nogil=True)
+def certified_clearance_rows(d, rate, drift, d_s, brake, T, l_max):
+    r"""Fill l_max (k,) with bounds of the collision rows' :func:`clearance_rows` from bounds of the pairs' distance
+    rates |ḋ| ≤ rate (k,) and drifts |h| ≤ drift (k,) (``CollisionModel.near_bounds``): l ≤ l_max =
+    :func:`lower_position_bound` (d − d_s, −rate, T, a) + drift (that bound grows as ḋ falls); +inf for a pair
+    within 1 mm (its rows are always given exactly). Returns l_max."""
+    for i in range(d.shape[0]):
+        if d[i] <= 1e-3:
+            l_max[i] = math.inf
+        else:
+            l_max[i] = lower_position_bound(d[i] - d_s, -rate[i], T, brake) + drift[i]
+    return l_max
+
+
+@njit(cache=True, nogil=True)
 def joint_bounds(q, v, q_min, q_max, v_max, brake, T, Tv, lb, ub):
     """Fill lb, ub (n,) with the box of :func:`~hybrid_impedance.qp.joint_acceleration_bounds` (whose docstring
     gives the rules; without ``a_max``) for trusted inputs: q, v, q_min, q_max, v_max, brake (n,) (the braking
@@ -339,10 +422,9 @@ def joint_bounds(q, v, q_min, q_max, v_max, brake, T, Tv, lb, ub):
     for i in range(n):
         qi, vi, lo, hi, a = q[i], v[i], q_min[i], q_max[i], brake[i]
         ub_p = _upper(hi - qi, vi, T)
-        lb_p = -_upper(qi - lo, -vi, T)
         if a != math.inf:  # viable: the joint can still stop before the limit it moves towards
             ub_p = min(ub_p, viable_upper(hi - qi, vi, T, a))
-            lb_p = max(lb_p, -viable_upper(qi - lo, -vi, T, a))
+        lb_p = lower_position_bound(qi - lo, vi, T, a)
         if lb_p > ub_p:
             up = vi > 0.0 if vi != 0.0 else (hi - qi) <= (qi - lo)
             if up:
@@ -359,6 +441,28 @@ def joint_bounds(q, v, q_min, q_max, v_max, brake, T, Tv, lb, ub):
         else:
             lb[i] = lb_p if lb_p >= lb_v or lb_v != lb_v else lb_v
             ub[i] = ub_p if ub_p <= ub_v or ub_v != ub_v else ub_v
+
+
+@njit(cache=True, nogil=True)
+def stacked_rows(G, l, u, G2, l2, ar=None):
+    """The inequality rows l ≤ G q̈ ≤ u (p, n) followed by l2 ≤ G2 q̈ (p2, n) (u = +inf there): (G, l, u) of
+    p + p2 rows, in the arena."""
+    p, n = G.shape
+    p2 = G2.shape[0]
+    Gs = take2(ar, p + p2, n)
+    ls = take(ar, p + p2)
+    us = take(ar, p + p2)
+    for i in range(p):
+        for j in range(n):
+            Gs[i, j] = G[i, j]
+        ls[i] = l[i]
+        us[i] = u[i]
+    for i in range(p2):
+        for j in range(n):
+            Gs[p + i, j] = G2[i, j]
+        ls[p + i] = l2[i]
+        us[p + i] = math.inf
+    return Gs, ls, us
 
 
 @njit(cache=True, nogil=True)

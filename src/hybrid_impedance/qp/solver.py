@@ -531,7 +531,8 @@ class PriorityQP(Revisioned):
         x, eps, res = np.empty(self._n), self._eps_buf, self._res_buf
         status = kern.closed_form_stack(
             (A, b, w, offs), (self._no_L if L is None else L, L is not None), (self._dkind, self._dthr, self._dmax),
-            (has_box, lb, ub, G, l, u), self._qp_params(), (x, eps, res), self._svd_cache)
+            (has_box, lb, ub, G, l, u, self._no_rows, self._no_vec), self._qp_params(), (x, eps, res),
+            self._svd_cache)
         if status != OK:
             return None
         return self._closed_form_solution(x, (time.perf_counter() - t0) / K)

@@ -1,4 +1,4 @@
-r"""Spatial-arm scenarios: wiping a table, a moving obstacle at the elbow, a singular path.
+r"""Spatial-arm scenarios: wiping a table, obstacles at the elbow, a singular path, the hand into its shoulder.
 
 Default arm: the 7-dof Panda (``load_robot("panda")``); ``robot=`` takes any
 fixed-base spatial arm (``"ur5"``, ``"xarm7"``, a URDF). Everything is placed
@@ -55,6 +55,7 @@ __all__ = [
     "panda_box_obstacle",
     "panda_brake",
     "panda_obstacle",
+    "panda_self_collision",
     "panda_singular",
     "panda_wipe",
     "place",
@@ -1172,6 +1173,193 @@ def panda_brake(robot=None, q0=None, controller=None, *, duration: float = 2.5, 
                     params=params, evaluate=evaluate, plot=_plot, comparisons=comparisons)
 
 
+# -- the hand into its own shoulder -----------------------------------------
+
+#: Start postures of ``panda_self_collision``: the elbow folded, the hand level with the shoulder and pointing
+#: horizontally back at it (the tip 20 cm in front of the first joint's axis, 0.36 m high).
+SELF_COLLISION_Q0: dict[str, tuple[float, ...]] = {
+    "panda": (0.0, -0.03, 0.0, -2.35, 0.0, 0.75, 0.785),
+}
+
+#: panda_self_collision: the tip error below which the task counts as resumed [m] (panda_wipe's path bound).
+RESUMED_ERROR = 2e-3
+
+
+def _reference_clearance(robot: RobotModel, collisions: Any, pl: Placement, axis: np.ndarray, depth: float, *,
+                         step: float, scenario: str) -> tuple[np.ndarray, np.ndarray]:
+    """(s, d) (n,): the smallest self distance d [m] of the reference posture at s [m] along ``axis`` from q₀'s
+    tip, every ``step`` [m] up to ``depth``: the IK of the reference (orientation held) continued from q₀, the
+    posture an arm tracking the reference exactly (no avoidance) passes through.
+
+    Raises:
+        IKError: a point of the reference is out of reach within the joint limits (the message names it).
+    """
+    s = np.linspace(0.0, depth, max(2, int(np.ceil(depth / step)) + 1))
+    d = np.empty(s.size)
+    q = pl.q0
+    for i, si in enumerate(s):
+        p = pl.tip + si * axis
+        try:
+            q = solve_ik(robot, p, q, rotation=pl.rotation, tol=_IK_TOL)
+        except IKError as err:
+            raise IKError(
+                f"{scenario} cannot be placed on robot {robot.name!r}: the reference leaves the workspace at "
+                f"{np.round(p, 3).tolist()} m ({si * 100:.3g} cm along the tool axis from the start tip, "
+                f"orientation held, within the joint limits); choose another q0 or a smaller depth"
+            ) from err
+        d[i] = collisions.closest(q, kind="self").d
+    return s, d
+
+
+def _return_time(fraction: float, hold: float, travel: float) -> float:
+    """The time [s] at which :class:`_OutAndBack` (``start=hold``, legs of ``travel``) is back at ``fraction`` of
+    its way out (bisection on :func:`_septic`, to 1e-12 of a leg)."""
+    lo, hi = 0.0, 1.0
+    while hi - lo > 1e-12:
+        mid = 0.5 * (lo + hi)
+        if 1.0 - _septic(mid)[0] > fraction:
+            lo = mid
+        else:
+            hi = mid
+    return hold + travel * (1.0 + hi)
+
+
+@register("panda_self_collision", family="spatial (Panda)",
+          description="the hand is driven along its axis into its own shoulder and back; self-collision rows")
+def panda_self_collision(robot=None, q0=None, controller=None, *, duration: float = 4.5, depth: float = 0.18,
+                         travel: float = 1.5, hold: float = 0.5, safety_distance: float = 0.02,
+                         settle: float = 0.5, avoid: bool = True, compare: bool = True) -> Scenario:
+    """A reference that drives the hand into its own shoulder, then clears (issue 20, point 4; numbers ours).
+
+    Start (Panda, :data:`SELF_COLLISION_Q0`): the elbow folded (q₄ = −2.35 rad), the hand level with the shoulder
+    (tip at 0.2 m in front of the first joint's axis, 0.36 m high) and pointing horizontally back at it. After
+    ``hold`` = 0.5 s at rest the tip moves along its tool axis (the axis the wrist approaches the tip along),
+    orientation held, ``depth`` = 18 cm in ``travel`` = 1.5 s and back in 1.5 s (:class:`_OutAndBack`, the
+    seventh-order law); free motion, no contact. Tracked exactly, that reference folds the arm (q₂ → −0.61 rad,
+    q₄ → −2.90 rad) until the fingers are 32 mm deep in the shoulder's link (``panda_link2``; the distances are
+    coal's between the URDF meshes' convex hulls, the self pairs of
+    :class:`~hybrid_impedance.model.CollisionModel`: neither adjacent nor disabled by the SRDF).
+
+    Controller: AHIC, a 6-D pose task (2 kg / 0.2 kg·m², ω = 25 rad/s, critically damped) over a posture level
+    (q₀), with joint and torque limits and the safety rows of ``Limits(collisions=CollisionModel(robot),
+    safety_distance=d_s)`` on every level (docs/theory.md §9.2). d_s = 2 cm, the library default (as in
+    ``panda_box_obstacle``): the convex hulls already enclose the meshes, so d_s is only the reserve the rows keep.
+    With avoidance the hand stops at d_s while the reference goes on (the task yields on its highest level), and
+    follows the reference again once it has come back out.
+
+    The reference clears when it is back, on its return, at the first point of its way out where the reference
+    posture (the IK of the reference, orientation held, continued from q₀ every 2 mm) comes within d_s of itself:
+    ``params["clear_time"]`` (2.64 s for the Panda).
+
+    Criteria: the smallest self distance over the run ≥ d_s − 1 mm; |τ_i| ≤ τ_max,i; no NaN; from ``settle`` =
+    0.5 s after the reference cleared (a 1 cm lag of the ω = 25 rad/s impedance has decayed to below 1 µm by then)
+    tip position error ≤ 2 mm and orientation error ≤ 1°; no joint limit crossed. Reported: the largest tip error
+    (while held off), the time from clearing until the error stays within 2 mm. Without avoidance (the comparison
+    run, the same controller without the collision rows) the smallest self distance is negative: the fingers
+    enter the shoulder.
+    """
+    from ..model import CollisionModel
+
+    robot = _spatial_robot(robot, "panda_self_collision")
+    if q0 is None:
+        default = SELF_COLLISION_Q0.get(robot.name)
+        if default is None or len(default) != robot.nq:
+            raise InvalidParameter("q0", None, f"a start posture of robot {robot.name!r} with the hand pointing at "
+                                   f"the arm itself (panda_self_collision has one for {sorted(SELF_COLLISION_Q0)})")
+        q0 = np.array(default, dtype=float)
+    if controller not in (None, "ahic") and isinstance(controller, str):
+        raise InvalidParameter("controller", controller, "'ahic' for panda_self_collision (its collision rows "
+                               "bound AHIC's q̈)")
+    for key, value in (("depth", depth), ("travel", travel), ("safety_distance", safety_distance)):
+        if not value > 0.0:
+            raise InvalidParameter(key, value, "> 0")
+    if not (hold >= 0.0 and settle >= 0.0):
+        raise InvalidParameter("hold, settle", (hold, settle), ">= 0 s")
+    pl = place(robot, q0, scenario="panda_self_collision")
+    collisions = CollisionModel(robot)
+    if "self" not in collisions.kinds:
+        raise InvalidParameter("robot", robot.name, "an arm with self-collision pairs (its collision geometry has "
+                               "none that are neither adjacent nor disabled by its SRDF)")
+    axis = pl.rotation @ _approach_axis(robot)
+    s, d_ref = _reference_clearance(robot, collisions, pl, axis, depth, step=0.002, scenario="panda_self_collision")
+    below = np.flatnonzero(d_ref < safety_distance)
+    if below.size == 0 or below[0] == 0:
+        what = (f"a reference deep enough to bring the arm within d_s = {safety_distance * 1e3:g} mm of itself "
+                f"(its closest self distance along this one is {d_ref.min() * 1e3:.1f} mm)") if below.size == 0 \
+            else f"a start posture farther than d_s = {safety_distance * 1e3:g} mm from itself"
+        raise InvalidParameter("depth" if below.size == 0 else "q0", depth if below.size == 0 else None, what)
+    i = int(below[0])
+    s_clear = float(s[i - 1] + (s[i] - s[i - 1]) * (d_ref[i - 1] - safety_distance) / (d_ref[i - 1] - d_ref[i]))
+    t_clear = _return_time(s_clear / depth, hold, travel)
+    recover = t_clear + settle
+    if duration < recover + 0.25:
+        raise InvalidParameter("duration", duration, f">= {recover + 0.25:.3g} s (the recovery window)")
+    line = _OutAndBack(pl.tip, pl.tip + depth * axis, travel, start=hold)
+    M = np.array([M_LIN, M_LIN, M_LIN, M_ROT, M_ROT, M_ROT])
+    K, B = OMEGA**2 * M, 2.0 * OMEGA * M
+    limits = Limits(joints=True, torques=True, collisions=collisions if avoid else None,
+                    safety_distance=safety_distance)
+
+    def main() -> HybridTask:
+        return HybridTask(robot, kind="pose", trajectory=line, orientation=pl.rotation, mass=M, damping=B,
+                          stiffness=K)
+
+    options = _controller_factories(robot, exhic=None, main=main,
+                                    levels=lambda: [[PostureTask(pl.q0, gain=20.0, damping=10.0)]], limits=limits)
+    ctrl = _choose(controller, {"ahic": options["ahic"]}, "ahic", "panda_self_collision")
+    params = {"q0": pl.q0, "controller": "ahic", "depth": depth, "travel": travel, "hold": hold,
+              "safety_distance": safety_distance, "settle": settle, "avoid": avoid, "axis": axis,
+              "reference_distance_min": float(d_ref.min()), "clear_depth": s_clear, "clear_time": t_clear,
+              "recover_after": recover, "_trajectory": line, "_placement": pl, "_collisions": collisions}
+
+    def distance(log: Log) -> float:
+        return float(np.min(log.extras["clearance_self"]))  # the simulator's, at every logged step
+
+    def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
+        series = spatial_series(log, sc)
+        err = series["path_error"]
+        late = steady(log, recover)
+        finite = np.isfinite(log.q).all(axis=1) & np.isfinite(log.v).all(axis=1) & np.isfinite(log.tau).all(axis=1)
+        ratio = np.abs(log.tau) / robot.tau_max
+        it = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+        off = np.flatnonzero((log.t >= t_clear) & ~(err <= RESUMED_ERROR))  # NaN counts as off
+        resumed = t_clear if off.size == 0 else (float(log.t[off[-1] + 1]) if off[-1] + 1 < len(log) else np.inf)
+        crit = [
+            Criterion("self_distance_min", 1e3 * distance(log), 1e3 * (safety_distance - 1e-3), op=">=", unit="mm",
+                      description="smallest distance between two links of the arm (coal, convex hulls) over the run"),
+            Criterion("torque_peak_ratio", float(ratio.max()), 1.0 + 1e-9,
+                      description=f"max |tau_i| / tau_max_i: {abs(log.tau[it]):.3g} Nm at joint {it[1] + 1}, "
+                                  f"t = {log.t[it[0]]:.2f} s"),
+            Criterion("non_finite_samples", float(np.sum(~finite)), 0.0, description="steps with NaN or inf"),
+            Criterion("recovered_position_error", 1e3 * steady_max(err[late]), 1e3 * RESUMED_ERROR, unit="mm",
+                      description=f"tip position error from t = {recover:.3g} s ({settle:g} s after the reference "
+                                  "cleared)"),
+            Criterion("recovered_orientation_error", float(np.rad2deg(steady_max(series["orientation_error"][late]))),
+                      1.0, unit="deg", description=f"orientation error from t = {recover:.3g} s"),
+            Criterion("recovery_time", resumed - t_clear, float("inf"), unit="s",
+                      description=f"from the reference clearing (t = {t_clear:.3g} s) until the tip error stays "
+                                  f"within {1e3 * RESUMED_ERROR:g} mm (reported)"),
+            Criterion("held_off_error_peak", 1e3 * float(np.max(err)), float("inf"), unit="mm",
+                      description="largest tip position error, the hand held off the shoulder (reported)"),
+            *_limit_criteria(series)[:1],
+        ]
+        if "without" in others:
+            crit.append(Criterion("self_distance_min_without", 1e3 * distance(others["without"]), 0.0, op="<",
+                                  unit="mm", description="without avoidance the fingers enter the shoulder"))
+        return crit
+
+    comparisons = {}
+    if avoid and compare:
+        comparisons["without"] = lambda: panda_self_collision(
+            robot=robot, q0=pl.q0, controller="ahic", duration=duration, depth=depth, travel=travel, hold=hold,
+            safety_distance=safety_distance, settle=settle, avoid=False, compare=False)
+    return Scenario(name="panda_self_collision", robot=robot, controller=ctrl, q0=pl.q0, duration=duration,
+                    collisions=collisions, dt=1e-3, control_rate=500.0,
+                    description=f"the hand {depth * 100:g} cm along its axis into its shoulder and back"
+                                + ("" if avoid else " (no avoidance)"),
+                    params=params, evaluate=evaluate, plot=_plot_self_collision, comparisons=comparisons)
+
+
 def _plot(result: ScenarioResult, path: Path) -> None:
     from ..viz.plots import plot_spatial, run_title
 
@@ -1184,4 +1372,19 @@ def _plot(result: ScenarioResult, path: Path) -> None:
     pl = sc.params["_placement"]
     plot_spatial(result.log, path, series=series, origin=pl.tip, axes=pl.axes,
                  clearance_without=clearance_without,
+                 title=run_title(result.name, result.robot.name, result.passed))
+
+
+def _plot_self_collision(result: ScenarioResult, path: Path) -> None:
+    """``plot_spatial`` with the smallest self distance (and the run without avoidance) in its last panel."""
+    from ..viz.plots import plot_spatial, run_title
+
+    sc = result.scenario
+    series = dict(spatial_series(result.log, sc))
+    series["clearance"] = np.asarray(result.log.extras["clearance_self"])
+    other = result.comparison_logs.get("without")
+    without = None if other is None else (other.t, np.asarray(other.extras["clearance_self"]))
+    pl = sc.params["_placement"]
+    plot_spatial(result.log, path, series=series, origin=pl.tip, axes=pl.axes, clearance_without=without,
+                 clearance_title="smallest self distance (coal)", safety_distance=sc.params["safety_distance"],
                  title=run_title(result.name, result.robot.name, result.passed))

@@ -33,6 +33,7 @@ from ..controllers.base import ControllerBase
 from ..errors import HybridImpedanceError, InvalidParameter, NonFiniteError, UnstableStepError
 from ..model import CollisionModel, Obstacle, RobotModel
 from ..model.kernels import point_jacobian
+from ..tasks import Limits
 from .contacts import ContactPoint, Plane, Surface, force_law
 from .log import Log, LogRecorder
 from .obstacles import describe_obstacle, pose_series_key, pose_vector
@@ -190,8 +191,17 @@ class Simulator:
             smallest signed distance over all its pairs, ``"clearance_obstacle"`` over its arm–obstacle pairs and
             ``"clearance_self"`` over its self pairs (NaN where it has no pair of that kind): the minima of
             :meth:`CollisionModel.distances` at the logged (q, t) (computed without its Jacobians), against the
-            model's own obstacles, which need not be those of ``obstacles``. ``log.meta["collisions"]`` counts its
-            pairs. These and the obstacle series replace a controller's ``extras`` of the same names.
+            model's own obstacles, which need not be those of ``obstacles``; and the closest pair
+            (:meth:`CollisionModel.closest`, the one whose distance is ``"clearance"``): ``"closest_pair"`` (T,)
+            its index in ``log.meta["collisions"]["pair_names"]`` (−1 where the model has no pair) and
+            ``"closest_p1"``, ``"closest_p2"`` (T, 3) its witness points on the first and the second object of the
+            pair [m], world frame (NaN where there is no pair); Meshcat draws them as a line
+            (:mod:`hybrid_impedance.viz.meshcat`). ``log.meta["collisions"]`` counts the pairs, names them
+            (``"pair_names"``: [first, second] per pair, ``"pair_kinds"``: "obstacle" or "self") and, when the
+            controller's :class:`~hybrid_impedance.Limits` (``controller.stack.limits``) has ``collisions``, gives
+            its ``"safety_distance"``, ``"collision_watch"`` and ``"margin"`` = their sum [m] (the distance below
+            which a pair gets a safety row). These and the obstacle series replace a controller's ``extras`` of
+            the same names.
 
     Raises:
         InvalidParameter: dt or control_rate out of range; an obstacle neither a :class:`Surface` nor an
@@ -569,7 +579,7 @@ class Simulator:
             "contact_points": [cp.label() for cp in self.contact_points],
             "contacts": [_describe(s) for s in self.contacts],
             "obstacles": [describe_obstacle(s) if isinstance(s, Obstacle) else _describe(s) for s in self.obstacles],
-            **({} if self.collisions is None else {"collisions": _describe_collisions(self.collisions)}),
+            **({} if self.collisions is None else {"collisions": _describe_collisions(self.collisions, controller)}),
             **(meta or {}),
         }, capacity=n_control)
         self.sensor.reset()
@@ -748,28 +758,51 @@ def _make_bar(total: int, initial: int = 0):
     return tqdm(total=total, initial=initial, unit="step", desc="simulating", leave=False)
 
 
-def _clearances(cm: CollisionModel) -> Callable[[float, np.ndarray, np.ndarray], dict[str, float]]:
-    """``clearances(t, q, v)`` → {"clearance", "clearance_obstacle", "clearance_self"} [m]: the smallest signed
-    distance of ``cm`` at (q, t) over all its pairs, its arm–obstacle pairs, its self pairs (NaN: none).
+def _clearances(cm: CollisionModel) -> Callable[[float, np.ndarray, np.ndarray], dict[str, float | np.ndarray]]:
+    """``clearances(t, q, v)`` → the simulator's collision series at (q, t): {"clearance", "clearance_obstacle",
+    "clearance_self"} [m], the smallest signed distance of ``cm`` over all its pairs, its arm–obstacle pairs, its
+    self pairs (NaN: none), and the closest pair's {"closest_pair"} (its index in ``cm.pairs`` as a float, −1:
+    none), {"closest_p1", "closest_p2"} ((3,) witness points, world frame [m]; NaN: none).
 
-    The distances are :meth:`CollisionModel.signed_distances` (those the controller's collision rows computed
-    at this q and t, when it used the same model)."""
+    The closest pair is :meth:`CollisionModel.closest`; its distance is the clearance, and that of its kind. The
+    minimum of the other kind (when ``cm`` has both) is :meth:`CollisionModel.signed_distances`: one computation
+    of every pair's distance per control instant, or none when the controller made a
+    :meth:`CollisionModel.distances` at this q and t (a ``CollisionTask`` on the same model)."""
     kinds = np.array(cm.kinds, dtype=object)
-    groups = [("clearance", np.ones(len(kinds), dtype=bool)), ("clearance_obstacle", kinds == "obstacle"),
-              ("clearance_self", kinds == "self")]
+    has = {kind: bool((kinds == kind).any()) for kind in ("obstacle", "self")}
+    other = {"obstacle": "self", "self": "obstacle"}
+    mask = {kind: kinds == kind for kind in has}
     nan = float("nan")
+    none = {"clearance": nan, "clearance_obstacle": nan, "clearance_self": nan, "closest_pair": -1.0,
+            "closest_p1": np.full(3, nan), "closest_p2": np.full(3, nan)}
 
-    def clearances(t: float, q: np.ndarray, v: np.ndarray) -> dict[str, float]:
-        d = cm.signed_distances(q, t)
-        return {key: float(d[mask].min()) if mask.any() else nan for key, mask in groups}
+    def clearances(t: float, q: np.ndarray, v: np.ndarray) -> dict[str, float | np.ndarray]:
+        c = cm.closest(q, t)
+        if c is None:  # a model without pairs
+            return dict(none)  # the log copies the arrays
+        rest = other[c.kind]
+        d_rest = float(cm.signed_distances(q, t)[mask[rest]].min()) if has[rest] else nan
+        by_kind = {c.kind: c.d, rest: d_rest}
+        return {"clearance": c.d, "clearance_obstacle": by_kind["obstacle"], "clearance_self": by_kind["self"],
+                "closest_pair": float(c.index), "closest_p1": c.p1, "closest_p2": c.p2}
 
     return clearances
 
 
-def _describe_collisions(cm: CollisionModel) -> dict[str, Any]:
-    """``log.meta["collisions"]``: the pairs' count by kind, the model's link geometries and obstacles' names."""
-    return {"pairs": len(cm.kinds), "obstacle_pairs": cm.kinds.count("obstacle"), "self_pairs": cm.kinds.count("self"),
-            "links": list(cm.links), "obstacles": [o.name for o in cm.obstacles]}
+def _describe_collisions(cm: CollisionModel, controller: Any = None) -> dict[str, Any]:
+    """``log.meta["collisions"]``: the pairs' count by kind, their names and kinds, the model's link geometries
+    and obstacles' names, and, when ``controller.stack.limits`` is a :class:`~hybrid_impedance.Limits` with
+    ``collisions``, its safety distance, watch band and their sum, the ``"margin"`` [m]."""
+    out: dict[str, Any] = {
+        "pairs": len(cm.kinds), "obstacle_pairs": cm.kinds.count("obstacle"), "self_pairs": cm.kinds.count("self"),
+        "links": list(cm.links), "obstacles": [o.name for o in cm.obstacles],
+        "pair_names": [list(pair) for pair in cm.pairs], "pair_kinds": list(cm.kinds)}
+    limits = getattr(getattr(controller, "stack", None), "limits", None)
+    if isinstance(limits, Limits) and limits.collisions is not None:
+        out["safety_distance"] = float(limits.safety_distance)
+        out["collision_watch"] = float(limits.collision_watch)
+        out["margin"] = limits.collision_margin
+    return out
 
 
 def _describe(s: Surface) -> dict[str, Any]:

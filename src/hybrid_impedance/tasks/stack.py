@@ -62,6 +62,16 @@ class Limits:
     collision_watch: float = 0.2
     collision_brake: float | None = None
 
+    @property
+    def collision_brake_or_inf(self) -> float:
+        """``collision_brake`` [m/s²], inf for ``None`` (the horizon rule), as the kernels take it."""
+        return np.inf if self.collision_brake is None else float(self.collision_brake)
+
+    @property
+    def collision_margin(self) -> float:
+        """d_s + ``collision_watch`` [m]: the distance below which a pair gets a safety row."""
+        return float(self.safety_distance + self.collision_watch)
+
     def __post_init__(self) -> None:
         if self.rule not in ("viable", "horizon"):
             raise InvalidParameter("Limits.rule", self.rule, "'viable' or 'horizon'")
@@ -128,6 +138,8 @@ class TaskStack(Revisioned):
         self.metric = metric
         self.limits = limits
         self._time = 0.0  # the time of the rows last made (moving obstacles' pose in the collision rows)
+        self._last_distances = None
+        self._last_bounds = None
         self.formulation = formulation
         damp = list(damping) if isinstance(damping, (list, tuple)) else [damping] * len(groups)
         if len(damp) != len(groups):
@@ -142,6 +154,18 @@ class TaskStack(Revisioned):
         self._tau_box: tuple = (None, None, None, None)  # (tau_max, tau_scale, −hi, hi)
         self._inputs: tuple | None = None  # _limit_inputs' last answer and what it was for
         self._kernel_limits: tuple | None = None  # kernel_limits' last answer and what it was for
+
+    @property
+    def last_distances(self) -> Any:
+        """The :class:`~hybrid_impedance.model.Distances` of the pairs of the last :meth:`collision_rows` (``None``
+        before the first, or without collision limits)."""
+        return self._last_distances
+
+    @property
+    def last_bounds(self) -> Any:
+        """The :class:`~hybrid_impedance.model.NearBounds` of the last :meth:`certified_rows` (``None`` before the
+        first, or without collision limits)."""
+        return self._last_bounds
 
     @property
     def tasks(self) -> list[Task]:
@@ -198,22 +222,30 @@ class TaskStack(Revisioned):
 
     def collision_rows(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple[np.ndarray, ...] | None:
         """The safety rows of ``Limits.collisions`` at (q, q̇, t): (G (p, nv), l (p,), u (p,) = +inf) with
-        l ≤ G q̈ for every pair closer than d_s + watch (docs/theory.md §9.2), or ``None`` without collision limits.
-        The distances are ``last_distances``."""
+        l ≤ G q̈ for every pair closer than d_s + watch (docs/theory.md §9.2; ``qp.kernels.clearance_rows``), or
+        ``None`` without collision limits. The pairs' distances (``CollisionModel.near``) are :attr:`last_distances`."""
         lim = self.limits
         if lim is None or lim.collisions is None:
             return None
-        D = self.last_distances = lim.collisions.distances(q, v, t)
-        near = np.flatnonzero(D.d < lim.safety_distance + lim.collision_watch)
-        p = near.size
-        lb, ub = np.empty(p), np.empty(p)
-        brake = np.full(p, np.inf if lim.collision_brake is None else float(lim.collision_brake))
-        T = float(lim.horizon)
-        qp_kernels.joint_bounds(np.ascontiguousarray(D.d[near]), np.ascontiguousarray(D.d_dot[near]),
-                                np.full(p, float(lim.safety_distance)), np.full(p, np.inf), np.full(p, np.inf), brake,
-                                T, T, lb, ub)
-        return D.J[near], lb - D.drift[near], np.full(p, np.inf)
+        D = self._last_distances = lim.collisions.near(q, v, t, lim.collision_margin)
+        p = D.d.shape[0]
+        lb = qp_kernels.clearance_rows(D.d, D.d_dot, D.drift, float(lim.safety_distance), lim.collision_brake_or_inf,
+                                       float(lim.horizon), np.empty(p))
+        return D.J, lb, np.full(p, np.inf)
 
+
+    def certified_rows(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple | None:
+        """The collision rows of :meth:`collision_rows` known through bounds only (``CollisionModel.near_bounds``,
+        no witness points or Jacobians): (W (p, nv), d (p,), rate (p,), drift (p,), d_s, a) with |J_i| ≤ W_i,
+        |ḋ| ≤ rate and |h| ≤ drift for each pair's row J q̈ ≥ l, from which ``qp.kernels.certified_clearance_rows``
+        bounds l (the braking a: inf under the horizon rule). A closed-form step checks them as
+        ``qp.kernels.certified_violation`` and asks the exact rows where that cannot certify them; ``None`` without
+        collision limits."""
+        lim = self.limits
+        if lim is None or lim.collisions is None:
+            return None
+        B = self._last_bounds = lim.collisions.near_bounds(q, v, t, lim.collision_margin)
+        return B.weights, B.d, B.rate, B.drift, float(lim.safety_distance), lim.collision_brake_or_inf
 
     # -- the controllers' hot path (trusted inputs) ---------------------------
 

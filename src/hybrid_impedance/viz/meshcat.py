@@ -23,6 +23,9 @@ Scene layout — the paths under the Meshcat root (``vis["hybrid_impedance/robot
                                         ``cap_bottom``): Box, Sphere, Ellipsoid, Cylinder, Cone, Capsule (a
                                         cylinder and two spheres), Halfspace (a 2 m square, 1 cm thick,
                                         translucent box under its plane), Convex (a triangle mesh)
+    hybrid_impedance/closest            the closest collision pair of the run (a thin magenta cylinder, the
+                                        child ``segment``, from its witness point p1 to p2), shown only while
+                                        its signed distance is below the margin (:func:`closest_margin`)
     hybrid_impedance/path/tip           the tip trajectory (a line)
     hybrid_impedance/path/desired       a desired tip path, when the log has one
     hybrid_impedance/force/measured     force-sensor reading at the tip (red arrow)
@@ -33,6 +36,13 @@ library's sign convention): along the force, with their head ending at the tip
 (an arrow pushing into the surface), drawn over the other objects,
 :data:`FORCE_SCALE` = 1 cm per newton by default; an arrow shorter than
 0.1 mm is hidden.
+
+The closest-pair line comes from a log's ``extras["closest_p1"]``, ``["closest_p2"]`` (T, 3) and
+``["clearance"]`` (T,), which :class:`~hybrid_impedance.Simulator` logs when given ``collisions=`` (a
+log without them is drawn without the line), or, in a :class:`LiveViewer` given ``collisions=``, from
+:meth:`CollisionModel.closest <hybrid_impedance.CollisionModel.closest>` at each drawn (q, t). It is drawn
+over the other objects (a witness point may lie inside a mesh), 2 mm thick, at the instants whose distance
+is below the margin, and hidden at the others.
 """
 
 from __future__ import annotations
@@ -64,19 +74,23 @@ from ..errors import (
     InvalidParameter,
     MissingOptionalDependency,
     ModelError,
+    NonFiniteError,
     RobotNotFound,
 )
-from ..model.collision import Obstacle
+from ..model.collision import CollisionModel, Obstacle
 from ..model.robot import RobotModel
 from ..sim.obstacles import describe_obstacle, pose_matrix, pose_series_key
+from ..tasks import Limits
 
 __all__ = [
+    "CLOSEST_MARGIN",
     "FORCE_SCALE",
     "SCENE_ROOT",
     "LiveViewer",
     "MeshcatScene",
     "build_animation",
     "build_scene",
+    "closest_margin",
     "export_html",
     "local_visualizer",
     "replay",
@@ -85,6 +99,8 @@ __all__ = [
 
 #: Length of a force arrow per newton [m/N] (1 cm per N).
 FORCE_SCALE = 0.01
+#: Margin of the closest-pair line [m] when neither the log nor the caller gives one (:func:`closest_margin`).
+CLOSEST_MARGIN = 0.1
 #: Root of every path this module writes, under Meshcat's ``/meshcat``.
 SCENE_ROOT = "hybrid_impedance"
 
@@ -100,6 +116,7 @@ _SHAFT_RADIUS = 0.004  # m
 _HEAD_RADIUS = 0.012  # m
 _HEAD_LENGTH = 0.025  # m (at most half the arrow)
 _MIN_ARROW = 1e-4  # m: shorter arrows are hidden
+_LINE_RADIUS = 0.002  # m, the closest-pair line
 _DISC_THICKNESS = 0.01  # m, circles of planar arms
 _HALFSPACE_SIZE = 2.0  # m, side of the square drawn for a half-space
 _HALFSPACE_THICKNESS = 0.01  # m
@@ -118,6 +135,7 @@ _COLORS = {
     "desired": 0x00C8FF,
     "measured": 0xE63946,
     "force_desired": 0x2A9D8F,
+    "closest": 0xFF00CC,
 }
 
 
@@ -454,6 +472,25 @@ class _Target:
             self.node.set_property("visible", bool(flag))
 
 
+def _check_pair(closest: Sequence[object] | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """``closest`` (two (3,) points [m], or None) as two float arrays.
+
+    Raises:
+        DimensionError: not two 3-vectors; NonFiniteError: a non-finite coordinate.
+    """
+    if closest is None:
+        return None
+    try:
+        p1, p2 = (np.asarray(p, dtype=float) for p in closest)
+    except (TypeError, ValueError) as err:
+        raise DimensionError("closest", "two (3,) points (p1, p2)", type(closest).__name__) from err
+    if p1.shape != (3,) or p2.shape != (3,):
+        raise DimensionError("closest", "two (3,) points (p1, p2)", (p1.shape, p2.shape))
+    if not (np.all(np.isfinite(p1)) and np.all(np.isfinite(p2))):
+        raise NonFiniteError("closest", f"{p1}, {p2}")
+    return p1, p2
+
+
 # -- the scene ------------------------------------------------------------------
 
 
@@ -475,6 +512,8 @@ class MeshcatScene:
         desired_path: (N, 3) desired tip positions [m], a second line.
         ghost: draw the semi-transparent copy of the arm at ``q0``.
         force_scale: arrow length per newton [m/N].
+        closest_line: make the closest-pair line now, hidden (an animation needs it: :meth:`add_keyframe` cannot
+            make it); :meth:`show` makes it at the first pair it is given.
 
     Raises:
         MissingOptionalDependency: meshcat is not installed.
@@ -493,6 +532,7 @@ class MeshcatScene:
         desired_path: object = None,
         ghost: bool = True,
         force_scale: float = FORCE_SCALE,
+        closest_line: bool = False,
     ) -> None:
         meshcat = _import_meshcat()
         self._mg = meshcat.geometry
@@ -518,6 +558,10 @@ class MeshcatScene:
         self._build_obstacles()
         self._build_paths(tip_path, desired_path)
         self._build_arrows()
+        #: whether the closest-pair line (``hybrid_impedance/closest``) exists
+        self.has_closest_line = False
+        if closest_line:
+            self._build_closest()
         self.set_camera()
         if q0 is not None:
             self.anchor(robot.check_configuration(q0, "q0"))
@@ -667,6 +711,15 @@ class MeshcatScene:
             base["head"].set_object(mg.Cylinder(1.0, radiusTop=0.0, radiusBottom=_HEAD_RADIUS), mat)
             self._place_arrow(_Target(base, False), np.zeros(3), None)
 
+    def _build_closest(self) -> None:
+        """The closest-pair line, hidden: a cylinder of height 1 along y (placed and scaled by
+        :meth:`_place_closest`), drawn over the other objects."""
+        mat = self._mg.MeshPhongMaterial(color=_COLORS["closest"], opacity=0.95, transparent=True, depthTest=False)
+        base = self.vis[f"{SCENE_ROOT}/closest"]
+        base["segment"].set_object(self._mg.Cylinder(1.0, _LINE_RADIUS), mat)
+        base.set_property("visible", False)
+        self.has_closest_line = True
+
     def set_camera(self, position: Sequence[float] | None = None) -> None:
         """Put the camera at ``position`` (3,) [m], world frame (z up); it looks at the origin.
 
@@ -753,6 +806,19 @@ class MeshcatScene:
         )
         target["head"].put(_homogeneous(None, (0.0, shaft + 0.5 * head, 0.0)), (1.0, head, 1.0))
 
+    def _place_closest(self, target: _Target, pair: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """The line from ``pair[0]`` to ``pair[1]`` ((3,) each, world [m]), or hidden (``None``)."""
+        if pair is None:
+            target.visible(False)
+            return
+        p1, p2 = _vec3(pair[0]), _vec3(pair[1])
+        u = p2 - p1
+        length = float(np.linalg.norm(u))
+        R = _rotation_from(_EY, u) if length > 1e-12 else None  # touching: a point, any direction
+        target.visible(True)
+        target.put(_homogeneous(R, p1))
+        target["segment"].put(_homogeneous(None, (0.0, 0.5 * length, 0.0)), (1.0, max(length, 1e-6), 1.0))
+
     def _place(
         self,
         target: _Target,
@@ -762,6 +828,7 @@ class MeshcatScene:
         t: float,
         obstacle_centers: Sequence[np.ndarray | None] | None,
         obstacle_poses: Sequence[np.ndarray | None] | None = None,
+        closest: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         model, data = self.robot.model, self.data
         pin.forwardKinematics(model, data, q)
@@ -790,6 +857,8 @@ class MeshcatScene:
         )
         self._place_obstacles(target, t, obstacle_centers, obstacle_poses)
         self._place_surfaces(target, t, moving_only=True)
+        if self.has_closest_line:
+            self._place_closest(target[f"{SCENE_ROOT}/closest"], closest)
 
     def show(
         self,
@@ -800,6 +869,7 @@ class MeshcatScene:
         t: float = 0.0,
         obstacle_centers: Sequence[np.ndarray | None] | None = None,
         obstacle_poses: Sequence[np.ndarray | None] | None = None,
+        closest: tuple[object, object] | None = None,
         anchor: bool = True,
     ) -> None:
         """Draw the arm at ``q`` now (live).
@@ -813,15 +883,21 @@ class MeshcatScene:
                 ``hi.Obstacle``.
             obstacle_poses: per obstacle, the (7,) pose of an ``hi.Obstacle`` (position [m], quaternion x, y, z,
                 w; world), overriding ``Obstacle.at(t)``; None for a sphere.
+            closest: (p1, p2), the witness points (3,) of the closest pair (world [m]), drawn as the
+                closest-pair line (made here the first time); None hides the line. The caller decides
+                whether the pair is within the margin.
             anchor: the first posture shown becomes the start posture (see ``q0``) unless False.
 
         Raises:
-            DimensionError, NonFiniteError: bad ``q``.
+            DimensionError, NonFiniteError: bad ``q``, or ``closest`` not two finite (3,) points.
         """
         qv = self.robot.check_configuration(q)
+        pair = _check_pair(closest)
+        if pair is not None and not self.has_closest_line:
+            self._build_closest()
         if anchor and not self._anchored:
             self.anchor(qv)
-        self._place(_Target(self.vis, False), qv, force, force_desired, t, obstacle_centers, obstacle_poses)
+        self._place(_Target(self.vis, False), qv, force, force_desired, t, obstacle_centers, obstacle_poses, pair)
 
     def add_keyframe(
         self,
@@ -834,11 +910,21 @@ class MeshcatScene:
         t: float = 0.0,
         obstacle_centers: Sequence[np.ndarray | None] | None = None,
         obstacle_poses: Sequence[np.ndarray | None] | None = None,
+        closest: tuple[object, object] | None = None,
     ) -> None:
-        """Record the state of :meth:`show` as keyframe ``frame`` (in frames of the animation)."""
+        """Record the state of :meth:`show` as keyframe ``frame`` (in frames of the animation).
+
+        Raises:
+            DimensionError, NonFiniteError: bad ``q`` or ``closest``; InvalidParameter: a ``closest`` pair for a
+            scene made without its line (``closest_line=False``: a keyframe cannot add an object).
+        """
         qv = self.robot.check_configuration(q)
+        pair = _check_pair(closest)
+        if pair is not None and not self.has_closest_line:
+            raise InvalidParameter("closest", [p.tolist() for p in pair], "None for a scene made without the "
+                                   "closest-pair line (MeshcatScene(..., closest_line=True) makes it)")
         target = _Target(animation.at_frame(self.vis, frame), True)
-        self._place(target, qv, force, force_desired, t, obstacle_centers, obstacle_poses)
+        self._place(target, qv, force, force_desired, t, obstacle_centers, obstacle_poses, pair)
 
 
 # -- from logs ---------------------------------------------------------------------
@@ -924,6 +1010,57 @@ def _obstacle_series(log: Any) -> tuple[list[np.ndarray | None], list[np.ndarray
     return centers, poses
 
 
+def closest_margin(log: Any = None, margin: float | None = None, *, controller: Any = None) -> float:
+    """The distance [m] below which the closest collision pair is drawn as a line.
+
+    Rule: ``margin`` when given; else the log's ``meta["collisions"]["margin"]``, which
+    :class:`~hybrid_impedance.Simulator` records when the controller's :class:`~hybrid_impedance.Limits`
+    has ``collisions``; else, for a live run, the same of ``controller`` (``controller.stack.limits``):
+    ``safety_distance + collision_watch``, the band where a pair gets safety rows; else
+    :data:`CLOSEST_MARGIN` (0.1 m).
+
+    Args:
+        log: a :class:`~hybrid_impedance.Log` (or None). margin: the caller's margin [m], > 0, or None.
+        controller: a controller (or None).
+
+    Raises:
+        InvalidParameter: ``margin`` not a finite number > 0.
+    """
+    if margin is not None:
+        return positive("margin", margin)
+    recorded = (getattr(log, "meta", None) or {}).get("collisions") or {}
+    value = recorded.get("margin") if isinstance(recorded, Mapping) else None
+    if isinstance(value, int | float) and not isinstance(value, bool) and np.isfinite(value) and value > 0:
+        return float(value)
+    limits = getattr(getattr(controller, "stack", None), "limits", None)
+    if isinstance(limits, Limits) and limits.collisions is not None:
+        return limits.collision_margin
+    return CLOSEST_MARGIN
+
+
+def _closest_series(log: Any, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(shown (T,) bool, p1 (T, 3), p2 (T, 3)) of the closest-pair line of a log: the witness points
+    ``extras["closest_p1"]``, ``["closest_p2"]`` and the rows whose ``extras["clearance"]`` is below ``margin``
+    (with finite points); None for a log without these series."""
+    extras, T = getattr(log, "extras", {}) or {}, len(log.t)
+    p1, p2, d = (extras.get(k) for k in ("closest_p1", "closest_p2", "clearance"))
+    if p1 is None or p2 is None or d is None:
+        return None
+    p1, p2, d = (np.asarray(a, dtype=float) for a in (p1, p2, d))
+    if p1.shape != (T, 3) or p2.shape != (T, 3) or d.shape != (T,):
+        return None
+    with np.errstate(invalid="ignore"):
+        shown = (d < margin) & np.all(np.isfinite(p1), axis=1) & np.all(np.isfinite(p2), axis=1)
+    return shown, p1, p2
+
+
+def _closest_row(series: tuple[np.ndarray, np.ndarray, np.ndarray] | None, i: int) -> tuple | None:
+    """Row i of :func:`_closest_series`: (p1, p2) where the line is shown, else None."""
+    if series is None or not series[0][i]:
+        return None
+    return series[1][i], series[2][i]
+
+
 def _row(series: list[np.ndarray | None], i: int) -> list[np.ndarray | None]:
     return [None if s is None else s[i] for s in series]
 
@@ -942,20 +1079,26 @@ def build_scene(
     robot: RobotModel | None = None,
     ghost: bool = True,
     force_scale: float = FORCE_SCALE,
+    margin: float | None = None,
 ) -> MeshcatScene:
-    """The :class:`MeshcatScene` of a log: its robot at ``q(0)``, contacts, obstacles, paths.
+    """The :class:`MeshcatScene` of a log: its robot at ``q(0)``, contacts, obstacles, paths, and the
+    closest-pair line when the log has its series (shown at ``q(0)`` if the pair is within the margin).
 
     Args:
         vis: the ``meshcat.Visualizer`` to draw into.
         log: a :class:`~hybrid_impedance.Log`.
         robot: the arm (default: :func:`robot_from_log`).
         ghost: draw the ghost at ``q(0)``. force_scale: [m/N].
+        margin: the closest-pair line is shown where the closest pair's distance is below it [m]
+            (default: :func:`closest_margin`'s rule).
 
     Raises:
-        ModelError: the robot cannot be rebuilt; DimensionError: the log does not fit the robot.
+        ModelError: the robot cannot be rebuilt; DimensionError: the log does not fit the robot;
+        InvalidParameter: ``margin`` ≤ 0.
     """
     robot = robot or robot_from_log(log)
     _check_log(log, robot)
+    closest = _closest_series(log, closest_margin(log, margin))
     meta = log.meta or {}
     scene = MeshcatScene(
         vis,
@@ -967,12 +1110,14 @@ def build_scene(
         desired_path=_desired_path(log),
         ghost=ghost,
         force_scale=force_scale,
+        closest_line=closest is not None,
     )
-    _show_row(scene, log, 0, _obstacle_series(log))
+    _show_row(scene, log, 0, _obstacle_series(log), closest)
     return scene
 
 
-def _show_row(scene: MeshcatScene, log: Any, i: int, obstacles: tuple[list, list]) -> None:
+def _show_row(scene: MeshcatScene, log: Any, i: int, obstacles: tuple[list, list],
+              closest: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
     centers, poses = obstacles
     scene.show(
         log.q[i],
@@ -981,6 +1126,7 @@ def _show_row(scene: MeshcatScene, log: Any, i: int, obstacles: tuple[list, list
         t=float(log.t[i]),
         obstacle_centers=_row(centers, i),
         obstacle_poses=_row(poses, i),
+        closest=_closest_row(closest, i),
     )
 
 
@@ -992,20 +1138,23 @@ def _frame_indices(t: np.ndarray, fps: float) -> np.ndarray:
     return np.unique(np.clip(np.append(idx, len(t) - 1), 0, len(t) - 1))
 
 
-def build_animation(scene: MeshcatScene, log: Any, *, fps: float = 30.0) -> Any:
+def build_animation(scene: MeshcatScene, log: Any, *, fps: float = 30.0, margin: float | None = None) -> Any:
     """A ``meshcat.animation.Animation`` of a log: every moving node, ``fps`` frames per second.
 
     Keyframes hold the robot links' placements (``pinocchio.updateGeometryPlacements``
     per frame), both force arrows, the obstacle spheres' centres and the moving ``hi.Obstacle``
-    poses (their logged series); keyframe times are the log's times, so the clip plays in
-    simulated time.
+    poses (their logged series), and, when the scene has the closest-pair line (:func:`build_scene` of a log
+    with its series), the line from ``extras["closest_p1"]`` to ``["closest_p2"]``, visible at the frames whose
+    ``extras["clearance"]`` is below ``margin`` [m] (default: :func:`closest_margin`'s rule) and hidden at the
+    others; keyframe times are the log's times, so the clip plays in simulated time.
 
     Raises:
-        InvalidParameter: ``fps`` ≤ 0; DimensionError: the log does not fit the scene's robot.
+        InvalidParameter: ``fps`` or ``margin`` ≤ 0; DimensionError: the log does not fit the scene's robot.
     """
     meshcat = _import_meshcat()
     fps = positive("fps", fps)
     _check_log(log, scene.robot)
+    closest = _closest_series(log, closest_margin(log, margin)) if scene.has_closest_line else None
     anim = meshcat.animation.Animation(default_framerate=fps)
     centers, poses = _obstacle_series(log)
     t0 = float(log.t[0])
@@ -1019,6 +1168,7 @@ def build_animation(scene: MeshcatScene, log: Any, *, fps: float = 30.0) -> Any:
             t=float(log.t[i]),
             obstacle_centers=_row(centers, i),
             obstacle_poses=_row(poses, i),
+            closest=_closest_row(closest, i),
         )
     return anim
 
@@ -1030,6 +1180,7 @@ def export_html(
     robot: RobotModel | None = None,
     fps: float = 30.0,
     force_scale: float = FORCE_SCALE,
+    margin: float | None = None,
 ) -> Path:
     """Write a self-contained HTML recording of a log (meshcat's JavaScript and meshes embedded).
 
@@ -1044,21 +1195,24 @@ def export_html(
         path: the ``.html`` file to write (parent folders are created).
         robot: the arm (default: :func:`robot_from_log`).
         fps: frames per second of simulated time. force_scale: arrow length [m/N].
+        margin: the closest collision pair is drawn as a line at the frames where its distance is below it [m]
+            (default: :func:`closest_margin`'s rule; a log without the closest-pair series has no line).
 
     Returns:
         The path written.
 
     Raises:
         MissingOptionalDependency: meshcat is not installed.
-        ModelError, DimensionError, InvalidParameter: bad robot, log or ``fps``.
+        ModelError, DimensionError, InvalidParameter: bad robot, log, ``fps`` or ``margin``.
     """
     path = Path(path)
     fps = positive("fps", fps)
+    margin = closest_margin(log, margin)
     robot = robot or robot_from_log(log)
     _check_log(log, robot)
     with local_visualizer() as vis:
-        scene = build_scene(vis, log, robot=robot, force_scale=force_scale)
-        vis.set_animation(build_animation(scene, log, fps=fps), play=True, repetitions=_LOOP)
+        scene = build_scene(vis, log, robot=robot, force_scale=force_scale, margin=margin)
+        vis.set_animation(build_animation(scene, log, fps=fps, margin=margin), play=True, repetitions=_LOOP)
         html = vis.static_html()
     with atomic_write(path, "w", encoding="utf-8") as fh:
         fh.write(html)
@@ -1079,8 +1233,16 @@ class LiveViewer:
         tip_path, desired_path: (N, 3) lines to draw [m] (e.g. a log's tip positions).
         max_rate: at most this many updates per second of wall time from :meth:`callback`.
         announce: called with the URL once the server is up (``None``: silent).
+        collisions: a :class:`~hybrid_impedance.CollisionModel` of ``robot`` (the same ``RobotModel``): every
+            drawn posture (:meth:`show`, :meth:`callback`) also draws its closest pair at (q, t)
+            (:meth:`CollisionModel.closest <hybrid_impedance.CollisionModel.closest>`, one more distance
+            computation per drawn frame) as a line from p1 to p2 while its distance is below ``margin``.
+        margin: that distance [m] (default :data:`CLOSEST_MARGIN`; :func:`closest_margin` gives a log's).
 
     Use it as a context manager, or call :meth:`close`: the server is a child process.
+
+    Raises:
+        InvalidParameter: ``max_rate`` or ``margin`` ≤ 0, ``collisions`` not a ``CollisionModel`` of ``robot``.
 
     Example::
 
@@ -1103,8 +1265,15 @@ class LiveViewer:
         desired_path: object = None,
         max_rate: float = MAX_UPDATE_RATE,
         announce: Callable[[str], object] | None = print,
+        collisions: CollisionModel | None = None,
+        margin: float | None = None,
     ) -> None:
         self.max_rate = positive("max_rate", max_rate)
+        self.margin = closest_margin(None, margin)
+        if collisions is not None and not (isinstance(collisions, CollisionModel) and collisions.robot is robot):
+            raise InvalidParameter("collisions", type(collisions).__name__,
+                                   f"a hi.CollisionModel built on this robot {robot.name!r} (the same RobotModel)")
+        self.collisions = collisions
         self.robot = robot
         self._surfaces = [c for c in contacts if hasattr(c, "contact")]
         self.vis = _open_visualizer()
@@ -1119,11 +1288,12 @@ class LiveViewer:
                 desired_path=desired_path,
                 ghost=ghost,
                 force_scale=force_scale,
+                closest_line=collisions is not None,
             )
             if q0 is None:  # the neutral posture until the first show(), which anchors the scene
                 self.scene.show(robot.neutral(), anchor=False)
             else:
-                self.scene.show(q0)
+                self.scene.show(q0, closest=self.closest_pair(q0, 0.0))
         except BaseException:
             self.vis.close()
             raise
@@ -1146,6 +1316,14 @@ class LiveViewer:
         """True once :meth:`close` has run."""
         return bool(self.vis.window._closed)
 
+    def closest_pair(self, q: object, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The witness points (p1, p2) ((3,) each, world [m]) of the closest pair of ``collisions`` at (q, t)
+        when its distance is below ``margin``; None without ``collisions``, pairs, or beyond the margin."""
+        if self.collisions is None:
+            return None
+        c = self.collisions.closest(self.robot.check_configuration(q), float(t))
+        return None if c is None or not c.d < self.margin else (c.p1, c.p2)
+
     def show(
         self,
         q: object,
@@ -1154,9 +1332,11 @@ class LiveViewer:
         *,
         force_desired: object = None,
     ) -> None:
-        """Draw the arm at ``q`` (nq,) with an optional tip force (3,) [N] at time ``t`` [s]."""
+        """Draw the arm at ``q`` (nq,) with an optional tip force (3,) [N] at time ``t`` [s] (and the closest pair
+        of ``collisions`` there, within the margin)."""
+        t = 0.0 if t is None else float(t)
         self.scene.show(
-            q, force=force, force_desired=force_desired, t=0.0 if t is None else float(t)
+            q, force=force, force_desired=force_desired, t=t, closest=self.closest_pair(q, t)
         )
 
     def wait_for_browser(self) -> None:
@@ -1189,7 +1369,8 @@ class LiveViewer:
             every: draw every ``every``-th call (default: ``rate / max_rate`` rounded up).
                 Draws are also spaced by at least ``1 / max_rate`` s of wall time.
 
-        The force arrow shows the contact force of the viewer's surfaces at the tip.
+        The force arrow shows the contact force of the viewer's surfaces at the tip; with ``collisions``, the
+        closest pair is drawn (:meth:`closest_pair`) at each drawn call only.
         """
         rate = positive("rate", rate)
         stride = int(np.ceil(rate / self.max_rate)) if every is None else int(every)
@@ -1206,7 +1387,7 @@ class LiveViewer:
                 return
             state["last"] = now
             force = self.tip_force(q, v, t) if self._surfaces else None
-            self.scene.show(q, force=force, t=t)
+            self.scene.show(q, force=force, t=t, closest=self.closest_pair(q, t))
 
         return update
 
@@ -1230,8 +1411,12 @@ def replay(
     announce: Callable[[str], object] | None = print,
     fps: float = MAX_UPDATE_RATE,
     wait_for_browser: bool = False,
+    margin: float | None = None,
 ) -> None:
     """Play a log live in Meshcat with its real timing (``log.t / speed``), then close the server.
+
+    The closest collision pair of a log that has its series (``Simulator(collisions=...)``) is drawn as a line
+    while its distance is below ``margin``, as in :func:`export_html`.
 
     Args:
         log: a :class:`~hybrid_impedance.Log`.
@@ -1241,12 +1426,14 @@ def replay(
         announce: called with the URL before playing (``None``: silent).
         fps: frames drawn per second of replay.
         wait_for_browser: block until a browser opens the page before playing.
+        margin: [m] (default: :func:`closest_margin`'s rule).
 
     Raises:
         ModelError, DimensionError, InvalidParameter.
     """
     speed = positive("speed", speed)
     fps = positive("fps", fps)
+    closest = _closest_series(log, closest_margin(log, margin))
     robot = robot or robot_from_log(log)
     _check_log(log, robot)
     meta = log.meta or {}
@@ -1269,7 +1456,7 @@ def replay(
             delay = start + (t[i] - t[0]) / speed - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
-            _show_row(scene, log, int(i), obstacles)
+            _show_row(scene, log, int(i), obstacles, closest)
         if keep_open:
             try:
                 while True:

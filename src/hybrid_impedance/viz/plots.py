@@ -292,6 +292,7 @@ def plot_adaptive(log: Log, path: str | Path, *, robot: RobotModel, fixed: Log |
 
 def plot_spatial(log: Log, path: str | Path, *, series: Mapping[str, np.ndarray], origin: np.ndarray,
                  axes: np.ndarray, clearance_without: tuple[np.ndarray, np.ndarray] | None = None,
+                 clearance_title: str = "arm–sphere clearance", safety_distance: float | None = None,
                  title: str = "") -> Path:
     """Six panels of a spatial-arm run (``panda_wipe``, ``panda_obstacle``, ``panda_singular``):
     normal force vs desired, the path in the table plane (desired vs actual), orientation error,
@@ -307,6 +308,8 @@ def plot_spatial(log: Log, path: str | Path, *, series: Mapping[str, np.ndarray]
         axes: (2, 3) unit axes (u, w) of the table plane, u pointing away from the base.
         clearance_without: ``(t, clearance)`` of the comparison run without avoidance [s], [m], drawn
             dashed in the clearance panel (none when ``None``).
+        clearance_title: the clearance panel's title (what ``series["clearance"]`` measures).
+        safety_distance: d_s [m], drawn dotted in the clearance panel (none when ``None``).
         title: figure title, e.g. :func:`run_title` of the run (none when empty).
     """
     t = log.t
@@ -356,7 +359,9 @@ def plot_spatial(log: Log, path: str | Path, *, series: Mapping[str, np.ndarray]
             t_without, clearance = clearance_without
             a.plot(t_without, 1e3 * np.asarray(clearance), "--", label="without")
         a.axhline(0.0, color="k", lw=0.5)
-        a.set(ylabel="[mm]", title="arm–sphere clearance")
+        if safety_distance is not None:
+            a.axhline(1e3 * safety_distance, color="k", lw=0.8, ls=":", label="d_s")
+        a.set(ylabel="[mm]", title=clearance_title)
         a.legend(fontsize=7)
     elif "sigma_min" in series:
         a.semilogy(t, np.maximum(series["sigma_min"], 1e-12))
