@@ -112,7 +112,7 @@ def test_near_pairs_are_those_of_all_pairs_within_the_threshold_whatever_came_be
         np.testing.assert_allclose(N.n, D.n[want], rtol=0, atol=1e-8)
         np.testing.assert_allclose(N.J, D.J[want], rtol=0, atol=1e-8)
         np.testing.assert_allclose(N.drift, D.drift[want], rtol=0, atol=1e-7 * (1 + np.abs(D.drift).max()))
-        computed += int(walker._active.sum())
+        computed += int(walker._default.active.sum())
         total += len(cm)
     fresh = CollisionModel(R, obstacles).near(q, v, t, thr)
     np.testing.assert_array_equal(fresh.index, N.index)

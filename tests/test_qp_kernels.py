@@ -912,3 +912,33 @@ def test_self_motion_level_kernel_keeps_the_basis_through_a_rank_drop(sigma_rati
         np.array([0.04, 0.05, 1e-12]), (V, J_N, h_N), (svd_cache(n), svd_cache(n)), None)
     assert ok
     np.testing.assert_allclose(V, compute_null_space_basis(J, V_prev), atol=1e-9)
+
+
+@pytest.mark.parametrize("variant", ["panda collisions", "panda collisions binding"])
+def test_certified_collision_rows_give_the_exact_rows_step_bit_for_bit(variant, monkeypatch):
+    """AHIC's compiled step with its collision rows certified through bounds gives, bit for bit, the step of a twin
+    whose bounds never certify (every step asks for the exact rows: ROWS_NEEDED, then ``collision_rows``)."""
+    import copy
+
+    import hybrid_impedance as hi
+    from hybrid_impedance.tasks.stack import TaskStack
+
+    R, q0, main, levels, kw, F = _ahic_case(variant)
+    fast = hi.AHIC(R, main, levels, **kw)
+    limits = kw["limits"]
+    exact = hi.AHIC(R, copy.deepcopy(main), copy.deepcopy(levels),
+                    limits=hi.Limits(collisions=hi.CollisionModel(R, list(limits.collisions.obstacles)),
+                                     safety_distance=limits.safety_distance))
+    original = TaskStack.certified_rows
+
+    def never(self, q, v, t):
+        out = original(self, q, v, t)
+        if self is exact.stack:
+            W, d, rate, drift, d_s, a = out
+            return W, np.full_like(d, 1e-4), rate, drift, d_s, a  # within 1 mm: l_max = inf
+        return out
+
+    monkeypatch.setattr(TaskStack, "certified_rows", never)
+    for t, q, v in _walk(q0, 5):
+        np.testing.assert_array_equal(fast.compute(t, q, v, F), exact.compute(t, q, v, F))
+        np.testing.assert_array_equal(fast.last.extras["qdd"], exact.last.extras["qdd"])

@@ -5,7 +5,7 @@ A constant :class:`RobotModel` (model, tip, limits) and a per-step
 regressors and manipulability at one (q, q̇), each computed once.
 """
 
-from .collision import Closest, CollisionModel, Distances, Obstacle
+from .collision import Closest, CollisionModel, Distances, NearBounds, Obstacle
 from .ik import IKError, solve_ik
 from .loaders import STANDARD_GRAVITY, load_robot, planar_arm, registered_robots, robots_dir
 from .robot import PLANAR_ROWS, SPATIAL_ROWS, RobotModel
@@ -22,6 +22,7 @@ __all__ = [
     "IKError",
     "JointInfo",
     "MeshInfo",
+    "NearBounds",
     "Obstacle",
     "PointKinematics",
     "RobotModel",

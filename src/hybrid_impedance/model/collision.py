@@ -46,7 +46,7 @@ try:
 except ImportError:  # pragma: no cover - older pinocchio ships hppfcl
     import hppfcl as coal  # type: ignore[no-redef]
 
-__all__ = ["SHAPES", "Closest", "CollisionModel", "Distances", "NearBounds", "Obstacle"]
+__all__ = ["SHAPES", "Closest", "CollisionModel", "CollisionWorkspace", "Distances", "NearBounds", "Obstacle"]
 
 #: The coal shapes an :class:`Obstacle` (or a user's geometry) may have: convex, so that distances are fast and
 #: signed. A raw mesh (``coal.BVHModelBase``) is turned into its convex hull once.
@@ -169,7 +169,7 @@ class Closest:
 class NearBounds(NamedTuple):
     """The pairs of :meth:`CollisionModel.near_bounds` (k pairs, nv joints): ``index`` (k,) int64 in
     ``CollisionModel.pairs``, ``d`` (k,) their distances [m], and bounds of what :meth:`CollisionModel.near` would
-    give: ``weights`` (k, nv) ≥ |J| entrywise, ``rate`` (k,) ≥ |ḋ| [m/s], ``drift`` (k,) ≥ |h| [m/s²]."""
+    give: ``weights`` (k, nv) ≥ abs(J) entrywise, ``rate`` (k,) ≥ abs(ḋ) [m/s], ``drift`` (k,) ≥ abs(h) [m/s²]."""
 
     index: np.ndarray
     d: np.ndarray
@@ -242,9 +242,6 @@ class CollisionModel:
         for a, b in self._pairs:
             gm.addCollisionPair(pin.CollisionPair(a, b))
         self.geometry = gm
-        self.data = _geometry_data(gm)
-        self._pin = robot.model.createData()
-        self._last: tuple | None = None  # (q, t, q̇, Distances) of the last distances() call
         self.pairs = tuple((gm.geometryObjects[a].name, gm.geometryObjects[b].name) for a, b in self._pairs)
         # each pair's two bodies: a joint index, or njoints + i for obstacle i
         nj = robot.model.njoints
@@ -255,38 +252,24 @@ class CollisionModel:
         self._bodies = np.array([[body.get(g, gm.geometryObjects[g].parentJoint) for g in pair]
                                  for pair in self._pairs], dtype=np.intp).reshape(-1, 2)
         self.kinds = tuple("obstacle" if b in self._obstacle_ids else "self" for _, b in self._pairs)
-        self._results = list(self.data.distanceResults)  # references into data (indexing it costs ~1 µs)
-        self._signed: tuple | None = None  # (q, t, d) of the last signed_distances() computation
-        self._data_at: tuple | None = None  # (q, t) of the results self.data holds
         kinds = np.array(self.kinds, dtype=object)
         self._kind_index = {None: np.arange(len(self.kinds)), "obstacle": np.flatnonzero(kinds == "obstacle"),
                             "self": np.flatnonzero(kinds == "self")}
-        # the near pairs' own data: only the pairs the broad phase keeps are active in it (near())
-        self._near_data = _geometry_data(gm)
-        self._near_data.deactivateAllCollisionPairs()
-        self._near_results = list(self._near_data.distanceResults)
-        self._near_last: tuple | None = None  # ((q, v, t, threshold) key, Distances) of the last near() call
-        P, nv = len(self._pairs), robot.nv
-        self._active = np.zeros(P, dtype=bool)
-        self._work = np.zeros((2, P), dtype=np.int64)
-        self._refs = np.zeros((P, nv + 13))
-        self._refs[:, nv + kernels.REF_D] = -np.inf
+        nv = robot.nv
         obstacle = [b - nj if b >= nj else -1 for b in self._bodies[:, 1]]
         self._consts = np.hstack([_reach_weights(robot, gm, self._pairs, self._bodies),
                                   np.array(obstacle, dtype=float).reshape(-1, 1), self._rounding,
                                   self._round.astype(float).reshape(-1, 1), self._bodies.astype(float)])
         self._radius = np.array([_extent(o.shape) for o in self.obstacles]).reshape(-1)
         self._shared = _shared_joints(robot, self._bodies)
-        self._coal_key: tuple | None = None  # (q bytes, t, threshold) of the near data's last coal computation
         self._support = _support(robot.model, nv)
-        self._normals = np.zeros((P, 3))
-        self._scratch = np.zeros(6 * nv + 18)
         self._zero_v = np.zeros(nv)
         self._no_bounds = NearBounds(np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, nv)), np.zeros(0),
                                      np.zeros(0))
         self._no_pairs = _frozen(Distances((), (), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)),
                                            np.zeros((0, nv)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.intp)))
         self._fixed_state = None if any(o.moving for o in self.obstacles) else self._obstacle_state(0.0)
+        self._default = CollisionWorkspace(self)
 
     @classmethod
     def capsules(cls, robot: Any, radius: float, obstacles: Sequence[Obstacle] = (), **kw: Any) -> CollisionModel:
@@ -318,6 +301,10 @@ class CollisionModel:
                                                     coal.Capsule(radius, length)))
         return cls(robot, obstacles, geometry=gm, **kw)
 
+    def workspace(self) -> CollisionWorkspace:
+        """A new :class:`CollisionWorkspace` for this model's queries (a controller's stack keeps its own)."""
+        return CollisionWorkspace(self)
+
     def __len__(self) -> int:
         return len(self._pairs)
 
@@ -343,7 +330,8 @@ class CollisionModel:
             motion[i, :3], motion[i, 3:9], motion[i, 9:] = M.translation, twist, rate
         return poses, motion
 
-    def near(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0, threshold: float = 0.2) -> Distances:
+    def near(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0, threshold: float = 0.2,
+             workspace: CollisionWorkspace | None = None) -> Distances:
         """:meth:`distances` of the pairs closer than ``threshold`` [m] only (in the order of :attr:`pairs`;
         ``Distances.index`` says which), at a cost that grows with their number, not with all pairs'.
 
@@ -355,36 +343,37 @@ class CollisionModel:
         returns the first one's result (its arrays are shared by the callers of one step: read them, do not
         write them; they are not flagged read-only, which would cost the control step more than the rest of this
         bookkeeping)."""
+        ws = self._default if workspace is None else workspace
         robot = self.robot
         nv = robot.nv
         q = np.asarray(q, dtype=float)
         v = self._zero_v if v is None else np.asarray(v, dtype=float)
         key = (q.tobytes(), v.tobytes(), float(t), float(threshold))
-        last = self._near_last
+        last = ws.near_last
         if last is not None and last[0] == key:
             return last[1]
         t, threshold = key[2], key[3]
         qj = np.ascontiguousarray(robot.joint_positions(q))
         poses, motion = self._obstacle_state(t)
-        work = self._work
-        nc, nt = kernels.distance_bounds(qj, poses, self._refs, self._consts, self._radius, threshold, self._active,
+        work = ws.work
+        nc, nt = kernels.distance_bounds(qj, poses, ws.refs, self._consts, self._radius, threshold, ws.active,
                                          work)
-        gd = self._near_data
+        gd = ws.near_data
         if nt:
-            active = self._active
+            active = ws.active
             for k in work[1, :nt].tolist():
                 (gd.activateCollisionPair if active[k] else gd.deactivateCollisionPair)(k)
         if nc == 0:
             out = self._no_pairs
         else:
-            model, data, gm = robot.model, self._pin, self.geometry
+            model, data, gm = robot.model, ws.pin, self.geometry
             pin.computeJointJacobiansTimeVariation(model, data, q, v)
             coal_key = (key[0], key[2], key[3])
-            if self._coal_key != coal_key:  # (near_bounds at this q, t computed every candidate already)
+            if ws.coal_key != coal_key:  # (near_bounds at this q, t computed every candidate already)
                 pin.updateGeometryPlacements(model, data, gm, gd)
                 pin.computeDistances(gm, gd)
-                self._coal_key = coal_key
-            res = self._near_results
+                ws.coal_key = coal_key
+            res = ws.near_results
             cand = work[0, :nc]
             sub = [res[k] for k in cand.tolist()]
             d_all = [r.min_distance for r in sub]
@@ -392,7 +381,7 @@ class CollisionModel:
             for r in sub:
                 pts.append(r.getNearestPoint1())
                 pts.append(r.getNearestPoint2())
-            normals = self._normals
+            normals = ws.normals
             if min(d_all) <= 1e-3:
                 for a, dist in enumerate(d_all):
                     if dist <= 1e-3:  # close or penetrating: coal's normal (EPA's when penetrating)
@@ -401,103 +390,110 @@ class CollisionModel:
                       np.empty((nc, 3)), np.empty((nc, nv)), np.empty(nc), np.empty(nc))
             k = kernels.distance_rows(cand, (np.array(d_all), np.array(pts), normals),
                                       (qj, poses, v, (self._support, data.J, data.dJ, motion)),
-                                      (self._refs, self._consts), threshold, arrays, self._scratch)
+                                      (ws.refs, self._consts), threshold, arrays, ws.scratch)
             if k < nc:
                 arrays = tuple([a[:k] for a in arrays])
             il = arrays[0].tolist()
             pairs, kinds = self.pairs, self.kinds
             out = Distances(tuple([pairs[i] for i in il]), tuple([kinds[i] for i in il]), *arrays[1:], arrays[0])
-        self._near_last = (key, out)
+        ws.near_last = (key, out)
         return out
 
     def near_bounds(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0,
-                    threshold: float = 0.2) -> NearBounds:
+                    threshold: float = 0.2, workspace: CollisionWorkspace | None = None) -> NearBounds:
         """The pairs of :meth:`near` (closer than ``threshold`` [m]) with their distances and, instead of their
         witness points, Jacobians and drifts, bounds of them (:func:`~hybrid_impedance.model.kernels.rate_bounds`,
-        ``near_bound_rows``): |J_i| ≤ ``weights[:, i]``, |ḋ| ≤ ``rate``, |h| ≤ ``drift``. Costs coal's distances of
-        the broad phase's candidates only; a following :meth:`near` at the same q and t reuses them."""
+        ``near_bound_rows``): abs(J_i) ≤ ``weights[:, i]``, abs(ḋ) ≤ ``rate``, abs(h) ≤ ``drift``. Costs coal's
+        distances of the broad phase's candidates only; a following :meth:`near` at the same q and t reuses them."""
+        ws = self._default if workspace is None else workspace
         robot = self.robot
         q = np.asarray(q, dtype=float)
         v = self._zero_v if v is None else np.asarray(v, dtype=float)
         t, threshold = float(t), float(threshold)
         qj = np.ascontiguousarray(robot.joint_positions(q))
         poses, motion = self._obstacle_state(t)
-        work = self._work
-        nc, nt = kernels.distance_bounds(qj, poses, self._refs, self._consts, self._radius, threshold, self._active,
+        work = ws.work
+        nc, nt = kernels.distance_bounds(qj, poses, ws.refs, self._consts, self._radius, threshold, ws.active,
                                          work)
-        gd = self._near_data
+        gd = ws.near_data
         if nt:
-            active = self._active
+            active = ws.active
             for k in work[1, :nt].tolist():
                 (gd.activateCollisionPair if active[k] else gd.deactivateCollisionPair)(k)
         if nc == 0:
             return self._no_bounds
-        pin.computeDistances(robot.model, self._pin, self.geometry, gd, q)
-        self._coal_key = (q.tobytes(), t, threshold)
-        res = self._near_results
+        pin.computeDistances(robot.model, ws.pin, self.geometry, gd, q)
+        ws.coal_key = (q.tobytes(), t, threshold)
+        res = ws.near_results
         cand = work[0, :nc]
         d_all = np.array([res[k].min_distance for k in cand.tolist()])
         nv = robot.nv
         arrays = (np.empty(nc, dtype=np.int64), np.empty(nc), np.empty((nc, nv)), np.empty(nc), np.empty(nc))
         k = kernels.near_bound_rows(cand, d_all, (qj, poses, v, motion, self._radius),
-                                    (self._refs, self._consts, self._shared), threshold, arrays)
+                                    (ws.refs, self._consts, self._shared), threshold, arrays)
         if k < nc:
             arrays = tuple([a[:k] for a in arrays])
         return NearBounds(*arrays)
 
-    def signed_distances(self, q: np.ndarray, t: float = 0.0) -> np.ndarray:
+    def signed_distances(self, q: np.ndarray, t: float = 0.0,
+                         workspace: CollisionWorkspace | None = None) -> np.ndarray:
         """(P,) every pair's signed distance [m] at (q, t), without Jacobians or drifts (read-only). A second call
         at the same q and t, or one after :meth:`distances` there, shares the first one's computation (a
         controller's and a simulator's view of one control step)."""
+        ws = self._default if workspace is None else workspace
         q = np.asarray(q, dtype=float)
         t = float(t)
-        last = self._last
+        last = ws.last
         if last is not None and last[1] == t and np.array_equal(last[0], q):
             return last[3].d
-        signed = self._signed
+        signed = ws.signed
         if signed is not None and signed[1] == t and np.array_equal(signed[0], q):
             return signed[2]
         self._place(t)
-        pin.computeDistances(self.robot.model, self._pin, self.geometry, self.data, q)
-        d = np.array([res.min_distance for res in self._results])
+        pin.computeDistances(self.robot.model, ws.pin, self.geometry, ws.data, q)
+        d = np.array([res.min_distance for res in ws.results])
         d.flags.writeable = False
-        self._signed = (q.copy(), t, d)
-        self._data_at = self._signed
+        ws.signed = (q.copy(), t, d)
+        ws.data_at = ws.signed
         return d
 
-    def closest(self, q: np.ndarray, t: float = 0.0, kind: str | None = None) -> Closest | None:
+    def closest(self, q: np.ndarray, t: float = 0.0, kind: str | None = None,
+                workspace: CollisionWorkspace | None = None) -> Closest | None:
         """The closest pair at (q, t) (of ``kind`` pairs only, "obstacle" or "self", if given) with its witness
         points (world frame [m]); ``None`` when the model has no such pair. Shares :meth:`signed_distances`'
         computation (one per (q, t) whatever the kinds asked)."""
+        ws = self._default if workspace is None else workspace
         idx = self._kind_index.get(kind)
         if idx is None:
             raise InvalidParameter("kind", kind, "None, 'obstacle' or 'self'")
-        d = self.signed_distances(q, t)
+        d = self.signed_distances(q, t, ws)
         if not idx.size:
             return None
         k = int(idx[int(np.argmin(d[idx]))])
-        at = self._data_at  # the (q, t) whose results self.data holds
-        last = self._last
+        at = ws.data_at  # the (q, t) whose results ws.data holds
+        last = ws.last
         if last is not None and last[1] == float(t) and np.array_equal(last[0], np.asarray(q, dtype=float)):
             p1, p2 = last[3].p1[k].copy(), last[3].p2[k].copy()
         elif at is not None and at[1] == float(t) and np.array_equal(at[0], np.asarray(q, dtype=float)):
-            res = self._results[k]
+            res = ws.results[k]
             p1, p2 = np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2())
-        else:  # (self.data was overwritten since: compute again)
-            self._signed = None
+        else:  # (ws.data was overwritten since: compute again)
+            ws.signed = None
             return self.closest(q, t, kind)
         return Closest(k, self.pairs[k], self.kinds[k], float(d[k]), p1, p2)
 
-    def distances(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0) -> Distances:
+    def distances(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0,
+                  workspace: CollisionWorkspace | None = None) -> Distances:
         """Every pair's distance, witness points, normal, Jacobian, ḋ and drift at (q, q̇, t) (module docstring;
         :func:`~hybrid_impedance.model.kernels.distance_terms`). A second call with the same (q, q̇, t) returns the
         first one's (read-only) result; :meth:`near` computes only the pairs closer than a threshold.
 
         q: (nq,) configuration; v: (nv,) velocity (zeros by default); t: time [s] (moving obstacles)."""
-        robot, gm, gd, model, data = self.robot, self.geometry, self.data, self.robot.model, self._pin
+        ws = self._default if workspace is None else workspace
+        robot, gm, gd, model, data = self.robot, self.geometry, ws.data, self.robot.model, ws.pin
         q = np.asarray(q, dtype=float)
         v = np.zeros(robot.nv) if v is None else np.asarray(v, dtype=float)
-        last = self._last
+        last = ws.last
         if last is not None and last[1] == float(t) and np.array_equal(last[0], q) and np.array_equal(last[2], v):
             return last[3]
         _, motion = self._obstacle_state(t)
@@ -506,18 +502,46 @@ class CollisionModel:
         pin.computeDistances(gm, gd)
         P = len(self._pairs)
         d, p1, p2, n = np.empty(P), np.empty((P, 3)), np.empty((P, 3)), np.empty((P, 3))
-        for k, res in enumerate(self._results):
+        for k, res in enumerate(ws.results):
             d[k] = res.min_distance
             p1[k], p2[k] = res.getNearestPoint1(), res.getNearestPoint2()
             n[k] = res.normal
         idx = np.arange(P, dtype=np.int64)
         J, d_dot, drift = np.empty((P, robot.nv)), np.empty(P), np.empty(P)
         kernels.distance_terms(idx, d, (p1, p2), self._consts, (self._support, data.J, data.dJ, motion), v,
-                               (J, d_dot, drift, n), self._scratch)
+                               (J, d_dot, drift, n), ws.scratch)
         out = _frozen(Distances(self.pairs, self.kinds, d, p1, p2, n, J, d_dot, drift, idx))
-        self._last = (q.copy(), float(t), v.copy(), out)
-        self._data_at = (self._last[0], self._last[1])
+        ws.last = (q.copy(), float(t), v.copy(), out)
+        ws.data_at = (ws.last[0], ws.last[1])
         return out
+
+
+class CollisionWorkspace:
+    """The mutable state of a :class:`CollisionModel`'s queries: Pinocchio's and coal's data (coal starts each pair's
+    GJK from where that pair's last call ended, so a distance depends at rounding level on the calls before it), the
+    broad phase's references and the memos of the last calls. A model has a default one; each controller's stack
+    makes its own (:meth:`CollisionModel.workspace`), so that its steps depend on its own calls only."""
+
+    def __init__(self, model: CollisionModel) -> None:
+        gm, P, nv = model.geometry, len(model), model.robot.nv
+        self.pin = model.robot.model.createData()
+        self.data = _geometry_data(gm)  # every pair: distances(), signed_distances(), closest()
+        self.results = list(self.data.distanceResults)  # references into data (indexing it costs ~1 µs)
+        self.last: tuple | None = None  # (q, t, q̇, Distances) of the last distances() call
+        self.signed: tuple | None = None  # (q, t, d) of the last signed_distances() computation
+        self.data_at: tuple | None = None  # (q, t) of the results data holds
+        # the near pairs' own data: only the pairs the broad phase keeps are active in it (near(), near_bounds())
+        self.near_data = _geometry_data(gm)
+        self.near_data.deactivateAllCollisionPairs()
+        self.near_results = list(self.near_data.distanceResults)
+        self.near_last: tuple | None = None  # ((q, v, t, threshold) key, Distances) of the last near() call
+        self.coal_key: tuple | None = None  # (q bytes, t, threshold) of near_data's last coal computation
+        self.active = np.zeros(P, dtype=bool)
+        self.work = np.zeros((2, P), dtype=np.int64)
+        self.refs = np.zeros((P, nv + 13))
+        self.refs[:, nv + kernels.REF_D] = -np.inf
+        self.normals = np.zeros((P, 3))
+        self.scratch = np.zeros(6 * nv + 18)
 
 
 def _geometry_data(gm: pin.GeometryModel) -> pin.GeometryData:

@@ -338,9 +338,9 @@ def distance_rows(cand, found, state, pairs, threshold, out, scratch):
 @njit(cache=True, nogil=True)
 def rate_bounds(k, dk, v, consts, shared, motion, radius):
     r"""The bounds of a pair's distance rate and drift (:func:`distance_terms`' ḋ and h) without their witness
-    points, from the broad phase's weights: with W = Σ_i w_i|q̇_i| and S = Σ_{i: w_i ≠ 0}|q̇_i| over the joints
-    that move one body and not the other, S_c = Σ|q̇_i| over the revolute joints that move both (the common
-    ancestor's rotation Ω, |Ω| ≤ S_c), and for an obstacle pair s_o = |V| + |ω| r, a_o = |A| + (|α| + |ω|²) r
+    points, from the broad phase's weights: with W = Σ_i w_i abs(q̇_i) and S = Σ_{i: w_i ≠ 0} abs(q̇_i) over the
+    joints that move one body and not the other, S_c = Σ abs(q̇_i) over the revolute joints that move both (the common
+    ancestor's rotation Ω, ‖Ω‖ ≤ S_c), and for an obstacle pair s_o = ‖V‖ + ‖ω‖ r, a_o = ‖A‖ + (‖α‖ + ‖ω‖²) r
     (r its reach about its origin):
 
     .. math::

@@ -108,8 +108,8 @@ def violation(x, has_box, lb, ub, G, l, u):
 
 @njit(cache=True, nogil=True)
 def certified_violation(x, W, l_max):
-    r"""An upper bound of the violation of rows J q̈ ≥ l known only through bounds, |J_i| ≤ W_i and l ≤ l_max:
-    max_k (l_max,k + Σ_i W_ki |x_i|) ≥ l_k − J_k x (−inf without rows). The closed form's check of the collision
+    r"""An upper bound of the violation of rows J q̈ ≥ l known only through bounds, abs(J_i) ≤ W_i and l ≤ l_max:
+    max_k (l_max,k + Σ_i W_ki abs(x_i)) ≥ l_k − J_k x (−inf without rows). The closed form's check of the collision
     rows it is given as bounds (``TaskStack.certified_rows``): below a tolerance, the rows hold exactly."""
     worst = -math.inf
     for k in range(l_max.shape[0]):
@@ -402,7 +402,7 @@ def clearance_rows(d, d_dot, drift, d_s, brake, T, l):
 @njit(cache=True, nogil=True)
 def certified_clearance_rows(d, rate, drift, d_s, brake, T, l_max):
     r"""Fill l_max (k,) with bounds of the collision rows' :func:`clearance_rows` from bounds of the pairs' distance
-    rates |ḋ| ≤ rate (k,) and drifts |h| ≤ drift (k,) (``CollisionModel.near_bounds``): l ≤ l_max =
+    rates abs(ḋ) ≤ rate (k,) and drifts abs(h) ≤ drift (k,) (``CollisionModel.near_bounds``): l ≤ l_max =
     :func:`lower_position_bound` (d − d_s, −rate, T, a) + drift (that bound grows as ḋ falls); +inf for a pair
     within 1 mm (its rows are always given exactly). Returns l_max."""
     for i in range(d.shape[0]):

@@ -766,8 +766,7 @@ def _clearances(cm: CollisionModel) -> Callable[[float, np.ndarray, np.ndarray],
 
     The closest pair is :meth:`CollisionModel.closest`; its distance is the clearance, and that of its kind. The
     minimum of the other kind (when ``cm`` has both) is :meth:`CollisionModel.signed_distances`: one computation
-    of every pair's distance per control instant, or none when the controller made a
-    :meth:`CollisionModel.distances` at this q and t (a ``CollisionTask`` on the same model)."""
+    of every pair's distance per control instant, in the model's default workspace (a controller queries its own)."""
     kinds = np.array(cm.kinds, dtype=object)
     has = {kind: bool((kinds == kind).any()) for kind in ("obstacle", "self")}
     other = {"obstacle": "self", "self": "obstacle"}

@@ -226,6 +226,7 @@ class CollisionTask(Task):
         if bad or not kinds:
             raise InvalidParameter("kinds", list(kinds), "a non-empty subset of ('obstacle', 'self')")
         self.collisions = collisions
+        self._ws = (collisions, collisions.workspace())  # its own distance queries (a model may serve several)
         self.kinds = tuple(kinds)
         self.closest = bool(closest)
         self._rows = np.array([k in self.kinds for k in collisions.kinds], dtype=bool)
@@ -237,7 +238,9 @@ class CollisionTask(Task):
         self.B = positive("damping", damping, allow_zero=True)
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
-        D = self.collisions.distances(state.q, state.v, t)
+        if self._ws[0] is not self.collisions:
+            self._ws = (self.collisions, self.collisions.workspace())
+        D = self.collisions.distances(state.q, state.v, t, self._ws[1])
         idx = np.flatnonzero(self._rows & (D.d < self.influence))
         if idx.size == 0 or self.closest:
             sel = np.flatnonzero(self._rows)

@@ -140,6 +140,7 @@ class TaskStack(Revisioned):
         self._time = 0.0  # the time of the rows last made (moving obstacles' pose in the collision rows)
         self._last_distances = None
         self._last_bounds = None
+        self._collision_ws: tuple | None = None  # (CollisionModel, its workspace for this stack)
         self.formulation = formulation
         damp = list(damping) if isinstance(damping, (list, tuple)) else [damping] * len(groups)
         if len(damp) != len(groups):
@@ -227,24 +228,32 @@ class TaskStack(Revisioned):
         lim = self.limits
         if lim is None or lim.collisions is None:
             return None
-        D = self._last_distances = lim.collisions.near(q, v, t, lim.collision_margin)
+        D = self._last_distances = lim.collisions.near(q, v, t, lim.collision_margin, self._workspace(lim))
         p = D.d.shape[0]
         lb = qp_kernels.clearance_rows(D.d, D.d_dot, D.drift, float(lim.safety_distance), lim.collision_brake_or_inf,
                                        float(lim.horizon), np.empty(p))
         return D.J, lb, np.full(p, np.inf)
 
 
+    def _workspace(self, lim: Limits) -> Any:
+        """This stack's own :class:`~hybrid_impedance.model.CollisionWorkspace` of ``lim.collisions`` (made when the
+        model first comes or changes): its steps depend on its own distance queries only."""
+        ws = self._collision_ws
+        if ws is None or ws[0] is not lim.collisions:
+            ws = self._collision_ws = (lim.collisions, lim.collisions.workspace())
+        return ws[1]
+
     def certified_rows(self, q: np.ndarray, v: np.ndarray, t: float) -> tuple | None:
         """The collision rows of :meth:`collision_rows` known through bounds only (``CollisionModel.near_bounds``,
-        no witness points or Jacobians): (W (p, nv), d (p,), rate (p,), drift (p,), d_s, a) with |J_i| ≤ W_i,
-        |ḋ| ≤ rate and |h| ≤ drift for each pair's row J q̈ ≥ l, from which ``qp.kernels.certified_clearance_rows``
+        no witness points or Jacobians): (W (p, nv), d (p,), rate (p,), drift (p,), d_s, a) with abs(J_i) ≤ W_i,
+        abs(ḋ) ≤ rate and abs(h) ≤ drift for each pair's row J q̈ ≥ l, from which ``qp.kernels.certified_clearance_rows``
         bounds l (the braking a: inf under the horizon rule). A closed-form step checks them as
         ``qp.kernels.certified_violation`` and asks the exact rows where that cannot certify them; ``None`` without
         collision limits."""
         lim = self.limits
         if lim is None or lim.collisions is None:
             return None
-        B = self._last_bounds = lim.collisions.near_bounds(q, v, t, lim.collision_margin)
+        B = self._last_bounds = lim.collisions.near_bounds(q, v, t, lim.collision_margin, self._workspace(lim))
         return B.weights, B.d, B.rate, B.drift, float(lim.safety_distance), lim.collision_brake_or_inf
 
     # -- the controllers' hot path (trusted inputs) ---------------------------
