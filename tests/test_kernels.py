@@ -180,7 +180,7 @@ def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
     e_P, e_P_dot = N.T @ xe, ets.E_P @ (xd_dot - x_dot)
     a_P = ets.E_P @ xd_ddot + dr.E_P_dot_extra + solve(
         "P", ets.Lam_P, (N.T @ ctrl._B_P @ N) @ e_P_dot + (N.T @ ctrl._K_P @ N) @ e_P, N)
-    lam_F = ets.E_F_sharp.T @ ctrl._task_vector(F)
+    lam_F = np.linalg.solve(ets.E_F @ ets.E_F.T, ets.E_F @ ctrl._task_vector(F))  # along the force directions
     e_F = -ctrl._force_desired(t) * np.ones(k) - lam_F
     a_F = solve("F", ets.Lam_F, ctrl._K_F[:k, :k] @ e_F - ctrl._B_F[:k, :k] @ (ets.E_F @ x_dot))
     r = ctrl.robot.nv - ctrl.m

@@ -28,6 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--robot", help="robot name or URDF path (default: the scenario's)")
     r.add_argument("--controller", help="controller name (default: the scenario's)")
     r.add_argument("--duration", type=float, help="override the simulated time [s]")
+    r.add_argument("--friction", type=float,
+                   help="every contact surface's Coulomb coefficient μ (default: the scenario's)")
     r.add_argument("--json", type=Path,
                    help="write the criteria summary as JSON (strict: a NaN or inf number is null)")
     r.add_argument("--plot", type=Path, help="write the scenario's figure (PNG)")
@@ -86,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             out: Path = args.out
             ns = argparse.Namespace(
-                name=DEMO_SCENARIO, robot=None, controller=None, duration=None, json=out / f"{DEMO_SCENARIO}.json",
+                name=DEMO_SCENARIO, robot=None, controller=None, duration=None, friction=None,
+                json=out / f"{DEMO_SCENARIO}.json",
                 plot=out / f"{DEMO_SCENARIO}.png", html=out / f"{DEMO_SCENARIO}.html",
                 log=out / f"{DEMO_SCENARIO}.npz", live=False, no_progress=False,
             )
@@ -114,6 +117,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         overrides["duration"] = args.duration
     sc = scenarios.build(args.name, robot=args.robot, controller=args.controller, **overrides)
+    if getattr(args, "friction", None) is not None:
+        scenarios.with_friction(sc, args.friction)
     progress = None if not args.no_progress else False
     if args.live:
         from .viz.meshcat import LiveViewer, closest_margin

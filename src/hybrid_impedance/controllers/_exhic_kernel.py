@@ -378,8 +378,11 @@ def exhic_step(state, bases, contact, target, consts, ws):
             s += E_P[i, j] * xd_ddot[j]
         a_P[i] += s
 
-    # force target a_F, λ_F = E_F^#ᵀ F (docs/theory.md §2.3)
-    lam_F = E_Fs @ F_task
+    # force target a_F; λ_F = (E_F E_Fᵀ)⁻¹ E_F F, the component of F along the force direction (docs/theory.md §2.3:
+    # E_F^#ᵀ F would let the tangential friction in)
+    lam_F = 0.0
+    if k > 0:
+        lam_F = (e @ F_task) / (e @ e)
     e_F = -f_d - lam_F
     a_F = 0.0
     if k > 0:

@@ -4,6 +4,7 @@
 simulates it and evaluates its criteria on the log (:class:`ScenarioResult`).
 """
 
-from .core import Criterion, Scenario, ScenarioResult, build, describe, keywords, names, register, run
+from .core import Criterion, Scenario, ScenarioResult, build, describe, keywords, names, register, run, with_friction
 
-__all__ = ["Criterion", "Scenario", "ScenarioResult", "build", "describe", "keywords", "names", "register", "run"]
+__all__ = ["Criterion", "Scenario", "ScenarioResult", "build", "describe", "keywords", "names", "register", "run",
+           "with_friction"]

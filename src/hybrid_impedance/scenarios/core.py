@@ -24,6 +24,7 @@ __all__ = [
     "names",
     "register",
     "run",
+    "with_friction",
 ]
 
 
@@ -210,6 +211,26 @@ def build(name: str, robot: RobotModel | str | None = None, q0: object = None, c
         ScenarioNotFound: unknown name (the message lists the scenarios).
     """
     return _entry(name).builder(robot=robot, q0=q0, controller=controller, **overrides)
+
+
+def with_friction(sc: Scenario, friction: float) -> Scenario:
+    """``sc`` with every contact surface's Coulomb coefficient μ set to ``friction`` (its comparison runs too;
+    recorded as ``params["friction"]``). Returns ``sc``, changed in place.
+
+    Raises:
+        InvalidParameter: ``friction`` not a finite number ≥ 0.
+    """
+    from dataclasses import replace
+
+    from ..errors import InvalidParameter
+
+    mu = float(friction)
+    if not (math.isfinite(mu) and mu >= 0.0):
+        raise InvalidParameter("friction", friction, "a finite Coulomb coefficient >= 0")
+    sc.contacts = [replace(s, friction=mu) for s in sc.contacts]
+    sc.comparisons = {k: (lambda f=f: with_friction(f(), mu)) for k, f in sc.comparisons.items()}
+    sc.params = {**sc.params, "friction": mu}
+    return sc
 
 
 def run(name: str | Scenario, robot: RobotModel | str | None = None, controller: Any = None, *,

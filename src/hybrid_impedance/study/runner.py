@@ -86,10 +86,12 @@ def apply_parameters(scenario: str, params: Mapping[str, Any], seed: int, *, rob
         sc.control_rate = float(knobs["control_rate"])
     if "dt" in knobs:
         sc.dt = float(knobs["dt"])
-    surface = {k: float(knobs[n]) for n, k in (("stiffness", "stiffness"), ("surface_damping", "damping"),
-                                              ("friction", "friction")) if n in knobs}
+    surface = {k: float(knobs[n]) for n, k in (("stiffness", "stiffness"), ("surface_damping", "damping"))
+               if n in knobs}
     if surface:
         sc.contacts = [replace(s, **surface) for s in sc.contacts]
+    if "friction" in knobs:
+        scenarios.with_friction(sc, knobs["friction"])
     s = sc.sensor
     if "noise" in knobs or s is not None:
         noise = float(knobs["noise"]) if "noise" in knobs else s.noise_std

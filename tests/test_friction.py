@@ -1,0 +1,72 @@
+"""Friction at the contact (issue 21, point 2): ExHIC's force loop reads the force along the force direction only,
+λ_F = (E_F E_Fᵀ)⁻¹ E_F F (docs/theory.md §2.3), and every wipe scenario meets its force and path criteria with
+μ = 0.3 wherever it meets them without friction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import hybrid_impedance as hi
+from hybrid_impedance import scenarios
+from hybrid_impedance.errors import InvalidParameter
+from hybrid_impedance.subspaces import Metric, compute_extended_task_space
+
+PANDA_Q0 = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
+
+
+def _leaky(ctrl: hi.ExHIC, q: np.ndarray, F: np.ndarray) -> float:
+    """E_F^#ᵀ F (Oh et al., eq. (17)) with the bases ExHIC used at its last step: the reading the force loop had."""
+    st = ctrl.robot.state(q)
+    J = st.tip_jacobian[list(ctrl.task.rows)]
+    n_hat, _ = ctrl._normal(st.tip_position, st.tip_velocity[:3], 0.0)
+    E_F = ctrl._task_vector(n_hat)[None, :]
+    H = Metric.from_cholesky(st.H_cho)
+    ets = compute_extended_task_space(J, H, H, ctrl.null_space_basis, E_F, ctrl._N.basis,
+                                      damping=ctrl.last.extras["damping"])
+    return float((ets.E_F_sharp.T @ ctrl._task_vector(F))[0])
+
+
+@pytest.mark.parametrize("tangential", [(2.0, 0.0), (0.0, 2.0), (-1.5, 2.5)])
+def test_lambda_F_is_the_normal_force_whatever_the_friction(tangential):
+    """On a table (n = +z) pushed with 10 N and dragged tangentially, λ_F reads −10 N whatever the friction; the
+    duality's E_F^#ᵀF of the same step does not (the leak: −8.0 N in issue #3's case)."""
+    ctrl = hi.ExHIC(hi.load_robot("panda"), task="pose", surface=hi.Plane(point=(0, 0, 0.0), normal=(0, 0, 1.0)),
+                    force=10.0, contact=hi.ContactSwitch(mode="force"))
+    F = np.array([*tangential, -10.0])
+    ctrl.compute(0.0, PANDA_Q0, np.zeros(7), F)
+    assert ctrl.last.extras["lambda_F"] == pytest.approx(-10.0, abs=1e-12)
+    assert abs(_leaky(ctrl, PANDA_Q0, F) + 10.0) > 0.05  # this state shows the leak
+    ctrl.compute(0.002, PANDA_Q0, np.zeros(7), np.array([0.0, 0.0, -10.0]))
+    assert _leaky(ctrl, PANDA_Q0, np.array([0.0, 0.0, -10.0])) == pytest.approx(-10.0, abs=1e-9)  # frictionless: equal
+
+
+#: The wipe scenarios and the controllers they pass with (without friction too): panda_wipe_faults with the
+#: self-motion and adaptive controllers and panda_brake with them fail without friction already (issue 18).
+WIPES = [("panda_wipe", c) for c in ("exhic", "ahic", "ahic_self_motion", "adaptive")] + [
+    ("panda_wipe_faults", "exhic"), ("panda_wipe_faults", "ahic"), ("panda_box_obstacle", "ahic"),
+    ("panda_brake", "ahic")] + [("panda_obstacle", c) for c in ("exhic", "ahic", "ahic_self_motion", "adaptive")]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, controller", WIPES)
+def test_wipes_meet_their_criteria_with_friction(name, controller):
+    """μ = 0.3 on the table (``scenarios.with_friction``, ``run --friction 0.3``): every criterion passes; before the
+    λ_F fix ExHIC's panda_wipe read the friction into its force loop (force RMS error 2.4 N)."""
+    sc = scenarios.with_friction(scenarios.build(name, controller=controller), 0.3)
+    assert all(s.friction == 0.3 for s in sc.contacts) and sc.params["friction"] == 0.3
+    res = scenarios.run(sc, progress=False, comparisons=False)
+    failed = [f"{c.name} = {c.value:.4g}" for c in res.criteria if not c.passed]
+    assert not failed, failed
+    # the contact really drags: the logged tangential force reaches μ f_n
+    F = res.log.force_true[:, 0, :]
+    assert np.max(np.hypot(F[:, 0], F[:, 1])) > 0.25 * 10.0
+
+
+def test_with_friction_checks_its_input_and_reaches_the_comparisons():
+    sc = scenarios.with_friction(scenarios.build("panda_box_obstacle"), 0.2)
+    assert all(s.friction == 0.2 for s in sc.comparisons["without"]().contacts)
+    with pytest.raises(InvalidParameter, match="Coulomb"):
+        scenarios.with_friction(scenarios.build("panda_wipe"), -0.1)
+    with pytest.raises(InvalidParameter):
+        scenarios.with_friction(scenarios.build("panda_wipe"), float("nan"))
