@@ -161,6 +161,27 @@ def test_seed000_scenario_meets_every_criterion(name):
     assert np.all(res.log.extras["level0_solved"] == 1.0)
 
 
+def test_second_contact_slide_meets_every_criterion():
+    """``ahic_second_contact_slide`` (issue 21, point 5): Z pushes 50 N (force error ≤ 2 N after the approach) while
+    sliding 5 cm along the wall (slide error ≤ 2 mm); the one-row task (no selection) pushes but does not slide."""
+    res = hi.scenarios.run("ahic_second_contact_slide", progress=False)
+    assert res.passed, res.summary()
+    m = res.metrics
+    assert res.robot.nv == 4 and res.robot.planar
+    assert m["z_force_error_max"] <= 2.0 and m["slide_error_max"] <= 2.0 and m["slide_reached"] >= 48.0
+    assert m["force_error_max"] <= 3.0 and m["x_error_max"] <= 2.0 and m["z_start_gap"] > 0
+    assert m["slide_error_max_without"] > 2.0
+    without = res.comparison_logs["without"]
+    fz_o = without.force_true[without.t >= 0.5, 1, 0]  # the one-row task still pushes its 50 N
+    assert np.abs(fz_o - 50.0).max() <= 2.0
+    # the second point's desired force in the log: Aᵀ(I − S_z)F_d = 50 N along +x, into the wall
+    np.testing.assert_allclose(res.log.force_desired[-1, 1], (50.0, 0.0, 0.0), atol=1e-12)
+    task = res.scenario.controller.stack.levels[1][0]
+    assert isinstance(task, T.ContactForceTask) and task.m == 2 and tuple(task.selection) == (0.0, 1.0)
+    assert res.log.errors["task:second_contact"].shape == (len(res.log), 2)
+    with pytest.raises(hi.InvalidParameter, match="at least 4 joints"):
+        hi.scenarios.build("ahic_second_contact_slide", robot="planar_3r")
+
 def test_weighted_single_level_formulation(planar):
     main = T.HybridTask(planar, kind="xy", selection=(1, 0), force=(0, -100.0))
     stack = hi.TaskStack(planar, [[main], [T.PostureTask(np.zeros(3), weight=1e-3)]], formulation="weighted")

@@ -19,7 +19,7 @@ def _leaky(ctrl: hi.ExHIC, q: np.ndarray, F: np.ndarray) -> float:
     """E_F^#ᵀ F (Oh et al., eq. (17)) with the bases ExHIC used at its last step: the reading the force loop had."""
     st = ctrl.robot.state(q)
     J = st.tip_jacobian[list(ctrl.task.rows)]
-    n_hat, _ = ctrl._normal(st.tip_position, st.tip_velocity[:3], 0.0)
+    n_hat, _ = ctrl.surfaces[0].normal_rate(st.tip_position, st.tip_velocity[:3], 0.0)
     E_F = ctrl._task_vector(n_hat)[None, :]
     H = Metric.from_cholesky(st.H_cho)
     ets = compute_extended_task_space(J, H, H, ctrl.null_space_basis, E_F, ctrl._N.basis,

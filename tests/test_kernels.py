@@ -140,26 +140,44 @@ def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
     rows = list(ctrl.task.rows)
     J, Jdot = st.tip_jacobian[rows], st.tip_jacobian_dot[rows]
     x = st.tip_position
-    k = 1 if ctrl.in_contact else 0
-    surf = ctrl.surface
+    active = [c for c, on in enumerate(ctrl.contacts) if on]
+    k = len(active)
     E_F, E_Fdot = np.zeros((0, ctrl.m)), None
-    if k:
-        n_hat, n_dot = ctrl._normal(x, st.tip_velocity[:3], t)
-        E_F = ctrl._task_vector(n_hat)[None, :]
-        if isinstance(surf, hi.Sphere):
-            E_Fdot = ctrl._task_vector(n_dot)[None, :]
+    if k:  # a row n̂_cᵀ per surface in contact (Ė_F = ṅ_cᵀ)
+        geo = [ctrl.surfaces[c].normal_rate(x, st.tip_velocity[:3], t) for c in active]
+        E_F = np.array([ctrl._task_vector(n) for n, _ in geo])
+        if any(not isinstance(ctrl.surfaces[c], hi.Plane) for c in active):
+            E_Fdot = np.array([ctrl._task_vector(nd) for _, nd in geo])
     H = Metric.from_cholesky(st.H_cho)
     W = H if ctrl.metric == "H" else Metric.identity(ctrl.robot.nv)
     V, N = ctrl.null_space_basis, ctrl._N.basis
     lam = ctrl.last.extras["damping"]
     ets = compute_extended_task_space(J, W, H, V, E_F, N, damping=lam)
     p_d, pd_dot, pd_ddot = ctrl._traj(t)
-    if k:  # the closest point of the controller's surface model
+    if k == 1:  # the closest point of the controller's surface model
+        surf = ctrl.surfaces[active[0]]
         if isinstance(surf, hi.Plane):
             p_d = p_d - float(surf.normal @ (p_d - surf.point)) * surf.normal
-        else:
-            c = surf.center_at(t)
-            p_d = c + surf.radius * (p_d - c) / np.linalg.norm(p_d - c)
+        elif isinstance(surf, hi.Cylinder):  # the axis point plus ρ along the radial direction
+            a = surf.axis
+            on_axis = surf.point + a * (a @ (p_d - surf.point))
+            p_d = on_axis + surf.radius * (p_d - on_axis) / np.linalg.norm(p_d - on_axis)
+        else:  # a sphere (or the ImplicitSurface of one, SPHERE_PHI)
+            c, rho = (surf.center_at(t), surf.radius) if isinstance(surf, hi.Sphere) else SPHERE_PHI[1:]
+            p_d = c + rho * (p_d - c) / np.linalg.norm(p_d - c)
+    elif k > 1:  # the nearest point of the surfaces' intersection
+        planes = [ctrl.surfaces[c] for c in active if isinstance(ctrl.surfaces[c], hi.Plane)]
+        Nm = np.array([pl.normal for pl in planes])  # planes: min ‖p − p_d‖ s.t. n̂_cᵀ(p − a_c) = 0
+        b = np.array([pl.normal @ pl.point for pl in planes])
+        p_d = p_d - Nm.T @ np.linalg.solve(Nm @ Nm.T, Nm @ p_d - b)
+        balls = [ctrl.surfaces[c] for c in active if isinstance(ctrl.surfaces[c], hi.Sphere)]
+        if balls:  # one plane and a sphere: the circle of centre o (c on the plane), radius √(ρ² − h²)
+            assert len(planes) == 1 and len(balls) == 1
+            pl, ball = planes[0], balls[0]
+            c = ball.center_at(t)
+            h = float(pl.normal @ (c - pl.point))
+            o = c - h * pl.normal
+            p_d = o + np.sqrt(ball.radius**2 - h * h) * (p_d - o) / np.linalg.norm(p_d - o)
     xd_dot, xd_ddot = ctrl._task_vector(pd_dot), ctrl._task_vector(pd_ddot)
     if k:
         xd_dot, xd_ddot = N @ N.T @ xd_dot, N @ N.T @ xd_ddot
@@ -181,8 +199,10 @@ def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
     a_P = ets.E_P @ xd_ddot + dr.E_P_dot_extra + solve(
         "P", ets.Lam_P, (N.T @ ctrl._B_P @ N) @ e_P_dot + (N.T @ ctrl._K_P @ N) @ e_P, N)
     lam_F = np.linalg.solve(ets.E_F @ ets.E_F.T, ets.E_F @ ctrl._task_vector(F))  # along the force directions
-    e_F = -ctrl._force_desired(t) * np.ones(k) - lam_F
-    a_F = solve("F", ets.Lam_F, ctrl._K_F[:k, :k] @ e_F - ctrl._B_F[:k, :k] @ (ets.E_F @ x_dot))
+    e_F = -ctrl._forces_desired(t, tuple(active)) - lam_F
+    K_F, B_F, M_F = ctrl._K_F[0, 0], ctrl._B_F[0, 0], ctrl._M["F"]  # scalars times I_k
+    w_F = K_F * e_F - B_F * (ets.E_F @ x_dot)
+    a_F = w_F / M_F[0, 0] if M_F is not None else np.linalg.solve(ets.Lam_F, w_F) if k else w_F
     r = ctrl.robot.nv - ctrl.m
     x_Nd = np.zeros(r)
     if r and ctrl.null_objective is not None:
@@ -190,6 +210,14 @@ def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
     a_N = solve("N", ets.Lam_N, ctrl._B_N @ (x_Nd - ets.J_N @ v))
     return (ets.J_P.T @ (ets.Lam_P @ (a_P - dr.h_P)) + ets.J_F.T @ (ets.Lam_F @ (a_F - dr.h_F))
             + ets.J_N.T @ (ets.Lam_N @ (a_N - dr.h_N)) + st.nle + st.tip_jacobian[:3].T @ F)
+
+
+#: A sphere written as a user's φ(x) = ‖x − c‖ − ρ: (the surface, c, ρ).
+_C, _RHO = np.array([0.3, 0.05, 0.2]), 0.22
+SPHERE_PHI = (hi.ImplicitSurface(phi_of=lambda x: float(np.linalg.norm(x - _C)) - _RHO,
+                                 gradient_of=lambda x: (x - _C) / np.linalg.norm(x - _C),
+                                 hessian_of=lambda x: (np.eye(3) - np.outer(x - _C, x - _C) / ((x - _C) @ (x - _C)))
+                                 / np.linalg.norm(x - _C)), _C, _RHO)
 
 
 def _cases():
@@ -208,6 +236,28 @@ def _cases():
     yield "planar xy plane", PLANAR, PLANAR_Q0, dict(surface=hi.Plane(point=(0.5, 0, 0), normal=(-1, 0, 0)),
                                                      force=20.0)
     yield "planar xytheta", PLANAR, PLANAR_Q0, dict(task="xytheta", gains=hi.ExHICGains(M_F=2.0))
+    # several force rows (issue 21, point 1): a corner (k = 2), a groove at 60° with M_F, a vertex (k = 3), a
+    # wall and a ball, and the planar corner (k = m: no motion rows)
+    walls = [hi.Plane(point=(0.5, 0, 0), normal=(-1, 0, 0)), hi.Plane(point=(0, 0.1, 0), normal=(0, -1, 0)),
+             hi.Plane(point=(0, 0, 0.3), normal=(0, 0, 1.0))]
+    groove = [hi.Plane(point=(0, 0, 0.2), normal=(0, np.sin(np.pi / 6), np.cos(np.pi / 6))),
+              hi.Plane(point=(0, 0, 0.2), normal=(0, -np.sin(np.pi / 6), np.cos(np.pi / 6)))]
+    yield "panda pose corner k=2", PANDA, PANDA_Q0, dict(task="pose", gains=gains, surface=walls[:2],
+                                                         force=[10.0, 5.0], null_objective="posture")
+    yield "panda position groove k=2, M_F", PANDA, PANDA_Q0, dict(
+        task="position", surface=groove, force=8.0, gains=hi.ExHICGains(M_P=2.0, K_P=400.0, M_F=1.5))
+    yield "panda pose vertex k=3", PANDA, PANDA_Q0, dict(task="pose", gains=gains, surface=walls,
+                                                         force=[10.0, 5.0, lambda t: 2.0 + t])
+    yield "panda position wall and ball k=2, W=I", PANDA, PANDA_Q0, dict(
+        task="position", metric="I", surface=[walls[2], ball], force=4.0, null_objective="posture")
+    yield "panda pose cylinder", PANDA, PANDA_Q0, dict(
+        task="pose", gains=gains, surface=hi.Cylinder(point=(0.3, 0.0, 0.1), axis=(1.0, 0.3, 0.0), radius=0.15),
+        force=10.0, null_objective="posture")
+    yield "panda position user's phi", PANDA, PANDA_Q0, dict(task="position", surface=SPHERE_PHI[0], force=6.0,
+                                                             gains=hi.ExHICGains(M_P=2.0, K_P=400.0))
+    yield "planar corner k=2", PLANAR, PLANAR_Q0, dict(surface=[hi.Plane(point=(0.5, 0, 0), normal=(-1, 0, 0)),
+                                                                hi.Plane(point=(0, 0.2, 0), normal=(0, -1, 0))],
+                                                       force=[20.0, 10.0])
 
 
 @pytest.mark.parametrize("name, robot, q0, kw", list(_cases()), ids=[c[0] for c in _cases()])

@@ -50,3 +50,23 @@ def test_circle_fields_assigned_later_are_used():
     assert np.linalg.norm(v) == pytest.approx(2 * np.pi * 0.5 * 0.1)
     for got, want in zip(c(3.0), _reference(c, 3.0), strict=True):
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+
+
+def test_helix_derivatives_match_finite_differences_and_it_stays_on_its_cylinder():
+    from hybrid_impedance.trajectories import Helix
+
+    h = Helix(center=(0.2, 0.1, 0.0), axis=(1.0, 0.2, 0.0), start_direction=(0.0, 0.0, 1.0), radius=0.1,
+              length=0.08, angle=np.pi / 4, duration=3.0, start=0.5)
+    eps = 1e-6
+    for t in np.linspace(0.0, 4.0, 17):
+        p, v, a = h(t)
+        pp, vp, _ = h(t + eps)
+        pm, vm, _ = h(t - eps)
+        np.testing.assert_allclose(v, (pp - pm) / (2 * eps), atol=1e-8)
+        np.testing.assert_allclose(a, (vp - vm) / (2 * eps), atol=1e-6)
+        d = p - h.center
+        assert abs(np.linalg.norm(d - h.axis * (h.axis @ d)) - 0.1) < 1e-14  # on the mantle
+    p0, p1 = h(0.0)[0], h(4.0)[0]
+    assert h.axis @ (p1 - p0) == pytest.approx(0.08)  # advanced L along the axis, turned Θ
+    r0, r1 = p0 - h.center, p1 - h.center - 0.08 * h.axis
+    assert np.arccos(r0 @ r1 / 0.01) == pytest.approx(np.pi / 4)

@@ -324,3 +324,19 @@ def test_bad_arguments(run, panda, planar, tmp_path):
     with pytest.raises(hi.DimensionError, match=r"log\.q"):
         hv.export_html(run, tmp_path / "x.html", robot=planar)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_export_html_draws_a_cylinder(panda, tmp_path, servers):
+    """A Cylinder contact (panda_cylinder_wipe's) is drawn, along its axis, under the tip's start."""
+    sc = hi.scenarios.build("panda_cylinder_wipe", duration=0.1)
+    res = hi.scenarios.run(sc, progress=False, comparisons=False)
+    path = hv.export_html(res.log, tmp_path / "cylinder.html")
+    cmds = [c for c in commands(path) if c.get("path", "").endswith("hybrid_impedance/contacts/cylinder")]
+    objs = [c for c in cmds if c.get("type") == "set_object"]
+    assert objs and objs[0]["object"]["geometries"][0]["type"] == "CylinderGeometry"
+    poses = [c for c in cmds if c.get("type") == "set_transform"]
+    T = np.array(poses[-1]["matrix"]).reshape(4, 4).T
+    cyl = sc.contacts[0]
+    np.testing.assert_allclose(T[:3, 1], cyl.axis, atol=1e-12)  # three.js cylinders lie along y
+    assert np.linalg.norm(np.cross(T[:3, 3] - cyl.point, cyl.axis)) < 1e-9  # centred on the axis
+    assert all(w.server_proc.poll() is not None for w in servers)

@@ -25,6 +25,7 @@ from .controllers import (
     JointReference,
     Limits,
     Safety,
+    SensedNormal,
     TaskStack,
 )
 from .errors import (
@@ -57,7 +58,7 @@ from .model import (
     planar_arm,
     registered_robots,
 )
-from .sim import ContactPoint, ForceSensor, Log, Plane, Simulator, Sphere
+from .sim import ContactPoint, Cylinder, ForceSensor, ImplicitSurface, Log, Plane, Simulator, Sphere
 
 __all__ = [
     "AHIC",
@@ -69,6 +70,7 @@ __all__ = [
     "ControlStep",
     "Controller",
     "ControllerBase",
+    "Cylinder",
     "DiagnosticsLayout",
     "DimensionError",
     "EstimateBounds",
@@ -79,6 +81,7 @@ __all__ = [
     "GravityCompensation",
     "HybridImpedanceError",
     "HybridImpedanceWarning",
+    "ImplicitSurface",
     "InfeasibleLevel",
     "InvalidGain",
     "InvalidParameter",
@@ -99,6 +102,7 @@ __all__ = [
     "RobotState",
     "Safety",
     "ScenarioNotFound",
+    "SensedNormal",
     "Simulator",
     "SolverError",
     "Sphere",

@@ -17,7 +17,7 @@ from numba import njit
 from ._validation import as_vector, positive
 from .errors import DimensionError
 
-__all__ = ["Circle", "Constant", "Polyline", "Trajectory", "quintic"]
+__all__ = ["Circle", "Constant", "Helix", "Polyline", "Trajectory", "quintic"]
 
 
 def quintic(tau: float) -> tuple[float, float, float]:
@@ -92,6 +92,48 @@ class Polyline(Trajectory):
         a, b = self.points[i], self.points[i + 1]
         d = b - a
         return a + s * d, (ds / T) * d, (dds / T**2) * d
+
+
+class Helix(Trajectory):
+    r"""A piece of helix on a cylinder: p(t) = c + s(t) a + ρ(cos θ(t) e₀ + sin θ(t) e₁), e₁ = a × e₀, with
+    s = L σ and θ = Θ σ advancing together along the fifth-order time law σ(τ), τ = (t − start)/duration.
+
+    Args:
+        center: (3,) a point of the axis [m]. axis: (3,) its direction a (normalised).
+        start_direction: (3,) e₀, the radial direction of the start point (made orthogonal to a, normalised).
+        radius: ρ > 0 [m]. length: L, the advance along the axis [m]. angle: Θ, the turn about it [rad].
+        duration: > 0 [s]. start: when the motion starts [s] (the start point is held before, the end after).
+    """
+
+    def __init__(self, center: object, axis: object, start_direction: object, radius: float, length: float,
+                 angle: float, duration: float, *, start: float = 0.0):
+        self.center = _point("center", center)
+        a = _point("axis", axis)
+        if np.linalg.norm(a) < 1e-12:
+            raise DimensionError("axis", "a non-zero (3,) vector", a.shape)
+        self.axis = a / np.linalg.norm(a)
+        e0 = _point("start_direction", start_direction)
+        e0 = e0 - self.axis * (self.axis @ e0)
+        if np.linalg.norm(e0) < 1e-12:
+            raise DimensionError("start_direction", "a (3,) vector not along the axis", e0.shape)
+        self.e0 = e0 / np.linalg.norm(e0)
+        self.e1 = np.cross(self.axis, self.e0)
+        self.radius = positive("radius", radius)
+        self.length, self.angle = float(length), float(angle)
+        self.duration = positive("duration", duration)
+        self.start = float(start)
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        T = self.duration
+        sg, dsg, ddsg = quintic((t - self.start) / T)
+        th, dth, ddth = self.angle * sg, self.angle * dsg / T, self.angle * ddsg / T**2
+        c, s_ = math.cos(th), math.sin(th)
+        radial = c * self.e0 + s_ * self.e1
+        tangent = -s_ * self.e0 + c * self.e1
+        p = self.center + self.length * sg * self.axis + self.radius * radial
+        v = (self.length * dsg / T) * self.axis + self.radius * dth * tangent
+        a = (self.length * ddsg / T**2) * self.axis + self.radius * (ddth * tangent - dth * dth * radial)
+        return p, v, a
 
 
 _CIRCLE_FIELDS = frozenset(("center", "u", "w", "radius", "frequency", "phase", "ramp"))

@@ -10,7 +10,7 @@ from .adaptive import AdaptiveAHIC, EstimateBounds, project_consistent
 from .ahic import AHIC
 from .base import Controller, ControllerBase, ControlStep, DiagnosticsLayout, Safety, as_force_array
 from .baselines import GravityCompensation, JointPD
-from .exhic import ContactSwitch, ExHIC, ExHICGains
+from .exhic import ContactSwitch, ExHIC, ExHICGains, SensedNormal
 from .self_motion import AHICSelfMotion, JointReference, References
 
 __all__ = [
@@ -31,6 +31,7 @@ __all__ = [
     "Limits",
     "References",
     "Safety",
+    "SensedNormal",
     "TaskStack",
     "as_force_array",
     "project_consistent",

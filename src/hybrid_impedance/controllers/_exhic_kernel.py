@@ -122,7 +122,7 @@ def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
 def exhic_step(state, bases, contact, target, consts, ws):
     r"""One ExHIC torque (docs/theory.md §4.2) and what the controller reports.
 
-    Shapes: n joints, m task rows, k ∈ {0, 1} force rows, r = n − m.
+    Shapes: n joints, m task rows, k ≤ 3 force rows (one per surface in contact), r = n − m.
 
     Args:
         state: (H, C, g, v, tipJ, tipJd, x, R, F): H (n, n) (its upper triangle is read), C (n, n);
@@ -131,12 +131,13 @@ def exhic_step(state, bases, contact, target, consts, ws):
             measured tip force [N].
         bases: (V_prev (n, r), N_prev (m, m − k), E_prev): the previous bases, E_prev the force
             directions N_prev belongs to.
-        contact: (k, has_Ed, n_hat, n_dot, surf, f_d): n_hat, n_dot (3,) the surface normal and its
-            rate (read when k = 1; Ė_F ≠ 0 if ``has_Ed``); surf (8,) the surface model: ``SURF_*``
-            code, then a point of the plane and its normal, or the sphere's centre now and its
-            radius; f_d the desired push [N].
+        contact: (k, has_Ed, normals, rates, surf, f_d): normals, rates (k, 3) the outward unit normals
+            n̂_c of the surfaces in contact and their rates ṅ_c (read if ``has_Ed``; Ė_F = 0 else), so
+            that E_F = (n̂_cᵀ) in the task rows; surf (8,) the surface model p_d is projected on: ``SURF_*``
+            code, then a point of the plane and its normal, or the sphere's centre now and its radius
+            (``SURF_NONE``: p_d as given, projected by the caller); f_d (k,) the desired pushes [N].
         target: (pva, R_d, grad, has_grad): pva (3, 3) the rows p_d, ṗ_d, p̈_d of the desired point
-            (p_d projected here on the surface in contact); R_d (3, 3) the orientation target;
+            (p_d projected here on ``surf`` in contact); R_d (3, 3) the orientation target;
             grad (n,) the null-space objective's gradient (read if ``has_grad``).
         consts: (idx, par, GP, GN): ``idx`` (:func:`pack_constants`: task rows, task rows ← linear
             rows, manipulability rows, task kind ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀,
@@ -148,19 +149,18 @@ def exhic_step(state, bases, contact, target, consts, ws):
     The decomposition (docs/theory.md §1–§3) and drifts (§4.3) of
     ``subspaces.kernels.extended_task_space`` and ``subspaces.kernels.drifts``, restricted to what the
     law reads: no J⁺, M, J_E or their inverses; J's Householder QR serves both the
-    null basis and, when λ = 0, the transport V̇ = −J⁺J̇V; E_F = n̂ᵀ is one row,
-    so its QR is a norm. The null-space coordinates and every drift are the pieces ``drifts`` is
-    made of (``null_coordinates``, ``transport_from_factor``, ``S_dot_times`` on E_Fᵀ only,
+    null basis and, when λ = 0, the transport V̇ = −J⁺J̇V. The null-space coordinates and every drift
+    are the pieces ``drifts`` is made of (``null_coordinates``, ``transport_from_factor``, ``S_dot_times`` on E_Fᵀ only,
     ``motion_drift_terms``/``motion_drift_times``, ``null_drift``).
 
     Writes ``out`` (:func:`out_layout`): τ (n), a_E (n), h_E (n), e_P (m − k), e_F (k),
-    λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −f_d n̂ (3; NaN in free
+    λ_F (k), ė_N (r), ẋ_N (r), x_d − x (m), the desired force −Σ_c f_d,c n̂_c (3; NaN in free
     motion), the bases V, N and E_F of this step, then λ, manipulability, tangential and
     orientation error norms. Returns a :mod:`hybrid_impedance.status` code (``OK`` = 0).
     """
     H, C, g, v, tipJ, tipJd, x, R, F = state
     V_prev, N_prev, E_prev = bases
-    k, has_Ed, n_hat, n_dot, surf, f_d = contact
+    k, has_Ed, normals, rates, surf, f_d = contact
     pva, R_d, grad, has_grad = target
     p_d, pd_dot, pd_ddot = pva[0], pva[1], pva[2]
     idx, par, GP, GN = consts
@@ -182,8 +182,8 @@ def exhic_step(state, bases, contact, target, consts, ws):
     mk = m - k
     has_Ed = has_Ed and k > 0
 
-    # task rows, and the linear quantities in them (E_F = eᵀ, docs/theory.md §2.1)
-    buf = take(ar, 3 * m * n + 5 * m)  # the inputs in task rows
+    # task rows, and the linear quantities in them (E_F = (n̂_cᵀ), docs/theory.md §2.1)
+    buf = take(ar, 3 * m * n + 3 * m)  # the inputs in task rows
     J = buf[: m * n].reshape((m, n))
     Jd = buf[m * n: 2 * m * n].reshape((m, n))
     Jt = buf[2 * m * n: 3 * m * n].reshape((n, m))
@@ -194,20 +194,20 @@ def exhic_step(state, bases, contact, target, consts, ws):
             Jt[j, i] = J[i, j]
     vec = buf[3 * m * n:]
     vec[:] = 0.0
-    e = vec[:m]
-    ed = vec[m: 2 * m]
-    F_task = vec[2 * m: 3 * m]
-    xd_dot = vec[3 * m: 4 * m]
-    xd_ddot = vec[4 * m:]
+    F_task = vec[:m]
+    xd_dot = vec[m: 2 * m]
+    xd_ddot = vec[2 * m:]
+    E_F = zeros2(ar, k, m)  # E_F (k, m): the normals in the task rows
+    Ed = zeros2(ar, k, m)  # Ė_F (read if has_Ed)
     for i in range(npos):
         a, s = pos_index[i], pos_src[i]
         F_task[a] = F[s]
         xd_dot[a] = pd_dot[s]
         xd_ddot[a] = pd_ddot[s]
-        if k > 0:
-            e[a] = n_hat[s]
-        if has_Ed:
-            ed[a] = n_dot[s]
+        for c in range(k):
+            E_F[c, a] = normals[c, s]
+            if has_Ed:
+                Ed[c, a] = rates[c, s]
     if k > 0:
         p_d = project(surf, p_d, ar)
     xe = task_error(kind, p_d, x, R_d, R, theta_d, ar)
@@ -221,14 +221,15 @@ def exhic_step(state, bases, contact, target, consts, ws):
     else:
         V = K.null_basis_from_factor(J, (FJ, tauJ, RJ, RJ_inv, okJ), V_prev, par[P_RANK_TOL], ar)
     same_E = E_prev.shape[0] == k and E_prev.shape[1] == m
-    if same_E and k > 0:
-        for j in range(m):
-            if e[j] != E_prev[0, j]:
-                same_E = False
+    if same_E:
+        for c in range(k):
+            for j in range(m):
+                if E_F[c, j] != E_prev[c, j]:
+                    same_E = False
     if same_E:
         N = N_prev  # same force directions: the aligned basis is N_prev itself
     else:
-        N = K.null_basis_aligned(e.reshape(k, m) if k else zeros2(ar, 0, m), N_prev, par[P_RANK_TOL], ar)
+        N = K.null_basis_aligned(E_F, N_prev, par[P_RANK_TOL], ar)
 
     # task metric RᵀR = J W⁻¹ Jᵀ + λ²I, singularity-robust λ from σ_min(J L⁻ᵀ) (docs/theory.md §1.1, §1.3)
     At = Jt if not metric_H else solve_lower(L, Jt, ar)
@@ -262,16 +263,9 @@ def exhic_step(state, bases, contact, target, consts, ws):
         S[i, i] += lam * lam
 
     # force coordinates (§2.3) and motion coordinates (§2.2): E_F^#, Λ_F = R_F⁻¹R_F⁻ᵀ, E_P = N⁺ (I − E_F^# E_F)
-    E_F = e.reshape(k, m) if k > 0 else zeros2(ar, 0, m)  # E_F = n̂ᵀ in the task rows
     E_F_sharp, R_F_inv, okF = K.force_coordinates(R_, E_F, ar)
     if status == OK and not okF:
         status = ERR_FORCE
-    E_Fs = zeros(ar, m)  # E_F^# as a vector (k ≤ 1)
-    gF = 0.0  # Λ_F
-    if k > 0:
-        gF = R_F_inv[0, 0] * R_F_inv[0, 0]
-        for i in range(m):
-            E_Fs[i] = E_F_sharp[i, 0]
     E_P, R_N_inv, ok = K.motion_coordinates(N, E_F_sharp, E_F, ar)
     if status == OK and not ok:
         status = ERR_MOTION
@@ -283,12 +277,12 @@ def exhic_step(state, bases, contact, target, consts, ws):
     if not okH:
         status = NOT_POSITIVE_DEFINITE
 
-    # inertias (§3.2): Λ_P = (R⁻ᵀN)ᵀ(R⁻ᵀN), Λ_F = 1/|y|², Λ_N = R_Vᵀ R_V; with W = I (§3.3)
+    # inertias (§3.2): Λ_P = (R⁻ᵀN)ᵀ(R⁻ᵀN), Λ_F = R_F⁻¹R_F⁻ᵀ, Λ_N = R_Vᵀ R_V; with W = I (§3.3)
     # the blocks of J_E⁻ᵀ H J_E⁻¹: Λ_P = (J⁺N)ᵀ H J⁺N, Λ_F = (J⁺E_F^#)ᵀ H J⁺E_F^#, Λ_N = Vᵀ H V
     if metric_H:
         RiN = mm(R_inv.T, N, ar)
         Lam_P = mm(RiN.T, RiN, ar)
-        Lam_F = gF
+        Lam_F = mm(R_F_inv, R_F_inv.T, ar)
         Lam_N = mm(R_V.T, R_V, ar)
     else:
         if lam == 0.0:  # J⁺ = Q R_J⁻ᵀ from J's QR
@@ -299,11 +293,11 @@ def exhic_step(state, bases, contact, target, consts, ws):
             J_pinv = K.damped_right_inverse(J, lam, ar)[0]
         JpN = mm(J_pinv, N, ar)
         Lam_P = sym(mm(JpN.T, mm(H, JpN, ar), ar), ar)
-        JpF = mv(J_pinv, E_Fs, ar)
-        Lam_F = JpF @ mv(H, JpF, ar)
+        JpF = mm(J_pinv, E_F_sharp, ar)
+        Lam_F = sym(mm(JpF.T, mm(H, JpF, ar), ar), ar)
         Lam_N = sym(mm(V.T, mm(H, V, ar), ar), ar)
     J_P = mm(E_P, J, ar)
-    J_F = mtv(J, e, ar)  # the row E_F J
+    J_F = mm(E_F, J, ar)  # (k, n)
 
     # desired motion: tangential part only in contact
     sc = take(ar, 12 * m + 5 * n)  # scratch vectors of the drifts and targets
@@ -322,16 +316,19 @@ def exhic_step(state, bases, contact, target, consts, ws):
             status = ERR_DAMPING
     else:
         V_dot = zeros2(ar, n, r)
-    Ed = ed.reshape(k, m) if has_Ed else E_F
+    if not has_Ed:
+        Ed = E_F  # (not read)
     if has_Ed:
         N_dot, okN = K.transport_derivative(E_F, Ed, N, 0.0, ar)
         if status == OK and not okN:
             status = ERR_FORCE
     else:
         N_dot = zeros2(ar, m, mk)
-    h_F = e @ Jdv
+    h_F = mv(E_F, Jdv, ar)  # E_F J̇q̇ + Ė_F ẋ
     if has_Ed:
-        h_F += ed @ x_dot
+        Edx = mv(Ed, x_dot, ar)
+        for c in range(k):
+            h_F[c] += Edx[c]
     # Ė_P (subspaces.kernels.motion_drift_times) with Ṡ E_Fᵀ, Ẇ = C + Cᵀ (W = H; W = I: Ẇ = 0)
     W_dot = take2(ar, n, n)  # (not read with W = I)
     if metric_H:
@@ -380,13 +377,19 @@ def exhic_step(state, bases, contact, target, consts, ws):
 
     # force target a_F; λ_F = (E_F E_Fᵀ)⁻¹ E_F F, the component of F along the force direction (docs/theory.md §2.3:
     # E_F^#ᵀ F would let the tangential friction in)
-    lam_F = 0.0
-    if k > 0:
-        lam_F = (e @ F_task) / (e @ e)
-    e_F = -f_d - lam_F
-    a_F = 0.0
-    if k > 0:
-        a_F = (par[P_K_F] * e_F - par[P_B_F] * (e @ x_dot)) / (par[P_M_F] if has_M_F else Lam_F)
+    lam_F = spd_solve(mm(E_F, E_F.T, ar), mv(E_F, F_task, ar), ar)
+    EFx = mv(E_F, x_dot, ar)
+    e_F = take(ar, k)
+    w_F = take(ar, k)  # K_F e_F − B_F E_F ẋ
+    for c in range(k):
+        e_F[c] = -f_d[c] - lam_F[c]
+        w_F[c] = par[P_K_F] * e_F[c] - par[P_B_F] * EFx[c]
+    if has_M_F:
+        a_F = take(ar, k)
+        for c in range(k):
+            a_F[c] = w_F[c] / par[P_M_F]
+    else:
+        a_F = spd_solve(Lam_F, w_F, ar)
 
     # null-space target a_N (docs/theory.md §4.4)
     if r > 0 and has_grad:
@@ -410,14 +413,19 @@ def exhic_step(state, bases, contact, target, consts, ws):
     for i in range(mk):
         d_P[i] = a_P[i] - h_P[i]
     f_P = mv(Lam_P, d_P, ar)
-    f_F = (a_F - h_F) * Lam_F
+    d_F = take(ar, k)
+    for c in range(k):
+        d_F[c] = a_F[c] - h_F[c]
+    f_F = mv(Lam_F, d_F, ar)
     d_N = take(ar, r)
     for i in range(r):
         d_N[i] = a_N[i] - h_N[i]
     f_N = mv(Lam_N, d_N, ar)
     tau = take(ar, n)
     for j in range(n):
-        s = g[j] + J_F[j] * f_F + tipJ[0, j] * F[0] + tipJ[1, j] * F[1] + tipJ[2, j] * F[2]
+        s = g[j] + tipJ[0, j] * F[0] + tipJ[1, j] * F[1] + tipJ[2, j] * F[2]
+        for c in range(k):
+            s += J_F[c, j] * f_F[c]
         for i in range(n):
             s += C[j, i] * v[i]
         for i in range(mk):
@@ -435,30 +443,14 @@ def exhic_step(state, bases, contact, target, consts, ws):
         orientation = np.sqrt(xe[3] ** 2 + xe[4] ** 2 + xe[5] ** 2)
 
     i = 0
-    for block in (tau, a_P):
-        out[i: i + block.shape[0]] = block
-        i += block.shape[0]
-    if k > 0:
-        out[i] = a_F
-        i += 1
-    for block in (a_N, h_P):
-        out[i: i + block.shape[0]] = block
-        i += block.shape[0]
-    if k > 0:
-        out[i] = h_F
-        i += 1
-    for block in (h_N, e_P):
-        out[i: i + block.shape[0]] = block
-        i += block.shape[0]
-    if k > 0:
-        out[i] = e_F
-        out[i + 1] = lam_F
-        i += 2
-    for block in (e_N_dot, x_N_dot, xe):
+    for block in (tau, a_P, a_F, a_N, h_P, h_F, h_N, e_P, e_F, lam_F, e_N_dot, x_N_dot, xe):
         out[i: i + block.shape[0]] = block
         i += block.shape[0]
     for j in range(3):
-        out[i + j] = -f_d * n_hat[j] if k > 0 else np.nan
+        s = 0.0
+        for c in range(k):
+            s -= f_d[c] * normals[c, j]
+        out[i + j] = s if k > 0 else np.nan
     i += 3
     for a in range(n):  # the bases of this step, row-major
         for c in range(r):
@@ -468,8 +460,8 @@ def exhic_step(state, bases, contact, target, consts, ws):
         for c in range(mk):
             out[i + a * mk + c] = N[a, c]
     i += m * mk
-    if k > 0:
-        out[i : i + m] = e
+    for c in range(k):
+        out[i: i + m] = E_F[c]
         i += m
     out[i] = lam
     out[i + 1] = manip

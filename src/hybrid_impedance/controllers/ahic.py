@@ -488,8 +488,9 @@ class AHIC(ControllerBase):
         if axes.any():
             fd[0] = main.desired_force_world(t)
         for idx, task in fd_rows:
-            if idx < fd.shape[0]:
-                fd[idx] = -task.f_d * task.surface.normal
+            if idx < fd.shape[0]:  # a second contact's F_d on its force axes (ContactForceTask.desired_force_world)
+                world = getattr(task, "desired_force_world", None)
+                fd[idx] = world(t) if world is not None else -task.f_d * task.surface.normal
         if constant:
             fd.flags.writeable = False
             self._fd_cache = (k, axes, f, fd)

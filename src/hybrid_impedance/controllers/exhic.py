@@ -26,8 +26,8 @@ import numpy as np
 
 from .. import status as status_codes
 from .._validation import as_gain, as_vector, positive
-from ..errors import DimensionError, InvalidParameter
-from ..geometry import Plane, Sphere, Surface
+from ..errors import DimensionError, InvalidParameter, TaskDefinitionError
+from ..geometry import Plane, Sphere, Surface, project_onto
 from ..linalg import cholesky, fit_arena, new_arena
 from ..model import RobotModel, RobotState, Workspace
 from ..model.state import tip_dynamics
@@ -36,6 +36,7 @@ from ..tasks.kernels import KIND_CODES, KIND_POSE
 from ..trajectories import Constant, Trajectory
 from ._exhic_kernel import (
     P_THETA_D,
+    SURF_NONE,
     SURF_PLANE,
     SURF_SPHERE,
     exhic_step,
@@ -44,7 +45,7 @@ from ._exhic_kernel import (
 )
 from .base import ControllerBase, ControlStep, DiagnosticsLayout, Safety
 
-__all__ = ["ContactSwitch", "ExHIC", "ExHICGains", "TaskSpace"]
+__all__ = ["ContactSwitch", "ExHIC", "ExHICGains", "SensedNormal", "TaskSpace", "sensed_normal"]
 
 #: Task kinds → rows of the 6-row LOCAL_WORLD_ALIGNED tip quantities.
 _TASK_ROWS = {
@@ -112,6 +113,47 @@ class ContactSwitch:
     dwell: float = 0.05
 
 
+@dataclass(frozen=True)
+class SensedNormal:
+    r"""Force directions from the sensor, for a surface whose pose the controller is not told
+    (docs/theory.md §4.7; Oh, Chung & Youm's tracking task frame, "derived from sensor measurements").
+
+    Each control step with a measured push of at least ``min_force`` [N] measures the normal
+    :func:`sensed_normal` (the tip force without its part along the tip's velocity, which is where
+    the friction lies) and low-passes the estimate towards it with time constant ``time_constant``
+    [s]; below ``min_force`` the estimate is held. The surface given to :class:`ExHIC` is the prior:
+    its normal at the tip starts the estimate. The estimated surface is the plane through the tip with
+    the estimated normal (E_F = n̂ᵀ, Ė_F = 0: the estimate is treated as piecewise constant).
+
+    Attributes:
+        time_constant: τ of the low-pass [s], > 0.
+        min_force: the smallest push that updates the estimate [N], > 0.
+        min_speed: below this tip speed [m/s] the force alone gives the normal (no friction correction).
+    """
+
+    time_constant: float = 0.05
+    min_force: float = 2.0
+    min_speed: float = 1e-3
+
+    def __post_init__(self) -> None:
+        positive("time_constant", self.time_constant)
+        positive("min_force", self.min_force)
+        positive("min_speed", self.min_speed, allow_zero=True)
+
+
+def sensed_normal(F: np.ndarray, xdot: np.ndarray, min_speed: float) -> np.ndarray:
+    r"""The outward normal (3,) a measured tip force F (3,) [N] shows while the tip moves at ẋ (3,) [m/s]
+    (docs/theory.md §4.7): :math:`\hat n = -F_\perp/\lVert F_\perp\rVert`, :math:`F_\perp = F - (F^T\hat v)\hat v`
+    with :math:`\hat v = \dot x/\lVert\dot x\rVert` (Coulomb friction lies along the sliding velocity, the
+    push along −n̂); F itself below ``min_speed``. F must be non-zero."""
+    speed = float(np.linalg.norm(xdot))
+    Fp = F
+    if speed > min_speed:
+        vh = xdot / speed
+        Fp = F - vh * float(F @ vh)
+    return -Fp / np.linalg.norm(Fp)
+
+
 @dataclass
 class TaskSpace:
     """Task rows and the per-step task quantities (internal helper of ExHIC)."""
@@ -136,10 +178,14 @@ class ExHIC(ControllerBase):
             Orientation targets are the tip's orientation at the first step
             (``orientation=`` overrides: a (3, 3) rotation, or an angle [rad] for
             ``"xytheta"``); the orientation error is the SO(3) log of R_d Rᵀ.
-        surface: the controller's model of the contact surface (:class:`Plane` or
-            :class:`Sphere`); ``None`` for free motion only.
+        surface: the controller's model of the contact surface (:class:`Plane`, :class:`Sphere`,
+            :class:`Cylinder` or an :class:`ImplicitSurface` φ(x) of your own: E_F and Ė_F from its
+            gradient and Hessian), or a sequence of up to 3 of them touched at once (a corner: two
+            walls; a groove; a vertex: three), each a force direction E_F row n̂ᵀ while in
+            contact (k ≤ 3 rows, in the order given); ``None`` for free motion only.
         force: desired normal push f_d ≥ 0 [N] into the surface, or a callable of t;
-            in the library's sign convention λ_Fd = −f_d (docs/theory.md §2.3).
+            in the library's sign convention λ_Fd = −f_d (docs/theory.md §2.3). With several
+            surfaces: one value for all, or a sequence of one per surface.
         gains: :class:`ExHICGains`.
         null_objective: ``"manipulability"`` (gradient of √det(J Jᵀ) of the task
             rows), ``"posture"`` (gradient of −½‖q_posture ⊖ q‖²), ``None``, or a callable
@@ -150,6 +196,9 @@ class ExHIC(ControllerBase):
         damping: (σ₀, λ_max) of the singularity-robust inverse: λ is raised
             smoothly when the smallest weighted singular value of J falls below σ₀
             (docs/theory.md §1.3); (0, 0) turns it off.
+        sensed_normal: a :class:`SensedNormal` to take the force direction from the measured force and
+            the tip's motion instead of ``surface`` (then the prior: one surface only); ``None``: the
+            surface model's normal.
         diagnostics: also compute the full decomposition (``last.extras["ets"]``, as
             :meth:`decomposition` gives it on request) and the off-diagonal coupling of
             Λ_E (``last.extras["coupling"]``) each step; costs a pure-Python
@@ -177,6 +226,7 @@ class ExHIC(ControllerBase):
         metric: str = "H",
         contact: ContactSwitch | None = None,
         damping: tuple[float, float] = (1e-3, 0.05),
+        sensed_normal: SensedNormal | None = None,
         diagnostics: bool = False,
         safety: Safety | None = None,
     ) -> None:
@@ -195,10 +245,17 @@ class ExHIC(ControllerBase):
         self.m = m
         self.trajectory = trajectory
         self._orientation_arg = orientation
-        if surface is not None and not isinstance(surface, (Plane, Sphere)):
-            raise TypeError(f"surface must be a hi.Plane or hi.Sphere, got {type(surface).__name__}")
         self.surface = surface
-        self.force = force if callable(force) else positive("force", force, allow_zero=True)
+        self.surfaces = _surfaces(surface, m)
+        self.force = force
+        self._forces = _forces(force, len(self.surfaces))
+        if sensed_normal is not None:
+            if not isinstance(sensed_normal, SensedNormal):
+                raise TypeError(f"sensed_normal must be a hi.SensedNormal or None, got {type(sensed_normal).__name__}")
+            if len(self.surfaces) != 1:
+                raise InvalidParameter("sensed_normal", sensed_normal, "one surface (the prior) to sense the normal "
+                                       f"of; got {len(self.surfaces)} surfaces")
+        self.sensed_normal = sensed_normal
         self.gains = gains or ExHICGains()
         if not (null_objective in (None, "manipulability", "posture") or callable(null_objective)):
             raise InvalidParameter("null_objective", null_objective,
@@ -220,7 +277,7 @@ class ExHIC(ControllerBase):
         g = self.gains
         self._K_P = as_gain("K_P", g.K_P, m, definite=False)
         self._B_P = as_gain("B_P", g.B_P, m, definite=False)
-        self._K_F = as_gain("K_F", g.K_F, 1, definite=False)
+        self._K_F = as_gain("K_F", g.K_F, 1, definite=False)  # scalars: K_F I_k, B_F I_k, M_F I_k
         self._B_F = as_gain("B_F", g.B_F, 1, definite=False)
         r = robot.nv - m
         self._B_N = as_gain("B_N", g.B_N, r, definite=False)
@@ -246,17 +303,18 @@ class ExHIC(ControllerBase):
         self._zero_gain = {"P": np.zeros((m, m)), "F": np.zeros((1, 1)), "N": np.zeros((r, r))}
         self._zeros_3 = np.zeros(3)
         self._auto = self.contact.mode == "auto"
-        self._sphere = isinstance(surface, Sphere)
-        self._plane = isinstance(surface, Plane)
-        self._surf = np.zeros(8)  # the kernel's surface model (SURF_* code, point/normal or centre/radius)
-        if isinstance(surface, Plane):
-            self._surf[0], self._surf[1:4], self._surf[4:7] = SURF_PLANE, surface.point, surface.normal
-        elif isinstance(surface, Sphere):
-            self._surf[0], self._surf[1:4], self._surf[4] = SURF_SPHERE, surface.center, surface.radius
+        self._planes = sensed_normal is None and all(isinstance(sf, Plane) for sf in self.surfaces)
+        self._surf = [_surface_model(sf) for sf in self.surfaces]  # the kernel's models (SURF_* code, ...)
+        self._surf_none = np.zeros(8)  # SURF_NONE: p_d projected here (several surfaces in contact)
+        self._sensed_surf = np.zeros(8)  # SensedNormal: the plane through the tip with the sensed normal
+        self._sensed_surf[0] = SURF_PLANE
+        self._fixed_normals: dict[tuple[int, ...], np.ndarray] = {}  # planes: (k, 3) normals per active set
+        self._zeros_k3 = np.zeros((0, 3))
         self._kind = KIND_CODES[kind]
         self._metric_H = metric == "H"
-        self._layouts = (out_layout(n, m, 0), out_layout(n, m, 1))  # where exhic_step puts what, per k
-        self._packs = (self._packed_layout(0), self._packed_layout(1))  # the packed ControlStep, per k
+        s_count = len(self.surfaces)
+        self._layouts = tuple(out_layout(n, m, k) for k in range(s_count + 1))  # where exhic_step puts what, per k
+        self._packs = tuple(self._packed_layout(k) for k in range(s_count + 1))  # the packed ControlStep, per k
         self._arena = new_arena()  # the compiled step's intermediate arrays (grown to fit by its first step)
         has_M = tuple(self._M[b] is not None for b in "PFN")
         self._idx = pack_constants(self.task.rows, self._pos_index, self._pos_src, self._manip_index, self._kind,
@@ -274,25 +332,32 @@ class ExHIC(ControllerBase):
         super().reset()
         self._V.reset()
         self._N.reset()
-        self._in_contact = self.contact.mode == "force"
-        self._below_since: float | None = None
+        self._on = [self.contact.mode == "force"] * len(self.surfaces)  # force control per surface
+        self._below_since: list[float | None] = [None] * len(self.surfaces)
         self._traj: Trajectory | Callable | None = self.trajectory
         self._R_d: np.ndarray | None = None
         self._theta_d: float | None = None
         self._R_d_arr = np.eye(3)  # the kernel's R_d (a placeholder until initialised)
         self._posture: np.ndarray | None = self._posture_arg
-        self._mode_k: int | None = None
+        self._active: tuple[int, ...] | None = None  # the surfaces in force control at the last step
         self._inputs: tuple | None = None  # (q, q̇, V, E_F, N, λ) of the last step, for decomposition()
         self._decomposition_ws: Workspace | None = None
         self._ready = False  # targets taken from the first state
         cls = type(self)
         self._own_state = all(getattr(cls, k) is getattr(ExHIC, k) for k in ("_state", "_initialise"))
         self._E_prev = self._zeros_0m[:, :0]
+        self._n_est: np.ndarray | None = None  # the sensed normal (SensedNormal) and when it was updated
+        self._n_est_t = 0.0
 
     @property
     def in_contact(self) -> bool:
-        """True while the normal direction is force-controlled."""
-        return self._in_contact
+        """True while a normal direction is force-controlled (any surface's)."""
+        return any(self._on)
+
+    @property
+    def contacts(self) -> tuple[bool, ...]:
+        """Per surface (in the order given), whether its normal is force-controlled now."""
+        return tuple(self._on)
 
     def _initialise(self, st: RobotState) -> None:
         if self._traj is None:
@@ -312,52 +377,78 @@ class ExHIC(ControllerBase):
 
     # -- contact geometry -------------------------------------------------
 
-    def _normal(self, x: np.ndarray, xdot: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Outward unit normal n̂ (3,) at the tip x [m] moving at ẋ (3,) [m/s], and its time derivative (3,)."""
-        s = self.surface
-        if isinstance(s, Plane):
-            return s.normal, self._zeros_3
-        assert isinstance(s, Sphere)  # validated in __init__
-        d = x - s.center_at(t)
-        r = float(np.linalg.norm(d))
-        n = d / r
-        rel = xdot - s.velocity
-        return n, (rel - n * (n @ rel)) / r
+    @property
+    def normal_estimate(self) -> np.ndarray | None:
+        """The sensed normal (3,) (:class:`SensedNormal`; ``None`` before the first step or without one)."""
+        return None if self._n_est is None else self._n_est.copy()
 
-    def _surface_now(self, t: float) -> np.ndarray:
-        """The kernel's (8,) surface model at t (``_exhic_kernel.project``)."""
-        s = self.surface
+    def _sense(self, t: float, x: np.ndarray, xdot: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """Update the sensed normal with the measured force F (3,) at time t (docs/theory.md §4.7)."""
+        sn = self.sensed_normal
+        assert sn is not None
+        if self._n_est is None:  # the prior: the surface model's normal at the tip
+            self._n_est = np.array(self.surfaces[0].normal_rate(x, self._zeros_3, t)[0], dtype=float)
+            self._n_est_t = t
+        n = self._n_est
+        push = -float(n @ F)
+        if push >= sn.min_force and np.all(np.isfinite(F)):
+            a = 1.0 - np.exp(-max(t - self._n_est_t, 0.0) / sn.time_constant)
+            n = n + a * (sensed_normal(F, xdot, sn.min_speed) - n)
+            n = n / np.linalg.norm(n)
+        self._n_est, self._n_est_t = n, t
+        return n
+
+    def _surface_now(self, c: int, t: float) -> np.ndarray:
+        """The kernel's (8,) model of surface c at t (``_exhic_kernel.project``)."""
+        s, model = self.surfaces[c], self._surf[c]
         if isinstance(s, Sphere):
-            out = self._surf.copy()
+            out = model.copy()
             out[1:4] = s.center_at(t)
             return out
-        return self._surf
+        return model
 
-    def _update_mode(self, t: float, f_normal: float) -> bool:
-        """Apply the hysteresis; True when the mode changed."""
-        if self.surface is None or self.contact.mode == "motion":
-            return False
-        if self.contact.mode == "force":
-            return False
-        was = self._in_contact
-        if not self._in_contact:
-            if f_normal > self.contact.on:
-                self._in_contact = True
-                self._below_since = None
-        elif f_normal < self.contact.off:
-            if self._below_since is None:
-                self._below_since = t
-            elif t - self._below_since >= self.contact.dwell:
-                self._in_contact = False
-                self._below_since = None
-        else:
-            self._below_since = None
-        return was != self._in_contact
+    def _pushes(self, normals: list[np.ndarray], F: np.ndarray) -> np.ndarray:
+        """The measured push f_c ≥ 0 [N] on each surface from the tip force F (3,): −n̂ᵀF for one surface,
+        else the pushes whose sum −Σ f_c n̂_c is nearest F (the normals' least squares; −n̂_cᵀF each where the
+        normals are dependent)."""
+        if len(normals) == 1:
+            return np.array([-float(normals[0] @ F)])
+        Nm = np.array(normals)
+        G = Nm @ Nm.T
+        if np.linalg.cond(G) < 1e8:
+            return -np.linalg.solve(G, Nm @ F)
+        return -(Nm @ F)
+
+    def _update_mode(self, t: float, pushes: np.ndarray) -> tuple[str, ...]:
+        """Apply the hysteresis of each surface (docs/theory.md §4.6) to its measured push [N]; the events
+        of the surfaces whose mode changed."""
+        events = []
+        c_on, c_off, dwell = self.contact.on, self.contact.off, self.contact.dwell
+        for c, f_normal in enumerate(pushes):
+            was = self._on[c]
+            if not was:
+                if f_normal > c_on:
+                    self._on[c] = True
+                    self._below_since[c] = None
+            elif f_normal < c_off:
+                since = self._below_since[c]
+                if since is None:
+                    self._below_since[c] = t
+                elif t - since >= dwell:
+                    self._on[c] = False
+                    self._below_since[c] = None
+            else:
+                self._below_since[c] = None
+            if was != self._on[c]:
+                what = "contact" if len(pushes) == 1 else f"contact {self.surfaces[c].name or c}"
+                events.append(f"{what} {'on' if self._on[c] else 'off'} at t = {t:.4f} s")
+        return tuple(events)
 
     # -- control law ------------------------------------------------------
 
-    def _force_desired(self, t: float) -> float:
-        return float(self.force(t)) if callable(self.force) else float(self.force)
+    def _forces_desired(self, t: float, active: tuple[int, ...]) -> np.ndarray:
+        """(k,) desired pushes f_d [N] on the surfaces ``active`` at t."""
+        return np.array([float(f(t)) if callable(f) else f for f in (self._forces[c] for c in active)])
 
     def _task_vector(self, v3: np.ndarray) -> np.ndarray:
         """Embed a (3,) linear quantity into the m task rows (zeros on orientation rows)."""
@@ -384,28 +475,56 @@ class ExHIC(ControllerBase):
             x, R, tip_J, tip_dJ, H, C, g = (st.tip_position, st.tip_rotation, st.tip_jacobian, st.tip_jacobian_dot,
                                             st.H, st.C, st.g)
         F = forces[0]
-        surface = self.surface
+        surfaces = self.surfaces
 
-        # contact mode and the normal n̂ (E_F = n̂ᵀ, docs/theory.md §2.1)
+        # contact modes and the normals n̂_c (E_F = (n̂_cᵀ), docs/theory.md §2.1)
         events: tuple[str, ...] = ()
-        n_hat = n_dot = self._zeros_3
-        if surface is not None:
-            n_hat, n_dot = (surface.normal, self._zeros_3) if self._plane else self._normal(x, tip_J[:3] @ v, t)
-            if self._auto and self._update_mode(t, -float(n_hat @ F)):
-                events = (f"contact {'on' if self._in_contact else 'off'} at t = {t:.4f} s",)
-        k = 1 if (self._in_contact and surface is not None) else 0
-        if k != self._mode_k:
+        geo: list[tuple[np.ndarray, np.ndarray]] = []
+        if surfaces:
+            xdot = self._zeros_3 if self._planes else tip_J[:3] @ v
+            if self.sensed_normal is None:
+                geo = [sf.normal_rate(x, xdot, t) for sf in surfaces]
+            else:  # the plane through the tip with the sensed normal
+                n_est = self._sense(t, x, xdot, F)
+                geo = [(n_est, self._zeros_3)]
+                self._sensed_surf[1:4], self._sensed_surf[4:7] = x, n_est
+            if self._auto:
+                events = self._update_mode(t, self._pushes([g[0] for g in geo], F))
+        active = tuple(c for c, on in enumerate(self._on) if on)
+        k = len(active)
+        if active != self._active:
             self._N.reset()
-            self._mode_k = k
+            self._active = active
+            if k > 1 and np.linalg.matrix_rank(np.array([geo[c][0] for c in active]), tol=1e-6) < k:
+                names = [surfaces[c].name or str(c) for c in active]
+                raise TaskDefinitionError(f"the normals of the surfaces in contact {names} are linearly dependent "
+                                          "at the tip: one tip cannot push on them independently (E_F must have "
+                                          "full row rank)")
+        if self._planes:
+            normals = self._fixed_normals.get(active)
+            if normals is None:
+                normals = self._fixed_normals[active] = np.array([geo[c][0] for c in active]).reshape(k, 3)
+            rates, has_Ed = normals, False
+        else:
+            normals = np.array([geo[c][0] for c in active]).reshape(k, 3)
+            rates = np.array([geo[c][1] for c in active]).reshape(k, 3)
+            has_Ed = self.sensed_normal is None and any(not isinstance(surfaces[c], Plane) for c in active)
         V_basis, N_basis = self._V, self._N
         if V_basis.basis is None:
             V_basis.compute(tip_J[self._rows])
         if N_basis.basis is None:
-            E0 = self._zeros_0m if k == 0 else self._task_vector(n_hat)[None, :]
-            N_basis.compute(E0)
+            N_basis.compute(np.array([self._task_vector(nc) for nc in normals]).reshape(k, self.m))
             self._E_prev = self._zeros_0m[:, :0]  # align the new basis once
 
         pva = self._desired_pva(t)
+        surf = self._surf_none
+        if k == 1 and self.sensed_normal is not None:
+            surf = self._sensed_surf  # projected in the kernel on the sensed plane
+        elif k == 1 and self._surf[active[0]][0] != SURF_NONE:  # projected in the kernel
+            surf = self._surface_now(active[0], t)
+        elif k > 0:  # p_d on the surface (any φ), or on the edge or vertex of the surfaces in contact
+            pva = pva.copy()
+            pva[0] = project_onto(tuple(surfaces[c] for c in active), pva[0], t)
         has_grad = self._r > 0 and self.null_objective is not None
         if not has_grad:
             grad = self._zeros_n
@@ -413,14 +532,13 @@ class ExHIC(ControllerBase):
             grad = self._posture - q if self._flat else self.robot.difference(q, self._posture)
         else:
             grad = self._objective_gradient(st, t)
-        f = self.force
-        f_d = float(f(t)) if callable(f) else float(f)
+        f_d = self._forces_desired(t, active)
         lay = self._layouts[k]
         pack, time_at = self._packs[k]
         out, ar = pack.new_values(), self._arena
         status = exhic_step(
             (H, C, g, v, tip_J, tip_dJ, x, R, F), (V_basis.basis, N_basis.basis, self._E_prev),
-            (k, self._sphere, n_hat, n_dot, self._surface_now(t) if self._sphere else self._surf, f_d),
+            (k, has_Ed, normals, rates, surf, f_d),
             (pva, self._R_d_arr, grad, has_grad),
             (self._idx, self._par, self._GP, self._GN), (out, ar))
         if ar[1] > ar.shape[0]:
@@ -437,6 +555,13 @@ class ExHIC(ControllerBase):
         self._E_prev = E_F
         self._inputs = (q.copy(), v.copy(), V, E_F, N, float(out[lay.damping]))
         tau = out[lay.tau]
+        if len(surfaces) > 1:  # the per-surface force errors and λ_F (NaN, 0 off contact)
+            at = lay.size + 5
+            for i, c in enumerate(active):
+                out[at + c] = out[lay.e_F.start + i]
+                out[at + len(surfaces) + c] = out[lay.lam_F.start + i]
+        if self._n_est is not None:
+            out[pack.size - 3: pack.size] = self._n_est
         out[time_at] = time.perf_counter() - t0
         step = ControlStep.packed(t, tau, pack, out, out[lay.force_desired].reshape(1, 3), events)
         if self.diagnostics:
@@ -454,22 +579,32 @@ class ExHIC(ControllerBase):
         followed by a few entries of their own (the constants 0, NaN and k, the time, safe mode)."""
         lay = self._layouts[k]
         zero, nan, mode, time_at, safe = range(lay.size, lay.size + 5)
-        template = np.zeros(lay.size + 5)
+        s = len(self.surfaces)
+        many = s > 1  # then (s,) per-surface force errors and λ_F after those (filled by _compute)
+        sensed = self.sensed_normal is not None  # then the sensed normal (3,) after those
+        at_n = lay.size + 5 + (2 * s if many else 0)
+        template = np.zeros(at_n + (3 if sensed else 0))
         template[nan], template[mode] = np.nan, float(k)
+        if many:
+            template[lay.size + 5: lay.size + 5 + s] = np.nan
         r = self._r
+        force = (lay.size + 5, (s,)) if many else (lay.e_F.start if k else nan, ())
+        lambda_F = (lay.size + 5 + s, (s,), "array") if many else (lay.lam_F.start if k else zero, (), "float")
         errors = [("position", lay.x_error.start, (self._n_pos,), "array"),
-                  ("tangential", lay.tangential if self.surface is not None else zero, (), "array"),
-                  ("force", lay.e_F.start if k else nan, (), "array"),
+                  ("tangential", lay.tangential if self.surfaces else zero, (), "array"),
+                  ("force", *force, "array"),
                   ("null_velocity", lay.e_N_dot.start, (r,), "array"),
                   ("x_N_dot", lay.x_N_dot.start, (r,), "array")]
         if self._kind == KIND_POSE:
             errors.append(("orientation", lay.orientation, (), "array"))
         n = self.robot.nv
         extras = [("mode", mode, (), "float"), ("damping", lay.damping, (), "float"),
-                  ("lambda_F", lay.lam_F.start if k else zero, (), "float"),
+                  ("lambda_F", *lambda_F),
                   ("manipulability", lay.manipulability, (), "float"), ("a_E", lay.a_E.start, (n,), "array"),
                   ("h_E", lay.h_E.start, (n,), "array"), ("solve_time", time_at, (), "float"),
                   ("safe_mode", safe, (), "float")]
+        if sensed:
+            extras.append(("normal_estimate", at_n, (3,), "array"))
         return DiagnosticsLayout(errors, extras, template), time_at
 
     def _desired_pva(self, t: float) -> np.ndarray:
@@ -516,10 +651,49 @@ class ExHIC(ControllerBase):
         return compute_extended_task_space(J, metric, metric if self.metric == "H" else H, V, E_F, N, damping=lam)
 
 
+def _surfaces(surface: object, m: int) -> tuple[Surface, ...]:
+    """The surfaces of ``ExHIC(surface=...)``: none, one, or a sequence of 1 to 3 (at most m)."""
+    if surface is None:
+        return ()
+    many = isinstance(surface, (list, tuple))
+    found = tuple(surface) if many else (surface,)
+    for sf in found:
+        if not isinstance(sf, Surface):
+            raise TypeError("surface must be a hi.Plane, hi.Sphere, hi.Cylinder or hi.ImplicitSurface (or a sequence "
+                            f"of them), got {type(sf).__name__}")
+    if many and not 1 <= len(found) <= min(3, m):
+        raise InvalidParameter("surface", f"{len(found)} surfaces", f"1 to {min(3, m)} surfaces (one force row "
+                               f"each, at most 3 and at most the task's {m} rows)")
+    return found
+
+
+def _forces(force: object, count: int) -> tuple[float | Callable[[float], float], ...]:
+    """Per surface, the desired push of ``ExHIC(force=...)``: a number ≥ 0 [N] or a callable of t."""
+    def one(name: str, f: object) -> float | Callable[[float], float]:
+        return f if callable(f) else positive(name, f, allow_zero=True)
+
+    if isinstance(force, (list, tuple, np.ndarray)):
+        if len(force) != count:
+            raise InvalidParameter("force", list(force), f"one push per surface ({count})")
+        return tuple(one(f"force[{c}]", f) for c, f in enumerate(force))
+    return (one("force", force),) * max(count, 1)
+
+
+def _surface_model(sf: Surface) -> np.ndarray:
+    """The (8,) model of a plane or sphere that ``_exhic_kernel.project`` reads (``SURF_NONE`` for the others,
+    projected by :meth:`Surface.closest_point`)."""
+    out = np.zeros(8)
+    if isinstance(sf, Plane):
+        out[0], out[1:4], out[4:7] = SURF_PLANE, sf.point, sf.normal
+    elif isinstance(sf, Sphere):
+        out[0], out[1:4], out[4] = SURF_SPHERE, sf.center, sf.radius
+    else:
+        out[0] = SURF_NONE
+    return out
+
+
 def _kernel_error(status: int, lam: float) -> Exception:
     """The library's exception for a kernel status code."""
-    from ..errors import TaskDefinitionError
-
     if status == status_codes.NOT_POSITIVE_DEFINITE:
         return np.linalg.LinAlgError("H is not positive definite")
     if status == status_codes.ERR_DAMPING:

@@ -1,4 +1,5 @@
-"""Scenarios of Patel & Shadpey (AHIC family), on ``planar_3r`` (docs/theory.md §5).
+"""Scenarios of Patel & Shadpey (AHIC family), on ``planar_3r`` (docs/theory.md §5; ``ahic_second_contact_slide``
+on a planar 4R, :func:`slide_arm`).
 
 Common set-up (ours where the source is not legible): wall y = 0 (normal +y)
 through the tip's start point (1.5, 0) m, K_s = 10⁵ N/m, 1 kHz physics, 500 Hz
@@ -20,7 +21,7 @@ import pinocchio as pin
 
 from ..controllers import AHIC
 from ..errors import InvalidParameter
-from ..model import RobotModel, solve_ik
+from ..model import RobotModel, planar_arm, solve_ik
 from ..sim import ContactPoint, Log, Plane, Sphere
 from ..tasks import (
     CompatibilityTask,
@@ -31,9 +32,11 @@ from ..tasks import (
     PostureTask,
     Task,
 )
+from ..trajectories import Polyline
 from .core import Criterion, Scenario, ScenarioResult, choose_controller, register, resolve_robot, steady, steady_max
 
-__all__ = ["ahic_jla", "ahic_moca", "ahic_second_contact", "ahic_soca", "ahic_tc", "main_task", "start_posture"]
+__all__ = ["ahic_jla", "ahic_moca", "ahic_second_contact", "ahic_second_contact_slide", "ahic_soca", "ahic_tc",
+           "main_task", "slide_arm", "start_posture"]
 
 K_WALL = 1e5  # N/m
 F_PUSH = 100.0  # N
@@ -328,6 +331,110 @@ def ahic_second_contact(robot=None, q0=None, controller=None, *, duration: float
     return _build("ahic_second_contact", robot, q0, controller, make, duration=duration, contacts=[wall, second],
                   contact_points=points, description="AHIC with a force-controlled second contact",
                   evaluate=evaluate, params={"force": F_PUSH}, with_task=with_task)
+
+
+F_SLIDE_PUSH = 50.0  # N
+SLIDE = 0.05  # m
+
+
+def slide_arm() -> RobotModel:
+    """The planar 4R arm of ``ahic_second_contact_slide``: ``planar_3r``'s first two links (1.0 / 0.7 m,
+    5 / 3.5 kg), then two links of 0.3 m (1.5 / 1.0 kg), gravity −y."""
+    return planar_arm(lengths=(1.0, 0.7, 0.3, 0.3), masses=(5.0, 3.5, 1.5, 1.0), name="planar_4r")
+
+
+def _two_link_ik(target: np.ndarray, base: np.ndarray, l1: float, l2: float) -> tuple[float, float]:
+    """(θ₁, θ₂) [rad] of a planar two-link chain from ``base`` reaching ``target`` (x, y) [m], elbow up (θ₂ < 0)."""
+    d = np.asarray(target[:2], dtype=float) - np.asarray(base[:2], dtype=float)
+    c2 = (d @ d - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    if not -1.0 < c2 < 1.0:
+        raise InvalidParameter("target", target[:2].tolist(), f"a point within reach of links {l1} and {l2} m")
+    th2 = -float(np.arccos(c2))
+    return float(np.arctan2(d[1], d[0]) - np.arctan2(l2 * np.sin(th2), l1 + l2 * np.cos(th2))), th2
+
+
+@register("ahic_second_contact_slide", family="seed000 (AHIC)",
+          description="joint 3 pushes 50 N on a second wall while sliding 5 cm along it (S_z = diag(0, 1))")
+def ahic_second_contact_slide(robot=None, q0=None, controller=None, *, duration: float = 2.0,
+                              with_task: bool = True) -> Scenario:
+    """A second contact with motion: the additional task's selection S_z (§5.5, Patel & Shadpey §4.3.2).
+
+    Arm (ours): a planar 4R (:func:`slide_arm`). The main task takes two of its joints' freedom (tip x held,
+    −100 N in y) and the second contact two more (a force and a position row), so a 3R arm has too few
+    (its second task would lose a row to the main task) and the main task is kept as in the other seed000
+    scenarios; nothing is left for the posture objective at the lowest level. Start (ours): tip at
+    (1.5, 0) m on the wall y = 0, the point Z at joint 3 (frame ``link3``) at (1.25, 0.35) m, elbow up,
+    1 cm from a second wall x = x_Z + 0.01 (normal −x, K_s = 10⁵ N/m).
+
+    The task's constraint frame: a₀ = −x (the second wall's normal, force-controlled: push 50 N),
+    a₁ = +y (along the wall, position-controlled), S_z = diag(0, 1); M_z = 5 kg, B_z = 1000 N·s/m
+    (ζ = 0.71 against the wall, approach ≤ 0.05 m/s), K_z = 5·10⁴ N/m (critically damped). Z holds its
+    height until 0.5 s, then slides +5 cm along the wall with a fifth-order law over 1 s.
+
+    Criteria: second-contact force error ≤ 2 N after 0.5 s (once Z has reached the wall: the whole slide);
+    slide error |y_Z − y_d(t)| ≤ 2 mm over the run; tip force error ≤ 3 N and x error ≤ 2 mm after 0.5 s;
+    Z starts off the wall. Without the selection (``with_task=False``: the one-row task of
+    ``ahic_second_contact``, force along the normal only) Z pushes but does not slide (slide error > 2 mm).
+    """
+    robot = slide_arm() if robot is None else resolve_robot(robot, "planar_3r")
+    if not robot.planar or robot.nv < 4:
+        raise InvalidParameter("robot", robot.name, "a planar arm of at least 4 joints (the main task takes two, "
+                                                    "the sliding contact two more)")
+    frame = "link3" if "link3" in robot.frame_names else robot.frame_names[-3]
+    if q0 is None:
+        if robot.nv != 4:
+            raise InvalidParameter("q0", None, f"a start posture for {robot.name!r} (the default is the 4R arm's)")
+        lengths = [float(np.linalg.norm(robot.model.jointPlacements[j].translation)) for j in (2, 3, 4)]
+        l4 = float(np.linalg.norm(robot.model.frames[robot.tip_id].placement.translation))
+        z_p, tip = np.array([1.25, 0.35]), np.array([1.5, 0.0])
+        a1, a2 = _two_link_ik(z_p, np.zeros(2), lengths[0], lengths[1])
+        a3, a4 = _two_link_ik(tip, z_p, lengths[2], l4)
+        q0 = np.array([a1, a2, a3 - a1 - a2, a4])
+    q0 = robot.check_configuration(q0, "q0")
+    z0 = robot.state(q0).point(frame).position
+    second = Plane(point=(z0[0] + 0.01, z0[1], 0.0), normal=(-1.0, 0.0, 0.0), stiffness=K_WALL, name="second",
+                   points=(1,))
+    R = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])  # world ← (normal, along, −z)
+    slide = Polyline([z0, z0 + np.array([0.0, SLIDE, 0.0])], [1.0], start=0.5)
+    points = [ContactPoint(), ContactPoint(frame, name="Z")]
+
+    def make(with_selection: bool) -> AHIC:
+        if with_selection:
+            push = ContactForceTask(robot, second, frame=frame, force=F_SLIDE_PUSH, selection=(0.0, 1.0),
+                                    frame_rotation=R, trajectory=slide, mass=5.0, damping=1000.0,
+                                    stiffness=5e4, sensor_index=1)
+        else:
+            push = ContactForceTask(robot, second, frame=frame, force=F_SLIDE_PUSH, mass=5.0, damping=1000.0,
+                                    sensor_index=1)
+        return _ahic(robot, [[push], [PostureTask(q0, gain=10.0, damping=5.0)]])
+
+    def slide_error(log: Log) -> np.ndarray:
+        ws = robot.create_workspace()
+        y = np.array([robot.state(q, workspace=ws).point(frame).position[1] for q in log.q])
+        return np.abs(y - np.array([slide(t)[0][1] for t in log.t]))
+
+    def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
+        st = steady(log, 0.5)
+        fz = -(log.force_true[:, 1] @ second.normal)
+        crit = [Criterion("z_force_error_max", steady_max(np.abs(fz[st] - F_SLIDE_PUSH)), 2.0, unit="N",
+                          description="second contact, after 0.5 s (during the slide)"),
+                Criterion("slide_error_max", 1e3 * steady_max(slide_error(log)), 2.0, unit="mm",
+                          description="|y_Z - y_d(t)| along the second wall, over the run"),
+                Criterion("slide_reached", 1e3 * float(robot.state(log.q[-1]).point(frame).position[1] - z0[1]),
+                          1e3 * SLIDE - 2.0, op=">=", unit="mm", description="Z's travel along the wall at the end"),
+                Criterion("z_start_gap", 1e3 * float(second.distance(z0)), 0.0, op=">", unit="mm",
+                          description="Z starts off the second surface")]
+        crit += _main_criteria(log, 2.0, 3.0, after=0.5)
+        if "without" in others:
+            crit.append(Criterion("slide_error_max_without", 1e3 * steady_max(slide_error(others["without"])), 2.0,
+                                  op=">", unit="mm", description="the one-row task (no selection): Z does not slide"))
+        return crit
+
+    wall = _wall(robot, q0, points=(0,))
+    return _build("ahic_second_contact_slide", robot, q0, controller, make, duration=duration,
+                  contacts=[wall, second], contact_points=points,
+                  description="AHIC with a second contact that pushes and slides", evaluate=evaluate,
+                  params={"force": F_SLIDE_PUSH, "slide": SLIDE}, with_task=with_task)
 
 
 def null_space_speed(robot: RobotModel, log: Log, rows: tuple[int, ...] = (0, 1)) -> np.ndarray:

@@ -38,13 +38,13 @@ import numpy as np
 import pinocchio as pin
 
 from .. import controllers as _controllers
-from ..controllers import ContactSwitch, ExHIC, ExHICGains, Limits
+from ..controllers import ContactSwitch, ExHIC, ExHICGains, Limits, SensedNormal
 from ..errors import InvalidParameter
 from ..model import IKError, RobotModel, load_robot, solve_ik
 from ..qp import AutoDamping
-from ..sim import Log, Plane, Sphere
+from ..sim import Cylinder, Log, Plane, Sphere
 from ..tasks import HybridTask, ObstacleTask, PostureTask, chain_segments
-from ..trajectories import Circle, Polyline, Trajectory
+from ..trajectories import Circle, Helix, Polyline, Trajectory
 from .core import Criterion, Scenario, ScenarioResult, register, steady, steady_max, steady_rms
 
 __all__ = [
@@ -54,9 +54,12 @@ __all__ = [
     "find_start_posture",
     "panda_box_obstacle",
     "panda_brake",
+    "panda_corner",
+    "panda_cylinder_wipe",
     "panda_obstacle",
     "panda_self_collision",
     "panda_singular",
+    "panda_unknown_tilt",
     "panda_wipe",
     "place",
     "spatial_series",
@@ -495,7 +498,8 @@ def spatial_series(log: Log, sc: Scenario) -> dict[str, np.ndarray]:
     Keys: ``normal_force`` and ``normal_force_desired`` [N] (wipe/obstacle),
     ``p_desired`` (T, 3) [m], ``path_error`` (T,) in-plane (or full, free motion)
     tracking error [m], ``orientation_error`` [rad], ``joint_margin`` (T, nv) [rad],
-    ``torque_margin`` (T, nv) [Nm], ``clearance`` [m] (obstacle), ``sigma_min`` (singular).
+    ``torque_margin`` (T, nv) [Nm], ``clearance`` [m] (obstacle), ``sigma_min`` (singular), ``wall_force``
+    [N] (corner; ``path_error`` is then along the edge).
     """
     p = sc.params
     robot = sc.robot
@@ -510,6 +514,17 @@ def spatial_series(log: Log, sc: Scenario) -> dict[str, np.ndarray]:
         out["normal_force"] = -(log.force_true[:, 0] @ n)
         out["normal_force_desired"] = np.full(len(log), float(p["force"]))
         err = err - np.outer(err @ n, n)
+    cyl: Cylinder | None = p.get("_cylinder")
+    if cyl is not None:  # the force along the cylinder's normal at the tip, the error in its tangent plane
+        normals = np.array([cyl.geometry(x, 0.0)[1] for x in log.tip_position])
+        out["normal_force"] = -np.einsum("ij,ij->i", log.force_true[:, 0], normals)
+        out["normal_force_desired"] = np.full(len(log), float(p["force"]))
+        err = err - normals * np.einsum("ij,ij->i", err, normals)[:, None]
+    walls = p.get("_walls")
+    if walls is not None:  # a corner: the wall's push too, and the path error along the edge only
+        wall = walls[1]
+        out["wall_force"] = -(log.force_true[:, 0] @ wall.normal)
+        err = err - np.outer(err @ wall.normal, wall.normal)
     out["path_error"] = np.linalg.norm(err, axis=1)
     out["orientation_error"] = _rotation_angles(log, pl.rotation)
     out["joint_margin"] = _joint_margins(robot, log)
@@ -644,6 +659,213 @@ def panda_wipe(robot=None, q0=None, controller=None, *, duration: float = 6.0, f
                     contacts=[table], dt=1e-3, control_rate=500.0,
                     description=f"wipe: {force:g} N on a table, {radius * 100:g} cm circle at {frequency:g} Hz",
                     params=params, evaluate=evaluate, plot=_plot)
+
+
+@register("panda_corner", family="spatial (Panda)",
+          description="10 N into each of two perpendicular walls (table and a vertical wall) while sliding 10 cm "
+                      "along their edge")
+def panda_corner(robot=None, q0=None, controller=None, *, duration: float = 4.0, force: float = F_PRESS,
+                 stiffness: float = K_TABLE, length: float = 0.10, travel: float = 2.0, start: float = 0.5,
+                 friction: float = 0.0) -> Scenario:
+    """A corner (issue 21, point 6): two force directions at once, motion along the edge.
+
+    The table (normal up) and a vertical wall (normal −w, w the table axis across the reach) meet in an edge
+    along u through the tip at q₀; both lie f/K_s = 0.2 mm into the tip, so the run starts at 10 N on each.
+    The tip pushes 10 N into each wall while sliding 10 cm along the edge towards the base (a quintic over
+    2 s from t = 0.5 s), orientation of q₀ held, posture q₀ in the null space. ExHIC takes both surfaces
+    (k = 2 force rows, E_F = (upᵀ; −wᵀ), docs/theory.md §2.1); the AHIC family's main task has the
+    constraint frame (u, w, up) with S_x = diag(1, 0, 0, 1, 1, 1) and F_d = (0, f, −f) on the linear axes
+    (the tip's force on the wall is −f n̂ = +f w). Frictionless (ours; ``friction=`` or
+    ``scenarios.with_friction``).
+
+    Criteria (steady after 1 s): each wall's normal force RMS error ≤ 0.5 N, path error along the edge
+    ≤ 2 mm, orientation error ≤ 1°, no loss of contact on either wall; joint and torque margins ≥ 0.
+    """
+    robot = _spatial_robot(robot, "panda_corner")
+    pl = place(robot, q0, scenario="panda_corner")
+    u, w = pl.axes
+    delta = force / stiffness
+    table = Plane(point=pl.tip + delta * pl.up, normal=pl.up, stiffness=stiffness, friction=friction, name="table")
+    wall = Plane(point=pl.tip - delta * w, normal=-w, stiffness=stiffness, friction=friction, name="wall")
+    end = pl.tip - length * u
+    path = Polyline([pl.tip, end], [travel], start=start)
+    _check_reachable(robot, pl, np.linspace(pl.tip, end, 6)[1:], f"the {length * 100:g} cm slide", "panda_corner")
+    g = _spatial_gains(stiffness)
+    for key in ("mass", "stiffness", "damping"):
+        g[key][1] = g[key][2]  # the wall's axis is force-controlled like the table's
+    limits = Limits(joints=True, torques=True)
+
+    def exhic() -> ExHIC:
+        return ExHIC(robot, trajectory=path, task="pose", orientation=pl.rotation, surface=[table, wall],
+                     force=force, gains=_exhic_gains(stiffness), null_objective="posture", posture=pl.q0,
+                     contact=ContactSwitch(mode="force"))
+
+    def main() -> HybridTask:
+        return HybridTask(robot, kind="pose", trajectory=path, frame=pl.frame, orientation=pl.rotation,
+                          selection=(1.0, 0.0, 0.0, 1.0, 1.0, 1.0), force=(0.0, force, -force, 0.0, 0.0, 0.0),
+                          mass=g["mass"], damping=g["damping"], stiffness=g["stiffness"])
+
+    def levels() -> list[list[Any]]:
+        return [[PostureTask(pl.q0, gain=20.0, damping=10.0)]]
+
+    options = _controller_factories(robot, exhic=exhic, main=main, levels=levels, limits=limits)
+    ctrl = _choose(controller, options, "ahic", "panda_corner")
+    name = _name(controller, "ahic")
+    params = {"force": force, "stiffness": stiffness, "length": length, "travel": travel, "friction": friction,
+              "q0": pl.q0, "controller": name, "_trajectory": path, "_placement": pl, "_table": table,
+              "_walls": (table, wall)}
+
+    def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
+        series = spatial_series(log, sc)
+        st = steady(log, SETTLE)
+        crit = []
+        for surf in (table, wall):
+            f_n = -(log.force_true[:, 0] @ surf.normal)
+            crit += [Criterion(f"{surf.name}_force_rms_error", steady_rms((f_n - force)[st]), 0.5, unit="N",
+                               description=f"normal force on the {surf.name}, RMS error after {SETTLE:g} s"),
+                     Criterion(f"{surf.name}_contact_losses", float(np.sum(f_n[st] <= 0.0)), 0.0,
+                               description=f"samples without contact on the {surf.name} after {SETTLE:g} s")]
+        crit += [Criterion("path_error_max", 1e3 * steady_max(series["path_error"][st]), 2.0, unit="mm",
+                           description="distance to the desired point along the edge after 1 s"),
+                 Criterion("slide", 1e3 * float(abs((log.tip_position[-1] - pl.tip) @ u)), 0.98e3 * length,
+                           op=">=", unit="mm", description="distance slid along the edge"),
+                 Criterion("orientation_error_max", float(np.rad2deg(steady_max(series["orientation_error"][st]))),
+                           1.0, unit="deg", description="angle of R0 R^T after 1 s"),
+                 *_limit_criteria(series)]
+        return crit
+
+    return Scenario(name="panda_corner", robot=robot, controller=ctrl, q0=pl.q0, duration=duration,
+                    contacts=[table, wall], dt=1e-3, control_rate=500.0,
+                    description=f"corner: {force:g} N into a table and a wall, {length * 100:g} cm along the edge",
+                    params=params, evaluate=evaluate, plot=_plot)
+
+
+@register("panda_cylinder_wipe", family="spatial (Panda)",
+          description="10 N along a helix on a horizontal cylinder of radius 0.1 m (a curved surface)")
+def panda_cylinder_wipe(robot=None, q0=None, controller=None, *, duration: float = 4.5, force: float = F_PRESS,
+                        stiffness: float = K_TABLE, radius: float = 0.1, length: float = 0.08,
+                        angle: float = 45.0, travel: float = 3.0, start: float = 0.5,
+                        friction: float = 0.0) -> Scenario:
+    """A curved surface (issue 21, point 3): ExHIC with E_F = ∇φᵀ/‖∇φ‖ and Ė_F from the cylinder's Hessian.
+
+    A horizontal cylinder of radius 0.1 m, its axis along u (away from the base) under the tip at q₀, the tip
+    on its top line pressed f/K_s = 0.2 mm in (so the run starts at 10 N). The tip pushes 10 N along the
+    normal while following a helix on the mantle: 8 cm along the axis and 45° about it (a quintic over 3 s
+    from t = 0.5 s), orientation of q₀ held, posture q₀ in the null space. Controller: ``"exhic"`` (the AHIC
+    family's main task has a fixed constraint frame, which a normal turning by 45° does not fit).
+    Frictionless (ours; ``friction=`` or ``scenarios.with_friction``).
+
+    Criteria (steady after 1 s): normal force RMS error ≤ 0.5 N (the force along the cylinder's normal at the
+    tip), path error ≤ 2 mm (tip to the helix point, in the tangent plane), orientation error ≤ 1°, no loss of
+    contact; joint and torque margins ≥ 0.
+    """
+    robot = _spatial_robot(robot, "panda_cylinder_wipe")
+    pl = place(robot, q0, scenario="panda_cylinder_wipe")
+    u = pl.axes[0]
+    delta = force / stiffness
+    axis_point = pl.tip - (radius - delta) * pl.up
+    cyl = Cylinder(point=axis_point, axis=u, radius=radius, stiffness=stiffness, friction=friction, name="cylinder")
+    helix = Helix(axis_point, u, pl.up, radius, -length, np.deg2rad(angle), travel, start=start)
+    _check_reachable(robot, pl, np.array([helix(start + travel * f)[0] for f in np.linspace(0.2, 1.0, 5)]),
+                     f"the helix ({length * 100:g} cm, {angle:g} deg)", "panda_cylinder_wipe")
+
+    def exhic() -> ExHIC:
+        return ExHIC(robot, trajectory=helix, task="pose", orientation=pl.rotation, surface=cyl, force=force,
+                     gains=_exhic_gains(stiffness), null_objective="posture", posture=pl.q0,
+                     contact=ContactSwitch(mode="force"))
+
+    ctrl = _choose(controller, {"exhic": exhic}, "exhic", "panda_cylinder_wipe")
+    params = {"force": force, "stiffness": stiffness, "radius": radius, "length": length, "angle": angle,
+              "travel": travel, "friction": friction, "q0": pl.q0, "controller": _name(controller, "exhic"),
+              "_trajectory": helix, "_placement": pl, "_cylinder": cyl}
+
+    def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
+        series = spatial_series(log, sc)
+        return _contact_criteria(log, series, force)
+
+    return Scenario(name="panda_cylinder_wipe", robot=robot, controller=ctrl, q0=pl.q0, duration=duration,
+                    contacts=[cyl], dt=1e-3, control_rate=500.0,
+                    description=f"cylinder wipe: {force:g} N along a helix on a {radius * 100:g} cm cylinder",
+                    params=params, evaluate=evaluate, plot=_plot)
+
+
+@register("panda_unknown_tilt", family="spatial (Panda)",
+          description="the wipe on a table tilted 10 deg about an axis the controller is not told, with friction "
+                      "0.3: the force direction from the sensor")
+def panda_unknown_tilt(robot=None, q0=None, controller=None, *, duration: float = 6.0, force: float = F_PRESS,
+                       stiffness: float = K_TABLE, tilt: float = 10.0, tilt_axis: float = 30.0,
+                       friction: float = 0.3, radius: float = 0.05, frequency: float = 0.2, ramp: float = 1.0,
+                       sensed: bool = True) -> Scenario:
+    """A normal from the sensor (issue 21, point 4; docs/theory.md §4.7).
+
+    ``panda_wipe``'s table, tilted by ``tilt`` = 10° about a horizontal axis at ``tilt_axis`` = 30° from u, with
+    Coulomb friction μ = 0.3 — but the controller is told a level table (its prior) and a circle in the level
+    plane. ExHIC with :class:`SensedNormal` (defaults) takes the force direction from the measured force
+    without its part along the tip's velocity, and projects the circle on the plane through the tip with that
+    normal. Comparison ``model`` (``sensed=False``): the same run with the level table's normal.
+
+    Criteria (steady after 1 s): the normal force on the real table, RMS error ≤ 1 N; no loss of contact;
+    the estimate's angle to the real normal (reported); the comparison's force RMS error > 1 N (it must fail);
+    joint and torque margins ≥ 0. The path and orientation errors are reported (the controller's circle
+    lies in the level plane, projected on the estimate).
+    """
+    robot = _spatial_robot(robot, "panda_unknown_tilt")
+    pl = place(robot, q0, scenario="panda_unknown_tilt")
+    u, w = pl.axes
+    a = np.cos(np.deg2rad(tilt_axis)) * u + np.sin(np.deg2rad(tilt_axis)) * w
+    n_true = pin.exp3(np.deg2rad(tilt) * a) @ pl.up
+    delta = force / stiffness
+    table = Plane(point=pl.tip + delta * n_true, normal=n_true, stiffness=stiffness, friction=friction,
+                  name="table")
+    told = Plane(point=pl.tip + delta * pl.up, normal=pl.up, stiffness=stiffness, name="level table (told)")
+    circle = Circle(pl.tip - radius * u, radius, frequency, axes=pl.axes, phase=0.0, ramp=ramp)
+
+    def exhic() -> ExHIC:
+        return ExHIC(robot, trajectory=circle, task="pose", orientation=pl.rotation, surface=told, force=force,
+                     gains=_exhic_gains(stiffness), null_objective="posture", posture=pl.q0,
+                     contact=ContactSwitch(mode="force"), sensed_normal=SensedNormal() if sensed else None)
+
+    ctrl = _choose(controller, {"exhic": exhic}, "exhic", "panda_unknown_tilt")
+    params = {"force": force, "stiffness": stiffness, "tilt": tilt, "tilt_axis": tilt_axis, "friction": friction,
+              "radius": radius, "frequency": frequency, "sensed": sensed, "q0": pl.q0,
+              "controller": _name(controller, "exhic"), "_trajectory": circle, "_placement": pl, "_table": table}
+
+    def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
+        series = spatial_series(log, sc)
+        st = steady(log, SETTLE)
+        ferr = (series["normal_force"] - force)[st]
+        crit = [Criterion("force_rms_error", steady_rms(ferr), 1.0, unit="N",
+                          description=f"normal force on the tilted table, RMS error after {SETTLE:g} s"),
+                Criterion("force_error_max", steady_max(np.abs(ferr)), float("inf"), unit="N",
+                          description="largest normal force error after 1 s (reported)"),
+                Criterion("contact_losses", float(np.sum(series["normal_force"][st] <= 0.0)), 0.0,
+                          description="samples without contact after 1 s"),
+                Criterion("path_error_max", 1e3 * steady_max(series["path_error"][st]), float("inf"), unit="mm",
+                          description="in-plane distance to the level circle's point (reported)"),
+                Criterion("orientation_error_max", float(np.rad2deg(steady_max(series["orientation_error"][st]))),
+                          float("inf"), unit="deg", description="angle of R0 R^T after 1 s (reported)")]
+        if "normal_estimate" in log.extras:
+            est = np.asarray(log.extras["normal_estimate"])[st]
+            ang = np.degrees(np.arccos(np.clip(est @ n_true, -1.0, 1.0)))
+            crit.append(Criterion("normal_estimate_error_max", steady_max(ang), float("inf"), unit="deg",
+                                  description="angle of the sensed normal to the table's after 1 s (reported)"))
+        if "model" in others:
+            o = others["model"]
+            fo = -(o.force_true[:, 0] @ n_true) - force
+            crit.append(Criterion("force_rms_error_model", steady_rms(fo[steady(o, SETTLE)]), 1.0, op=">",
+                                  unit="N", description="the level table's normal instead of the sensed one "
+                                                        "(must fail)"))
+        return crit + _limit_criteria(series)
+
+    comparisons = {}
+    if sensed and _name(controller, "exhic") == "exhic":
+        comparisons["model"] = lambda: panda_unknown_tilt(
+            robot, pl.q0, "exhic", duration=duration, force=force, stiffness=stiffness, tilt=tilt,
+            tilt_axis=tilt_axis, friction=friction, radius=radius, frequency=frequency, ramp=ramp, sensed=False)
+    return Scenario(name="panda_unknown_tilt", robot=robot, controller=ctrl, q0=pl.q0, duration=duration,
+                    contacts=[table], dt=1e-3, control_rate=500.0,
+                    description=f"unknown tilt: {force:g} N on a table tilted {tilt:g} deg, mu = {friction:g}",
+                    params=params, evaluate=evaluate, plot=_plot, comparisons=comparisons)
 
 
 def _name(controller: Any, default: str) -> str:

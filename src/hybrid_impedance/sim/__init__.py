@@ -5,7 +5,7 @@ contacts at the tip and declared link points; the controller runs at its own
 rate with zero-order hold (``docs/theory.md §8``).
 """
 
-from .contacts import ContactPoint, ContactResult, Plane, Sphere, Surface
+from .contacts import ContactPoint, ContactResult, Cylinder, ImplicitSurface, Plane, Sphere, Surface
 from .log import LOG_FORMAT_VERSION, Log, LogRecorder
 from .sensor import ForceSensor
 from .simulator import STEP_SAFETY, Simulator, StepEstimate
@@ -15,7 +15,9 @@ __all__ = [
     "STEP_SAFETY",
     "ContactPoint",
     "ContactResult",
+    "Cylinder",
     "ForceSensor",
+    "ImplicitSurface",
     "Log",
     "LogRecorder",
     "Plane",

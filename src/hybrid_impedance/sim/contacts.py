@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..geometry import FRICTION_VELOCITY, ContactResult, Plane, Sphere, Surface, force_law
+from ..geometry import FRICTION_VELOCITY, ContactResult, Cylinder, ImplicitSurface, Plane, Sphere, Surface, force_law
 
-__all__ = ["FRICTION_VELOCITY", "ContactPoint", "ContactResult", "Plane", "Sphere", "Surface", "force_law"]
+__all__ = ["FRICTION_VELOCITY", "ContactPoint", "ContactResult", "Cylinder", "ImplicitSurface", "Plane", "Sphere",
+           "Surface", "force_law"]
 
 
 @dataclass(frozen=True)

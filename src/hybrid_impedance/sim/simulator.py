@@ -807,7 +807,7 @@ def _describe_collisions(cm: CollisionModel, controller: Any = None) -> dict[str
 def _describe(s: Surface) -> dict[str, Any]:
     out: dict[str, Any] = {"type": type(s).__name__, "name": s.name, "stiffness": s.stiffness,
                            "damping": s.damping, "friction": s.friction}
-    for attr in ("point", "normal", "center", "radius", "velocity"):
+    for attr in ("point", "normal", "center", "radius", "velocity", "axis"):
         if hasattr(s, attr):
             val = getattr(s, attr)
             out[attr] = val.tolist() if isinstance(val, np.ndarray) else val

@@ -17,6 +17,7 @@ from .additional import (
     Segment,
     chain_segments,
     closest_point_on_segment,
+    plane_frame,
 )
 from .base import Task, TaskContext, TaskKinematics, TaskRows, trusted_context, trusted_kinematics
 from .hybrid import TASK_ROWS, HybridTask
@@ -46,6 +47,7 @@ __all__ = [
     "TaskStack",
     "chain_segments",
     "closest_point_on_segment",
+    "plane_frame",
     "trusted_context",
     "trusted_kinematics",
 ]

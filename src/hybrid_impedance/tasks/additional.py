@@ -6,7 +6,8 @@ from its own impedance, and an activation rule:
 * :class:`JointLimitTask` — z = q_i, active inside a margin of a limit;
 * :class:`ObstacleTask` — z = clearance between the arm's link segments and a
   (possibly moving) sphere/circle, active inside an influence distance;
-* :class:`ContactForceTask` — a point on a link pushing on a second surface;
+* :class:`ContactForceTask` — a point on a link pushing on a second surface: one force row along its
+  normal, or a selection S_z over the axes of a constraint frame (force on some, position on the others);
 * :class:`GradientTask` and its subclasses :class:`ManipulabilityTask`,
   :class:`CompatibilityTask` (force transmission ratio β) and
   :class:`PostureTask` — objectives for the lowest level, rows
@@ -16,17 +17,18 @@ from its own impedance, and an activation rule:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
 from typing import Any
 
 import numpy as np
 
-from .._validation import as_vector, positive
+from .._validation import as_matrix, as_vector, positive
 from ..errors import DimensionError, FrameNotFound, InvalidParameter, TaskDefinitionError
 from ..geometry import Plane, Sphere
 from ..model import RobotModel, RobotState
+from ..trajectories import Constant, Trajectory
 from . import kernels
 from .base import Task, TaskKinematics, trusted_kinematics
 
@@ -42,6 +44,7 @@ __all__ = [
     "Segment",
     "chain_segments",
     "closest_point_on_segment",
+    "plane_frame",
 ]
 
 
@@ -259,24 +262,112 @@ class CollisionTask(Task):
         return np.array([float(kin.z.min())])
 
 
-class ContactForceTask(Task):
-    r"""A point on a link pushing with ``force`` [N] on a second surface (docs/theory.md §5.5).
+def plane_frame(normal: object) -> np.ndarray:
+    r"""(3, 3) rotation world ← constraint frame whose first axis is the unit ``normal``: the
+    :class:`ContactForceTask`'s default frame (docs/theory.md §5.5).
 
-    z = n̂ᵀ(p − p_s) (distance to the plane, > 0 on the free side), J = n̂ᵀ J_p.
-    Force-controlled along the normal: :math:`M_z\ddot z + B_z\dot z = -(f_d - f_{meas})`
-    with :math:`f_{meas} = -\hat n^T F_{ze}` the measured push, so that before contact
-    the point approaches the surface at a speed bounded by f_d / B_z.
+    Columns :math:`(\hat n,\ t_1,\ \hat n\times t_1)` with :math:`t_1 = e_z\times\hat n/\|e_z\times\hat n\|`
+    (horizontal; for a normal in the x–y plane of a planar arm the third axis is :math:`e_z`, so the
+    in-plane axes are the first two), or :math:`t_1 = e_x` projected on the plane when
+    :math:`\hat n = \pm e_z`.
 
     Args:
-        robot: the arm; surface: :class:`Plane` the point pushes on.
+        normal: (3,) the plane's normal (world); normalised here.
+
+    Raises:
+        DimensionError, NonFiniteError: not a finite (3,) vector. TaskDefinitionError: zero.
+    """
+    n = as_vector("normal", normal, 3)
+    norm = float(np.linalg.norm(n))
+    if norm < 1e-12:
+        raise TaskDefinitionError("normal must be a non-zero (3,) vector")
+    n = n / norm
+    t1 = np.cross((0.0, 0.0, 1.0), n)
+    if np.linalg.norm(t1) < 1e-9:  # a horizontal plane: the tangent e_x
+        t1 = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    t1 = t1 / np.linalg.norm(t1)
+    return np.column_stack([n, t1, np.cross(n, t1)])
+
+
+def _per_axis(name: str, value: object, m: int, *, allow_zero: bool) -> np.ndarray:
+    """A scalar or (m,) gain as an (m,) vector of finite numbers > 0 (≥ 0 with ``allow_zero``).
+
+    Raises:
+        DimensionError: neither a scalar nor (m,). InvalidParameter: an entry out of range.
+    """
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(m, float(arr))
+    elif arr.shape != (m,):
+        raise DimensionError(name, f"scalar or ({m},)", arr.shape)
+    for i in range(m):
+        positive(f"{name}[{i}]", arr[i], allow_zero=allow_zero)
+    return arr
+
+
+class ContactForceTask(Task):
+    r"""A point on a link in contact with a second surface: force-controlled on some axes of a
+    constraint frame, position-controlled on the others (the book's :math:`S_z`; docs/theory.md §5.5,
+    Patel & Shadpey §4.3.2).
+
+    **One-row form** (no ``selection``; the book's Figs. 4.12–4.13): a single force row along the plane's
+    normal n̂, the tangential motion free. z = n̂ᵀ(p − p_s) (the distance to the plane, > 0 on the free
+    side), :math:`J_c = \hat n^T J_p`, drift :math:`\hat n^T\dot J_p\dot q`, and
+
+    .. math:: M_z\ddot z + B_z\dot z = -(f_d - f_{meas}),\qquad f_{meas} = -\hat n^T F_{ze},
+
+    so that before contact the point approaches the surface at a speed bounded by f_d / B_z.
+
+    **With a selection** S_z = diag(s): one row per axis a_i of the constraint frame R (world ← constraint,
+    columns a_i; a planar arm: its two in-plane axes, m = 2, else m = 3):
+
+    .. math::
+        z_i = a_i^T(p - p_s),\quad J_{c,i} = a_i^T J_p,\quad \text{drift}_i = a_i^T\dot J_p\dot q,\quad
+        \dot z_i = a_i^T\dot p,
+
+    and the CTA of §5.2 per axis (:math:`F_{e,i} = a_i^T F_{ze}`, the force the point exerts;
+    :math:`z_{d,i} = a_i^T(p_d(t) - p_s)`, :math:`\dot z_{d,i} = a_i^T\dot p_d`,
+    :math:`\ddot z_{d,i} = a_i^T\ddot p_d`):
+
+    .. math::
+        \ddot z_{t,i} = \begin{cases}
+          M_i^{-1}\big(F_{d,i} - F_{e,i} - B_i\dot z_i\big) & s_i = 0\ \text{(force)}\\
+          \ddot z_{d,i} + M_i^{-1}\big(B_i(\dot z_{d,i} - \dot z_i) + K_i(z_{d,i} - z_i)\big)
+            & s_i = 1\ \text{(position)}.
+        \end{cases}
+
+    Args:
+        robot: the arm; surface: :class:`Plane` the point touches (p_s its point, n̂ its normal).
         frame, offset: the point on the link (a frame and (3,) offset in it [m]).
-        force: desired push f_d ≥ 0 [N]. mass M_z [kg], damping B_z [N·s/m].
+        force: a push f_d ≥ 0 [N] into the surface along n̂ (F_d = −f_d n̂, its components on the
+            force axes), or, with a selection, (m,) F_d along each constraint axis [N] (the force the
+            point exerts, the library's sign: pushing into the surface is F_d · n̂ < 0).
+        mass, damping: M_z [kg], B_z [N·s/m] > 0: scalars, or with a selection scalar or (m,) per axis.
+        stiffness: K_z [N/m] ≥ 0 of the position axes, scalar or (m,) (selection only; default 5·10⁴, critically
+            damped with the default M_z and B_z: B² = 4 M K).
+        selection: (m,) 1 = position-controlled axis, 0 = force-controlled (constraint frame); ``None``: the
+            one-row form.
+        frame_rotation: (3, 3) rotation world ← constraint frame (selection only; default
+            :func:`plane_frame` of n̂: first axis n̂). Planar arms: it must keep e_z (a rotation about z,
+            or a flip of z).
+        trajectory: desired point position ``traj(t) -> (p, ṗ, p̈)`` ((3,) each, world [m, m/s, m/s²]; a
+            :class:`~hybrid_impedance.trajectories.Trajectory` or a callable), read on the position axes
+            (selection only; default: hold the point where it is at the first step).
         sensor_index: row of the simulator's force array measuring this point.
+
+    Raises:
+        TypeError: ``surface`` not a Plane. FrameNotFound: unknown ``frame``. DimensionError: a
+        ``selection``, ``force``, gain or ``frame_rotation`` of the wrong shape. TaskDefinitionError: a
+        selection with entries other than 0 and 1, a ``frame_rotation`` that is not a rotation (or does not
+        keep a planar arm's plane), a frame, trajectory or stiffness without a selection, a trajectory with
+        no position axis. InvalidParameter: a gain or push out of range.
     """
 
     def __init__(self, robot: RobotModel, surface: Plane, *, frame: str, offset: object = (0.0, 0.0, 0.0),
-                 force: float = 100.0, mass: float = 5.0, damping: float = 1000.0, sensor_index: int = 1,
-                 name: str = "second_contact", weight: float = 1.0):
+                 force: object = 100.0, mass: object = 5.0, damping: object = 1000.0, sensor_index: int = 1,
+                 name: str = "second_contact", weight: float = 1.0, selection: object = None,
+                 frame_rotation: object = None, trajectory: Trajectory | Callable | None = None,
+                 stiffness: object = None):
         super().__init__(name, weight=weight)
         if not isinstance(surface, Plane):
             raise TypeError(f"surface must be a hi.Plane, got {type(surface).__name__}")
@@ -284,17 +375,80 @@ class ContactForceTask(Task):
         self.surface = surface
         self.frame = frame
         self.offset = as_vector("offset", offset, 3)
-        self.f_d = positive("force", force, allow_zero=True)
-        self.M = positive("mass", mass)
-        self.B = positive("damping", damping)
         self.sensor_index = int(sensor_index)
+        self.planar = bool(robot.planar)
+        n = surface.normal
+        self.selection: np.ndarray | None  # (m,) S_z's diagonal, None: the one-row form
+        self.M: Any  # M_z [kg], B_z [N·s/m], K_z [N/m]: floats (K None) in the one-row form, else (m,) per axis
+        self.B: Any
+        self.K: Any
+        self.force_desired: np.ndarray | None  # (m,) F_d per axis when given so, else from the push f_d
+        if selection is None:  # the one-row form, exactly as before the selection
+            extra = [k for k, v in (("frame_rotation", frame_rotation), ("trajectory", trajectory),
+                                    ("stiffness", stiffness)) if v is not None]
+            if extra:
+                raise TaskDefinitionError(f"{', '.join(extra)} given without a selection: the one-row "
+                                          "ContactForceTask is force-controlled along the normal only; pass "
+                                          "selection=(...) (1 = position, 0 = force per axis) to use them")
+            self.selection = None
+            self.f_d = positive("force", force, allow_zero=True)
+            self.M = positive("mass", mass)
+            self.B = positive("damping", damping)
+            self.K = None
+            self.frame_rotation = None
+            self.axes = n[None, :]  # (1, 3): the row n̂ᵀ
+            self.force_desired = None
+            self.trajectory = None
+        else:
+            m = 2 if self.planar else 3
+            sel = as_vector("selection", selection, m)
+            if not np.all(np.isin(sel, (0.0, 1.0))):
+                raise TaskDefinitionError(f"selection must contain only 0 and 1, got {sel.tolist()}")
+            R = plane_frame(n) if frame_rotation is None else as_matrix("frame_rotation", frame_rotation, (3, 3))
+            if not np.allclose(R.T @ R, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0.0:
+                raise TaskDefinitionError(f"frame_rotation must be a rotation matrix (RᵀR = I, det R = +1), "
+                                          f"got {R.tolist()}")
+            if self.planar and not (abs(abs(R[2, 2]) - 1.0) < 1e-9):
+                raise TaskDefinitionError(
+                    "frame_rotation must keep the planar arm's plane (its third axis ±e_z, rows: the first two "
+                    f"axes); got third axis {R[:, 2].tolist()}"
+                    + ("" if frame_rotation is not None else f" from the surface normal {n.tolist()}"))
+            if trajectory is not None and not sel.any():
+                raise TaskDefinitionError("trajectory given but the selection has no position-controlled axis")
+            self.selection = sel
+            self.frame_rotation = R
+            self.axes = np.ascontiguousarray(R[:, :m].T)  # (m, 3): rows a_iᵀ
+            self.M = _per_axis("mass", mass, m, allow_zero=False)
+            self.B = _per_axis("damping", damping, m, allow_zero=False)
+            self.K = _per_axis("stiffness", 5e4 if stiffness is None else stiffness, m, allow_zero=True)
+            if np.ndim(np.asarray(force, dtype=float)) == 0:
+                self.f_d = positive("force", force, allow_zero=True)
+                self.force_desired = None  # F_d = −f_d (a_iᵀ n̂), from f_d at each step
+            else:
+                self.force_desired = as_vector("force", force, m)
+                self.f_d = float(-(n @ (self.axes.T @ ((1.0 - sel) * self.force_desired))))
+            self.trajectory = trajectory
+        self.m = self.axes.shape[0]  # rows: 1 in the one-row form, else the frame's axes (2 planar, 3 spatial)
+        self.reset()
+
+    def reset(self) -> None:
+        self._traj = self.trajectory
+
+    def _init(self, pk: Any) -> None:
+        if self._traj is None and self.selection is not None:
+            self._traj = Constant(pk.position.copy())
 
     def kinematics(self, state: RobotState, t: float) -> TaskKinematics:
+        """(m,) z = A(p − p_s), J = A J_p (m, nv), drift A J̇_p q̇, ż = A ṗ, A (m, 3) the rows a_iᵀ
+        (docs/theory.md §5.5); ``force_jacobian`` J_p (3, nv) for the Jᵀ F_ze feed-forward."""
         pk = state.point(self.frame, self.offset)
-        n = self.surface.normal
-        return TaskKinematics(z=np.array([n @ (pk.position - self.surface.point)]), J=n[None, :] @ pk.jacobian,
-                              drift=np.array([n @ pk.drift]), zdot=np.array([n @ pk.velocity]),
-                              force_jacobian=pk.jacobian)
+        self._init(pk)
+        A = self.axes
+        d = pk.position - self.surface.point
+        # row by row (the one-row form's own operations: n̂ @ x for each vector)
+        return TaskKinematics(z=np.array([a @ d for a in A]), J=A @ pk.jacobian,
+                              drift=np.array([a @ pk.drift for a in A]),
+                              zdot=np.array([a @ pk.velocity for a in A]), force_jacobian=pk.jacobian)
 
     def measured_push(self, forces: np.ndarray) -> float:
         """Measured normal push f ≥ 0 at the point [N] (0 if that sensor row is absent)."""
@@ -302,9 +456,63 @@ class ContactForceTask(Task):
             return 0.0
         return float(-(self.surface.normal @ forces[self.sensor_index]))
 
+    def measured_force(self, forces: np.ndarray) -> np.ndarray:
+        """(m,) F_e = A F_ze [N]: the measured force the point exerts along each row (zeros without that sensor row)."""
+        if forces.shape[0] <= self.sensor_index:
+            return np.zeros(self.m)
+        F = forces[self.sensor_index]
+        return np.array([a @ F for a in self.axes])
+
+    def desired_force(self, t: float = 0.0) -> np.ndarray:
+        """(m,) F_d along each row [N] (library sign; used on the force rows): −f_d (A n̂), or the given vector."""
+        if self.selection is None:
+            return np.array([-self.f_d])
+        if self.force_desired is not None:
+            return self.force_desired
+        return -self.f_d * (self.axes @ self.surface.normal)
+
+    def desired_force_world(self, t: float = 0.0) -> np.ndarray:
+        """(3,) desired force of the point in the world on its force axes, Aᵀ (I − S_z) F_d (for logs;
+        NaN without a force axis)."""
+        if self.selection is None:
+            return -self.f_d * self.surface.normal
+        free = 1.0 - self.selection
+        if not free.any():
+            return np.full(3, np.nan)
+        return self.axes.T @ (free * self.desired_force(t))
+
+    def desired(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(m,) z_d, ż_d, z̈_d of every row at t [m, m/s, m/s²] (read on the position rows; after the first
+        :meth:`kinematics` when no trajectory was given).
+
+        Raises:
+            TaskDefinitionError: the one-row form (no position rows), or no target yet.
+        """
+        if self.selection is None or self._traj is None:
+            raise TaskDefinitionError(f"task {self.name!r} has no position target "
+                                      + ("(the one-row form)" if self.selection is None else "yet (no step taken)"))
+        p, v, a = self._traj(t)
+        A = self.axes
+        return A @ (np.asarray(p, dtype=float) - self.surface.point), A @ np.asarray(v, dtype=float), \
+            A @ np.asarray(a, dtype=float)
+
     def target(self, kin: TaskKinematics, t: float, forces: np.ndarray) -> np.ndarray:
-        f = self.measured_push(forces)
-        return np.array([(-(self.f_d - f) - self.B * float(kin.zdot[0])) / self.M])
+        """(m,) z̈_t: the force law on the force rows, the impedance about z_d on the position rows."""
+        if self.selection is None:
+            f = self.measured_push(forces)
+            return np.array([(-(self.f_d - f) - self.B * float(kin.zdot[0])) / self.M])
+        z, zdot = np.asarray(kin.z, dtype=float), np.asarray(kin.zdot, dtype=float)
+        pos = self.selection == 1.0
+        out = np.empty(self.m)
+        free = ~pos
+        if free.any():
+            Fe = self.measured_force(forces)
+            out[free] = (self.desired_force(t)[free] - Fe[free] - self.B[free] * zdot[free]) / self.M[free]
+        if pos.any():
+            zd, zd_dot, zd_ddot = self.desired(t)
+            out[pos] = zd_ddot[pos] + (self.B[pos] * (zd_dot[pos] - zdot[pos])
+                                       + self.K[pos] * (zd[pos] - z[pos])) / self.M[pos]
+        return out
 
     def force(self, kin: TaskKinematics, forces: np.ndarray) -> np.ndarray | None:
         if forces.shape[0] <= self.sensor_index:

@@ -16,7 +16,8 @@ Scene layout — the paths under the Meshcat root (``vis["hybrid_impedance/robot
     hybrid_impedance/robot              visual meshes of the arm (pinocchio's MeshcatVisualizer)
     hybrid_impedance/ghost              see-through copy of the arm at q(0) (null-space motion)
     hybrid_impedance/contacts/<name|i>  Plane: 0.6 m square, 4 mm thick box under the tip's start;
-                                        Sphere: a sphere (a flat disc for planar arms)
+                                        Sphere: a sphere (a flat disc for planar arms); Cylinder: a 0.6 m
+                                        piece centred under the tip's start (an ImplicitSurface: not drawn)
     hybrid_impedance/obstacles/<j>      obstacle spheres (``hi.Sphere``, j its index), moving as in the run
     hybrid_impedance/obstacles/<name>   an ``hi.Obstacle`` (its name, path-safe), at its pose, moving as in the
                                         run; its geometry in the child ``shape`` (a capsule: also ``cap_top``,
@@ -389,7 +390,7 @@ def _surface_dict(surface: object) -> dict[str, Any]:
     if isinstance(surface, Mapping):
         return dict(surface)
     out: dict[str, Any] = {"type": type(surface).__name__, "name": getattr(surface, "name", "")}
-    for attr in ("point", "normal", "center", "radius", "velocity"):
+    for attr in ("point", "normal", "center", "radius", "velocity", "axis"):
         if hasattr(surface, attr):
             val = getattr(surface, attr)
             out[attr] = np.asarray(val, dtype=float).tolist() if np.ndim(val) else float(val)
@@ -609,6 +610,8 @@ class MeshcatScene:
                 node.set_object(
                     self._round(float(d["radius"])), self._material(_COLORS["sphere"], 0.5)
                 )
+            elif d.get("type") == "Cylinder":  # a 0.6 m piece of the (infinite) cylinder, centred under the tip
+                node.set_object(mg.Cylinder(_PLANE_SIZE, float(d["radius"])), self._material(_COLORS["sphere"], 0.5))
         self._place_surfaces(_Target(self.vis, False), 0.0)
 
     def _round(self, radius: float) -> Any:
@@ -755,6 +758,13 @@ class MeshcatScene:
                 ref = p if anchor is None else anchor
                 foot = ref - float(n @ (ref - p)) * n  # projection of the tip's start on the plane
                 node.put(_homogeneous(_rotation_from(_EZ, n), foot - 0.5 * _PLANE_THICKNESS * n))
+            elif d.get("type") == "Cylinder":
+                if moving_only:
+                    continue
+                p, a = _vec3(d.get("point")), _vec3(d.get("axis"), (1, 0, 0))
+                a = a / np.linalg.norm(a)
+                ref = p if anchor is None else anchor
+                node.put(_homogeneous(_rotation_from(_EY, a), p + a * float(a @ (ref - p))))
             elif d.get("type") == "Sphere":
                 v = _vec3(d.get("velocity"))
                 if moving_only and not np.any(v):

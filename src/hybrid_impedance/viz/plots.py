@@ -199,10 +199,14 @@ def plot_ahic(log: Log, path: str | Path, *, robot: RobotModel, contacts: Sequen
     ax[0, 2].legend(fontsize=7)
     for key, val in log.errors.items():
         if key.startswith("task:"):
-            ax[1, 0].plot(t, np.asarray(val).reshape(len(t), -1)[:, 0], label=key[5:])
-            if other is not None and key in other.errors:
-                ax[1, 0].plot(other.t, np.asarray(other.errors[key]).reshape(len(other.t), -1)[:, 0], "--",
-                              label=f"{key[5:]} (without)")
+            z = np.asarray(val).reshape(len(t), -1)
+            zo = np.asarray(other.errors[key]).reshape(len(other.t), -1) if (
+                other is not None and key in other.errors) else np.zeros((0, 0))
+            for j in range(z.shape[1]):  # every row of a task of several (a second contact's axes)
+                label = key[5:] if z.shape[1] == 1 else f"{key[5:]}[{j}]"
+                ax[1, 0].plot(t, z[:, j], label=label)
+                if j < zo.shape[1]:
+                    ax[1, 0].plot(other.t, zo[:, j], "--", label=f"{label} (without)")
     ax[1, 0].set(xlabel="t [s]", title="additional-task coordinates")
     ax[1, 0].legend(fontsize=7)
     ax[1, 1].plot(t, np.linalg.norm(log.tau, axis=1), label="with")
@@ -303,7 +307,8 @@ def plot_spatial(log: Log, path: str | Path, *, series: Mapping[str, np.ndarray]
         series: the run's (T, ...) series, keyed as ``spatial_series`` of the spatial runs returns
             them: ``p_desired`` (T, 3) [m], ``orientation_error`` [rad], ``joint_margin`` (T, n) [rad],
             ``torque_margin`` (T, n) [Nm], and ``normal_force`` + ``normal_force_desired`` [N] (a table
-            contact), ``clearance`` [m] (an obstacle) or ``sigma_min``, and ``path_error`` [m].
+            contact; with ``wall_force`` [N] a corner, its path drawn along u over time), ``clearance`` [m]
+            (an obstacle) or ``sigma_min``, and ``path_error`` [m].
         origin: (3,) world point the tip path is measured from (the start tip position) [m].
         axes: (2, 3) unit axes (u, w) of the table plane, u pointing away from the base.
         clearance_without: ``(t, clearance)`` of the comparison run without avoidance [s], [m], drawn
@@ -315,7 +320,12 @@ def plot_spatial(log: Log, path: str | Path, *, series: Mapping[str, np.ndarray]
     t = log.t
     fig, ax = figure(2, 3, size=(14, 7))
     a = ax[0, 0]
-    if "normal_force" in series:
+    if "wall_force" in series:  # a corner: the table's and the wall's
+        a.plot(t, series["normal_force"], label="table (true)")
+        a.plot(t, series["wall_force"], label="wall (true)")
+        a.plot(t, series["normal_force_desired"], "--", label="desired")
+        a.set(ylabel="[N]", title="normal forces on the table and the wall")
+    elif "normal_force" in series:
         a.plot(t, series["normal_force"], label="measured (true)")
         a.plot(t, series["normal_force_desired"], "--", label="desired")
         a.set(ylabel="[N]", title="normal force on the table")
@@ -328,7 +338,7 @@ def plot_spatial(log: Log, path: str | Path, *, series: Mapping[str, np.ndarray]
     u, w = axes
     rel_d = series["p_desired"] - origin
     rel = log.tip_position - origin
-    if "normal_force" in series:
+    if "normal_force" in series and "wall_force" not in series:
         a.plot(1e3 * (rel_d @ u), 1e3 * (rel_d @ w), "--", color="0.4", label="desired")
         a.plot(1e3 * (rel @ u), 1e3 * (rel @ w), lw=1, label="actual")
         a.set(aspect="equal", xlabel="u [mm]", ylabel="w [mm]", title="path in the table plane")
