@@ -223,3 +223,72 @@ def test_panda_corner_keeps_10_N_on_each_wall_while_sliding(controller, mu):
         F = res.log.force_true[:, 0]
         u = res.scenario.params["_placement"].axes[0]
         assert np.max(np.abs(F @ u)) > 0.25 * 20.0
+
+
+def test_contact_frame_spans_the_normals_and_keeps_a_planar_arms_plane(rng):
+    from hybrid_impedance.tasks import contact_frame
+
+    for k in (1, 2, 3):
+        Nm = rng.standard_normal((k, 3))
+        R = contact_frame(Nm)
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-14)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(Nm @ R[:, k:], 0.0, atol=1e-12)  # the first k axes span the normals
+    R = contact_frame([[1.0, 1.0, 0.0]])  # a planar arm's wall: in-plane axes first, e_z last
+    np.testing.assert_allclose(np.abs(R[:, 2]), [0.0, 0.0, 1.0], atol=1e-15)
+    with pytest.raises(hi.errors.TaskDefinitionError, match="depends on"):
+        contact_frame([[1.0, 0, 0], [2.0, 0, 0]])
+    with pytest.raises(hi.errors.TaskDefinitionError, match="1 to 3"):
+        contact_frame(np.eye(4)[:, :3])
+
+
+@pytest.mark.slow
+def test_ahic_pushes_into_a_groove_with_two_force_rows():
+    """The AHIC hybrid task with k = 2 force rows from two surfaces at once (issue 21, point 1):
+    ``HybridTask.on_surfaces`` in a groove of two planes at 60° to each other (normals not orthogonal), pushing
+    8 N and 4 N while sliding 5 cm along the groove: the pushes on each plane (the normals' least squares of the
+    tip force) settle at theirs, the path along the groove follows."""
+    from hybrid_impedance.scenarios.spatial import place
+
+    pl = place(PANDA)
+    u, w = pl.axes
+    tilt = np.deg2rad(30.0)
+    normals = [np.cos(tilt) * pl.up + s * np.sin(tilt) * w for s in (1.0, -1.0)]
+    pushes = np.array([8.0, 4.0])
+    Ks = 5e4
+    planes = []
+    for n, f in zip(normals, pushes, strict=True):  # through the tip, pressed f/K_s so the run starts pushing f
+        planes.append(hi.Plane(point=pl.tip + (f / Ks) * n, normal=n, stiffness=Ks))
+    path = hi.trajectories.Polyline([pl.tip, pl.tip - 0.05 * u], [1.0], start=0.3)
+    M = np.array([2.0, 2.0, 2.0, 0.2, 0.2, 0.2])
+    K = 25.0**2 * M
+    B = 2 * 25.0 * M
+    K[:2] = 0.0
+    B[:2] = 2.0 * np.sqrt(Ks * 2.0)
+    main = hi.tasks.HybridTask.on_surfaces(PANDA, planes, pushes, kind="pose", trajectory=path,
+                                           orientation=pl.rotation, mass=M, damping=B, stiffness=K)
+    assert np.array_equal(np.diag(main.S), [0, 0, 1, 1, 1, 1])
+    ctrl = hi.AHIC(PANDA, main, [[hi.tasks.PostureTask(pl.q0, gain=20.0, damping=10.0)]])
+    log = hi.Simulator(PANDA, planes, dt=1e-3, control_rate=500.0).run(ctrl, pl.q0, duration=1.8, progress=False)
+    late = log.t > 1.4
+    Nm = np.array(normals)
+    f = -np.linalg.solve(Nm @ Nm.T, Nm @ log.force_true[late, 0].T).T  # the push on each plane
+    np.testing.assert_allclose(f, np.broadcast_to(pushes, f.shape), atol=0.05)
+    assert abs((log.tip_position[-1] - pl.tip) @ u + 0.05) < 5e-4
+
+
+def test_on_surfaces_is_validated():
+    HT = hi.tasks.HybridTask
+    walls = _walls(3)
+    with pytest.raises(hi.errors.TaskDefinitionError, match=r"hi\.Plane"):
+        HT.on_surfaces(PANDA, [walls[0], hi.Sphere(radius=0.1)], 5.0)
+    with pytest.raises(hi.errors.TaskDefinitionError, match="do not pass them"):
+        HT.on_surfaces(PANDA, walls[:2], 5.0, selection=np.ones(6))
+    with pytest.raises(hi.errors.TaskDefinitionError, match=">= 0"):
+        HT.on_surfaces(PANDA, walls[:2], [5.0, -1.0])
+    planar = hi.load_robot("planar_3r")
+    with pytest.raises(hi.errors.TaskDefinitionError, match="3 planes need 3 linear task rows"):
+        HT.on_surfaces(planar, [hi.Plane(normal=(1, 0)), hi.Plane(normal=(0, 1)), hi.Plane(normal=(1, 1))], 1.0)
+    corner = HT.on_surfaces(planar, [hi.Plane(normal=(-1, 0)), hi.Plane(normal=(0, -1))], [10.0, 5.0])
+    assert np.array_equal(np.diag(corner.S), [0, 0])
+    np.testing.assert_allclose(corner.frame @ np.r_[corner.force_desired, 0.0], [10.0, 5.0, 0.0], atol=1e-12)

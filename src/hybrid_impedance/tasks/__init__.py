@@ -20,7 +20,7 @@ from .additional import (
     plane_frame,
 )
 from .base import Task, TaskContext, TaskKinematics, TaskRows, trusted_context, trusted_kinematics
-from .hybrid import TASK_ROWS, HybridTask
+from .hybrid import TASK_ROWS, HybridTask, contact_frame
 from .stack import DEFAULT_LIMITS, Limits, TaskStack
 
 # the library's tasks whose kinematics and targets have the right shapes by construction
@@ -47,6 +47,7 @@ __all__ = [
     "TaskStack",
     "chain_segments",
     "closest_point_on_segment",
+    "contact_frame",
     "plane_frame",
     "trusted_context",
     "trusted_kinematics",

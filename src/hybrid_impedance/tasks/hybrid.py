@@ -19,19 +19,55 @@ import numpy as np
 from .._revision import bump
 from .._validation import as_gain, as_matrix, as_vector
 from ..errors import TaskDefinitionError
+from ..geometry import Plane
 from ..linalg import mv
 from ..model import RobotModel, RobotState
 from ..trajectories import Constant, Trajectory
 from . import kernels
 from .base import Task, TaskKinematics, trusted_kinematics
 
-__all__ = ["TASK_ROWS", "HybridTask"]
+__all__ = ["TASK_ROWS", "HybridTask", "contact_frame"]
 
 _NO_FORCE = np.zeros(3)
 _EYE3 = np.eye(3)  # the orientation target of the kinds without one (not read)
 
 #: Task kinds → rows of the 6-row LOCAL_WORLD_ALIGNED tip quantities.
 TASK_ROWS = {"xy": (0, 1), "xytheta": (0, 1, 5), "position": (0, 1, 2), "pose": (0, 1, 2, 3, 4, 5)}
+
+
+def contact_frame(normals: object) -> np.ndarray:
+    r"""(3, 3) rotation world ← constraint frame whose first k axes span the k ≤ 3 contact normals (orthonormalised
+    in their order, Gram–Schmidt), the other axes completing a right-handed frame (docs/theory.md §5.1): the
+    frame in which a :class:`HybridTask` controls the force on k surfaces at once with S_x = 0 on its first k
+    axes — a corner, a groove (the normals need not be orthogonal), a vertex.
+
+    Args:
+        normals: (k, 3) the surfaces' normals (world), linearly independent.
+
+    Raises:
+        TaskDefinitionError: not 1 to 3 linearly independent (3,) normals.
+    """
+    Nm = np.atleast_2d(np.asarray(normals, dtype=float))
+    if Nm.ndim != 2 or Nm.shape[1] != 3 or not 1 <= Nm.shape[0] <= 3 or not np.all(np.isfinite(Nm)):
+        raise TaskDefinitionError(f"normals must be 1 to 3 finite (3,) vectors, got shape {Nm.shape}")
+    axes: list[np.ndarray] = []
+    for c, n in enumerate(Nm):
+        v = n - sum((a @ n) * a for a in axes) if axes else n.copy()
+        if np.linalg.norm(v) < 1e-9 * max(1.0, float(np.linalg.norm(n))):
+            raise TaskDefinitionError(f"normal {c} {n.tolist()} depends on the ones before it: one tip cannot "
+                                      "push on these surfaces independently")
+        axes.append(v / np.linalg.norm(v))
+    ez = np.array([0.0, 0.0, 1.0])
+    for e in (np.cross(ez, axes[0]), ez, np.eye(3)[0], np.eye(3)[1]):  # e_z last for in-plane normals (planar)
+        if len(axes) == 3:
+            break
+        v = e - sum((a @ e) * a for a in axes)
+        if np.linalg.norm(v) > 1e-6:
+            axes.append(v / np.linalg.norm(v))
+    R = np.column_stack(axes)
+    if np.linalg.det(R) < 0.0:  # right-handed (F_d is given in these axes, so a flipped axis changes nothing)
+        R[:, 2] = -R[:, 2]
+    return R
 
 
 class HybridTask(Task):
@@ -107,6 +143,50 @@ class HybridTask(Task):
         self._row_list = list(self.task_rows)
         self._derive()
         self.reset()
+
+    @classmethod
+    def on_surfaces(cls, robot: RobotModel, surfaces: object, force: object, **kwargs: object) -> HybridTask:
+        r"""A task pushing on k ≤ 3 planes at once (issue 21: a corner, a groove, a vertex), moving along the rest.
+
+        The constraint frame is :func:`contact_frame` of the planes' normals, S_x = 0 on its first k axes (the
+        span of the normals) and 1 elsewhere, and F_d = −R^T Σ_c f_c n̂_c on the linear axes (the tip's force on
+        the planes, library sign), so that, frictionless, the measured force equals F_d exactly when each plane
+        takes its push f_c.
+
+        Args:
+            robot: the arm. surfaces: a :class:`~hybrid_impedance.Plane` or a sequence of 1 to 3 of them.
+            force: the push f_c ≥ 0 [N] on each plane (one number for all, or one per plane).
+            kwargs: the other :class:`HybridTask` arguments (kind, trajectory, gains in the constraint frame...).
+
+        Raises:
+            TaskDefinitionError: not planes, dependent normals, more planes than linear task rows, or
+                ``frame``/``selection`` given too.
+        """
+        planes = list(surfaces) if isinstance(surfaces, (list, tuple)) else [surfaces]
+        if not all(isinstance(p, Plane) for p in planes):
+            raise TaskDefinitionError("on_surfaces takes hi.Plane surfaces (a fixed constraint frame); got "
+                                      f"{[type(p).__name__ for p in planes]}")
+        if "frame" in kwargs or "selection" in kwargs:
+            raise TaskDefinitionError("on_surfaces builds the frame and the selection: do not pass them")
+        k = len(planes)
+        pushes = np.broadcast_to(np.asarray(force, dtype=float), (k,))
+        if not np.all(np.isfinite(pushes)) or np.any(pushes < 0.0):
+            raise TaskDefinitionError(f"force must be pushes >= 0 [N], one per plane, got {np.asarray(force).tolist()}")
+        kind = kwargs.pop("kind", None) or ("xy" if robot.planar else "pose")
+        rows = TASK_ROWS.get(str(kind))
+        if rows is None:
+            raise TaskDefinitionError(f"task kind {kind!r} unknown; expected one of {sorted(TASK_ROWS)}")
+        linear = [i for i, r in enumerate(rows) if r < 3]
+        if k > len(linear):
+            raise TaskDefinitionError(f"{k} planes need {k} linear task rows; a {kind!r} task has {len(linear)}")
+        normals = np.array([p.normal for p in planes])
+        R = contact_frame(normals)
+        sel = np.ones(len(rows))
+        sel[linear[:k]] = 0.0
+        F_frame = -R.T @ (pushes @ normals)
+        F = np.zeros(len(rows))
+        F[linear] = F_frame[[rows[i] for i in linear]]
+        return cls(robot, kind=kind, frame=R, selection=sel, force=F, **kwargs)  # type: ignore[arg-type]
 
     def _derive(self) -> None:
         """Cache the selection vector and whether M is diagonal (recomputed if S or M is replaced)."""
