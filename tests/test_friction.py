@@ -70,3 +70,19 @@ def test_with_friction_checks_its_input_and_reaches_the_comparisons():
         scenarios.with_friction(scenarios.build("panda_wipe"), -0.1)
     with pytest.raises(InvalidParameter):
         scenarios.with_friction(scenarios.build("panda_wipe"), float("nan"))
+
+
+def test_cli_run_with_friction_sets_every_contact(tmp_path):
+    """``run NAME --friction MU``: the log's contacts carry μ; a negative μ is refused with the library's message."""
+    import subprocess
+    import sys
+
+    log = tmp_path / "wipe.npz"
+    res = subprocess.run([sys.executable, "-m", "hybrid_impedance", "run", "panda_wipe", "--duration", "0.2",
+                          "--friction", "0.3", "--log", str(log), "--no-progress"], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode in (0, 1), res.stderr  # (0.2 s is too short for the steady criteria)
+    assert [c["friction"] for c in hi.Log.load(log).meta["contacts"]] == [0.3]
+    res = subprocess.run([sys.executable, "-m", "hybrid_impedance", "run", "panda_wipe", "--friction", "-1"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "Coulomb" in res.stderr
