@@ -86,3 +86,49 @@ def test_cli_run_with_friction_sets_every_contact(tmp_path):
     res = subprocess.run([sys.executable, "-m", "hybrid_impedance", "run", "panda_wipe", "--friction", "-1"],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and "Coulomb" in res.stderr
+
+
+def test_resolve_friction_sizes_the_step_for_the_friction_bound():
+    """docs/theory.md §8.5: regularised friction needs Δt < 2 m_p v_ε/(μ f_n); ``resolve_friction`` (which
+    ``with_friction`` and ``run`` apply) shortens the step to an integer division of the control period that
+    meets it at q₀ for twice the scenario's push, keeps a frictionless scenario's step and a step chosen before."""
+    from hybrid_impedance.geometry import FRICTION_VELOCITY
+    from hybrid_impedance.sim.simulator import STEP_SAFETY, friction_step_bound
+
+    assert friction_step_bound(0.6, 0.3, 20.0) == pytest.approx(STEP_SAFETY * 2 * 0.6 * FRICTION_VELOCITY / 6.0)
+    assert friction_step_bound(0.6, 0.0, 20.0) == np.inf
+    sc = scenarios.build("panda_wipe")
+    assert sc.dt == 1e-3 and scenarios.resolve_friction(sc).dt == 1e-3  # frictionless: unchanged
+    scenarios.with_friction(sc, 0.3)
+    period = 1.0 / sc.control_rate
+    assert sc.dt < 1e-3 and period / sc.dt == pytest.approx(round(period / sc.dt), abs=1e-9)
+    m_p = min(e.effective_mass for e in sc.simulator().stable_steps(sc.q0))
+    assert sc.dt <= friction_step_bound(m_p, 0.3, 2.0 * sc.params["force"]) and sc.params["dt"] == sc.dt
+    chosen = scenarios.build("panda_wipe")
+    chosen.params["dt"] = chosen.dt = 5e-4
+    assert scenarios.with_friction(chosen, 0.3).dt == 5e-4  # a step chosen before wins
+
+
+@pytest.mark.slow
+def test_the_unresolved_step_shows_numerical_friction_and_the_resolved_one_does_not():
+    """exhic_transition with μ = 0.3: at the 1 ms step (hc/m_p ≈ 20 against the §8.5 bound 2) the friction chatters
+    and the force error reaches ~3.9 N; at the step resolve_friction chooses it stays under its 1 N criterion."""
+    coarse = scenarios.build("exhic_transition")
+    coarse.contacts = [type(s)(**{**s.__dict__, "friction": 0.3}) for s in coarse.contacts]
+    coarse.params["dt"] = coarse.dt  # keep 1 ms
+    bad = {c.name: c.value for c in scenarios.run(coarse, progress=False, comparisons=False).criteria}
+    good = {c.name: c.value for c in scenarios.run(scenarios.with_friction(scenarios.build("exhic_transition"), 0.3),
+                                                   progress=False, comparisons=False).criteria}
+    assert bad["force_error_max"] > 2.0 and good["force_error_max"] <= 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "known limitation (issue 21 open): exhic_line with μ = 0.3 at a resolved step misses its force maximum at "
+    "breakaway, 0.229 N against the source figure's 0.2 N (RMS 0.038 N and path 0.078 mm pass): while the tip "
+    "sticks, the one-period-late feed-forward of the measured friction leaks into the force loop through "
+    "E_F^#ᵀ t̂ ≠ 0"))
+def test_exhic_line_with_friction_meets_every_criterion():
+    res = scenarios.run(scenarios.with_friction(scenarios.build("exhic_line"), 0.3), progress=False,
+                        comparisons=False)
+    assert res.passed, res.summary()

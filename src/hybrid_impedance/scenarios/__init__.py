@@ -4,7 +4,19 @@
 simulates it and evaluates its criteria on the log (:class:`ScenarioResult`).
 """
 
-from .core import Criterion, Scenario, ScenarioResult, build, describe, keywords, names, register, run, with_friction
+from .core import (
+    Criterion,
+    Scenario,
+    ScenarioResult,
+    build,
+    describe,
+    keywords,
+    names,
+    register,
+    resolve_friction,
+    run,
+    with_friction,
+)
 
-__all__ = ["Criterion", "Scenario", "ScenarioResult", "build", "describe", "keywords", "names", "register", "run",
-           "with_friction"]
+__all__ = ["Criterion", "Scenario", "ScenarioResult", "build", "describe", "keywords", "names", "register",
+           "resolve_friction", "run", "with_friction"]

@@ -23,6 +23,7 @@ __all__ = [
     "describe",
     "names",
     "register",
+    "resolve_friction",
     "run",
     "with_friction",
 ]
@@ -215,7 +216,8 @@ def build(name: str, robot: RobotModel | str | None = None, q0: object = None, c
 
 def with_friction(sc: Scenario, friction: float) -> Scenario:
     """``sc`` with every contact surface's Coulomb coefficient μ set to ``friction`` (its comparison runs too;
-    recorded as ``params["friction"]``). Returns ``sc``, changed in place.
+    recorded as ``params["friction"]``) and a physics step that resolves it (:func:`resolve_friction`, which
+    :func:`run` applies to every scenario). Returns ``sc``, changed in place.
 
     Raises:
         InvalidParameter: ``friction`` not a finite number ≥ 0.
@@ -230,6 +232,28 @@ def with_friction(sc: Scenario, friction: float) -> Scenario:
     sc.contacts = [replace(s, friction=mu) for s in sc.contacts]
     sc.comparisons = {k: (lambda f=f: with_friction(f(), mu)) for k, f in sc.comparisons.items()}
     sc.params = {**sc.params, "friction": mu}
+    resolve_friction(sc)
+    return sc
+
+
+#: The push [N] :func:`resolve_friction` sizes the step for, per newton of the scenario's ``params["force"]``.
+FRICTION_FORCE_MARGIN = 2.0
+
+
+def resolve_friction(sc: Scenario) -> Scenario:
+    r"""Shorten ``sc.dt`` (an integer number of physics steps per control period) so that the simulator resolves
+    the friction of its contacts (docs/theory.md §8.5, :func:`~hybrid_impedance.sim.simulator.friction_step_bound`)
+    for a push of :data:`FRICTION_FORCE_MARGIN` × ``params["force"]`` (10 N when the scenario names none) at q₀;
+    recorded as ``params["dt"]``. Without friction, or with ``params["dt"]`` already set (a step chosen before,
+    e.g. a study's ``dt`` knob), nothing changes. Returns ``sc``, changed in place."""
+    if "dt" in sc.params or not any(s.friction > 0.0 for s in sc.contacts):
+        return sc
+    f_n = FRICTION_FORCE_MARGIN * float(sc.params.get("force", 10.0))
+    dt_max = min((e.dt_max for e in sc.simulator().stable_steps(sc.q0, normal_force=f_n)), default=math.inf)
+    if sc.dt > dt_max:
+        period = 1.0 / sc.control_rate
+        sc.dt = period / math.ceil(period / dt_max)
+    sc.params = {**sc.params, "dt": sc.dt}
     return sc
 
 
@@ -242,9 +266,12 @@ def run(name: str | Scenario, robot: RobotModel | str | None = None, controller:
     Args:
         comparisons: also run the comparison runs the scenario names (e.g. κ = 0),
             which some criteria need.
+
+    A scenario with friction runs at the physics step that resolves it (:func:`resolve_friction`).
         callback: ``callback(t, q, v)`` at every control instant of the main run (live views).
     """
     sc = name if isinstance(name, Scenario) else build(name, robot=robot, controller=controller, **overrides)
+    resolve_friction(sc)
     meta = {"scenario": sc.name, "params": _plain(sc.params)}
     log = sc.simulator().run(sc.controller, sc.q0, sc.v0, duration=sc.duration, progress=progress,
                              log_path=log_path, meta=meta, callback=callback)
@@ -256,7 +283,7 @@ def evaluate_run(sc: Scenario, log: Log, *, progress: bool | None = None, compar
     others: dict[str, Log] = {}
     if comparisons:
         for label, make in sc.comparisons.items():
-            other = make()
+            other = resolve_friction(make())
             others[label] = other.simulator().run(other.controller, other.q0, other.v0, duration=other.duration,
                                                   progress=progress, meta={"scenario": f"{sc.name}:{label}"})
     criteria = sc.evaluate(log, sc, others) if sc.evaluate else []

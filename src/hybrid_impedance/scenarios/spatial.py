@@ -631,10 +631,10 @@ def panda_wipe(robot=None, q0=None, controller=None, *, duration: float = 6.0, f
     posture q₀ (or ``null="manipulability"``); the AHIC family has joint
     position/velocity and torque limits as QP inequalities. 6 s (ours): one full
     circle after the 1 s transient. Frictionless table (ours; ``friction=``).
-    Controllers: ``"ahic"`` (default: it passes most robustly — e.g. with
-    friction μ = 0.2 its force error stays at 0.002 N RMS where ExHIC's reaches
-    1.5 N — and it has the limits as inequalities), the rest of the AHIC family,
-    and ``"exhic"``. Task-space impedance of every controller: 2 kg / 0.2 kg·m²,
+    Controllers: ``"ahic"`` (default: it has the limits as inequalities), the
+    rest of the AHIC family, and ``"exhic"``; with friction μ = 0.3 (at the step
+    that resolves it, ``scenarios.resolve_friction``) every one keeps the force
+    RMS error at 0.0007–0.0013 N. Task-space impedance of every controller: 2 kg / 0.2 kg·m²,
     ω = 25 rad/s, critically damped; the normal direction critically damped
     against K_s (M_n = 2 kg).
 

@@ -34,12 +34,12 @@ from ..errors import HybridImpedanceError, InvalidParameter, NonFiniteError, Uns
 from ..model import CollisionModel, Obstacle, RobotModel
 from ..model.kernels import point_jacobian
 from ..tasks import Limits
-from .contacts import ContactPoint, Plane, Surface, force_law
+from .contacts import FRICTION_VELOCITY, ContactPoint, Plane, Surface, force_law
 from .log import Log, LogRecorder
 from .obstacles import describe_obstacle, pose_series_key, pose_vector
 from .sensor import ForceSensor
 
-__all__ = ["STEP_SAFETY", "Simulator", "StepEstimate"]
+__all__ = ["STEP_SAFETY", "Simulator", "StepEstimate", "friction_step_bound"]
 
 _LWA = pin.LOCAL_WORLD_ALIGNED
 
@@ -154,13 +154,24 @@ def _plane_substep(M, J, off, has_off, v, N, P, prm, tau, F_out, y, tau_out):
 
 @dataclass(frozen=True)
 class StepEstimate:
-    """Largest stable physics step for one contact point against one surface."""
+    """Largest stable physics step for one contact point against one surface (``friction``: whether the
+    friction bound, not the spring's, sets it)."""
 
     surface: str
     point: str
     stiffness: float
     effective_mass: float
     dt_max: float
+    friction: bool = False
+
+
+def friction_step_bound(effective_mass: float, friction: float, normal_force: float) -> float:
+    r"""The largest step [s] semi-implicit Euler resolves regularised Coulomb friction with (docs/theory.md §8.5):
+    its tangential damping μ f_n / v_ε on the effective mass m [kg] needs
+    :math:`\Delta t < 2 m v_\varepsilon / (\mu f_n)`, times :data:`STEP_SAFETY`; inf without friction or push."""
+    if friction <= 0.0 or normal_force <= 0.0:
+        return math.inf
+    return STEP_SAFETY * 2.0 * effective_mass * FRICTION_VELOCITY / (friction * normal_force)
 
 
 class Simulator:
@@ -285,13 +296,14 @@ class Simulator:
 
     # -- stability --------------------------------------------------------
 
-    def stable_steps(self, q: object) -> list[StepEstimate]:
+    def stable_steps(self, q: object, normal_force: float | None = None) -> list[StepEstimate]:
         r"""Largest stable step per (surface, contact point) at configuration q.
 
         Effective mass at the point: :math:`m = 1/\lambda_{\max}(J_p H^{-1} J_p^T)`
         (the lightest direction); limit of semi-implicit Euler on
         :math:`m\ddot x + D\dot x + Kx = 0`: :math:`\Delta t < (\sqrt{D^2 + 4Km} - D)/K`,
-        times :data:`STEP_SAFETY` (``docs/theory.md §8``).
+        times :data:`STEP_SAFETY` (``docs/theory.md §8``). With ``normal_force`` (the largest push f_n [N] the
+        run expects), a surface with friction also bounds the step by :func:`friction_step_bound`.
         """
         qv = as_vector("q", q, self.robot.nq)
         model, data = self.robot.model, self.data
@@ -309,7 +321,9 @@ class Simulator:
                     continue
                 K, D = s.stiffness, s.damping
                 dt_max = STEP_SAFETY * (math.sqrt(D * D + 4 * K * m_eff) - D) / K
-                out.append(StepEstimate(s.name or type(s).__name__, cp.label(), K, m_eff, dt_max))
+                dt_fr = math.inf if normal_force is None else friction_step_bound(m_eff, s.friction, normal_force)
+                out.append(StepEstimate(s.name or type(s).__name__, cp.label(), K, m_eff, min(dt_max, dt_fr),
+                                        dt_fr < dt_max))
         return out
 
     def _physics_step(self, q0: np.ndarray) -> tuple[float, int]:

@@ -84,8 +84,9 @@ def apply_parameters(scenario: str, params: Mapping[str, Any], seed: int, *, rob
     sc = scenarios.build(scenario, robot=robot, controller=controller, **overrides)
     if "control_rate" in knobs:
         sc.control_rate = float(knobs["control_rate"])
-    if "dt" in knobs:
+    if "dt" in knobs:  # the study's step wins over the one that resolves friction (scenarios.resolve_friction)
         sc.dt = float(knobs["dt"])
+        sc.params = {**sc.params, "dt": sc.dt}
     surface = {k: float(knobs[n]) for n, k in (("stiffness", "stiffness"), ("surface_damping", "damping"))
                if n in knobs}
     if surface:
