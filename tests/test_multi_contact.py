@@ -199,20 +199,16 @@ def test_project_onto_finds_the_nearest_point_of_the_intersection(rng):
     np.testing.assert_allclose(vertex, X0, atol=1e-12)
 
 
-_CORNER_AHIC_FRICTION = pytest.mark.xfail(strict=True, reason=(
-    "known limitation (issue 21 open): with μ = 0.3 at a physics step that resolves the friction, AHIC's force loop "
-    "on the table oscillates ±2 N while the tip sticks (table force RMS 1.37 N): each wall's stick friction acts "
-    "along the other's normal, a 3000 N·s/m damper the loop reads through F_e one control period late"))
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("controller, mu", [("exhic", 0.0), ("exhic", 0.3), ("ahic", 0.0),
-                                            pytest.param("ahic", 0.3, marks=_CORNER_AHIC_FRICTION)])
+@pytest.mark.parametrize("controller", ["exhic", "ahic"])
+@pytest.mark.parametrize("mu", [0.0, 0.3])
 def test_panda_corner_keeps_10_N_on_each_wall_while_sliding(controller, mu):
     """Scenario panda_corner (issue 21, point 6): 10 N into the table and into a vertical wall while sliding 10 cm
-    along their edge; ExHIC with two force rows, AHIC with S_x = diag(1, 0, 0, 1, 1, 1). The criteria hold
-    without friction for both and with μ = 0.3 for ExHIC (the run's physics step resolves the friction,
-    ``scenarios.resolve_friction``); AHIC with friction is a known failure (strict xfail)."""
+    along their edge; ExHIC with two force rows, AHIC with S_x = diag(1, 0, 0, 1, 1, 1). The criteria hold with
+    and without friction (μ = 0.3 at the physics step that resolves it, ``scenarios.resolve_friction``). With
+    friction, each wall's sticking friction acts along the other's normal: AHIC's force axes need a target mass
+    no lighter than the tip's apparent mass there (K_F ≤ 1, docs/theory.md §8.6), or the loop oscillates at
+    250 Hz (table force RMS 1.37 N with M_x = 2 kg along up, where Λ_n = 4.4 kg)."""
     sc = hi.scenarios.build("panda_corner", controller=controller)
     if mu:
         hi.scenarios.with_friction(sc, mu)

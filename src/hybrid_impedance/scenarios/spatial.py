@@ -462,6 +462,15 @@ def _choose(controller: Any, options: dict[str, Callable[[], Any]], default: str
     return controller
 
 
+def _apparent_masses(robot: RobotModel, q: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """(k,) the tip's apparent mass 1/(nᵀΛ⁻¹n) [kg] along each row n of ``directions`` (k, 3) at q, with
+    Λ⁻¹ = J H⁻¹ Jᵀ the tip's (6, 6) inverse inertia (docs/theory.md §3.2: Λ_F for one force row)."""
+    s = robot.state(q)
+    J = s.tip_jacobian[:3]
+    inv = J @ np.linalg.solve(s.H, J.T)
+    return np.array([1.0 / float(n @ inv @ n) for n in directions])
+
+
 def _exhic_gains(force_stiffness: float) -> ExHICGains:
     """ExHIC's gains for the contact scenarios (docs/theory.md §4.5), in task space like the AHIC family's.
 
@@ -693,6 +702,15 @@ def panda_corner(robot=None, q0=None, controller=None, *, duration: float = 4.0,
     g = _spatial_gains(stiffness)
     for key in ("mass", "stiffness", "damping"):
         g[key][1] = g[key][2]  # the wall's axis is force-controlled like the table's
+    # Force axes' target mass no lighter than the tip's apparent mass Λ_n = 1/(nᵀΛ⁻¹n) along each normal
+    # at q₀ (4.4 kg along up, 1.2 kg along w on the Panda): the computed torque τ = Jᵀ(Λ Ẍ_t + F_e) feeds the
+    # measured force back with the gain K_F = Λ_n/M_x (docs/theory.md §8.6), and a sticking wall's friction
+    # (a damper c = μf_n/v_ε along the other wall's normal) in F_e is then stable for every c only if
+    # M_x > (Λ_n + B_x T)/2; M_x = Λ_n (K_F = 1, ExHIC's M_F = Λ_F) meets it with B_x = 2√(K_s M_x).
+    lam_n = _apparent_masses(robot, pl.q0, np.stack([w, pl.up]))
+    for i, m_n in zip((1, 2), lam_n, strict=True):
+        g["mass"][i] = max(g["mass"][i], m_n)
+        g["damping"][i] = 2.0 * np.sqrt(stiffness * g["mass"][i])
     limits = Limits(joints=True, torques=True)
 
     def exhic() -> ExHIC:
