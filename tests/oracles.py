@@ -177,3 +177,28 @@ def collision_distance_terms(cm, q, v, t):
         if rho1 is not None and rho2 is not None and gap > 1e-9:
             drift[k] += (rel @ rel - d_dot[k] ** 2) / gap  # ṅᵀ(ċ₂ − ċ₁), ṅ = (I − nnᵀ)(ċ₂ − ċ₁)/|c₂ − c₁|
     return d, J, d_dot, drift
+
+
+def fd_extended_drift(robot, q, v, t, rows, force_rows, previous, eps=1e-6):
+    """Central finite difference of J_E(t) q̇ along q(t) = q + t q̇ (docs/theory.md §4.3), the bases transported
+    from ``previous`` (an ExtendedTaskSpace: its V and N) and W = H: the drift h_E = J̇_E q̇ independently of the
+    analytic one. ``force_rows(x, t)`` gives E_F (k, len(rows)) at the tip position x (3,) and time t."""
+    import pinocchio as pin
+
+    from hybrid_impedance.subspaces import (
+        Metric,
+        compute_extended_task_space,
+        compute_motion_basis,
+        compute_null_space_basis,
+    )
+
+    def J_E_at(e):
+        s = robot.state(pin.integrate(robot.model, q, e * v), v)
+        J = s.tip_jacobian[rows]
+        E = force_rows(s.tip_position, t + e)
+        V = compute_null_space_basis(J, previous=previous.V)
+        N = compute_motion_basis(E, previous=previous.N)
+        Hm = Metric.from_cholesky(s.H_cho)
+        return compute_extended_task_space(J, Hm, Hm, V, E, N).J_E
+
+    return (J_E_at(eps) - J_E_at(-eps)) / (2 * eps) @ v

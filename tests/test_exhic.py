@@ -20,6 +20,7 @@ from hybrid_impedance.subspaces import (
     compute_extended_task_space,
     compute_null_space_basis,
 )
+from oracles import fd_extended_drift
 
 PANDA = hi.load_robot("panda")
 PLANAR = seed001_arm()
@@ -177,21 +178,13 @@ def test_force_mode_accelerations_and_drifts_against_finite_differences(which, r
     np.testing.assert_allclose(ets.J_E @ qdd + ex["h_E"], ex["a_E"], rtol=1e-8, atol=1e-8)
 
     # independent finite difference of J_E(t) q̇ along q(t) = q + t q̇, sphere moving, bases transported
-    def J_E_at(eps):
-        qe = pin.integrate(robot.model, q, eps * v)
-        s = robot.state(qe, v)
-        J = s.tip_jacobian[rows]
-        xe = s.tip_position
-        n = (xe - ball.center_at(t + eps)) / np.linalg.norm(xe - ball.center_at(t + eps))
+    def force_rows(xe, te):
+        n = (xe - ball.center_at(te)) / np.linalg.norm(xe - ball.center_at(te))
         E = np.zeros((1, len(rows)))
         E[0, :3 if not robot.planar else 2] = n[:3 if not robot.planar else 2]
-        V = compute_null_space_basis(J, previous=ets.V)
-        N = hi.subspaces.compute_motion_basis(E, previous=ets.N)
-        Hm = Metric.from_cholesky(s.H_cho)
-        return compute_extended_task_space(J, Hm, Hm, V, E, N).J_E
+        return E
 
-    eps = 1e-6
-    fd = (J_E_at(eps) - J_E_at(-eps)) / (2 * eps) @ v
+    fd = fd_extended_drift(robot, q, v, t, rows, force_rows, ets)
     np.testing.assert_allclose(ex["h_E"], fd, rtol=1e-5, atol=1e-6 * max(1.0, np.abs(fd).max()))
 
 

@@ -11,7 +11,7 @@ import pytest
 import hybrid_impedance as hi
 from hybrid_impedance.errors import InvalidParameter
 from hybrid_impedance.geometry import project_onto
-from hybrid_impedance.subspaces import Metric, compute_extended_task_space, compute_null_space_basis
+from oracles import fd_extended_drift
 
 PANDA = hi.load_robot("panda")
 Q0 = np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7])
@@ -98,20 +98,13 @@ def test_drifts_of_a_wall_and_a_moving_ball_match_finite_differences(rng):
     ctrl.compute(t, q, v, np.array([0.0, 0.0, -8.0]))
     ets, h_E = ctrl.decomposition(), ctrl.last.extras["h_E"]
 
-    def J_E_at(eps):
-        qe = pin.integrate(PANDA.model, q, eps * v)
-        s = PANDA.state(qe, v)
-        J, xe = s.tip_jacobian, s.tip_position
-        c = ball.center_at(t + eps)
+    def force_rows(xe, te):
+        c = ball.center_at(te)
         E = np.zeros((2, 6))
         E[0, :3], E[1, :3] = wall.normal, (xe - c) / np.linalg.norm(xe - c)
-        V = compute_null_space_basis(J, previous=ets.V)
-        N = hi.subspaces.compute_motion_basis(E, previous=ets.N)
-        Hm = Metric.from_cholesky(s.H_cho)
-        return compute_extended_task_space(J, Hm, Hm, V, E, N).J_E
+        return E
 
-    eps = 1e-6
-    fd = (J_E_at(eps) - J_E_at(-eps)) / (2 * eps) @ v
+    fd = fd_extended_drift(PANDA, q, v, t, list(range(6)), force_rows, ets)
     np.testing.assert_allclose(h_E, fd, rtol=1e-5, atol=1e-6 * max(1.0, np.abs(fd).max()))
 
 

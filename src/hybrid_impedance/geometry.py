@@ -287,7 +287,8 @@ class Cylinder(Surface):
 
     :math:`\phi = \lVert P(x - p)\rVert - \rho` with :math:`P = I - aa^T`, so
     :math:`\nabla\phi = \hat n = P(x - p)/\lVert P(x - p)\rVert` and
-    :math:`\nabla^2\phi = (P - \hat n\hat n^T)/\lVert P(x - p)\rVert` (docs/theory.md §2.1).
+    :math:`\nabla^2\phi = (P - \hat n\hat n^T)/\lVert P(x - p)\rVert` (docs/theory.md §2.1); its n̂ and ṅ are
+    :meth:`Surface.normal_rate`'s, from these.
 
     Args:
         point: (3,) a point of the axis [m]. axis: (3,) its direction (normalised here).
@@ -329,13 +330,6 @@ class Cylinder(Surface):
         rp, r = self._radial(x)
         n = rp / r
         return (np.eye(3) - np.outer(self.axis, self.axis) - np.outer(n, n)) / r
-
-    def normal_rate(self, x: np.ndarray, xdot: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """n̂ = P(x − p)/‖P(x − p)‖ and ṅ = (P − n̂n̂ᵀ)ẋ/‖P(x − p)‖."""
-        rp, r = self._radial(x)
-        n = rp / r
-        w = xdot - self.axis * (self.axis @ xdot)
-        return n, (w - n * (n @ w)) / r
 
     def closest_point(self, p: np.ndarray, t: float, **_: object) -> np.ndarray:
         rp, r = self._radial(p)

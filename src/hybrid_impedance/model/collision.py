@@ -330,6 +330,22 @@ class CollisionModel:
             motion[i, :3], motion[i, 3:9], motion[i, 9:] = M.translation, twist, rate
         return poses, motion
 
+    def _broad_phase(self, ws: CollisionWorkspace, q: np.ndarray, t: float,
+                     threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """The broad phase of :meth:`near` and :meth:`near_bounds` in ``ws``: the joint positions, the obstacles'
+        poses and motion at t, and the number of candidate pairs (``ws.work[0, :nc]``,
+        :func:`~hybrid_impedance.model.kernels.distance_bounds`), whose coal pairs it activates (the others off)."""
+        qj = np.ascontiguousarray(self.robot.joint_positions(q))
+        poses, motion = self._obstacle_state(t)
+        work = ws.work
+        nc, nt = kernels.distance_bounds(qj, poses, ws.refs, self._consts, self._radius, threshold, ws.active,
+                                         work)
+        if nt:
+            gd, active = ws.near_data, ws.active
+            for k in work[1, :nt].tolist():
+                (gd.activateCollisionPair if active[k] else gd.deactivateCollisionPair)(k)
+        return qj, poses, motion, nc
+
     def near(self, q: np.ndarray, v: np.ndarray | None = None, t: float = 0.0, threshold: float = 0.2,
              workspace: CollisionWorkspace | None = None) -> Distances:
         """:meth:`distances` of the pairs closer than ``threshold`` [m] only (in the order of :attr:`pairs`;
@@ -353,16 +369,8 @@ class CollisionModel:
         if last is not None and last[0] == key:
             return last[1]
         t, threshold = key[2], key[3]
-        qj = np.ascontiguousarray(robot.joint_positions(q))
-        poses, motion = self._obstacle_state(t)
-        work = ws.work
-        nc, nt = kernels.distance_bounds(qj, poses, ws.refs, self._consts, self._radius, threshold, ws.active,
-                                         work)
-        gd = ws.near_data
-        if nt:
-            active = ws.active
-            for k in work[1, :nt].tolist():
-                (gd.activateCollisionPair if active[k] else gd.deactivateCollisionPair)(k)
+        qj, poses, motion, nc = self._broad_phase(ws, q, t, threshold)
+        work, gd = ws.work, ws.near_data
         if nc == 0:
             out = self._no_pairs
         else:
@@ -410,16 +418,8 @@ class CollisionModel:
         q = np.asarray(q, dtype=float)
         v = self._zero_v if v is None else np.asarray(v, dtype=float)
         t, threshold = float(t), float(threshold)
-        qj = np.ascontiguousarray(robot.joint_positions(q))
-        poses, motion = self._obstacle_state(t)
-        work = ws.work
-        nc, nt = kernels.distance_bounds(qj, poses, ws.refs, self._consts, self._radius, threshold, ws.active,
-                                         work)
-        gd = ws.near_data
-        if nt:
-            active = ws.active
-            for k in work[1, :nt].tolist():
-                (gd.activateCollisionPair if active[k] else gd.deactivateCollisionPair)(k)
+        qj, poses, motion, nc = self._broad_phase(ws, q, t, threshold)
+        work, gd = ws.work, ws.near_data
         if nc == 0:
             return self._no_bounds
         pin.computeDistances(robot.model, ws.pin, self.geometry, gd, q)
