@@ -40,6 +40,16 @@ def extended_task_space(J, W, H, V, E_F, N, damping=0.0, consistent=True):
     )
 
 
+def fed_forward_force(F, F_prev, normals, lead):
+    r"""docs/theory.md §4.2, eq. (4.2b): F̂ = F + ℓ (I − N_cᵀ(N_cN_cᵀ)⁻¹N_c)(F − F_prev) for the normals N_c (k, 3);
+    F itself when k = 0 or there is no previous reading (``F_prev`` None)."""
+    normals = np.asarray(normals, dtype=float).reshape(-1, 3)
+    if F_prev is None or normals.shape[0] == 0:
+        return np.asarray(F, dtype=float)
+    P_t = np.eye(3) - normals.T @ np.linalg.inv(normals @ normals.T) @ normals
+    return F + lead * P_t @ (np.asarray(F) - np.asarray(F_prev))
+
+
 def cartesian_target_acceleration(M, B, K, S, X_err, Xdot, Xdot_d, Xddot_d, F_d, F_e):
     r"""The CTA of docs/theory.md §5.2, written out:
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import hybrid_impedance as hi
+import oracles
 from hybrid_impedance import scenarios
 from hybrid_impedance.errors import InvalidParameter
 from hybrid_impedance.subspaces import Metric, compute_extended_task_space
@@ -123,12 +124,39 @@ def test_the_unresolved_step_shows_numerical_friction_and_the_resolved_one_does_
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known limitation (issue 21 open): exhic_line with μ = 0.3 at a resolved step misses its force maximum at "
-    "breakaway, 0.229 N against the source figure's 0.2 N (RMS 0.038 N and path 0.078 mm pass): while the tip "
-    "sticks, the one-period-late feed-forward of the measured friction leaks into the force loop through "
-    "E_F^#ᵀ t̂ ≠ 0"))
-def test_exhic_line_with_friction_meets_every_criterion():
+def test_exhic_line_with_friction_meets_every_criterion_with_the_friction_lead():
+    """exhic_line with μ = 0.3: while the tip sticks and breaks away, the friction reading changes within a control
+    period, and the feed-forward of a one-period-old reading leaks that change into the force loop (E_F^#ᵀ t̂ ≠ 0).
+    The lead F̂ = F + ½ P_t (F − F_prev) (docs/theory.md §4.2) keeps |F_n − 20| under 0.2 N; without it (ℓ = 0) the
+    breakaway's force error is above it (0.229 N when measured)."""
     res = scenarios.run(scenarios.with_friction(scenarios.build("exhic_line"), 0.3), progress=False,
                         comparisons=False)
     assert res.passed, res.summary()
+    plain = scenarios.run(scenarios.with_friction(scenarios.build("exhic_line", gains={"friction_lead": 0.0}), 0.3),
+                          progress=False, comparisons=False)
+    crit = {c.name: c for c in plain.criteria}
+    assert not crit["force_error_max"].passed and crit["tangential_error_max"].value > \
+        {c.name: c for c in res.criteria}["tangential_error_max"].value
+
+
+def test_friction_lead_feeds_forward_the_tangential_change_only():
+    """``feedforward_force`` (docs/theory.md §4.2): F̂ − F = ℓ P_t (F − F_prev) lies off every normal in contact, the
+    normal part is fed forward as read (a frictionless push changes nothing), ℓ = 0 or k = 0 give F; ExHICGains
+    refuses an ℓ outside [0, 1]."""
+    from hybrid_impedance.controllers._exhic_kernel import feedforward_force
+
+    rng = np.random.default_rng(21)
+    for k in (1, 2, 3):
+        normals = np.linalg.qr(rng.normal(size=(3, 3)))[0][:k] * 1.0
+        normals = np.ascontiguousarray(normals + 0.1 * rng.normal(size=(k, 3)))  # not orthonormal
+        F, F_prev = rng.normal(size=3) * 5, rng.normal(size=3) * 5
+        F_hat = feedforward_force(F, F_prev, normals, k, 0.5)
+        np.testing.assert_allclose(F_hat, oracles.fed_forward_force(F, F_prev, normals, 0.5), atol=1e-12)
+        np.testing.assert_allclose(normals @ (F_hat - F), 0.0, atol=1e-12)
+        pushed = F_prev + normals.T @ rng.normal(size=k)  # only the normal forces changed
+        np.testing.assert_allclose(feedforward_force(pushed, F_prev, normals, k, 0.5), pushed, atol=1e-12)
+        assert (feedforward_force(F, F_prev, normals, k, 0.0) == F).all()
+    assert (feedforward_force(F, F_prev, np.zeros((0, 3)), 0, 0.5) == F).all()
+    for bad in (-0.1, 1.5, float("nan"), "half", True):
+        with pytest.raises(InvalidParameter, match="friction_lead"):
+            hi.ExHIC(hi.load_robot("planar_3r"), task="xy", gains=hi.ExHICGains(friction_lead=bad))

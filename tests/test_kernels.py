@@ -133,9 +133,10 @@ def test_task_error_kinds():
 # -- the compiled ExHIC step against the law composed in Python ---------------------
 
 
-def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
+def reference_torque(ctrl: hi.ExHIC, t, q, v, F, F_prev=None) -> np.ndarray:
     """ExHIC's τ (docs/theory.md §4.2) from the public pure-Python blocks, with the bases the
-    controller used at that step."""
+    controller used at that step; ``F_prev``: the previous step's reading (``None``: the first step with
+    these surfaces in contact), whose tangential change the fed-forward force F̂ leads by."""
     st = ctrl.robot.state(q, v)
     rows = list(ctrl.task.rows)
     J, Jdot = st.tip_jacobian[rows], st.tip_jacobian_dot[rows]
@@ -208,8 +209,10 @@ def reference_torque(ctrl: hi.ExHIC, t, q, v, F) -> np.ndarray:
     if r and ctrl.null_objective is not None:
         x_Nd = ctrl.kappa * np.linalg.solve(ets.Lam_N, V.T @ ctrl._objective_gradient(st, t))
     a_N = solve("N", ets.Lam_N, ctrl._B_N @ (x_Nd - ets.J_N @ v))
+    F_hat = oracles.fed_forward_force(F, F_prev, [n for n, _ in geo] if k else np.zeros((0, 3)),
+                                      ctrl.friction_lead)
     return (ets.J_P.T @ (ets.Lam_P @ (a_P - dr.h_P)) + ets.J_F.T @ (ets.Lam_F @ (a_F - dr.h_F))
-            + ets.J_N.T @ (ets.Lam_N @ (a_N - dr.h_N)) + st.nle + st.tip_jacobian[:3].T @ F)
+            + ets.J_N.T @ (ets.Lam_N @ (a_N - dr.h_N)) + st.nle + st.tip_jacobian[:3].T @ F_hat)
 
 
 #: A sphere written as a user's φ(x) = ‖x − c‖ − ρ: (the surface, c, ρ).
@@ -269,14 +272,15 @@ def test_compiled_step_equals_the_python_composition(rng, name, robot, q0, kw):
     ctrl.trajectory = Circle(st0.tip_position, 0.02, 0.5) \
         if not robot.planar else None
     ctrl.reset()
-    worst = 0.0
+    worst, F_prev = 0.0, None
     for i in range(5):
         q = q0 + 0.05 * rng.normal(size=robot.nq)
         v = 0.3 * rng.normal(size=robot.nv)
         F = rng.normal(size=3) * 5.0
         t = 0.1 * i
         tau = ctrl.compute(t, q, v, F).copy()
-        ref = reference_torque(ctrl, t, q, v, F)
+        ref = reference_torque(ctrl, t, q, v, F, F_prev)
+        F_prev = F
         worst = max(worst, float(np.abs(tau - ref).max() / max(1.0, np.abs(ref).max())))
     assert worst < 1e-9, worst
 

@@ -9,6 +9,7 @@ import pinocchio as pin
 import pytest
 
 import hybrid_impedance as hi
+import oracles
 from hybrid_impedance.errors import InvalidParameter
 from hybrid_impedance.geometry import project_onto
 from oracles import fd_extended_drift
@@ -46,6 +47,7 @@ def test_k_force_rows_identities_closed_loop_and_lambda_F(k, metric, rng):
     and λ_F reads each wall's push
     whatever the friction along the free directions."""
     ctrl = _controller(_walls(k), PUSHES[:k], metric=metric)
+    F_prev = None
     for step in range(3):
         q = Q0 + 0.03 * rng.standard_normal(7)
         v = 0.2 * rng.standard_normal(7)
@@ -70,7 +72,10 @@ def test_k_force_rows_identities_closed_loop_and_lambda_F(k, metric, rng):
                                            rtol=1e-8)
         else:
             assert ets.coupling() > 1e-6  # W = I keeps the coupling (the test bites)
-        qdd = pin.aba(PANDA.model, PANDA.create_data(), q, v, tau - st.tip_jacobian[:3].T @ F)
+        # the contact force the law fed forward acts (docs/theory.md §4.2: F̂, the friction led by half its change)
+        F_hat = oracles.fed_forward_force(F, F_prev, NORMALS[:k], ctrl.friction_lead)
+        F_prev = F
+        qdd = pin.aba(PANDA.model, PANDA.create_data(), q, v, tau - st.tip_jacobian[:3].T @ F_hat)
         closed = ets.J_E @ qdd + ex["h_E"] - ex["a_E"]
         if metric == "H":  # decoupled: each target is met
             np.testing.assert_allclose(closed, 0.0, atol=1e-8 * max(1.0, np.abs(ex["a_E"]).max()))

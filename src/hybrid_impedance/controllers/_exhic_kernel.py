@@ -109,7 +109,7 @@ def project(surf, p, ar=None):
 #: Layout of the integer constants ``idx`` of :func:`exhic_step` (then the index lists).
 I_M, I_NPOS, I_NMANIP, I_KIND, I_METRIC_H, I_HAS_MP, I_HAS_MF, I_HAS_MN = range(8)
 #: Layout of the float constants ``par`` of :func:`exhic_step`.
-P_SIGMA0, P_LAMBDA_MAX, P_KAPPA, P_THETA_D, P_K_F, P_B_F, P_M_F, P_RANK_TOL = range(8)
+P_SIGMA0, P_LAMBDA_MAX, P_KAPPA, P_THETA_D, P_K_F, P_B_F, P_M_F, P_RANK_TOL, P_FRICTION_LEAD = range(9)
 
 
 def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
@@ -119,16 +119,48 @@ def pack_constants(rows, pos_index, pos_src, manip_rows, kind, metric_H, has_M):
 
 
 @njit(**_JIT)
+def feedforward_force(F, F_prev, normals, k, lead, ar=None):
+    r"""The contact force the ExHIC law feeds forward over the coming hold (docs/theory.md §4.2, eq. (4.2b)):
+    F̂ = F + ℓ P_t (F − F_prev), P_t = I − Nᵀ(NNᵀ)⁻¹N the projector off the k normals N = (n̂_cᵀ) (k, 3).
+
+    F, F_prev (3,): this and the previous control instant's reading [N]; ℓ = ``lead`` ∈ [0, 1] (½: the
+    tangential (friction) reading extrapolated to the middle of the hold). Off contact (k = 0) F̂ = F. Returns
+    F̂ (3,) [N]. The normal part of F is fed forward as read: λ_F and the force loop see no prediction.
+    """
+    out = take(ar, 3)
+    out[:] = F
+    if k == 0 or lead == 0.0:
+        return out
+    d = take(ar, 3)
+    for i in range(3):
+        d[i] = F[i] - F_prev[i]
+    G = take2(ar, k, k)  # N Nᵀ
+    w = take(ar, k)  # N d
+    for a in range(k):
+        w[a] = normals[a, 0] * d[0] + normals[a, 1] * d[1] + normals[a, 2] * d[2]
+        for b in range(k):
+            G[a, b] = normals[a, 0] * normals[b, 0] + normals[a, 1] * normals[b, 1] + normals[a, 2] * normals[b, 2]
+    y = spd_solve(G, w, ar)
+    for i in range(3):
+        s = d[i]
+        for a in range(k):
+            s -= normals[a, i] * y[a]
+        out[i] += lead * s
+    return out
+
+
+@njit(**_JIT)
 def exhic_step(state, bases, contact, target, consts, ws):
     r"""One ExHIC torque (docs/theory.md §4.2) and what the controller reports.
 
     Shapes: n joints, m task rows, k ≤ 3 force rows (one per surface in contact), r = n − m.
 
     Args:
-        state: (H, C, g, v, tipJ, tipJd, x, R, F): H (n, n) (its upper triangle is read), C (n, n);
+        state: (H, C, g, v, tipJ, tipJd, x, R, F, F_prev): H (n, n) (its upper triangle is read), C (n, n);
             g, v (n,); tipJ, tipJd (6, n) the
             tip's LWA Jacobian and its derivative; x (3,), R (3, 3) the tip pose; F (3,) the
-            measured tip force [N].
+            measured tip force [N], F_prev (3,) the previous control instant's (F itself when there is none
+            with the same surfaces in contact): :func:`feedforward_force`.
         bases: (V_prev (n, r), N_prev (m, m − k), E_prev): the previous bases, E_prev the force
             directions N_prev belongs to.
         contact: (k, has_Ed, normals, rates, surf, f_d): normals, rates (k, 3) the outward unit normals
@@ -141,7 +173,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
             grad (n,) the null-space objective's gradient (read if ``has_grad``).
         consts: (idx, par, GP, GN): ``idx`` (:func:`pack_constants`: task rows, task rows ← linear
             rows, manipulability rows, task kind ``KIND_CODES``, flags), ``par`` (``P_*``: σ₀,
-            λ_max, κ, θ_d, K_F, B_F, M_F, rank tolerance of the basis), GP (3, m, m) = K_P, B_P,
+            λ_max, κ, θ_d, K_F, B_F, M_F, rank tolerance of the basis, friction lead ℓ), GP (3, m, m) = K_P, B_P,
             M_P and GN (2, r, r) = B_N, M_N in task space.
         ws: (out, ar): the result vector (:func:`out_layout`) and the arena
             (:mod:`hybrid_impedance.linalg`) of every intermediate array.
@@ -158,7 +190,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
     motion), the bases V, N and E_F of this step, then λ, manipulability, tangential and
     orientation error norms. Returns a :mod:`hybrid_impedance.status` code (``OK`` = 0).
     """
-    H, C, g, v, tipJ, tipJd, x, R, F = state
+    H, C, g, v, tipJ, tipJd, x, R, F, F_prev = state
     V_prev, N_prev, E_prev = bases
     k, has_Ed, normals, rates, surf, f_d = contact
     pva, R_d, grad, has_grad = target
@@ -408,7 +440,8 @@ def exhic_step(state, bases, contact, target, consts, ws):
     else:
         a_N = K.gram_solve(R_V_inv, wrench_N, ar)
 
-    # τ = J_Eᵀ blockdiag(Λ_P, Λ_F, Λ_N)(a_E − h_E) + C q̇ + g + Jᵀ F (docs/theory.md §4.2)
+    # τ = J_Eᵀ blockdiag(Λ_P, Λ_F, Λ_N)(a_E − h_E) + C q̇ + g + Jᵀ F̂ (docs/theory.md §4.2)
+    F_ff = feedforward_force(F, F_prev, normals, k, par[P_FRICTION_LEAD], ar)
     d_P = take(ar, mk)
     for i in range(mk):
         d_P[i] = a_P[i] - h_P[i]
@@ -423,7 +456,7 @@ def exhic_step(state, bases, contact, target, consts, ws):
     f_N = mv(Lam_N, d_N, ar)
     tau = take(ar, n)
     for j in range(n):
-        s = g[j] + tipJ[0, j] * F[0] + tipJ[1, j] * F[1] + tipJ[2, j] * F[2]
+        s = g[j] + tipJ[0, j] * F_ff[0] + tipJ[1, j] * F_ff[1] + tipJ[2, j] * F_ff[2]
         for c in range(k):
             s += J_F[c, j] * f_F[c]
         for i in range(n):

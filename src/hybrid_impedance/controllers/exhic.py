@@ -5,8 +5,9 @@ Oh, Chung & Youm's law in the inertially decoupled extended task space
 
 .. math::
     \tau = J_P^T\Lambda_P(a_P - h_P) + J_F^T\Lambda_F(a_F - h_F) + J_N^T\Lambda_N(a_N - h_N)
-         + C\dot q + g + J^T F_{meas}
+         + C\dot q + g + J^T \hat F
 
+(:math:`\hat F`: the measured force, its tangential part led by half its last change, §4.2)
 with the targets (motion: mass–spring–damper; force: mass–damper driven by
 the force error; null space: mass–damper in velocity)
 
@@ -18,6 +19,7 @@ the force error; null space: mass–damper in velocity)
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -77,6 +79,9 @@ class ExHICGains:
         B_N: null-space damping [kg·m²/s-like units of Λ_N]. kappa: gradient gain κ.
         M_P, M_F, M_N: target inertias (``None``: Λ_P, Λ_F, Λ_N). M_P is given in task
             space (m × m) like K_P and B_P and projected on the motion directions.
+        friction_lead: ℓ ∈ [0, 1] of the fed-forward force F̂ = F + ℓ P_t (F_k − F_{k−1}) (docs/theory.md
+            §4.2): the share of the last period's change of the tangential (friction) reading added to the
+            feed-forward, ½ extrapolating it to the middle of the hold; 0 feeds the reading forward as it is.
 
     With M = Λ the loop's bandwidth follows the arm's inertia: fine for the
     source's planar arm, too fast for a light wrist at 500 Hz (e.g. the Panda's
@@ -95,6 +100,18 @@ class ExHICGains:
     M_P: object = None
     M_F: object = None
     M_N: object = None
+    friction_lead: float = 0.5
+
+
+def _unit_interval(name: str, value: object) -> float:
+    """``value`` as a float in [0, 1], or :class:`InvalidParameter`."""
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        x = math.nan
+    if isinstance(value, bool) or not 0.0 <= x <= 1.0:
+        raise InvalidParameter(name, value, "a number in [0, 1]")
+    return x
 
 
 @dataclass(frozen=True)
@@ -287,6 +304,7 @@ class ExHIC(ControllerBase):
             "N": None if g.M_N is None else as_gain("M_N", g.M_N, r),
         }
         self.kappa = float(g.kappa)
+        self.friction_lead = _unit_interval("friction_lead", g.friction_lead)
         self._V = NullSpaceBasis("J")
         self._N = NullSpaceBasis("E_F")
         # per-step constants of the compiled step
@@ -322,7 +340,8 @@ class ExHIC(ControllerBase):
         self._GP = np.ascontiguousarray(np.stack([self._K_P, self._B_P, self._gain_or_zero("P")]))
         self._GN = np.ascontiguousarray(np.stack([self._B_N, self._gain_or_zero("N")]))
         self._par = np.array([self.damping[0], self.damping[1], self.kappa, 0.0, self._K_F[0, 0], self._B_F[0, 0],
-                              self._gain_or_zero("F")[0, 0], getattr(self._V, "rank_tol", 0.0)])
+                              self._gain_or_zero("F")[0, 0], getattr(self._V, "rank_tol", 0.0),
+                              self.friction_lead])
         self.reset()
 
     # -- state ------------------------------------------------------------
@@ -343,6 +362,7 @@ class ExHIC(ControllerBase):
         self._inputs: tuple | None = None  # (q, q̇, V, E_F, N, λ) of the last step, for decomposition()
         self._decomposition_ws: Workspace | None = None
         self._ready = False  # targets taken from the first state
+        self._F_prev = np.zeros(3)  # the last reading, for F̂ (read while the same surfaces stay in contact)
         cls = type(self)
         self._own_state = all(getattr(cls, k) is getattr(ExHIC, k) for k in ("_state", "_initialise"))
         self._E_prev = self._zeros_0m[:, :0]
@@ -492,6 +512,7 @@ class ExHIC(ControllerBase):
                 events = self._update_mode(t, self._pushes([g[0] for g in geo], F))
         active = tuple(c for c, on in enumerate(self._on) if on)
         k = len(active)
+        F_prev = self._F_prev if active == self._active else F  # F̂ = F on the first step of a contact set
         if active != self._active:
             self._N.reset()
             self._active = active
@@ -537,7 +558,7 @@ class ExHIC(ControllerBase):
         pack, time_at = self._packs[k]
         out, ar = pack.new_values(), self._arena
         status = exhic_step(
-            (H, C, g, v, tip_J, tip_dJ, x, R, F), (V_basis.basis, N_basis.basis, self._E_prev),
+            (H, C, g, v, tip_J, tip_dJ, x, R, F, F_prev), (V_basis.basis, N_basis.basis, self._E_prev),
             (k, has_Ed, normals, rates, surf, f_d),
             (pva, self._R_d_arr, grad, has_grad),
             (self._idx, self._par, self._GP, self._GN), (out, ar))
@@ -553,6 +574,7 @@ class ExHIC(ControllerBase):
         V_basis.advance(V)  # the transported bases (NullSpaceBasis state)
         N_basis.advance(N)
         self._E_prev = E_F
+        self._F_prev[:] = F
         self._inputs = (q.copy(), v.copy(), V, E_F, N, float(out[lay.damping]))
         tau = out[lay.tau]
         if len(surfaces) > 1:  # the per-surface force errors and λ_F (NaN, 0 off contact)
