@@ -851,3 +851,23 @@ def test_both_backends_give_the_same_stack_solution():
     assert worst < 1e-7, worst  # measured: 1.9e-8
     with pytest.raises(InvalidParameter, match="backend"):
         PriorityQP(3, ["a"], backend="osqp")
+
+
+def test_daqp_exit_flags_are_named_as_the_installed_daqp_returns_them():
+    """The DAQP slot names each exit flag (qp._backend._DAQP_STATUS): a time-limited solve returns DAQP's
+    time-limit flag (−7 in daqp 0.11), which must read "time_limit_reached"; an infeasible box "primal_infeasible"."""
+    import daqp
+
+    from hybrid_impedance.qp._backend import _DAQP_STATUS
+
+    rng = np.random.default_rng(7)
+    n = 60
+    B = rng.standard_normal((n, n))
+    A = rng.standard_normal((3 * n, n))
+    sense = np.zeros(3 * n, dtype=np.intc)
+    flag = daqp.solve(B @ B.T + np.eye(n), 10 * rng.standard_normal(n), A, np.ones(3 * n), -np.ones(3 * n), sense,
+                      time_limit=1e-9)[2]
+    assert _DAQP_STATUS[int(flag)] == "time_limit_reached"
+    flag = daqp.solve(np.eye(2), np.zeros(2), np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([-1.0, 2.0]),
+                      np.array([-2.0, 1.0]), np.zeros(2, dtype=np.intc))[2]
+    assert _DAQP_STATUS[int(flag)] == "primal_infeasible"

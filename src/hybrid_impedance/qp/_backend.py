@@ -191,7 +191,7 @@ class Slot:
 
 #: DAQP's flags (its ``exitflag``) as the statuses ProxQP's slots report.
 _DAQP_STATUS = {1: "solved", 2: "solved", -1: "primal_infeasible", -2: "cycling", -3: "dual_infeasible",
-                -4: "max_iter_reached", -5: "non_convex", -6: "overdetermined", -8: "time_limit_reached"}
+                -4: "max_iter_reached", -5: "non_convex", -6: "overdetermined", -7: "time_limit_reached"}
 #: DAQP's primal feasibility tolerance: an inactive constraint may be violated by this much at its
 #: solution (its default, 1e-6, is looser than the solver's FEAS_TOL = 1e-8; the active ones hold exactly).
 DAQP_PRIMAL_TOL = 1e-10
