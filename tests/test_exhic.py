@@ -251,6 +251,20 @@ def test_exhic_transition_scenario_meets_every_criterion():
     assert np.isfinite(m["impact_force_peak"]) and m["impact_force_peak"] > 20.0
 
 
+@pytest.mark.parametrize("name", ["exhic_line", "exhic_transition"])
+def test_exhic_scenarios_take_gains_and_name_the_fields_they_know(name):
+    """``gains=`` replaces ExHICGains fields in the main run and its comparison (recorded in params); an unknown
+    field is the library's InvalidParameter, listing the fields there are."""
+    sc = hi.scenarios.build(name, gains={"B_F": 80.0, "friction_lead": 0.0})
+    other = next(iter(sc.comparisons.values()))()
+    for ctrl in (sc.controller, other.controller):
+        assert ctrl._B_F[0, 0] == 80.0 and ctrl.friction_lead == 0.0
+    assert sc.params["gains"] == {"B_F": 80.0, "friction_lead": 0.0}
+    assert hi.scenarios.build(name).controller._B_F[0, 0] == hi.ExHICGains().B_F
+    with pytest.raises(hi.InvalidParameter, match=r"gains = \['K_f'\].*friction_lead"):
+        hi.scenarios.build(name, gains={"K_f": 1.0})
+
+
 def test_cli_run_exhic_line_writes_json_and_plot(tmp_path):
     res = subprocess.run([sys.executable, "-m", "hybrid_impedance", "run", "exhic_line", "--json",
                           str(tmp_path / "m.json"), "--plot", str(tmp_path / "p.png"), "--no-progress"],

@@ -465,6 +465,25 @@ def test_recording_shows_the_line_within_the_margin(setup, panda, tmp_path):
     assert vis.window.server_proc.poll() is not None
 
 
+def test_cli_view_takes_the_margin(setup, tmp_path):
+    """``view LOG --html F --margin M`` draws the closest-pair line below M; a margin that is not > 0 is refused
+    with the library's message (exit 2)."""
+    from hybrid_impedance.cli import main
+
+    _, _, log = setup
+    back = there_and_back(log)
+    back.save(tmp_path / "l.npz")
+    c = back.extras["clearance"]
+    rows = hv._frame_indices(back.t, 30.0)
+    for margin in (float(np.median(c)), float(c.max()) + 1.0):
+        assert main(["view", str(tmp_path / "l.npz"), "--html", str(tmp_path / "v.html"), "--margin",
+                     str(margin)]) == 0
+        visible = [v for _, v in line_tracks(commands((tmp_path / "v.html").read_text(encoding="utf-8")))[LINE][
+            ".visible"]]
+        assert visible == (c[rows] < margin).tolist()
+    assert main(["view", str(tmp_path / "l.npz"), "--html", str(tmp_path / "v.html"), "--margin", "-1"]) == 2
+
+
 def test_old_log_records_without_the_line(setup, panda, tmp_path):
     """A log without the closest-pair series (older, or without collisions=) still records, with no line."""
     _, _, log = setup

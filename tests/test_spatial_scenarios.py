@@ -253,9 +253,13 @@ def test_arm_without_a_start_posture_raises_a_library_error():
         find_start_posture(narrow, scenario="panda_wipe")
 
 
-def test_planar_arm_is_refused(planar):
-    with pytest.raises(hi.InvalidParameter, match="a spatial arm"):
-        hi.scenarios.build("panda_wipe", robot=planar)
+@pytest.mark.parametrize("name", ["panda_wipe", "panda_singular", "panda_self_collision"])
+def test_planar_arm_is_refused(planar, name):
+    """Every spatial scenario refuses a planar arm, naming the scenario and what it needs (not a table it may not
+    have: panda_singular moves in free space)."""
+    with pytest.raises(hi.InvalidParameter, match=rf"a spatial arm \({name} holds a 6-D pose in 3-D space; "
+                                                  r"'planar_3r' is planar\)"):
+        hi.scenarios.build(name, robot=planar)
 
 
 def test_cli_reports_a_placement_error(capsys):

@@ -42,6 +42,8 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--speed", type=float, default=1.0, help="replay speed factor")
     v.add_argument("--html", type=Path, help="write the recording as HTML instead of serving it")
     v.add_argument("--loop", action="store_true", help="keep the server running after the replay")
+    v.add_argument("--margin", type=float, help="show the closest pair's line where its distance is below this "
+                                                "[m] (default: the log's collision margin, else 0.1)")
     d = sub.add_parser("demo", help="run the demo scenario and write its outputs")
     d.add_argument("--out", type=Path, default=Path("out"))
     f = sub.add_parser("fuzz", help="feed every controller random, singular and faulty states; print a table "
@@ -276,10 +278,10 @@ def _view(args: argparse.Namespace) -> int:
 
     log = Log.load(args.log)
     if args.html:
-        export_html(log, args.html)
+        export_html(log, args.html, margin=args.margin)
         print(f"wrote {args.html}")
         return 0
-    replay(log, speed=args.speed, keep_open=args.loop, wait_for_browser=True,
+    replay(log, speed=args.speed, keep_open=args.loop, wait_for_browser=True, margin=args.margin,
            announce=lambda url: print(f"Meshcat: {url} (the replay starts when a browser connects)", flush=True))
     return 0
 

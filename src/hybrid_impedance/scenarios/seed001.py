@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..controllers import ContactSwitch, ExHIC, ExHICGains
+from ..errors import InvalidParameter
 from ..model import RobotModel, planar_arm, solve_ik
 from ..sim import Log, Plane, Sphere
 from ..trajectories import Polyline
@@ -45,10 +46,19 @@ def _robot(robot) -> RobotModel:
 
         robot = load_robot(robot)
     if not robot.planar:
-        from ..errors import InvalidParameter
-
         raise InvalidParameter("robot", robot.name, "a planar arm (the ExHIC line/transition scenarios are planar)")
     return robot
+
+
+def _gains(fields: dict[str, Any]) -> ExHICGains:
+    """:class:`ExHICGains` from a scenario's ``gains`` dict, or :class:`InvalidParameter` naming the fields it has."""
+    from dataclasses import fields as dc_fields
+
+    known = [f.name for f in dc_fields(ExHICGains)]
+    unknown = sorted(set(fields) - set(known))
+    if unknown:
+        raise InvalidParameter("gains", unknown, f"ExHICGains fields, one of {known}")
+    return ExHICGains(**fields)
 
 
 @register("exhic_line", family="seed001 (ExHIC)",
@@ -84,7 +94,7 @@ def exhic_line(robot=None, q0=None, controller=None, *, kappa: float = 1.0, metr
 
     def make(kappa_: float = gain_args["kappa"], metric_: str = metric) -> ExHIC:
         return ExHIC(robot, trajectory=path, task="xy", surface=wall, force=force,
-                     gains=ExHICGains(**{**gain_args, "kappa": kappa_}), metric=metric_,
+                     gains=_gains({**gain_args, "kappa": kappa_}), metric=metric_,
                      contact=ContactSwitch(mode="force"), diagnostics=True)
 
     ctrl = choose_controller(controller, {"exhic": make}, "exhic")
@@ -132,7 +142,8 @@ def exhic_line(robot=None, q0=None, controller=None, *, kappa: float = 1.0, metr
 @register("exhic_transition", family="seed001 (ExHIC)",
           description="free motion -> impact on a stiff circle -> compliant motion (Oh et al. Fig. 4)")
 def exhic_transition(robot=None, q0=None, controller=None, *, metric: str = "H", duration: float = 5.0,
-                     force: float = 20.0, stiffness: float = 2e5, compare: bool = True) -> Scenario:
+                     force: float = 20.0, stiffness: float = 2e5, compare: bool = True,
+                     gains: dict[str, Any] | None = None) -> Scenario:
     """Free motion → contact → compliant motion on a circle (Oh et al. §5.2, Fig. 4).
 
     Circle centre (0.8, 0) m, radius 0.3 m, K_s = 2·10⁵ N/m. Desired path (ours):
@@ -146,6 +157,9 @@ def exhic_transition(robot=None, q0=None, controller=None, *, metric: str = "H",
     normal-force error ≤ 1 N and tangential error ≤ 2 mm from 1 s after impact;
     peak impact force reported; the null-space velocity error is disturbed by the
     impact less than with W = I (ratio < 1).
+
+    ``gains``: :class:`~hybrid_impedance.ExHICGains` fields that replace the defaults (as for ``exhic_line``), in
+    the comparison run too.
     """
     robot = _robot(robot)
     circle = Sphere(center=(0.8, 0.0, 0.0), radius=0.3, stiffness=stiffness, name="circle")
@@ -159,10 +173,11 @@ def exhic_transition(robot=None, q0=None, controller=None, *, metric: str = "H",
 
     def make(metric_: str = metric) -> ExHIC:
         return ExHIC(robot, trajectory=path, task="xy", surface=circle, force=force, metric=metric_,
+                     gains=_gains(gains or {}),
                      contact=ContactSwitch(mode="auto", on=1.0, off=0.2, dwell=0.25), diagnostics=False)
 
     ctrl = choose_controller(controller, {"exhic": make}, "exhic")
-    params = {"metric": metric, "force": force, "stiffness": stiffness}
+    params = {"metric": metric, "force": force, "stiffness": stiffness, **({"gains": dict(gains)} if gains else {})}
 
     def evaluate(log: Log, sc: Scenario, others: dict[str, Log]) -> list[Criterion]:
         info = transition_metrics(log, circle, force)
@@ -185,7 +200,8 @@ def exhic_transition(robot=None, q0=None, controller=None, *, metric: str = "H",
     comparisons = {}
     if compare and metric == "H":
         comparisons["metric_I"] = lambda: exhic_transition(robot=robot, q0=q0, metric="I", duration=duration,
-                                                           force=force, stiffness=stiffness, compare=False)
+                                                           force=force, stiffness=stiffness, compare=False,
+                                                           gains=gains)
     return Scenario(
         name="exhic_transition", robot=robot, controller=ctrl, q0=q0, duration=duration, contacts=[circle],
         dt=1e-3, control_rate=500.0, description="ExHIC free motion -> contact on a circle -> compliant motion",

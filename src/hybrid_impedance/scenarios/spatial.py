@@ -121,7 +121,8 @@ def _spatial_robot(robot: RobotModel | str | None, scenario: str) -> RobotModel:
     elif isinstance(robot, str):
         robot = load_robot(robot)
     if robot.planar:
-        raise InvalidParameter("robot", robot.name, f"a spatial arm ({scenario} presses a table in 3-D)")
+        raise InvalidParameter("robot", robot.name, f"a spatial arm ({scenario} holds a 6-D pose in 3-D space; "
+                               f"{robot.name!r} is planar)")
     if robot.nv < 6:
         raise InvalidParameter("robot", robot.name,
                                f"an arm with at least 6 joints ({scenario} holds a 6-D pose; it has {robot.nv})")
