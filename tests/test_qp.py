@@ -871,3 +871,51 @@ def test_daqp_exit_flags_are_named_as_the_installed_daqp_returns_them():
     flag = daqp.solve(np.eye(2), np.zeros(2), np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([-1.0, 2.0]),
                       np.array([-2.0, 1.0]), np.zeros(2, dtype=np.intc))[2]
     assert _DAQP_STATUS[int(flag)] == "primal_infeasible"
+
+
+def test_compiled_daqp_call_is_the_binding_bit_for_bit(monkeypatch):
+    """The DAQP slot's compiled call of DAQP's C solver (qp._daqp_c, daqp 0.11's struct layout) gives exactly
+    ``daqp.solve``'s solution, status and iterations, and its multipliers where it solves (the stack reads no failed
+    solve's), cold and warm-started, with and without
+    equalities and a box, on random QPs and on the stacks of random levels (where the kept rows are equalities);
+    with another daqp version the slot falls back to the binding."""
+    from hybrid_impedance.qp import _backend, _daqp_c
+
+    assert _daqp_c.AVAILABLE  # daqp 0.11.0 is what the project installs
+    rng = np.random.default_rng(18)
+    for trial in range(120):
+        n, n_eq, n_in, box = 7, int(rng.integers(0, 4)), int(rng.integers(0, 8)), bool(trial % 3)
+        B = rng.standard_normal((n, n))
+        P, g = B @ B.T + 0.1 * np.eye(n), 3 * rng.standard_normal(n)
+        E, e = rng.standard_normal((n_eq, n)), rng.standard_normal(n_eq)
+        C = rng.standard_normal((n_in, n))
+        l, u = -rng.uniform(0.1, 2, n_in), rng.uniform(0.1, 2, n_in)
+        lb, ub = -rng.uniform(0.2, 1, n), rng.uniform(0.2, 1, n)
+        slots = [_backend.DaqpSlot(n, n_eq, n_in, box, 300) for _ in range(2)]
+        for _ in range(3):  # the first solve cold, then warm from the slot's last solution
+            out = []
+            for use, slot in zip((True, False), slots, strict=True):
+                monkeypatch.setattr(_backend, "USE_COMPILED_DAQP", use)
+                out.append(slot.solve(P, g, E if n_eq else None, e if n_eq else None, C if n_in else None, l, u,
+                                      lb if box else None, ub if box else None))
+            (ok1, st1, it1, x1, z1), (ok2, st2, it2, x2, z2) = out
+            assert (ok1, st1, it1) == (ok2, st2, it2)
+            assert np.array_equal(x1, x2) and (np.array_equal(z1, z2) or not ok1)  # a failed solve's z: not read
+            g = g + 0.1 * rng.standard_normal(n)
+    worst = 0.0
+    for _ in range(40):
+        n = 6
+        rows = [(rng.standard_normal((2, n)), 3 * rng.standard_normal(2)),
+                (rng.standard_normal((3, n)), 3 * rng.standard_normal(3)), (np.eye(n), rng.standard_normal(n))]
+        kw = {"lb": -np.ones(n), "ub": np.ones(n), "G": rng.standard_normal((3, n)), "l": -np.ones(3), "u": np.ones(3)}
+        sols = []
+        for use in (True, False):
+            monkeypatch.setattr(_backend, "USE_COMPILED_DAQP", use)
+            sols.append(PriorityQP(n, ["a", "b", "c"], backend="daqp").solve(rows, **kw))
+        assert [lev.status for lev in sols[0].levels] == [lev.status for lev in sols[1].levels]
+        worst = max(worst, float(np.abs(sols[0].x - sols[1].x).max()))
+    assert worst == 0.0
+    import importlib.metadata
+
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.12.0")
+    assert _daqp_c._load() is None  # an unknown layout: the binding

@@ -49,6 +49,7 @@ contract:
 
 from __future__ import annotations
 
+import functools
 import importlib
 import sys
 import types
@@ -197,6 +198,20 @@ _DAQP_STATUS = {1: "solved", 2: "solved", -1: "primal_infeasible", -2: "cycling"
 DAQP_PRIMAL_TOL = 1e-10
 #: DAQP's bound for ±inf (its own "no bound").
 _DAQP_INF = 1e30
+#: Whether DAQP slots call the C solver from compiled code (where ``qp._daqp_c.AVAILABLE``); false: ``daqp.solve``.
+USE_COMPILED_DAQP = True
+
+
+_NONE = np.zeros(0)
+_NONE.flags.writeable = False
+
+
+@functools.cache
+def _no_rows(n: int) -> np.ndarray:
+    """A read-only (0, n) array: a slot's absent rows."""
+    a = np.zeros((0, n))
+    a.flags.writeable = False
+    return a
 
 
 class DaqpSlot:
@@ -205,20 +220,34 @@ class DaqpSlot:
     DAQP's simple bounds; the last solution warm-starts the next solve of this slot (its active set), so
     a step depends on its inputs and the slot's own history only."""
 
-    __slots__ = ("_daqp", "box", "iter_limit", "n", "n_eq", "n_in", "ready", "x_prev")
+    __slots__ = ("_buffers", "_daqp", "box", "iter_limit", "n", "n_eq", "n_in", "ready", "x_prev")
 
     def __init__(self, n: int, n_eq: int, n_in: int, box: bool, iter_limit: int):
         import daqp
+
+        from . import _daqp_c  # (loaded with the first DAQP slot)
 
         self._daqp = daqp
         self.iter_limit = iter_limit  # active-set changes per solve (the solver's max_iter)
         self.n, self.n_eq, self.n_in, self.box = n, n_eq, n_in, box
         self.ready = False
         self.x_prev: np.ndarray | None = None
+        self._buffers = _daqp_c.SlotBuffers(n, n_eq, n_in, box, DAQP_PRIMAL_TOL, iter_limit) if (
+            _daqp_c.AVAILABLE) else None
 
     def solve(self, P, g, E, e, C, l, u, lb, ub) -> tuple[bool, str, int, np.ndarray, np.ndarray]:
-        """As :meth:`Slot.solve` (z: the n_in rows' multipliers, then the box's)."""
+        """As :meth:`Slot.solve` (z: the n_in rows' multipliers, then the box's). DAQP's C solver is called from
+        compiled code where the installed daqp's struct layout is known (``qp._daqp_c``; :data:`USE_COMPILED_DAQP`),
+        else through ``daqp.solve``: the same x, status and iterations bit for bit, and the same z where it solves
+        (a failed solve's multipliers differ; the stack reads none)."""
         n, n_eq, n_in = self.n, self.n_eq, self.n_in
+        buf = self._buffers
+        if buf is not None and USE_COMPILED_DAQP:
+            none, no_rows = _NONE, _no_rows(n)
+            flag, iters = buf.solve(P, g, E if n_eq else no_rows, e if n_eq else none, C if n_in else no_rows,
+                                    l if n_in else none, u if n_in else none, lb if self.box else none,
+                                    ub if self.box else none, self.box, self.x_prev if self.ready else None)
+            return self._result(buf.x.copy(), buf.lam.copy(), flag, iters)
         rows = [M for M in (E if n_eq else None, C if n_in else None) if M is not None]
         A = np.vstack(rows) if rows else np.zeros((0, n))
         hi_parts, lo_parts = [], []
@@ -242,16 +271,21 @@ class DaqpSlot:
                                             np.array(A, dtype=float, order="C"), bu, bl, sense,
                                             iter_limit=self.iter_limit, primal_tol=DAQP_PRIMAL_TOL,
                                             primal_start=start)
-        x = np.array(x, dtype=float)
+        return self._result(np.array(x, dtype=float), np.asarray(info["lam"], dtype=float), int(flag),
+                            int(info["iterations"]))
+
+    def _result(self, x: np.ndarray, lam: np.ndarray, flag: int, iters: int
+                ) -> tuple[bool, str, int, np.ndarray, np.ndarray]:
+        """(solved, status, iterations, x, z) of a DAQP solve; the slot keeps x to start its next solve."""
         solved = flag in (1, 2) and bool(np.all(np.isfinite(x)))
         self.ready = solved
         self.x_prev = x if solved else None
-        lam = np.asarray(info["lam"], dtype=float)
-        z = np.concatenate([lam[m_box + n_eq:], lam[:m_box]])  # ProxQP's order: the rows, then the box
-        name = _DAQP_STATUS.get(int(flag), f"daqp_{int(flag)}")
+        m_box = self.n if self.box else 0
+        z = np.concatenate([lam[m_box + self.n_eq:], lam[:m_box]])  # ProxQP's order: the rows, then the box
+        name = _DAQP_STATUS.get(flag, f"daqp_{flag}")
         if flag in (1, 2) and not solved:
             name = "non_finite"
-        return solved, name, int(info["iterations"]), x, z
+        return solved, name, iters, x, z
 
 
 #: The QP backends a :class:`QPCache` can create slots of.
