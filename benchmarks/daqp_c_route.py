@@ -11,9 +11,10 @@ torque bounds) whose optimum has exactly k constraints active, it prints the lar
 call's solution and ``daqp.solve``'s (cold, and warm-started from a primal point as the slot does), and the thread
 time per solve of the compiled call (``SlotBuffers.solve``), of ``daqp.solve`` and of ``DaqpSlot.solve`` with either.
 
-Measured here (session 17, medians in µs, k = 0 / 3 / 7): the compiled call from Python 3.1 / 4.2 / 5.7,
-``daqp.solve`` 5.7 / 6.9 / 8.5, ``DaqpSlot.solve`` 26.9 / 28.6 / 31.3 through the binding; the solutions are
-bit-identical.
+Measured here (session 17, an idle window, 200 problems per k; medians in µs, k = 0 / 3 / 7): the compiled call
+from Python 4.6 / 5.6 / 6.5, ``daqp.solve`` 4.8 / 5.8 / 6.7, ``DaqpSlot.solve`` 9.9 / 11.0 / 11.6 with the compiled
+call against 22.8 / 24.2 / 24.9 through the binding (the slot's own assembly moved into the kernel); the solutions
+are bit-identical.
 """
 
 from __future__ import annotations
