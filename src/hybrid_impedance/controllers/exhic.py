@@ -19,7 +19,6 @@ the force error; null space: mass–damper in velocity)
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -101,17 +100,6 @@ class ExHICGains:
     M_F: object = None
     M_N: object = None
     friction_lead: float = 0.5
-
-
-def _unit_interval(name: str, value: object) -> float:
-    """``value`` as a float in [0, 1], or :class:`InvalidParameter`."""
-    try:
-        x = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        x = math.nan
-    if isinstance(value, bool) or not 0.0 <= x <= 1.0:
-        raise InvalidParameter(name, value, "a number in [0, 1]")
-    return x
 
 
 @dataclass(frozen=True)
@@ -304,7 +292,7 @@ class ExHIC(ControllerBase):
             "N": None if g.M_N is None else as_gain("M_N", g.M_N, r),
         }
         self.kappa = float(g.kappa)
-        self.friction_lead = _unit_interval("friction_lead", g.friction_lead)
+        self.friction_lead = positive("friction_lead", g.friction_lead, allow_zero=True, upper=1.0)
         self._V = NullSpaceBasis("J")
         self._N = NullSpaceBasis("E_F")
         # per-step constants of the compiled step
