@@ -273,3 +273,26 @@ def test_tip_terms_equal_the_state_and_make_older_states_stale():
     np.testing.assert_allclose(nle, st.nle, atol=1e-12)
     with pytest.raises(hi.HybridImpedanceError, match="stale"):
         old.point(R.tip)  # it would read tip_terms' kinematics
+
+
+@pytest.mark.parametrize("robot", ["panda", "ur10", "planar_3r"])
+def test_tip_dynamics_reads_the_tip_off_the_coriolis_pass_bit_for_bit(robot):
+    """``tip_dynamics`` takes the tip kinematics from ``computeCoriolisMatrix``'s pass (no
+    ``computeJointJacobiansTimeVariation`` sweep): bit for bit the RobotState's x, R, J, J̇ and its C, g,
+    H's upper triangle; a state built on the same workspace before it is stale afterwards."""
+    import hybrid_impedance as hi
+    from hybrid_impedance.model.state import Workspace, tip_dynamics
+
+    R = hi.load_robot(robot)
+    rng = np.random.default_rng(81)
+    ws = Workspace(R)
+    for _ in range(20):
+        q, v = R.random_configuration(rng), 2.0 * rng.standard_normal(R.nv)
+        st = hi.RobotState(R, q, v)
+        old = hi.RobotState(R, q, v, workspace=ws)
+        x, Rot, J, dJ, H, C, g = tip_dynamics(R, ws, q, v)
+        for got, want in ((x, st.tip_position), (Rot, st.tip_rotation), (J, st.tip_jacobian),
+                          (dJ, st.tip_jacobian_dot), (np.triu(H), np.triu(st.H)), (C, st.C), (g, st.g)):
+            np.testing.assert_array_equal(got, want)
+        with pytest.raises(hi.HybridImpedanceError, match="stale"):
+            old.point(R.tip)

@@ -229,19 +229,21 @@ SATURATION_REPORT_TOL = 1e-9
 
 
 @njit(cache=True, nogil=True)
-def clip_symmetric(x: np.ndarray, limit: np.ndarray, tol: float) -> int:
-    """Clip x (n,) into [−limit, limit] (n,) in place; returns how many entries it moved by more than
-    ``tol``·limit (compiled: the common no-clip step costs one pass, no temporaries)."""
+def clip_symmetric(x: np.ndarray, limit: np.ndarray, tol: float, out: np.ndarray) -> int:
+    """out (n,) ← x (n,) clipped into [−limit, limit] (n,) (out may be x); returns how many entries it moved
+    by more than ``tol``·limit (compiled: one pass, no temporaries)."""
     count = 0
     for i in range(x.shape[0]):
-        if x[i] > limit[i]:
-            if x[i] > limit[i] * (1.0 + tol):
+        xi = x[i]
+        if xi > limit[i]:
+            if xi > limit[i] * (1.0 + tol):
                 count += 1
-            x[i] = limit[i]
-        elif x[i] < -limit[i]:
-            if x[i] < -limit[i] * (1.0 + tol):
+            xi = limit[i]
+        elif xi < -limit[i]:
+            if xi < -limit[i] * (1.0 + tol):
                 count += 1
-            x[i] = -limit[i]
+            xi = -limit[i]
+        out[i] = xi
     return count
 
 
@@ -316,7 +318,9 @@ class ControllerBase:
         prev = self._last
         if not fault:
             try:
-                tau = np.asarray(self._compute(t, qv, vv, forces), dtype=float)
+                tau = self._compute(t, qv, vv, forces)
+                if type(tau) is not np.ndarray or tau.dtype is not _F64:
+                    tau = np.asarray(tau, dtype=float)
                 if tau.shape != (self.robot.nv,) or not finite_vector(tau):
                     events.append(f"non-finite torque from the law at t = {t:.4f} s: safe mode for this step")
                     tau = None
@@ -412,10 +416,11 @@ class ControllerBase:
             out = np.minimum(np.maximum(out, self._tau_prev - step), self._tau_prev + step)
         if s.saturate:
             law = out
-            out = law.copy()
-            if clip_symmetric(out, self.robot.tau_max, SATURATION_REPORT_TOL):
+            out = np.empty(law.shape[0])
+            if clip_symmetric(law, self.robot.tau_max, SATURATION_REPORT_TOL, out):
                 events.append(self._saturation_event(t, law, out))
-        self._tau_prev, self._t_prev_cmd = out.copy(), t
+        # the command the rate limit starts from (a copy when it is on: the caller may change the returned array)
+        self._tau_prev, self._t_prev_cmd = (out if s.rate_limit is None else out.copy()), t
         return out
 
     def _saturation_event(self, t: float, tau: np.ndarray, out: np.ndarray) -> str:

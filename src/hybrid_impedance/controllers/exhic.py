@@ -311,6 +311,11 @@ class ExHIC(ControllerBase):
         self._auto = self.contact.mode == "auto"
         self._planes = sensed_normal is None and all(isinstance(sf, Plane) for sf in self.surfaces)
         self._surf = [_surface_model(sf) for sf in self.surfaces]  # the kernel's models (SURF_* code, ...)
+        self._projected = [bool(sm[0] != SURF_NONE) for sm in self._surf]  # p_d projected in the kernel
+        # fixed planes: their (n̂_c, ṅ_c = 0), the same at every x and t
+        self._plane_geo = [sf.normal_rate(np.zeros(3), np.zeros(3), 0.0) for sf in self.surfaces] \
+            if self._planes else None
+        self._n = n
         self._surf_none = np.zeros(8)  # SURF_NONE: p_d projected here (several surfaces in contact)
         self._sensed_surf = np.zeros(8)  # SensedNormal: the plane through the tip with the sensed normal
         self._sensed_surf[0] = SURF_PLANE
@@ -347,6 +352,8 @@ class ExHIC(ControllerBase):
         self._R_d_arr = np.eye(3)  # the kernel's R_d (a placeholder until initialised)
         self._posture: np.ndarray | None = self._posture_arg
         self._active: tuple[int, ...] | None = None  # the surfaces in force control at the last step
+        # constant desired pushes: f_d (k,) per set of surfaces in contact, made once
+        self._fd_const: dict | None = None if any(callable(f) for f in self._forces) else {}
         self._inputs: tuple | None = None  # (q, q̇, V, E_F, N, λ) of the last step, for decomposition()
         self._decomposition_ws: Workspace | None = None
         self._ready = False  # targets taken from the first state
@@ -490,7 +497,9 @@ class ExHIC(ControllerBase):
         geo: list[tuple[np.ndarray, np.ndarray]] = []
         if surfaces:
             xdot = self._zeros_3 if self._planes else tip_J[:3] @ v
-            if self.sensed_normal is None:
+            if self._planes:  # fixed planes: constant normals, no rates
+                geo = self._plane_geo
+            elif self.sensed_normal is None:
                 geo = [sf.normal_rate(x, xdot, t) for sf in surfaces]
             else:  # the plane through the tip with the sensed normal
                 n_est = self._sense(t, x, xdot, F)
@@ -498,7 +507,9 @@ class ExHIC(ControllerBase):
                 self._sensed_surf[1:4], self._sensed_surf[4:7] = x, n_est
             if self._auto:
                 events = self._update_mode(t, self._pushes([g[0] for g in geo], F))
-        active = tuple(c for c, on in enumerate(self._on) if on)
+        active = self._active
+        if events or active is None:  # the surfaces in force control (changed only by a mode switch or reset)
+            active = tuple(c for c, on in enumerate(self._on) if on)
         k = len(active)
         F_prev = self._F_prev if active == self._active else F  # F̂ = F on the first step of a contact set
         if active != self._active:
@@ -529,8 +540,8 @@ class ExHIC(ControllerBase):
         surf = self._surf_none
         if k == 1 and self.sensed_normal is not None:
             surf = self._sensed_surf  # projected in the kernel on the sensed plane
-        elif k == 1 and self._surf[active[0]][0] != SURF_NONE:  # projected in the kernel
-            surf = self._surface_now(active[0], t)
+        elif k == 1 and self._projected[active[0]]:  # projected in the kernel
+            surf = self._surf[active[0]] if self._planes else self._surface_now(active[0], t)
         elif k > 0:  # p_d on the surface (any φ), or on the edge or vertex of the surfaces in contact
             pva = pva.copy()
             pva[0] = project_onto(tuple(surfaces[c] for c in active), pva[0], t)
@@ -541,7 +552,9 @@ class ExHIC(ControllerBase):
             grad = self._posture - q if self._flat else self.robot.difference(q, self._posture)
         else:
             grad = self._objective_gradient(st, t)
-        f_d = self._forces_desired(t, active)
+        f_d = self._forces_desired(t, active) if self._fd_const is None else self._fd_const.get(active)
+        if f_d is None:
+            f_d = self._fd_const[active] = self._forces_desired(t, active)
         lay = self._layouts[k]
         pack, time_at = self._packs[k]
         out, ar = pack.new_values(), self._arena
@@ -554,8 +567,7 @@ class ExHIC(ControllerBase):
             self._arena = fit_arena(ar)
         if status:
             raise _kernel_error(status, float(out[lay.damping]))
-        n, r = self.robot.nv, self._r
-        m = n - r
+        n, r, m = self._n, self._r, self.m
         V = out[lay.V].reshape(n, r)
         N = out[lay.N].reshape(m, m - k)
         E_F = out[lay.E_F].reshape(k, m)

@@ -108,10 +108,16 @@ def tip_terms(robot: RobotModel, ws: Workspace, q: np.ndarray, v: np.ndarray
 
 def tip_dynamics(robot: RobotModel, ws: Workspace, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, ...]:
     """:func:`tip_terms` with the Christoffel Coriolis matrix C (nv, nv) and the gravity torque g (nv,)
-    [Nm] in place of C q̇ + g: (x, R, J, J̇, H, C, g), as the state's ``C`` and ``g``."""
-    model, dyn = robot.model, ws.dyn
-    return (*_tip_kinematics(robot, ws, q, v), pin.crba(model, dyn, q), pin.computeCoriolisMatrix(model, dyn, q, v),
-            pin.computeGeneralizedGravity(model, dyn, q))
+    [Nm] in place of C q̇ + g: (x, R, J, J̇, H, C, g), as the state's ``C`` and ``g``. One sweep fewer than
+    :func:`tip_terms`: the tip kinematics come from ``computeCoriolisMatrix``'s pass over ``ws.dyn``
+    (views of it, valid until its next use)."""
+    model, dyn, tip = robot.model, ws.dyn, robot.tip_id
+    ws.generation += 1
+    H, g = pin.crba(model, dyn, q), pin.computeGeneralizedGravity(model, dyn, q)
+    C = pin.computeCoriolisMatrix(model, dyn, q, v)  # last: it also fills the joint Jacobians and their
+    oMf = pin.updateFramePlacement(model, dyn, tip)  # derivatives, so the tip's are read off this pass, bit for
+    return (oMf.translation, oMf.rotation, pin.getFrameJacobian(model, dyn, tip, _LWA),  # bit those of
+            pin.getFrameJacobianTimeVariation(model, dyn, tip, _LWA), H, C, g)  # jointJacobiansTimeVariation
 
 
 class RobotState:
