@@ -942,3 +942,93 @@ def test_certified_collision_rows_give_the_exact_rows_step_bit_for_bit(variant, 
     for t, q, v in _walk(q0, 5):
         np.testing.assert_array_equal(fast.compute(t, q, v, F), exact.compute(t, q, v, F))
         np.testing.assert_array_equal(fast.last.extras["qdd"], exact.last.extras["qdd"])
+
+
+def _same(a, b):
+    """Equal bit for bit: arrays, None, or nested tuples/lists of them and of _Constraints."""
+    from hybrid_impedance.qp.solver import _Constraints
+
+    if isinstance(a, _Constraints):
+        for name in ("lb", "ub", "G", "l", "u", "outer"):
+            _same(getattr(a, name), getattr(b, name))
+        return
+    if a is None or b is None:
+        assert a is None and b is None
+        return
+    if isinstance(a, (tuple, list)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            _same(x, y)
+        return
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == b.shape
+
+
+def test_trusted_problem_is_the_checked_one_bit_for_bit_and_refers_bad_inputs_to_the_checks():
+    """``PriorityQP._trusted_problem`` (one compiled check) builds what ``_rows``, ``_metric`` and
+    ``_constraints`` build from the same inputs, bit for bit, with and without box, outer box, rows and metric;
+    any input those checks refuse makes it decline, and ``solve_trusted`` then raises their error."""
+    from hybrid_impedance.errors import InvalidParameter, NonFiniteError
+
+    rng = np.random.default_rng(31)
+    n = 7
+    s = PriorityQP(n, ["a", "b"])
+    levels = _random_stack(rng, n, [6, 7])
+    A = np.vstack([lev[0] for lev in levels])
+    b = np.concatenate([lev[1] for lev in levels])
+    w = np.concatenate([lev[2] for lev in levels])
+    offs = np.array([0, 6, 13], dtype=np.int64)
+    B = rng.standard_normal((n, n))
+    Lw = np.linalg.cholesky(B @ B.T + n * np.eye(n))
+    lb, ub = -rng.uniform(1, 2, n), rng.uniform(1, 2, n)
+    lb[2] = -np.inf
+    G, l, u = rng.standard_normal((4, n)), -np.ones(4), np.full(4, np.inf)
+    outer = (2 * lb, 2 * ub)
+    cases = [(None, lb, ub, G, l, u, outer), (Lw, lb, ub, G, l, u, None), (Lw, None, None, G, l, u, None),
+             (None, lb, None, None, None, None, None), (Lw, None, ub, G, None, u, (None, 3 * ub)),
+             (None, None, None, None, None, None, None)]
+    for L, lb_, ub_, G_, l_, u_, out in cases:
+        got = s._trusted_problem(A, b, w, offs, L, lb_, ub_, G_, l_, u_, out)
+        assert got is not None
+        o_lb, o_ub = (None, None) if out is None else out
+        levels_in = [(A[offs[k]:offs[k + 1]], b[offs[k]:offs[k + 1]], w[offs[k]:offs[k + 1]]) for k in range(2)]
+        want = (s._rows(levels_in), *s._metric(None if L is None else (L, True)),
+                s._constraints(lb_, ub_, G_, l_, u_, o_lb, o_ub))
+        _same(got, want)
+    bad = {"A": (A.copy(), 3, 4, np.nan, NonFiniteError), "b": (b.copy(), 5, None, np.inf, NonFiniteError),
+           "w": (w.copy(), 2, None, 0.0, InvalidParameter), "lb": (lb.copy(), 1, None, np.nan, NonFiniteError),
+           "G": (G.copy(), 1, 2, np.inf, NonFiniteError), "L": (Lw.copy(), 0, 6, np.nan, NonFiniteError),
+           "Ldiag": (Lw.copy(), 3, 3, -1.0, InvalidParameter)}
+    for name, (arr, i, j, value, err) in bad.items():
+        if j is None:
+            arr[i] = value
+        else:
+            arr[i, j] = value
+        args = dict(A=A, b=b, w=w, offs=offs, L=Lw, lb=lb, ub=ub, G=G, l=l, u=u)
+        args["L" if name.startswith("L") else name] = arr
+        assert s._trusted_problem(*args.values(), None) is None, name
+        with pytest.raises(err):
+            s.solve_trusted(*args.values())
+
+
+def test_reset_keeps_daqp_slots_and_solves_as_a_new_solver():
+    """``PriorityQP.reset`` forgets every warm start but keeps DAQP's slots (no new buffers): after it, a solve
+    equals a new solver's first solve bit for bit, where without the reset the warm start is used."""
+    rng = np.random.default_rng(32)
+    n = 7
+    levels = _random_stack(rng, n, [6, 7])
+    box = (-0.05 * np.ones(n), 0.05 * np.ones(n))  # tight: the levels need the QPs
+    s = PriorityQP(n, ["a", "b"], backend="daqp")
+    first = s.solve(levels, lb=box[0], ub=box[1])
+    assert any(lev.used_qp for lev in first.levels)
+    slots = dict(s._cache._slots)
+    made = s.qp_count
+    moved = [(A + 0.01 * rng.standard_normal(A.shape), b, wt) for A, b, wt in levels]
+    s.solve(moved, lb=box[0], ub=box[1])
+    s.reset()
+    assert s.qp_count == made and all(s._cache._slots[k] is v for k, v in slots.items())
+    again = s.solve(levels, lb=box[0], ub=box[1])
+    fresh = PriorityQP(n, ["a", "b"], backend="daqp").solve(levels, lb=box[0], ub=box[1])
+    np.testing.assert_array_equal(again.x, fresh.x)
+    np.testing.assert_array_equal(again.x, first.x)
+    assert [lev.iterations for lev in again.levels] == [lev.iterations for lev in fresh.levels]

@@ -321,6 +321,16 @@ class QPCache:
             self._slots[key] = slot
         return slot
 
+    def forget(self) -> None:
+        """Forget every warm start: the next solve of each slot is a new slot's first. DAQP's slots keep their
+        buffers (a cold solve overwrites every one it reads); ProxQP's objects, which carry their last solution
+        inside, are dropped."""
+        if self.backend == "daqp":
+            for slot in self._slots.values():
+                slot.ready, slot.x_prev = False, None
+        else:
+            self._slots.clear()
+
     def _new(self, n: int, n_eq: int, n_in: int, box: bool, detect: bool) -> Any:
         # Looked up at call time so that tests can count constructions.
         qp = proxsuite.proxqp.dense.QP(n, n_eq, n_in, box)

@@ -46,6 +46,7 @@ __all__ = [
     "certified_violation",
     "clearance_rows",
     "closed_form_stack",
+    "finite_positive_diagonal",
     "joint_bounds",
     "level_kept",
     "level_rank",
@@ -56,6 +57,7 @@ __all__ = [
     "stacked_rows",
     "torque_rows",
     "torque_rows_between",
+    "trusted_inputs",
     "velocity_bound",
     "velocity_bounds",
     "viable_upper",
@@ -74,6 +76,46 @@ def auto_damping(sigma, threshold, eps_max):
     if sigma >= threshold:
         return 0.0
     return eps_max * (1.0 - (sigma / threshold) ** 2)
+
+
+@njit(cache=True, nogil=True)
+def trusted_inputs(A, b, w, G, bounds):
+    """Whether a stack's inputs pass the public checks of ``PriorityQP.solve`` (one pass, no temporaries):
+    A (m, n), b (m,), G (p, n) finite, the weights w (m,) finite and > 0, each array of ``bounds`` (lb, ub, l,
+    u, outer lb, outer ub; empty when absent) free of NaN (±inf allowed)."""
+    for i in range(A.shape[0]):
+        if not (math.isfinite(b[i]) and math.isfinite(w[i]) and w[i] > 0.0):
+            return False
+        for j in range(A.shape[1]):
+            if not math.isfinite(A[i, j]):
+                return False
+    for i in range(G.shape[0]):
+        for j in range(G.shape[1]):
+            if not math.isfinite(G[i, j]):
+                return False
+    return (_no_nan(bounds[0]) and _no_nan(bounds[1]) and _no_nan(bounds[2]) and _no_nan(bounds[3])
+            and _no_nan(bounds[4]) and _no_nan(bounds[5]))
+
+
+@njit(cache=True, nogil=True)
+def _no_nan(x):
+    for i in range(x.shape[0]):
+        if math.isnan(x[i]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def finite_positive_diagonal(L):
+    """Whether the square L is finite with a positive diagonal (the checks ``Metric.from_cholesky`` makes of
+    a ``(factor, lower)`` tuple)."""
+    for i in range(L.shape[0]):
+        if not L[i, i] > 0.0:
+            return False
+        for j in range(L.shape[1]):
+            if not math.isfinite(L[i, j]):
+                return False
+    return True
 
 
 @njit(cache=True, nogil=True)

@@ -164,6 +164,7 @@ def _gesdd(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 _TRSM, _TRSV = blas.dtrsm, blas.dtrsv
 _NO_L = np.zeros((0, 0))  # the compiled level pieces' L when W = I (not read)
+_NO_VECTOR, _NO_ROWS = np.zeros(0), np.zeros((0, 0))  # absent bounds and rows (kernels.trusted_inputs)
 
 
 def _lsolve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -362,7 +363,7 @@ class PriorityQP(Revisioned):
         """Forget every warm start (the cached SVD of the first level and ProxQP's objects with their
         last solutions): the next :meth:`solve` computes exactly what a new solver's first one would."""
         self._svd_cache[4][:] = 0
-        self._cache._slots.clear()
+        self._cache.forget()
 
     @property
     def levels(self) -> tuple[LevelSpec, ...]:
@@ -595,16 +596,56 @@ class PriorityQP(Revisioned):
             sol = self._kernel(A, b, w, offs, L, lb, ub, G, l, u)
             if sol is not None:
                 return sol
-        # ProxQP's turn (rare): the inputs go through the public checks, so that a non-finite
-        # value raises NonFiniteError exactly as from solve()
-        levels = [
-            (A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], w[offs[k] : offs[k + 1]])
-            for k in range(len(self._levels))
-        ]
-        data = self._rows(levels)
-        Lf, Wm = self._metric(None if L is None else (L, True))
+        problem = self._trusted_problem(A, b, w, offs, L, lb, ub, G, l, u, outer)
+        if problem is None:  # a non-finite value or a bad factor: through the public checks, which raise as solve()
+            levels = [
+                (A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], w[offs[k] : offs[k + 1]])
+                for k in range(len(self._levels))
+            ]
+            o_lb, o_ub = (None, None) if outer is None else outer
+            problem = (self._rows(levels), *self._metric(None if L is None else (L, True)),
+                       self._constraints(lb, ub, G, l, u, o_lb, o_ub))
+        return self._solve_checked(*problem)
+
+    def _trusted_problem(self, A, b, w, offs, L, lb, ub, G, l, u, outer) -> tuple | None:
+        """(data, L, W, constraints) of :meth:`_solve_checked` as :meth:`_rows`, :meth:`_metric` and
+        :meth:`_constraints` make them from the same inputs (the same arrays, bit for bit), with one compiled
+        check in place of theirs; ``None`` when that check fails (those then raise)."""
+        n, K = self._n, len(self._levels)
+        none = _NO_VECTOR
         o_lb, o_ub = (None, None) if outer is None else outer
-        return self._solve_checked(data, Lf, Wm, self._constraints(lb, ub, G, l, u, o_lb, o_ub))
+        bounds = tuple(none if x is None else x for x in (lb, ub, l, u, o_lb, o_ub))
+        arrays = (A, b, w, *bounds) + ((G,) if G is not None else ())
+        if (not all(type(x) is np.ndarray and x.dtype == np.float64 for x in arrays)
+                or A.ndim != 2 or A.shape[1] != n or b.shape != (A.shape[0],) or w.shape != b.shape
+                or offs.shape != (K + 1,) or offs[K] != A.shape[0]
+                or any(x is not none and x.shape != (n,) for x in (lb, ub, o_lb, o_ub) if x is not None)
+                or (G is not None and (G.ndim != 2 or G.shape[1] != n))
+                or (G is None and (l is not None or u is not None))
+                or any(x is not None and x.shape != (G.shape[0],) for x in (l, u))  # type: ignore[union-attr]
+                or (outer is not None and lb is None and ub is None)
+                or not kern.trusted_inputs(A, b, w, _NO_ROWS if G is None else G, bounds)):
+            return None
+        data = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], np.sqrt(w[offs[k] : offs[k + 1]]))
+                for k in range(K)]
+        if L is None:
+            Lf, Wm = None, eye(n)
+        else:
+            if type(L) is not np.ndarray or L.shape != (n, n) or not kern.finite_positive_diagonal(L):
+                return None
+            Lm = np.ascontiguousarray(np.tril(L))
+            W = Lm @ Lm.T
+            Lf, Wm = np.asfortranarray(Lm), 0.5 * (W + W.T)  # as Metric.from_cholesky
+        box = lb is not None or ub is not None
+        lbv = (np.full(n, -np.inf) if lb is None else lb) if box else None
+        ubv = (np.full(n, np.inf) if ub is None else ub) if box else None
+        o = None if outer is None else (np.full(n, -np.inf) if o_lb is None else o_lb,
+                                        np.full(n, np.inf) if o_ub is None else o_ub)
+        if G is None:
+            return data, Lf, Wm, _Constraints(lbv, ubv, None, None, None, o)
+        m = G.shape[0]
+        return data, Lf, Wm, _Constraints(lbv, ubv, G, np.full(m, -np.inf) if l is None else l,
+                                          np.full(m, np.inf) if u is None else u, o)
 
     def _solve_checked(self, data, L, Wm, cons: _Constraints) -> StackSolution:
         """The reference solve on validated inputs (ProxQP where the closed form fails)."""
