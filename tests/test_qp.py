@@ -854,11 +854,11 @@ def test_both_backends_give_the_same_stack_solution():
 
 
 def test_daqp_exit_flags_are_named_as_the_installed_daqp_returns_them():
-    """The DAQP slot names each exit flag (qp._backend._DAQP_STATUS): a time-limited solve returns DAQP's
+    """The DAQP slot names each exit flag (qp._backend.DAQP_STATUS): a time-limited solve returns DAQP's
     time-limit flag (−7 in daqp 0.11), which must read "time_limit_reached"; an infeasible box "primal_infeasible"."""
     import daqp
 
-    from hybrid_impedance.qp._backend import _DAQP_STATUS
+    from hybrid_impedance.qp._backend import DAQP_STATUS
 
     rng = np.random.default_rng(7)
     n = 60
@@ -867,10 +867,10 @@ def test_daqp_exit_flags_are_named_as_the_installed_daqp_returns_them():
     sense = np.zeros(3 * n, dtype=np.intc)
     flag = daqp.solve(B @ B.T + np.eye(n), 10 * rng.standard_normal(n), A, np.ones(3 * n), -np.ones(3 * n), sense,
                       time_limit=1e-9)[2]
-    assert _DAQP_STATUS[int(flag)] == "time_limit_reached"
+    assert DAQP_STATUS[int(flag)] == "time_limit_reached"
     flag = daqp.solve(np.eye(2), np.zeros(2), np.array([[1.0, 0.0], [1.0, 0.0]]), np.array([-1.0, 2.0]),
                       np.array([-2.0, 1.0]), np.zeros(2, dtype=np.intc))[2]
-    assert _DAQP_STATUS[int(flag)] == "primal_infeasible"
+    assert DAQP_STATUS[int(flag)] == "primal_infeasible"
 
 
 def test_compiled_daqp_call_is_the_binding_bit_for_bit(monkeypatch):
@@ -911,7 +911,9 @@ def test_compiled_daqp_call_is_the_binding_bit_for_bit(monkeypatch):
         sols = []
         for use in (True, False):
             monkeypatch.setattr(_backend, "USE_COMPILED_DAQP", use)
-            sols.append(PriorityQP(n, ["a", "b", "c"], backend="daqp").solve(rows, **kw))
+            solver = PriorityQP(n, ["a", "b", "c"], backend="daqp")
+            solver._compiled_levels = False  # the Python levels: the slots' call alone differs
+            sols.append(solver.solve(rows, **kw))
         assert [lev.status for lev in sols[0].levels] == [lev.status for lev in sols[1].levels]
         worst = max(worst, float(np.abs(sols[0].x - sols[1].x).max()))
     assert worst == 0.0
@@ -919,3 +921,42 @@ def test_compiled_daqp_call_is_the_binding_bit_for_bit(monkeypatch):
 
     monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.12.0")
     assert _daqp_c._load() is None  # an unknown layout: the binding
+
+
+def test_compiled_levels_equal_the_python_levels():
+    """The reference stack's levels compiled (``qp._stack_kernel.stack_levels``, DAQP's C solver per QP) give the
+    Python levels' (``PriorityQP._stack``) statuses, flags and solution to round-off, on random stacks of 1 to 3
+    levels with fixed and automatic damping, W = I and W = H-like, box and rows active or not, solved three times
+    in a row as the rows move (the slots' warm starts), best effort included; a reset solver solves as a new one."""
+    rng = np.random.default_rng(44)
+    worst, qp_levels, best_effort = 0.0, 0, 0
+    for trial in range(150):
+        n, K = 7, int(rng.integers(1, 4))
+        levels = [(rng.standard_normal((m, n)), 3 * rng.standard_normal(m), rng.uniform(0.5, 2.0, m))
+                  for m in rng.integers(1, 7, K)]
+        specs = [LevelSpec(f"l{k}", damping=AutoDamping(0.05, 1e-3) if rng.random() < 0.5 else 0.0)
+                 for k in range(K)]
+        B = rng.standard_normal((n, n))
+        W = B @ B.T + n * np.eye(n) if trial % 3 else None
+        kw = {"lb": -rng.uniform(0.05, 2.0, n), "ub": rng.uniform(0.05, 2.0, n)} if trial % 5 else {}
+        if trial % 2:
+            kw.update(G=rng.standard_normal((3, n)), l=-rng.uniform(0.1, 2.0, 3), u=rng.uniform(0.1, 2.0, 3))
+            if trial % 5 and trial % 3 == 1:  # a row the box cannot meet: best effort softens the box
+                kw["G"][0], kw["l"][0], kw["u"][0] = np.eye(n)[0], kw["ub"][0] + 0.5, np.inf
+        compiled, python = PriorityQP(n, specs), PriorityQP(n, specs)
+        python._compiled_levels = False
+        for _ in range(3):
+            a, b = compiled.solve(levels, W=W, **kw), python.solve(levels, W=W, **kw)
+            assert [lev.status for lev in a.levels] == [lev.status for lev in b.levels]
+            assert [lev.used_qp for lev in a.levels] == [lev.used_qp for lev in b.levels]
+            assert (a.feasible, a.best_effort) == (b.feasible, b.best_effort)
+            worst = max(worst, float(np.abs(a.x - b.x).max() / (1.0 + np.abs(b.x).max())))
+            qp_levels += sum(lev.used_qp for lev in a.levels)
+            best_effort += a.best_effort
+            levels = [(A + 0.02 * rng.standard_normal(A.shape), bk, w) for A, bk, w in levels]
+        compiled.reset()
+        again = compiled.solve(levels, W=W, **kw)
+        fresh = PriorityQP(n, specs).solve(levels, W=W, **kw)
+        np.testing.assert_array_equal(again.x, fresh.x)
+    assert qp_levels > 300 and best_effort > 20  # the QPs and best effort ran, not only the closed form
+    assert worst < 1e-8, worst  # measured: 3.4e-10

@@ -191,7 +191,7 @@ class Slot:
 
 
 #: DAQP's flags (its ``exitflag``) as the statuses ProxQP's slots report.
-_DAQP_STATUS = {1: "solved", 2: "solved", -1: "primal_infeasible", -2: "cycling", -3: "dual_infeasible",
+DAQP_STATUS = {1: "solved", 2: "solved", -1: "primal_infeasible", -2: "cycling", -3: "dual_infeasible",
                 -4: "max_iter_reached", -5: "non_convex", -6: "overdetermined", -7: "time_limit_reached"}
 #: DAQP's primal feasibility tolerance: an inactive constraint may be violated by this much at its
 #: solution (its default, 1e-6, is looser than the solver's FEAS_TOL = 1e-8; the active ones hold exactly).
@@ -282,7 +282,7 @@ class DaqpSlot:
         self.x_prev = x if solved else None
         m_box = self.n if self.box else 0
         z = np.concatenate([lam[m_box + self.n_eq:], lam[:m_box]])  # ProxQP's order: the rows, then the box
-        name = _DAQP_STATUS.get(flag, f"daqp_{flag}")
+        name = DAQP_STATUS.get(flag, f"daqp_{flag}")
         if flag in (1, 2) and not solved:
             name = "non_finite"
         return solved, name, iters, x, z

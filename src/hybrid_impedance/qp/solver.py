@@ -127,6 +127,7 @@ from ..errors import DimensionError, InfeasibleLevel, InvalidParameter, NonFinit
 from ..linalg import eye
 from ..status import OK
 from ..subspaces.weighted import Metric, factor_metric
+from . import _backend
 from . import kernels as kern
 from ._backend import BACKENDS, EPS_ABS, MAX_ITER, QPCache
 from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, SoftenedBound, StackSolution
@@ -349,6 +350,10 @@ class PriorityQP(Revisioned):
         self._no_vec = np.zeros(0)
         self._no_box = np.zeros(self._n)
         self._no_L = np.zeros((1, 1), order="F")
+        self._no_L_c = np.zeros((self._n, self._n))  # (the compiled levels' L when W = I: not read)
+        # The reference levels compiled with DAQP (``_stack_compiled``); False runs them in Python.
+        self._compiled_levels = True
+        self._level_tables: dict[tuple[int, bool], tuple] = {}  # their warm starts, buffers, records
         self._eps_buf, self._res_buf = np.empty(K), np.empty(K)  # read out by tolist() after each solve
         self._svd_cache = svd_cache(self._n)
         self._qp_key: tuple | None = None
@@ -364,6 +369,8 @@ class PriorityQP(Revisioned):
         last solutions): the next :meth:`solve` computes exactly what a new solver's first one would."""
         self._svd_cache[4][:] = 0
         self._cache.forget()
+        for (_, ready, _), _, _ in self._level_tables.values():
+            ready[:] = 0
 
     @property
     def levels(self) -> tuple[LevelSpec, ...]:
@@ -372,8 +379,9 @@ class PriorityQP(Revisioned):
 
     @property
     def qp_count(self) -> int:
-        """How many ProxQP objects this solver has created so far."""
-        return self._cache.created
+        """How many QP objects (ProxQP's, or DAQP's slots) this solver has created so far: the compiled levels'
+        count each (stage, size) they have solved as one."""
+        return self._cache.created + sum(int(t[0][2].sum()) for t in self._level_tables.values())
 
     # ------------------------------------------------------------------ input
 
@@ -803,8 +811,11 @@ class PriorityQP(Revisioned):
         """Run the levels and the regularisation stage; stop at the first failure.
 
         ``x_start`` (default 0) is the point the levels start from; when it is
-        feasible, no level's QP can be infeasible.
+        feasible, no level's QP can be infeasible. With DAQP's C API (``_daqp_c``) the levels run compiled
+        (:meth:`_stack_compiled`), else here.
         """
+        if self._compiled_levels and self.backend == "daqp" and _backend.USE_COMPILED_DAQP and _daqp_available():
+            return self._stack_compiled(data, L, Wm, cons, x_start)
         n = self._n
         margin = -self.margin
         closed_form = self.closed_form
@@ -896,6 +907,47 @@ class PriorityQP(Revisioned):
                     # No level ever produced a feasible point: the constraints are to blame.
                     return _Outcome(x, records, 0, status, False)
         return _Outcome(x, records)
+
+    def _stack_compiled(self, data, L, Wm, cons: _Constraints, x_start: np.ndarray | None) -> _Outcome:
+        """:meth:`_stack` in one compiled call (``_stack_kernel.stack_levels``, DAQP's C solver per QP, warm
+        starts as this solver's slots keep them: one table per row count and box)."""
+        from . import _daqp_c
+        from . import _stack_kernel as sk
+
+        t0 = time.perf_counter()
+        n, K = self._n, len(data)
+        A = np.ascontiguousarray(np.vstack([a for a, _, _ in data]), dtype=float)
+        b = np.ascontiguousarray(np.concatenate([bk for _, bk, _ in data]), dtype=float)
+        sw = np.ascontiguousarray(np.concatenate([np.ones(a.shape[0]) if w is None else w for a, _, w in data]),
+                                  dtype=float)
+        offs = np.zeros(K + 1, dtype=np.int64)
+        offs[1:] = np.cumsum([a.shape[0] for a, _, _ in data])
+        has_L = L is not None
+        metric = (np.ascontiguousarray(L) if has_L else self._no_L_c, has_L, np.ascontiguousarray(Wm))
+        m = cons.n_in
+        zeros = self._no_box
+        cons_k = (cons.box, cons.lb if cons.box else zeros, cons.ub if cons.box else zeros,
+                  np.ascontiguousarray(cons.G) if m else self._no_rows, cons.l if m else self._no_vec,
+                  cons.u if m else self._no_vec)
+        key = (m, cons.box)
+        tables = self._level_tables.get(key)
+        if tables is None:
+            b_ = _daqp_c.SlotBuffers(n, n, m, True, _backend.DAQP_PRIMAL_TOL, self._cache.max_iter)
+            bufs = (b_.H, b_.f, b_.A, b_.bu, b_.bl, b_.sense, b_.start, b_.x, b_.lam, b_.prob, b_.res, b_.work,
+                    b_.st)
+            tables = self._level_tables[key] = (sk.warm_table(K + 1, n), bufs, np.zeros((K + 1, 5)))
+        warm, bufs, records = tables
+        start = (x_start is not None, self._no_box if x_start is None else np.ascontiguousarray(x_start, dtype=float))
+        settings = (self.rank_tol, self.margin, self.closed_form, FEAS_TOL, ACTIVE_TOL)
+        x, run, fail, flag, x_ok = sk.stack_levels((A, b, sw, offs), metric, cons_k, start, settings,
+                                                   (self._dkind, self._dthr, self._dmax), warm, bufs, records)
+        share = (time.perf_counter() - t0) / max(run, 1)
+        recs = []
+        for k in range(run):
+            st, it, eps, used, feas = records[k]
+            recs.append([_level_status(int(st)), share, int(it), float(eps), bool(used), bool(feas)])
+        return _Outcome(x, recs, None if fail < 0 else int(fail), _level_status(int(flag)) if fail >= 0 else "",
+                        bool(x_ok))
 
     def _active_rows(self, x, cons: _Constraints, z: np.ndarray | None = None) -> np.ndarray | None:
         r"""The rows (in q̈) of the limits active at x; with multipliers z, only the strongly active.
@@ -1002,6 +1054,21 @@ def _near(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Where v is within 1e-8 (relative) of its lower or upper bound."""
     tol = 1e-8 * (1.0 + np.abs(v))
     return (np.abs(v - hi) <= tol) | (np.abs(v - lo) <= tol)
+
+
+def _daqp_available() -> bool:
+    from . import _daqp_c
+
+    return _daqp_c.AVAILABLE
+
+
+def _level_status(code: int) -> str:
+    """A compiled level record's status (``_stack_kernel``): solved, or the name of DAQP's exit flag."""
+    if code == 100:  # _stack_kernel.SOLVED
+        return "solved"
+    if code == -100:  # _stack_kernel.NON_FINITE
+        return "non_finite"
+    return _backend.DAQP_STATUS.get(code, f"daqp_{code}")
 
 
 def _not_run() -> list:
