@@ -354,6 +354,7 @@ class PriorityQP(Revisioned):
         # The reference levels compiled with DAQP (``_stack_compiled``); False runs them in Python.
         self._compiled_levels = True
         self._level_tables: dict[tuple[int, bool], tuple] = {}  # their warm starts, buffers, records
+        self._stacked: tuple = (None, None)  # (data, its rows stacked) of the last trusted solve
         self._eps_buf, self._res_buf = np.empty(K), np.empty(K)  # read out by tolist() after each solve
         self._svd_cache = svd_cache(self._n)
         self._qp_key: tuple | None = None
@@ -634,8 +635,9 @@ class PriorityQP(Revisioned):
                 or (outer is not None and lb is None and ub is None)
                 or not kern.trusted_inputs(A, b, w, _NO_ROWS if G is None else G, bounds)):
             return None
-        data = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], np.sqrt(w[offs[k] : offs[k + 1]]))
-                for k in range(K)]
+        sw = np.sqrt(w)
+        data = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]], sw[offs[k] : offs[k + 1]]) for k in range(K)]
+        self._stacked = (data, (A, b, sw, offs))  # the same rows stacked, for the compiled levels
         if L is None:
             Lf, Wm = None, eye(n)
         else:
@@ -916,12 +918,15 @@ class PriorityQP(Revisioned):
 
         t0 = time.perf_counter()
         n, K = self._n, len(data)
-        A = np.ascontiguousarray(np.vstack([a for a, _, _ in data]), dtype=float)
-        b = np.ascontiguousarray(np.concatenate([bk for _, bk, _ in data]), dtype=float)
-        sw = np.ascontiguousarray(np.concatenate([np.ones(a.shape[0]) if w is None else w for a, _, w in data]),
-                                  dtype=float)
-        offs = np.zeros(K + 1, dtype=np.int64)
-        offs[1:] = np.cumsum([a.shape[0] for a, _, _ in data])
+        if self._stacked[0] is data:  # made by _trusted_problem
+            rows = self._stacked[1]
+        else:
+            offs = np.zeros(K + 1, dtype=np.int64)
+            offs[1:] = np.cumsum([a.shape[0] for a, _, _ in data])
+            rows = (np.ascontiguousarray(np.vstack([a for a, _, _ in data]), dtype=float),
+                    np.ascontiguousarray(np.concatenate([bk for _, bk, _ in data]), dtype=float),
+                    np.ascontiguousarray(np.concatenate([np.ones(a.shape[0]) if w is None else w
+                                                         for a, _, w in data]), dtype=float), offs)
         has_L = L is not None
         metric = (np.ascontiguousarray(L) if has_L else self._no_L_c, has_L, np.ascontiguousarray(Wm))
         m = cons.n_in
@@ -939,7 +944,7 @@ class PriorityQP(Revisioned):
         warm, bufs, records = tables
         start = (x_start is not None, self._no_box if x_start is None else np.ascontiguousarray(x_start, dtype=float))
         settings = (self.rank_tol, self.margin, self.closed_form, FEAS_TOL, ACTIVE_TOL)
-        x, run, fail, flag, x_ok = sk.stack_levels((A, b, sw, offs), metric, cons_k, start, settings,
+        x, run, fail, flag, x_ok = sk.stack_levels(rows, metric, cons_k, start, settings,
                                                    (self._dkind, self._dthr, self._dmax), warm, bufs, records)
         share = (time.perf_counter() - t0) / max(run, 1)
         recs = []
