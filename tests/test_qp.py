@@ -924,7 +924,7 @@ def test_compiled_daqp_call_is_the_binding_bit_for_bit(monkeypatch):
 
 
 def test_compiled_levels_equal_the_python_levels():
-    """The reference stack's levels compiled (``qp._stack_kernel.stack_levels``, DAQP's C solver per QP) give the
+    """The reference stack's levels compiled (``qp.stack_kernel.stack_levels``, DAQP's C solver per QP) give the
     Python levels' (``PriorityQP._stack``) statuses, flags and solution to round-off, on random stacks of 1 to 3
     levels with fixed and automatic damping, W = I and W = H-like, box and rows active or not, solved three times
     in a row as the rows move (the slots' warm starts), best effort included; a reset solver solves as a new one."""
@@ -960,3 +960,47 @@ def test_compiled_levels_equal_the_python_levels():
         np.testing.assert_array_equal(again.x, fresh.x)
     assert qp_levels > 300 and best_effort > 20  # the QPs and best effort ran, not only the closed form
     assert worst < 1e-8, worst  # measured: 3.4e-10
+
+
+def test_compiled_best_effort_equals_the_python_one():
+    """Best effort compiled (``qp.stack_kernel.solve_levels``: the least-violation start, the box softened by the
+    least amount the rows allow — inner box first, then the outer one — or the rows widened, the levels again)
+    reports what the Python ``PriorityQP._solve_checked`` does: the levels' statuses (``not_run`` below a failure),
+    QP use and feasibility, the solution's flags, the softened bounds (index, side, box; values to round-off) and
+    q̈ to round-off, on random stacks whose box the rows cannot meet, with contradicting rows and outer boxes,
+    each from a new solver."""
+    rng = np.random.default_rng(45)
+    worst, cases, softened, widened = 0.0, 0, 0, 0
+    for trial in range(160):
+        n, K = 7, int(rng.integers(1, 4))
+        levels = [(rng.standard_normal((m, n)), 3 * rng.standard_normal(m), rng.uniform(0.5, 2.0, m))
+                  for m in rng.integers(1, 7, K)]
+        specs = [LevelSpec(f"l{k}", damping=AutoDamping(0.05, 1e-3) if rng.random() < 0.5 else 0.0)
+                 for k in range(K)]
+        B = rng.standard_normal((n, n))
+        W = B @ B.T + n * np.eye(n) if trial % 3 else None
+        lb, ub = -rng.uniform(0.05, 2.0, n), rng.uniform(0.05, 2.0, n)
+        G, l, u = rng.standard_normal((3, n)), -rng.uniform(0.1, 2.0, 3), rng.uniform(0.1, 2.0, 3)
+        kind = trial % 4
+        if kind in (0, 1):  # a row the box cannot meet: the box gives way
+            G[0], l[0], u[0] = np.eye(n)[trial % n], ub[trial % n] + 0.5, np.inf
+        if kind == 2:  # two rows that contradict each other: they are widened
+            G[1], l[1], u[1] = G[2], u[2] + 1.0, np.inf
+        kw = {"lb": lb, "ub": ub, "G": G, "l": l, "u": u}
+        if kind == 1:
+            kw.update(outer_lb=1.3 * lb, outer_ub=1.3 * ub)
+        compiled, python = PriorityQP(n, specs), PriorityQP(n, specs)
+        python._compiled_levels = False
+        a, b = compiled.solve(levels, W=W, **kw), python.solve(levels, W=W, **kw)
+        assert [(lev.status, lev.used_qp, lev.feasible) for lev in a.levels] == [
+            (lev.status, lev.used_qp, lev.feasible) for lev in b.levels]
+        assert (a.feasible, a.best_effort) == (b.feasible, b.best_effort)
+        assert [(s.index, s.side, s.box) for s in a.softened] == [(s.index, s.side, s.box) for s in b.softened]
+        for sa, sb in zip(a.softened, b.softened, strict=True):
+            assert sa.bound == sb.bound and sa.value == pytest.approx(sb.value, rel=1e-9, abs=1e-9)
+        worst = max(worst, float(np.abs(a.x - b.x).max() / (1.0 + np.abs(b.x).max())))
+        cases += a.best_effort
+        softened += bool(a.softened)
+        widened += a.best_effort and not a.softened
+    assert cases > 100 and softened > 30 and widened > 50, (cases, softened, widened)  # measured: 120, 41, 79
+    assert worst < 1e-8, worst  # measured: 3.6e-11

@@ -538,8 +538,8 @@ def _spy_on_kernels(monkeypatch, controller, kernels, **spies):
 @pytest.mark.parametrize("variant", _AHIC_VARIANTS)
 def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
     """AHIC's compiled step (``controllers._ahic_kernel.ahic_step``) gives the reference path's torques, q̈, level
-    results, errors and desired forces step after step; where the closed form declines (ProxQP)
-    the reference path runs instead."""
+    results, errors and desired forces step after step; where the closed form declines, the compiled step runs
+    the QP levels itself (without collision rows; best effort and collision rows: the reference path)."""
     import copy
 
     import hybrid_impedance as hi
@@ -548,10 +548,14 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
     fast = hi.AHIC(R, main, levels, **kw)
     ref = hi.AHIC(R, copy.deepcopy(main), copy.deepcopy(levels), **kw)
     ref._use_compiled = False
-    statuses = []
+    statuses, qp_statuses = [], []
     original = _ahic_kernel.ahic_step
-    _spy_on_kernels(monkeypatch, "ahic", "_ahic_kernel",
-                    ahic_step=lambda *a: statuses.append(original(*a)) or statuses[-1])
+
+    def spy(*a):
+        (qp_statuses if len(a) > 5 else statuses).append(original(*a))
+        return (qp_statuses if len(a) > 5 else statuses)[-1]
+
+    _spy_on_kernels(monkeypatch, "ahic", "_ahic_kernel", ahic_step=spy)
     used_qp = []
     rows_needed = []
     for t, q, v in _walk(q0, 5):
@@ -569,8 +573,11 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
         for key, val in ref.last.errors.items():
             np.testing.assert_allclose(fast.last.errors[key], val, rtol=1e-9, atol=1e-12, equal_nan=True)
         np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
-    assert len(statuses) == 40  # every step tried the compiled one
-    assert [s != kern.OK for s in statuses] == used_qp  # and left it exactly where ProxQP was needed
+    assert len(statuses) == 40  # every step tried the closed form
+    assert [s != kern.OK for s in statuses] == used_qp  # and left it exactly where a QP was needed
+    # there, without collision rows, the compiled step ran the QP levels itself (qp.stack_kernel.stack_levels)
+    fallbacks = sum(s == kern.FALLBACK for s in statuses)
+    assert len(qp_statuses) == (0 if "collisions" in variant else fallbacks)
     if variant == "panda collisions":
         assert not any(rows_needed)  # the bounds certified the rows at every step
     if variant == "panda collisions binding":

@@ -91,6 +91,7 @@ def test_best_effort_keeps_the_torque_limits_and_softens_the_joint_bound(panda, 
 
     # bite: the former policy (the torque rows widened, the box kept) asks for far more than τ_max
     monkeypatch.setattr(PriorityQP, "_soften_box", lambda self, L, Wm, cons: None)
+    monkeypatch.setattr(PriorityQP, "compiled_levels", property(lambda self: False))  # (the Python levels)
     old = make().compute(0.0, q, v, np.zeros(3))
     assert np.abs(old).max() > 10 * panda.tau_max.max()
 

@@ -5,11 +5,15 @@ and the torque law in one call. Private to :mod:`hybrid_impedance.controllers`.
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 from numba import njit
 
 from ..linalg import arena_reset, cholesky_lower, mv, mv_to, symmetrize_upper, take, take2
 from ..qp.kernels import certified_clearance_rows, closed_form_stack, joint_bounds, stacked_rows, torque_rows
-from ..status import NOT_POSITIVE_DEFINITE, OK
+from ..qp.stack_kernel import R_EPS, R_ITERS, R_USED_QP, stack_levels
+from ..status import FALLBACK, NOT_POSITIVE_DEFINITE, OK
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, main_terms
 
 
@@ -25,7 +29,7 @@ def computed_torque(H, qdd, nle, ff, out):
 
 
 @njit(cache=True, nogil=True)
-def ahic_step(state, target, task, stack, ws):
+def ahic_step(state, target, task, stack, ws, qp=None):
     r"""One :class:`~hybrid_impedance.controllers.AHIC` step for the library's own tasks (docs/theory.md §11):
     the main :class:`~hybrid_impedance.tasks.HybridTask`'s rows and CTA (§5.1–§5.2), the gradient
     tasks' rows Lᵀ and targets Lᵀ q̈₀ (§5.5), the prioritised stack under the box and the torque
@@ -58,9 +62,15 @@ def ahic_step(state, target, task, stack, ws):
             (:meth:`~hybrid_impedance.tasks.TaskStack.certified_rows`; r may be 0), checked through
             :func:`certified_clearance_rows` on the horizon.
         ws: the controller's workspace (tau_out (n,), out, o, ar): into ``out`` (the step's diagnostics
-            vector) at the offsets ``o`` (6,) int64: err (m,) X_d − X, ferr (m,) F_d − F_e on the force
+            vector) at the offsets ``o`` (8,) int64: err (m,) X_d − X, ferr (m,) F_d − F_e on the force
             axes (NaN on motion axes), gval (P,), qdd (n,), eps and res (K,) (each level's damping and
-            residual); ``ar`` the arena (:mod:`hybrid_impedance.linalg`) of every intermediate array.
+            residual), used and iters (K,) (whether each level took a QP, its iterations); ``ar`` the arena
+            (:mod:`hybrid_impedance.linalg`) of every intermediate array.
+        qp: ``None`` (the closed form alone), or the solver's
+            :meth:`~hybrid_impedance.qp.PriorityQP.level_qp_params` for the step's rows and box: where the closed
+            form needs a QP (:data:`FALLBACK`) and no collision rows are in play, the reference levels run here
+            (:func:`~hybrid_impedance.qp.stack_kernel.stack_levels`, DAQP per QP), and the step is :data:`OK`
+            when every level is solved (else still :data:`FALLBACK`: best effort is the reference path's).
 
     Returns:
         :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT`, :data:`NOT_POSITIVE_DEFINITE` or :data:`ROWS_NEEDED`
@@ -122,7 +132,42 @@ def ahic_step(state, target, task, stack, ws):
     l_max = certified_clearance_rows(d_c, rate_c, drift_c, d_s, brake, horizon, take(ar, d_c.shape[0]))
     st = closed_form_stack((A, b, w, offs), (L, metric_H), damping, (has_box, lb, ub, G, lo, up, W_c, l_max), settings,
                            (qdd_out, eps_out, res_out), cache, ar)
+    if qp is not None and st == FALLBACK and l_c.shape[0] == 0 and W_c.shape[0] == 0:
+        st = _levels(qp, (A, b, w, offs), (L, metric_H, H), damping, (has_box, lb, ub, G, lo, up),
+                     (qdd_out, eps_out, res_out, out[o[6] : o[6] + nlev], out[o[7] : o[7] + nlev]))
     if st != OK:
         return st
     computed_torque(H, qdd_out, nle, ff, tau_out)
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def _levels(qp, rows, metric, damping, cons, out):
+    """The reference levels on the step's rows (``PriorityQP._stack``, compiled): :data:`OK` with q̈, each level's
+    ε, residual ‖A_k q̈ − b_k‖, QP use and iterations in ``out``, or :data:`FALLBACK` when a level fails."""
+    A, b, w, offs = rows
+    warm, bufs, records, settings = qp
+    qdd, eps, res, used, iters = out
+    L, metric_H, H = metric
+    n = A.shape[1]
+    sw = np.sqrt(w)
+    W = H if metric_H else np.eye(n)
+    x, run, fail, _, _ = stack_levels((A, b, sw, offs), (L, metric_H, W), cons, (False, qdd), settings, damping,
+                                      warm, bufs, records)
+    if fail >= 0:
+        return FALLBACK
+    for i in range(n):
+        qdd[i] = x[i]
+    for k in range(offs.shape[0] - 1):
+        r = 0.0
+        for i in range(offs[k], offs[k + 1]):
+            e = -b[i]
+            for j in range(n):
+                e += A[i, j] * x[j]
+            r += e * e
+        res[k] = math.sqrt(r)
+        if k < run:
+            eps[k], used[k], iters[k] = records[k, R_EPS], records[k, R_USED_QP], records[k, R_ITERS]
+        else:
+            eps[k], used[k], iters[k] = 0.0, 0.0, 0.0
     return OK

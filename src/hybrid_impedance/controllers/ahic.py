@@ -23,9 +23,9 @@ from .._validation import all_finite, positive
 from ..linalg import cholesky, fit_arena, new_arena
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
-from ..qp import PriorityQP, StackSolution
+from ..qp import LevelResult, PriorityQP, StackSolution
 from ..qp.solver import closed_form_solution
-from ..status import OK, ROWS_NEEDED
+from ..status import FALLBACK, OK, ROWS_NEEDED
 from ..tasks import (
     CompatibilityTask,
     HybridTask,
@@ -142,8 +142,8 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
     ``names`` (n joints); then a subclass's ``more_errors`` (key, size) arrays and ``more_extras``
     (key, size) arrays or (key, ``None``) constant zeros, before ``safe_mode``."""
     P, K = len(keys), len(names)
-    sizes = {"err": m, "ferr": m, "gval": P, "qdd": n, "eps": K, "res": K, "time": 1, "share": 1, "safe": 1,
-             "one": 1, "zero": 1}
+    sizes = {"err": m, "ferr": m, "gval": P, "qdd": n, "eps": K, "res": K, "used": K, "iters": K, "time": 1,
+             "share": 1, "safe": 1, "one": 1, "zero": 1}
     for key, size in (*more_errors, *more_extras):
         if size is not None:
             sizes[f"+{key}"] = size
@@ -159,21 +159,30 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
     extras = [("qp_feasible", one, (), "float"), ("qp_best_effort", zero, (), "float"),
               ("solve_time", at["time"], (), "float"), ("qdd", at["qdd"], (n,), "array"), ("solution", 0, (), "object")]
     for k in range(K):
-        extras += [(f"level{k}_qp", zero, (), "float"), (f"level{k}_solved", one, (), "float")]
+        extras += [(f"level{k}_qp", at["used"] + k, (), "float"), (f"level{k}_solved", one, (), "float")]
     for k in range(K):
         extras += [(f"level{k}_residual", at["res"] + k, (), "float"), (f"level{k}_time", at["share"], (), "float")]
     errors += [(key, at[f"+{key}"], (size,), "array") for key, size in more_errors]
     extras += [(key, zero, (), "float") if size is None else (key, at[f"+{key}"], (size,), "array")
                for key, size in more_extras]
     extras.append(("safe_mode", at["safe"], (), "float"))
-    q0, r0, e0, s0 = at["qdd"], at["res"], at["eps"], at["share"]
+    q0, r0, e0, s0, u0, i0 = at["qdd"], at["res"], at["eps"], at["share"], at["used"], at["iters"]
 
     def objects(values: np.ndarray) -> tuple:
-        return (closed_form_solution(names, values[q0 : q0 + n].copy(), values[r0 : r0 + K].tolist(),
-                                     values[e0 : e0 + K].tolist(), float(values[s0])),)
+        x, share = values[q0 : q0 + n].copy(), float(values[s0])
+        res, eps, used = values[r0 : r0 + K].tolist(), values[e0 : e0 + K].tolist(), values[u0 : u0 + K]
+        if not used.any():
+            return (closed_form_solution(names, x, res, eps, share),)
+        x.flags.writeable = False  # the levels solved with QPs in the compiled step (every one solved)
+        iters = values[i0 : i0 + K].tolist()
+        return (StackSolution(x=x, levels=tuple(
+            LevelResult(name=name, status="solved", residual=r, solve_time=share, iterations=int(it), damping=e,
+                        used_qp=bool(u), feasible=True)
+            for name, r, e, u, it in zip(names, res, eps, used.tolist(), iters, strict=True)),
+            feasible=True, best_effort=False),)
 
     layout = DiagnosticsLayout(errors, extras, template, objects)
-    offs = np.array([at[k] for k in ("err", "ferr", "gval", "qdd", "eps", "res")], dtype=np.int64)
+    offs = np.array([at[k] for k in ("err", "ferr", "gval", "qdd", "eps", "res", "used", "iters")], dtype=np.int64)
     more = {key: at[f"+{key}"] for key, size in (*more_errors, *more_extras) if size is not None}
     return layout, offs, (at["time"], at["share"]), more
 
@@ -351,6 +360,11 @@ class AHIC(ControllerBase):
             G_c, l_c, _ = stack.collision_rows(q, v, t)  # type: ignore[misc]
             status = _ahic_kernel.ahic_step(state, target, consts, (*stack_args, (G_c, l_c, no_bounds)),
                                             (tau, values, plan.out, ar))
+        elif status == FALLBACK and bounded is None and solver.compiled_levels:  # the QP levels, compiled here
+            limits = stack_args[2]
+            qp = solver.level_qp_params(self.robot.nv if limits[3] else 0, bool(limits[0]))
+            status = _ahic_kernel.ahic_step(state, target, consts, (*stack_args, clearance),
+                                            (tau, values, plan.out, ar), qp)
         k1 = time.perf_counter()
         if bounded is not None:  # room for a row per pair, however many come near later
             room = int(ar[1]) + 2 * len(stack.limits.collisions) * (self.robot.nv + 3)  # type: ignore[union-attr]

@@ -355,6 +355,8 @@ class PriorityQP(Revisioned):
         self._compiled_levels = True
         self._level_tables: dict[tuple[int, bool], tuple] = {}  # their warm starts, buffers, records
         self._stacked: tuple = (None, None)  # (data, its rows stacked) of the last trusted solve
+        self._best_effort_tables: dict[int, tuple] = {}  # best effort's QPs (compiled), per row count
+        self._soft_buf = np.zeros((self._n, 3), dtype=np.int8)  # the joints best effort softened
         self._eps_buf, self._res_buf = np.empty(K), np.empty(K)  # read out by tolist() after each solve
         self._svd_cache = svd_cache(self._n)
         self._qp_key: tuple | None = None
@@ -370,8 +372,11 @@ class PriorityQP(Revisioned):
         last solutions): the next :meth:`solve` computes exactly what a new solver's first one would."""
         self._svd_cache[4][:] = 0
         self._cache.forget()
-        for (_, ready, _), _, _ in self._level_tables.values():
+        for (_, ready, _), *_ in self._level_tables.values():
             ready[:] = 0
+        for (_, s_ready, _), _, (_, p_ready, _), _ in self._best_effort_tables.values():
+            s_ready[:] = 0
+            p_ready[:] = 0
 
     @property
     def levels(self) -> tuple[LevelSpec, ...]:
@@ -658,7 +663,12 @@ class PriorityQP(Revisioned):
                                           np.full(m, np.inf) if u is None else u, o)
 
     def _solve_checked(self, data, L, Wm, cons: _Constraints) -> StackSolution:
-        """The reference solve on validated inputs (ProxQP where the closed form fails)."""
+        """The reference solve on validated inputs (a QP where the closed form fails): compiled with DAQP's C
+        call on consistent bounds (:meth:`_solve_compiled`), else here."""
+        if self.compiled_levels:
+            sol = self._solve_compiled(data, L, Wm, cons)
+            if sol is not None:
+                return sol
         names = [s.name for s in self._levels]
 
         bad = cons.inconsistency()
@@ -816,7 +826,7 @@ class PriorityQP(Revisioned):
         feasible, no level's QP can be infeasible. With DAQP's C API (``_daqp_c``) the levels run compiled
         (:meth:`_stack_compiled`), else here.
         """
-        if self._compiled_levels and self.backend == "daqp" and _backend.USE_COMPILED_DAQP and _daqp_available():
+        if self.compiled_levels:
             return self._stack_compiled(data, L, Wm, cons, x_start)
         n = self._n
         margin = -self.margin
@@ -910,14 +920,47 @@ class PriorityQP(Revisioned):
                     return _Outcome(x, records, 0, status, False)
         return _Outcome(x, records)
 
-    def _stack_compiled(self, data, L, Wm, cons: _Constraints, x_start: np.ndarray | None) -> _Outcome:
-        """:meth:`_stack` in one compiled call (``_stack_kernel.stack_levels``, DAQP's C solver per QP, warm
-        starts as this solver's slots keep them: one table per row count and box)."""
-        from . import _daqp_c
-        from . import _stack_kernel as sk
+    @property
+    def compiled_levels(self) -> bool:
+        """Whether the reference levels run compiled (DAQP with its C call: :meth:`level_qp_params`)."""
+        return self._compiled_levels and self.backend == "daqp" and _backend.USE_COMPILED_DAQP and _daqp_available()
 
-        t0 = time.perf_counter()
-        n, K = self._n, len(data)
+    def level_qp_params(self, n_in: int, box: bool) -> tuple:
+        """What ``qp.stack_kernel.stack_levels`` takes of this solver for n_in rows with or without the box:
+        (warm, buffers, records, settings) — the warm starts of its level QPs (kept as its slots keep theirs,
+        forgotten by :meth:`reset`), DAQP's buffers, the levels' records and (rank_tol, margin, closed_form,
+        feasibility and activity tolerances). The same arrays for the same (n_in, box)."""
+        key = (n_in, box)
+        p = self._level_tables.get(key)
+        if p is None:
+            from . import _daqp_c
+            from . import stack_kernel as sk
+
+            n, K = self._n, len(self._levels)
+            b_ = _daqp_c.SlotBuffers(n, n, n_in, True, _backend.DAQP_PRIMAL_TOL, self._cache.max_iter)
+            bufs = (b_.H, b_.f, b_.A, b_.bu, b_.bl, b_.sense, b_.start, b_.x, b_.lam, b_.prob, b_.res, b_.work,
+                    b_.st)
+            p = self._level_tables[key] = (sk.warm_table(K + 1, n), bufs, np.zeros((K + 1, 5)),
+                                           (self.rank_tol, self.margin, self.closed_form, FEAS_TOL, ACTIVE_TOL))
+        if p[3][0] != self.rank_tol or p[3][1] != self.margin or p[3][2] != self.closed_form:
+            p = self._level_tables[key] = (*p[:3], (self.rank_tol, self.margin, self.closed_form, FEAS_TOL,
+                                                    ACTIVE_TOL))
+        return p
+
+    def best_effort_params(self, n_in: int) -> tuple:
+        """The warm starts and DAQP buffers of best effort's QPs for n_in rows (``stack_kernel.best_effort_table``:
+        the box softening's and the least-violation one's), forgotten by :meth:`reset`."""
+        p = self._best_effort_tables.get(n_in)
+        if p is None:
+            from . import stack_kernel as sk
+
+            p = self._best_effort_tables[n_in] = sk.best_effort_table(self._n, n_in)
+        return p
+
+    def _compiled_inputs(self, data, L, Wm, cons: _Constraints) -> tuple:
+        """(rows, metric, limits) of the compiled levels: the levels' rows stacked (A, b, √w, offsets), (L, has_L,
+        W) and (has_box, lb, ub, G, l, u) with empty arrays where there are none."""
+        K = len(data)
         if self._stacked[0] is data:  # made by _trusted_problem
             rows = self._stacked[1]
         else:
@@ -931,19 +974,61 @@ class PriorityQP(Revisioned):
         metric = (np.ascontiguousarray(L) if has_L else self._no_L_c, has_L, np.ascontiguousarray(Wm))
         m = cons.n_in
         zeros = self._no_box
-        cons_k = (cons.box, cons.lb if cons.box else zeros, cons.ub if cons.box else zeros,
+        limits = (cons.box, cons.lb if cons.box else zeros, cons.ub if cons.box else zeros,
                   np.ascontiguousarray(cons.G) if m else self._no_rows, cons.l if m else self._no_vec,
                   cons.u if m else self._no_vec)
-        key = (m, cons.box)
-        tables = self._level_tables.get(key)
-        if tables is None:
-            b_ = _daqp_c.SlotBuffers(n, n, m, True, _backend.DAQP_PRIMAL_TOL, self._cache.max_iter)
-            bufs = (b_.H, b_.f, b_.A, b_.bu, b_.bl, b_.sense, b_.start, b_.x, b_.lam, b_.prob, b_.res, b_.work,
-                    b_.st)
-            tables = self._level_tables[key] = (sk.warm_table(K + 1, n), bufs, np.zeros((K + 1, 5)))
-        warm, bufs, records = tables
+        return rows, metric, limits
+
+    def _solve_compiled(self, data, L, Wm, cons: _Constraints) -> StackSolution | None:
+        """:meth:`_solve_checked` in one compiled call (``stack_kernel.solve_levels``: the levels, the least-violation
+        start, best effort's box softening or row widening, the levels again), ``None`` on crossed bounds or, with
+        ``on_infeasible="raise"``, an infeasible level (the Python reference then says why)."""
+        from . import stack_kernel as sk
+
+        if cons.inconsistency() is not None:
+            return None
+        t0 = time.perf_counter()
+        K, m = len(data), cons.n_in
+        rows, metric, limits = self._compiled_inputs(data, L, Wm, cons)
+        warm, bufs, records, lev = self.level_qp_params(m, cons.box)
+        s_warm, s_bufs, p_warm, p_bufs = self.best_effort_params(m)
+        outer = (cons.outer is not None, *(cons.outer if cons.outer is not None else (self._no_box, self._no_box)))
+        settings = (*lev, PHASE1_MU, RELAX_PAD, 1.0 if self.on_infeasible == "raise" else 0.0)
+        soft = self._soft_buf
+        x, outcome, x_star = sk.solve_levels(rows, metric, limits, outer, settings,
+                                             (self._dkind, self._dthr, self._dmax),
+                                     (warm, bufs, s_warm, s_bufs, p_warm, p_bufs), records, soft)
+        if outcome == sk.MUST_RAISE:
+            return None
+        recs = []
+        run = sum(1 for k in range(K) if records[k, 0] != sk.NOT_RUN)
+        share = (time.perf_counter() - t0) / max(run, 1)
+        for k in range(K):
+            st, it, eps, used, feas = records[k]
+            code = int(st)
+            recs.append([_level_status(code), 0.0 if code == sk.NOT_RUN else share, int(it), float(eps), bool(used),
+                         bool(feas)])
+        softened: tuple[SoftenedBound, ...] = ()
+        if soft.any():
+            out = []
+            for i in np.flatnonzero(soft[:, 0]).tolist() + np.flatnonzero(soft[:, 1]).tolist():
+                lower = x_star[i] < cons.lb[i]
+                out.append(SoftenedBound(int(i), "lower" if lower else "upper",
+                                         float(cons.lb[i] if lower else cons.ub[i]), float(x_star[i]),
+                                         "inner" if soft[i, 2] else "outer"))
+            softened = tuple(sorted(out))
+        return self._finish(data, x, recs, feasible=outcome == sk.FEASIBLE, best_effort=outcome == sk.BEST_EFFORT,
+                            softened=softened)
+
+    def _stack_compiled(self, data, L, Wm, cons: _Constraints, x_start: np.ndarray | None) -> _Outcome:
+        """:meth:`_stack` in one compiled call (``stack_kernel.stack_levels``, DAQP's C solver per QP, warm
+        starts as this solver's slots keep them: one table per row count and box)."""
+        from . import stack_kernel as sk
+
+        t0 = time.perf_counter()
+        rows, metric, cons_k = self._compiled_inputs(data, L, Wm, cons)
+        warm, bufs, records, settings = self.level_qp_params(cons.n_in, cons.box)
         start = (x_start is not None, self._no_box if x_start is None else np.ascontiguousarray(x_start, dtype=float))
-        settings = (self.rank_tol, self.margin, self.closed_form, FEAS_TOL, ACTIVE_TOL)
         x, run, fail, flag, x_ok = sk.stack_levels(rows, metric, cons_k, start, settings,
                                                    (self._dkind, self._dthr, self._dmax), warm, bufs, records)
         share = (time.perf_counter() - t0) / max(run, 1)
@@ -1068,11 +1153,13 @@ def _daqp_available() -> bool:
 
 
 def _level_status(code: int) -> str:
-    """A compiled level record's status (``_stack_kernel``): solved, or the name of DAQP's exit flag."""
-    if code == 100:  # _stack_kernel.SOLVED
+    """A compiled level record's status (``qp.stack_kernel``): solved, or the name of DAQP's exit flag."""
+    if code == 100:  # stack_kernel.SOLVED
         return "solved"
-    if code == -100:  # _stack_kernel.NON_FINITE
+    if code == -100:  # stack_kernel.NON_FINITE
         return "non_finite"
+    if code == 101:  # stack_kernel.NOT_RUN
+        return "not_run"
     return _backend.DAQP_STATUS.get(code, f"daqp_{code}")
 
 

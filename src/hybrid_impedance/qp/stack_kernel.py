@@ -286,3 +286,221 @@ def stack_levels(data, metric, cons, start, settings, damping, warm, bufs, recor
             elif not x_ok:
                 return x, run, 0, flag, False
     return x, run, -1, 0, x_ok
+
+
+#: A level's record status: not run (best effort stopped above it).
+NOT_RUN = 101
+#: Outcomes of :func:`solve_levels`: every level solved; best effort; infeasible with ``on_infeasible="raise"``
+#: (the caller raises through the Python reference).
+FEASIBLE, BEST_EFFORT, MUST_RAISE = 0, 1, 2
+
+
+def best_effort_table(n: int, n_in: int) -> tuple:
+    """The QPs of best effort for n variables and n_in rows: the box softening's (2n variables, n + n_in rows; x
+    (2, 2, 2n), ready and used flags (2, 2) per stage and box) and the least-violation one's (n + n_in variables;
+    x (n + n_in,), flags (1,)), each with DAQP buffers (``_daqp_c.SlotBuffers`` as tuples)."""
+    from . import _backend, _daqp_c
+
+    def bufs(nv: int, rows: int) -> tuple:
+        b = _daqp_c.SlotBuffers(nv, 0, rows, True, _backend.DAQP_PRIMAL_TOL, _backend.MAX_ITER)
+        return (b.H, b.f, b.A, b.bu, b.bl, b.sense, b.start, b.x, b.lam, b.prob, b.res, b.work, b.st)
+
+    flags = lambda *shape: np.zeros(shape, dtype=np.int8)  # noqa: E731
+    return ((np.zeros((2, 2, 2 * n)), flags(2, 2), flags(2, 2)), bufs(2 * n, n + n_in),
+            (np.zeros((1, n + n_in)), flags(1), flags(1)), bufs(n + n_in, n_in))
+
+
+@njit(**_JIT)
+def _plain_qp(P, C, l, u, lb, ub, has_box, warm, slot, bufs):
+    """One QP min ½xᵀPx s.t. l ≤ Cx ≤ u (and the box lb ≤ x ≤ ub), warm-started from the slot's last solution:
+    (solved, x) as ``DaqpSlot.solve``."""
+    wx, wok, used = warm
+    nv = P.shape[0]
+    used[slot] = 1
+    ready = wok[slot] != 0
+    if ready:
+        bufs[6][:] = wx[slot]
+    flag, _ = slot_solve((P, np.zeros(nv), np.zeros((0, nv)), np.zeros(0), C, l, u, lb, ub), has_box, ready, bufs)
+    x = bufs[7][:nv].copy()
+    solved = flag == 1 or flag == 2
+    for i in range(nv):
+        if not math.isfinite(x[i]):
+            solved = False
+    wok[slot] = 1 if solved else 0
+    if solved:
+        wx[slot] = x
+    return solved, x
+
+
+@njit(**_JIT)
+def phase1(Wm, cons, mu, warm, bufs):
+    r"""``PriorityQP._phase1``: the least-violation point min ½‖s‖² + ½μ‖x‖²_W s.t. l ≤ Gx − s ≤ u, box on x;
+    the box's clip of 0 when there are no rows or the QP fails."""
+    has_box, lb, ub, G, l, u = cons
+    n, m = Wm.shape[0], G.shape[0]
+    x0 = np.zeros(n)
+    if has_box:
+        for i in range(n):
+            x0[i] = min(max(0.0, lb[i]), ub[i])
+    if m == 0:
+        return x0
+    nv = n + m
+    P = np.zeros((nv, nv))
+    P[:n, :n] = mu * Wm
+    C = np.zeros((m, nv))
+    for i in range(m):
+        P[n + i, n + i] = 1.0
+        C[i, :n] = G[i]
+        C[i, n + i] = -1.0
+    lbx, ubx = np.full(nv, -np.inf), np.full(nv, np.inf)
+    if has_box:
+        lbx[:n], ubx[:n] = lb, ub
+    wx, wok, used = warm
+    ok, xs = _plain_qp(P, C, l, u, lbx, ubx, has_box, (wx[:, :nv], wok, used), 0, bufs)
+    return xs[:n].copy() if ok else x0
+
+
+@njit(**_JIT)
+def soften_box(Wm, cons, outer, settings, warm, bufs, soft):
+    r"""``PriorityQP._soften_box``: the least box violation the rows allow, min ½‖s‖² + ½μ‖x‖²_W s.t.
+    lb ≤ x − s ≤ ub and l ≤ Gx ≤ u (rows hard), first with the outer box hard on x, then softening it too.
+    Returns (found, x*, lb', ub') with the box widened to x* (by ``pad``); ``soft`` (n, 3) int8 gets, per joint,
+    lower softened, upper softened, and the inner box alone (the outer box held)."""
+    has_box, lb, ub, G, l, u = cons
+    has_outer, olb, oub = outer
+    feas_tol, mu, pad = settings[3], settings[5], settings[6]
+    n, m = Wm.shape[0], G.shape[0]
+    soft[:] = 0
+    if not has_box:
+        return False, np.zeros(n), lb, ub
+    P = np.zeros((2 * n, 2 * n))
+    P[:n, :n] = mu * Wm
+    C = np.zeros((n + m, 2 * n))
+    for i in range(n):
+        P[n + i, n + i] = 1.0
+        C[i, i], C[i, n + i] = 1.0, -1.0
+    for i in range(m):
+        C[n + i, :n] = G[i]
+    for k in range(2 if has_outer else 1):
+        inner = has_outer and k == 0  # (lb, ub) softened, the outer box hard on x
+        lo, hi = np.empty(n + m), np.empty(n + m)
+        lo[:n] = lb if inner or not has_outer else olb
+        hi[:n] = ub if inner or not has_outer else oub
+        lo[n:], hi[n:] = l, u
+        lbz, ubz = np.full(2 * n, -np.inf), np.full(2 * n, np.inf)
+        if inner:
+            lbz[:n], ubz[:n] = olb, oub
+        wx, wok, used = warm
+        b = 1 if inner else 0
+        ok, z = _plain_qp(P, C, lo, hi, lbz, ubz, inner, (wx[k], wok[k], used[k]), b, bufs)
+        if not ok:
+            continue
+        x = z[:n].copy()
+        rows_ok = True
+        for i in range(m):
+            gx = 0.0
+            for j in range(n):
+                gx += G[i, j] * x[j]
+            scale = 1.0 + abs(gx)
+            if gx < l[i] - feas_tol * scale or gx > u[i] + feas_tol * scale:
+                rows_ok = False
+        if not rows_ok:
+            continue
+        lb2, ub2 = lb.copy(), ub.copy()
+        for i in range(n):
+            tol = feas_tol * (1.0 + abs(x[i]))
+            if x[i] < lb[i] - tol:
+                lb2[i] = x[i] - pad
+            if x[i] > ub[i] + tol:
+                ub2[i] = x[i] + pad
+            if lb2[i] != lb[i] or ub2[i] != ub[i]:
+                soft[i, 0] = 1 if lb2[i] != lb[i] else 0
+                soft[i, 1] = 1 if ub2[i] != ub[i] else 0
+                soft[i, 2] = 1 if inner or (has_outer and olb[i] <= x[i] <= oub[i]) else 0
+        return True, x, lb2, ub2
+    return False, np.zeros(n), lb, ub
+
+
+@njit(**_JIT)
+def solve_levels(data, metric, cons, outer, settings, damping, tables, records, soft):
+    """``PriorityQP._solve_checked`` on consistent bounds (lb ≤ ub, l ≤ u): the levels (:func:`stack_levels`), from
+    the least-violation point (:func:`phase1`) when no level finds a feasible one, then best effort
+    (``PriorityQP._relaxed``: the box softened by the least amount the rows allow, :func:`soften_box`, else the
+    rows widened to the least-violation point) and the levels again.
+
+    Args: as :func:`stack_levels`, with outer (has_outer, outer lb, outer ub) the box best effort softens after
+    (lb, ub); settings (rank_tol, margin, closed_form, feas_tol, active_tol, μ of phase 1, pad of a relaxed bound,
+    raise: 1.0 for ``on_infeasible="raise"``); tables (warm, buffers) of the levels then :func:`best_effort_table`;
+    records (K + 1, 5) each level's record at the end (status :data:`NOT_RUN` where best effort stopped above it);
+    soft (n, 3) int8 the joints whose bounds best effort softened (:func:`soften_box`).
+
+    Returns:
+        (x (n,), :data:`FEASIBLE`, :data:`BEST_EFFORT` or :data:`MUST_RAISE`, x* (n,): the point best effort
+        relaxed the limits to (where ``soft`` marks a softened bound, x*'s entry is the bound's new value)).
+    """
+    A, offs = data[0], data[3]
+    Wm = metric[2]
+    warm, bufs, s_warm, s_bufs, p_warm, p_bufs = tables
+    feas_tol, mu = settings[3], settings[5]
+    must_raise = settings[7] != 0.0
+    K = offs.shape[0] - 1
+    n = A.shape[1]
+    soft[:] = 0
+    lev = settings[:5]
+    x, run, fail, flag, x_ok = stack_levels(data, metric, cons, (False, np.zeros(n)), lev, damping, warm, bufs,
+                                            records)
+    has_star, x_star = False, np.zeros(n)
+    if fail >= 0 and not x_ok:
+        x_star = phase1(Wm, cons, mu, p_warm, p_bufs)
+        has_star = True
+        if _violation(x_star, cons) <= feas_tol:
+            x, run, fail, flag, x_ok = stack_levels(data, metric, cons, (True, x_star), lev, damping, warm, bufs,
+                                                    records)
+    if fail < 0:
+        return x, FEASIBLE, x_star
+    if must_raise:
+        return x, MUST_RAISE, x_star
+    if x_ok:  # the levels above the failing one solved and feasible: the rest dropped
+        for k in range(run, K):
+            records[k, :] = 0.0
+            records[k, R_STATUS] = NOT_RUN
+        return x, BEST_EFFORT, x_star
+    first = records[fail].copy()
+    first[R_STATUS] = flag
+    has_box, lb, ub, G, l, u = cons
+    found, xs, lb2, ub2 = soften_box(Wm, cons, outer, settings, s_warm, s_bufs, soft)
+    if found:
+        x_star, relaxed = xs, (has_box, lb2, ub2, G, l, u)
+    else:
+        if not has_star:
+            x_star = phase1(Wm, cons, mu, p_warm, p_bufs)
+        l2, u2 = l.copy(), u.copy()
+        pad = settings[6]
+        for i in range(G.shape[0]):
+            gx = 0.0
+            for j in range(n):
+                gx += G[i, j] * x_star[j]
+            if gx < l[i]:
+                l2[i] = gx - pad
+            if gx > u[i]:
+                u2[i] = gx + pad
+        relaxed = (has_box, lb, ub, G, l2, u2)
+    x, run2, fail2, _, x_ok2 = stack_levels(data, metric, relaxed, (True, x_star), lev, damping, warm, bufs,
+                                            records)
+    if fail2 >= 0 and not x_ok2:
+        x = x_star
+        run2 = 0
+    for k in range(run2, K):
+        records[k, :] = 0.0
+        records[k, R_STATUS] = NOT_RUN
+    for k in range(K):
+        records[k, R_FEASIBLE] = 0.0
+    f_rec = first.copy()
+    f_rec[R_FEASIBLE] = 0.0
+    if (fail2 < 0 or fail2 > fail) and fail < run2:
+        f_rec[R_ITERS], f_rec[R_EPS], f_rec[R_USED_QP] = records[fail, R_ITERS], records[fail, R_EPS], \
+            records[fail, R_USED_QP]
+    elif fail2 < 0 or fail2 > fail:  # (that level not run: a not-run record's zeros)
+        f_rec[R_ITERS], f_rec[R_EPS], f_rec[R_USED_QP] = 0.0, 0.0, 0.0
+    records[fail] = f_rec
+    return x, BEST_EFFORT, x_star
