@@ -8,7 +8,9 @@ that runs the variants in the reverse order. Wall-clock diagnostics (``*time``) 
 
 The root cause this guards against: ProxSuite's AVX builds round differently depending on where a
 QP object's work arrays land in memory (``hybrid_impedance.qp._backend``), and the cascade amplified
-those last bits to 40 N·m between two AHICSelfMotion instances.
+those last bits to 40 N·m between two AHICSelfMotion instances. A second one: coal's process-wide
+distance state, set by the first hull–box query (``model.collision.settle_coal``), which made the AHIC
+collision case differ between a process that had run tests/test_collision.py and one that had not.
 """
 
 from __future__ import annotations
@@ -209,3 +211,41 @@ def test_proxsuite_build_is_the_portable_one():
         assert out.returncode != 0 and "not bit-reproducible" in out.stderr
     else:
         assert out.returncode == 0, out.stderr
+
+
+_COAL_PROBE = """
+import hashlib, sys
+import numpy as np, coal, pinocchio as pin
+import hybrid_impedance as hi
+from hybrid_impedance.model import collision as col
+settle, other_first = sys.argv[1] == "1", sys.argv[2] == "1"
+if not settle:
+    col._COAL_SETTLED = True  # the bite: skip settle_coal
+if other_first:  # another model's queries first, as tests/test_collision.py makes them
+    R = hi.load_robot("panda")
+    cm = col.CollisionModel(R, [col.Obstacle("ball", coal.Sphere(0.08), pin.SE3(np.eye(3), np.array([0.3, 0.3, 0.6])))])
+    cm.distances(R.random_configuration(np.random.default_rng(8)))
+R = hi.load_robot("panda")
+box = col.Obstacle("box", coal.Box(0.2, 0.2, 0.2), pin.SE3(np.eye(3), np.array([0.55, -0.25, 0.3])))
+cm = col.CollisionModel(R, [box])
+D = cm.distances(np.array([0.1, -0.3, 0.2, -2.2, 0.1, 2.0, 0.7]))
+print(hashlib.sha256(D.d.tobytes() + D.p1.tobytes() + D.p2.tobytes()).hexdigest())
+"""
+
+
+def test_coal_is_settled_so_distances_do_not_depend_on_earlier_queries():
+    """coal keeps process-wide state that its first hull–box distance query sets (``model.collision.settle_coal``):
+    a fresh process that first queries another Panda model at a random configuration gives the same distances
+    bit for bit as one that does not, and as one without the settling (the state the arms' first queries set);
+    without the settling, the earlier queries change the distances (the bite: the AHIC collision case of this
+    module then differed between processes)."""
+    def digest(settle: bool, other_first: bool) -> str:
+        out = subprocess.run([sys.executable, "-c", _COAL_PROBE, str(int(settle)), str(int(other_first))],
+                             capture_output=True, text=True, timeout=300, check=False)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return out.stdout.strip().splitlines()[-1]
+
+    plain = digest(True, False)
+    assert digest(True, True) == plain
+    assert digest(False, False) == plain
+    assert digest(False, True) != plain

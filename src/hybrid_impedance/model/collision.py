@@ -55,6 +55,37 @@ SHAPES = (coal.Sphere, coal.Box, coal.Capsule, coal.Cylinder, coal.Halfspace, co
 
 _NO_INDEX = np.zeros(0, dtype=np.intp)
 
+#: Whether :func:`settle_coal` has run in this process.
+_COAL_SETTLED = False
+
+
+def settle_coal() -> None:
+    """Put coal's process-wide distance state where every process starts from, once per process (the first
+    :class:`CollisionModel` calls it).
+
+    coal 3.0 keeps state across all its distance queries, whatever geometry data they use: the first query between
+    a many-vertex convex hull and a box sets it, and every later distance depends on it at the level of GJK's
+    tolerance (1e-11 m on the Panda's hulls; measured). A controller's collision rows amplify that, up to 5e-7 rad/s²
+    in q̈ on a near-degenerate active set, so a step would depend on which query came first in the process. One
+    fixed query (a 300-vertex hull against a box) sets the state as the arms' first queries set it, and the distances
+    after it are the same bits whatever queries follow (``tests/test_determinism.py``). Queries made through coal
+    before the library's first :class:`CollisionModel` are outside this.
+    """
+    global _COAL_SETTLED
+    if _COAL_SETTLED:
+        return
+    pts = np.random.default_rng(0).normal(size=(300, 3))
+    pts *= 0.05 / np.linalg.norm(pts, axis=1)[:, None]
+    mesh = coal.BVHModelOBBRSS()
+    mesh.beginModel(0, len(pts))
+    mesh.addVertices(pts)
+    mesh.endModel()
+    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    req.gjk_tolerance = req.epa_tolerance = 1e-10
+    coal.distance(convex_hull(mesh, "settle"), coal.Transform3s(), coal.Box(0.1, 0.1, 0.1),
+                  coal.Transform3s(np.eye(3), np.array([0.3, 0.2, 0.1])), req, res)
+    _COAL_SETTLED = True
+
 
 @dataclass(frozen=True)
 class Obstacle:
@@ -195,6 +226,7 @@ class CollisionModel:
 
     def __init__(self, robot: Any, obstacles: Sequence[Obstacle] = (), *, geometry: pin.GeometryModel | None = None,
                  self_collision: bool = True, srdf: str | Path | bool | None = True) -> None:
+        settle_coal()
         self.robot = robot
         src = robot.collision_model if geometry is None else geometry
         if src is None or src.ngeoms == 0:
