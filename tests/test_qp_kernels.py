@@ -573,6 +573,7 @@ def test_compiled_ahic_step_equals_reference_path(variant, monkeypatch):
         for key, val in ref.last.errors.items():
             np.testing.assert_allclose(fast.last.errors[key], val, rtol=1e-9, atol=1e-12, equal_nan=True)
         np.testing.assert_array_equal(fast.last.force_desired, ref.last.force_desired)
+        assert [e.split(":")[0] for e in fast.last.events] == [e.split(":")[0] for e in ref.last.events]
     assert len(statuses) == 40  # every step tried the closed form
     assert [s != kern.OK for s in statuses] == used_qp  # and left it exactly where a QP was needed
     # there, without collision rows, the compiled step ran the QP levels itself (qp.stack_kernel.stack_levels)
@@ -1039,3 +1040,51 @@ def test_reset_keeps_daqp_slots_and_solves_as_a_new_solver():
     np.testing.assert_array_equal(again.x, fresh.x)
     np.testing.assert_array_equal(again.x, first.x)
     assert [lev.iterations for lev in again.levels] == [lev.iterations for lev in fresh.levels]
+
+
+def test_compiled_ahic_step_runs_best_effort_itself():
+    """On the bounded states of the benchmarks (``benchmarks.cases.bound_states``: one bound, several, the torque
+    rows, an infeasible level), each from a reset, AHIC's compiled step solves every state itself — the QP levels
+    and best effort inside ``ahic_step`` — and reports what the reference path does: torques, q̈, every float
+    extra, the solution's levels (status, QP use, feasibility), flags and softened bounds, and the events."""
+    from benchmarks import cases as C
+
+    import hybrid_impedance as hi
+
+    s = C.setup("panda")
+    fast = hi.AHIC(s.robot, C._main_task(s), [[hi.tasks.PostureTask(s.q0)]])
+    ref = hi.AHIC(s.robot, C._main_task(s), [[hi.tasks.PostureTask(s.q0)]])
+    ref._use_compiled = False
+    calls = []
+    original = _ahic_kernel.ahic_step
+
+    def spy(*a):
+        calls.append((len(a) > 5, original(*a)))
+        return calls[-1][1]
+
+    best = softened = 0
+    for _, t, q, v, F in C.bound_states(s):
+        fast.reset()
+        ref.reset()
+        _ahic_kernel.ahic_step = spy
+        try:
+            tau_f = fast.compute(t, q, v, F)
+        finally:
+            _ahic_kernel.ahic_step = original
+        tau_r = ref.compute(t, q, v, F)
+        assert calls[-1] == (calls[-1][0], kern.OK)  # the compiled step finished the step
+        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
+        ef, er = fast.last.extras, ref.last.extras
+        assert ef.keys() == er.keys()
+        for key, val in er.items():
+            if isinstance(val, float) and "time" not in key:
+                assert ef[key] == pytest.approx(val, rel=1e-9, abs=1e-9), key
+        sf, sr = ef["solution"], er["solution"]
+        assert [(lev.status, lev.used_qp, lev.feasible) for lev in sf.levels] == [
+            (lev.status, lev.used_qp, lev.feasible) for lev in sr.levels]
+        assert (sf.feasible, sf.best_effort) == (sr.feasible, sr.best_effort)
+        assert [(b.index, b.side, b.box) for b in sf.softened] == [(b.index, b.side, b.box) for b in sr.softened]
+        assert fast.last.events == ref.last.events
+        best += sf.best_effort
+        softened += bool(sf.softened)
+    assert sum(qp for qp, _ in calls) >= 40 and best >= 16 and softened >= 16, (len(calls), best, softened)

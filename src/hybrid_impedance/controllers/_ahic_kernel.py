@@ -11,8 +11,25 @@ import numpy as np
 from numba import njit
 
 from ..linalg import arena_reset, cholesky_lower, mv, mv_to, symmetrize_upper, take, take2
-from ..qp.kernels import certified_clearance_rows, closed_form_stack, joint_bounds, stacked_rows, torque_rows
-from ..qp.stack_kernel import R_EPS, R_ITERS, R_USED_QP, stack_levels
+from ..qp.kernels import (
+    certified_clearance_rows,
+    closed_form_stack,
+    joint_bounds,
+    stacked_rows,
+    torque_rows,
+    velocity_bounds,
+)
+from ..qp.stack_kernel import (
+    FEASIBLE,
+    MUST_RAISE,
+    R_EPS,
+    R_FEASIBLE,
+    R_ITERS,
+    R_STATUS,
+    R_USED_QP,
+    SOLVED,
+    solve_levels,
+)
 from ..status import FALLBACK, NOT_POSITIVE_DEFINITE, OK
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, main_terms
 
@@ -62,15 +79,20 @@ def ahic_step(state, target, task, stack, ws, qp=None):
             (:meth:`~hybrid_impedance.tasks.TaskStack.certified_rows`; r may be 0), checked through
             :func:`certified_clearance_rows` on the horizon.
         ws: the controller's workspace (tau_out (n,), out, o, ar): into ``out`` (the step's diagnostics
-            vector) at the offsets ``o`` (8,) int64: err (m,) X_d − X, ferr (m,) F_d − F_e on the force
+            vector) at the offsets ``o`` (15,) int64: err (m,) X_d − X, ferr (m,) F_d − F_e on the force
             axes (NaN on motion axes), gval (P,), qdd (n,), eps and res (K,) (each level's damping and
-            residual), used and iters (K,) (whether each level took a QP, its iterations); ``ar`` the arena
-            (:mod:`hybrid_impedance.linalg`) of every intermediate array.
-        qp: ``None`` (the closed form alone), or the solver's
-            :meth:`~hybrid_impedance.qp.PriorityQP.level_qp_params` for the step's rows and box: where the closed
-            form needs a QP (:data:`FALLBACK`) and no collision rows are in play, the reference levels run here
-            (:func:`~hybrid_impedance.qp.stack_kernel.stack_levels`, DAQP per QP), and the step is :data:`OK`
-            when every level is solved (else still :data:`FALLBACK`: best effort is the reference path's).
+            residual); then, written by the QP levels only: used, iters, solved and status (K,) (each level's QP
+            use, iterations, solved flag and status code), the feasible and best-effort flags (2,), the softened
+            bounds (3n,), x* (n,), (lb, ub) (2n,) and each level's feasible flag (K,)
+            (:func:`~hybrid_impedance.qp.stack_kernel.solve_levels`);
+            ``ar`` the arena (:mod:`hybrid_impedance.linalg`) of every intermediate array.
+        qp: ``None`` (the closed form alone), or (the solver's
+            :meth:`~hybrid_impedance.qp.PriorityQP.level_qp_params` for the step's rows and box, its
+            :meth:`~hybrid_impedance.qp.PriorityQP.best_effort_params`, the (n, 3) int8 softened-bounds buffer,
+            (μ, pad, raise) of best effort): where the closed form needs a QP (:data:`FALLBACK`) and no collision
+            rows are in play, the reference stack runs here
+            (:func:`~hybrid_impedance.qp.stack_kernel.solve_levels`, DAQP per QP, best effort included), with the
+            velocity box as best effort's outer box; :data:`FALLBACK` only where the solver must raise.
 
     Returns:
         :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT`, :data:`NOT_POSITIVE_DEFINITE` or :data:`ROWS_NEEDED`
@@ -133,8 +155,11 @@ def ahic_step(state, target, task, stack, ws, qp=None):
     st = closed_form_stack((A, b, w, offs), (L, metric_H), damping, (has_box, lb, ub, G, lo, up, W_c, l_max), settings,
                            (qdd_out, eps_out, res_out), cache, ar)
     if qp is not None and st == FALLBACK and l_c.shape[0] == 0 and W_c.shape[0] == 0:
-        st = _levels(qp, (A, b, w, offs), (L, metric_H, H), damping, (has_box, lb, ub, G, lo, up),
-                     (qdd_out, eps_out, res_out, out[o[6] : o[6] + nlev], out[o[7] : o[7] + nlev]))
+        lbv, ubv = take(ar, n), take(ar, n)
+        if has_box:
+            velocity_bounds(v, bounds[2], horizon, lbv, ubv)
+        st = _levels(qp, (A, b, w, offs), (L, metric_H, H), damping, (has_box, lb, ub, G, lo, up), (has_box, lbv, ubv),
+                     (qdd_out, eps_out, res_out, out, o))
     if st != OK:
         return st
     computed_torque(H, qdd_out, nle, ff, tau_out)
@@ -142,23 +167,28 @@ def ahic_step(state, target, task, stack, ws, qp=None):
 
 
 @njit(cache=True, nogil=True)
-def _levels(qp, rows, metric, damping, cons, out):
-    """The reference levels on the step's rows (``PriorityQP._stack``, compiled): :data:`OK` with q̈, each level's
-    ε, residual ‖A_k q̈ − b_k‖, QP use and iterations in ``out``, or :data:`FALLBACK` when a level fails."""
+def _levels(qp, rows, metric, damping, cons, outer, out):
+    """The reference stack on the step's rows (``PriorityQP._solve_checked``, compiled: the QP levels, then best
+    effort where they fail): :data:`OK` with q̈, each level's ε, residual ‖A_k q̈ − b_k‖, QP use, iterations,
+    solved flag and status code, the feasible and best-effort flags and the softened bounds (per joint: lower,
+    upper, within the outer box; the point x* and (lb, ub)) and each level's feasible flag in the step's ``out`` at
+    the offsets ``o`` (6 to 14);
+    :data:`FALLBACK` where a level is infeasible and the solver raises then."""
     A, b, w, offs = rows
-    warm, bufs, records, settings = qp
-    qdd, eps, res, used, iters = out
+    (warm, bufs, records, lev), (s_warm, s_bufs, p_warm, p_bufs), soft, more = qp
+    qdd, eps, res, vals, o = out
     L, metric_H, H = metric
     n = A.shape[1]
-    sw = np.sqrt(w)
+    K = offs.shape[0] - 1
     W = H if metric_H else np.eye(n)
-    x, run, fail, _, _ = stack_levels((A, b, sw, offs), (L, metric_H, W), cons, (False, qdd), settings, damping,
-                                      warm, bufs, records)
-    if fail >= 0:
+    settings = (lev[0], lev[1], lev[2], lev[3], lev[4], more[0], more[1], more[2])
+    x, outcome, x_star = solve_levels((A, b, np.sqrt(w), offs), (L, metric_H, W), cons, outer, settings, damping,
+                                      (warm, bufs, s_warm, s_bufs, p_warm, p_bufs), records, soft)
+    if outcome == MUST_RAISE:
         return FALLBACK
     for i in range(n):
         qdd[i] = x[i]
-    for k in range(offs.shape[0] - 1):
+    for k in range(K):
         r = 0.0
         for i in range(offs[k], offs[k + 1]):
             e = -b[i]
@@ -166,8 +196,16 @@ def _levels(qp, rows, metric, damping, cons, out):
                 e += A[i, j] * x[j]
             r += e * e
         res[k] = math.sqrt(r)
-        if k < run:
-            eps[k], used[k], iters[k] = records[k, R_EPS], records[k, R_USED_QP], records[k, R_ITERS]
-        else:
-            eps[k], used[k], iters[k] = 0.0, 0.0, 0.0
+        eps[k] = records[k, R_EPS]
+        vals[o[6] + k], vals[o[7] + k] = records[k, R_USED_QP], records[k, R_ITERS]
+        vals[o[8] + k] = 1.0 if records[k, R_STATUS] == SOLVED else 0.0
+        vals[o[9] + k] = records[k, R_STATUS]
+        vals[o[14] + k] = records[k, R_FEASIBLE]
+    vals[o[10]], vals[o[10] + 1] = (1.0, 0.0) if outcome == FEASIBLE else (0.0, 1.0)
+    lb, ub = cons[1], cons[2]
+    for i in range(n):
+        for c in range(3):
+            vals[o[11] + 3 * i + c] = soft[i, c]
+        vals[o[12] + i] = x_star[i]
+        vals[o[13] + i], vals[o[13] + n + i] = lb[i], ub[i]
     return OK

@@ -23,8 +23,8 @@ from .._validation import all_finite, positive
 from ..linalg import cholesky, fit_arena, new_arena
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
-from ..qp import LevelResult, PriorityQP, StackSolution
-from ..qp.solver import closed_form_solution
+from ..qp import LevelResult, PriorityQP, SoftenedBound, StackSolution
+from ..qp.solver import LEVEL_NOT_RUN, LEVEL_SOLVED, closed_form_solution, level_status
 from ..status import FALLBACK, OK, ROWS_NEEDED
 from ..tasks import (
     CompatibilityTask,
@@ -133,6 +133,22 @@ class _StepArgs:
         return grad
 
 
+def softened_bounds(values: np.ndarray, soft: int, xstar: int, lbub: int, n: int) -> tuple[SoftenedBound, ...]:
+    """The :class:`~hybrid_impedance.qp.SoftenedBound` entries of a compiled best-effort step from its diagnostics
+    vector: per joint the lower/upper/inner flags at ``soft`` (3n), x* at ``xstar`` (n), (lb, ub) at ``lbub``
+    (2n) (``qp.stack_kernel.solve_levels``), as ``PriorityQP._soften_box`` lists them."""
+    flags = values[soft : soft + 3 * n].reshape(n, 3)
+    if not flags[:, :2].any():
+        return ()
+    x, lb, ub = values[xstar : xstar + n], values[lbub : lbub + n], values[lbub + n : lbub + 2 * n]
+    out = []
+    for i in np.flatnonzero(flags[:, 0]).tolist() + np.flatnonzero(flags[:, 1]).tolist():
+        lower = x[i] < lb[i]
+        out.append(SoftenedBound(int(i), "lower" if lower else "upper", float(lb[i] if lower else ub[i]), float(x[i]),
+                                 "inner" if flags[i, 2] else "outer"))
+    return tuple(sorted(out))
+
+
 def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list[str],
                   more_errors: tuple[tuple[str, int], ...] = (),
                   more_extras: tuple[tuple[str, int | None], ...] = ()) -> tuple:
@@ -142,8 +158,9 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
     ``names`` (n joints); then a subclass's ``more_errors`` (key, size) arrays and ``more_extras``
     (key, size) arrays or (key, ``None``) constant zeros, before ``safe_mode``."""
     P, K = len(keys), len(names)
-    sizes = {"err": m, "ferr": m, "gval": P, "qdd": n, "eps": K, "res": K, "used": K, "iters": K, "time": 1,
-             "share": 1, "safe": 1, "one": 1, "zero": 1}
+    sizes = {"err": m, "ferr": m, "gval": P, "qdd": n, "eps": K, "res": K, "used": K, "iters": K, "solved": K,
+             "codes": K, "flags": 2, "soft": 3 * n, "xstar": n, "lbub": 2 * n, "feas": K, "time": 1, "share": 1,
+             "safe": 1, "one": 1, "zero": 1}
     for key, size in (*more_errors, *more_extras):
         if size is not None:
             sizes[f"+{key}"] = size
@@ -152,14 +169,19 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
         at[name], pos = pos, pos + size
     template = np.zeros(pos)
     template[at["one"]] = 1.0
+    # a closed-form step: every level solved without a QP, feasible (the QP levels write their own)
+    template[at["solved"] : at["solved"] + K] = 1.0
+    template[at["codes"] : at["codes"] + K] = LEVEL_SOLVED
+    template[at["flags"]] = 1.0
+    template[at["feas"] : at["feas"] + K] = 1.0
     one, zero = at["one"], at["zero"]
     errors = [("main", at["err"], (m,), "array"), ("main_force", at["ferr"], (m,), "array")]
     for i, (k_task, k_active) in enumerate(keys):
         errors += [(k_task, at["gval"] + i, (1,), "array"), (k_active, one, (), "array")]
-    extras = [("qp_feasible", one, (), "float"), ("qp_best_effort", zero, (), "float"),
+    extras = [("qp_feasible", at["flags"], (), "float"), ("qp_best_effort", at["flags"] + 1, (), "float"),
               ("solve_time", at["time"], (), "float"), ("qdd", at["qdd"], (n,), "array"), ("solution", 0, (), "object")]
     for k in range(K):
-        extras += [(f"level{k}_qp", at["used"] + k, (), "float"), (f"level{k}_solved", one, (), "float")]
+        extras += [(f"level{k}_qp", at["used"] + k, (), "float"), (f"level{k}_solved", at["solved"] + k, (), "float")]
     for k in range(K):
         extras += [(f"level{k}_residual", at["res"] + k, (), "float"), (f"level{k}_time", at["share"], (), "float")]
     errors += [(key, at[f"+{key}"], (size,), "array") for key, size in more_errors]
@@ -167,22 +189,27 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
                for key, size in more_extras]
     extras.append(("safe_mode", at["safe"], (), "float"))
     q0, r0, e0, s0, u0, i0 = at["qdd"], at["res"], at["eps"], at["share"], at["used"], at["iters"]
+    c0, f0, k0 = at["codes"], at["flags"], at["feas"]
 
     def objects(values: np.ndarray) -> tuple:
         x, share = values[q0 : q0 + n].copy(), float(values[s0])
         res, eps, used = values[r0 : r0 + K].tolist(), values[e0 : e0 + K].tolist(), values[u0 : u0 + K]
-        if not used.any():
+        best = values[f0 + 1] == 1.0
+        if not used.any() and not best:
             return (closed_form_solution(names, x, res, eps, share),)
-        x.flags.writeable = False  # the levels solved with QPs in the compiled step (every one solved)
-        iters = values[i0 : i0 + K].tolist()
-        return (StackSolution(x=x, levels=tuple(
-            LevelResult(name=name, status="solved", residual=r, solve_time=share, iterations=int(it), damping=e,
-                        used_qp=bool(u), feasible=True)
-            for name, r, e, u, it in zip(names, res, eps, used.tolist(), iters, strict=True)),
-            feasible=True, best_effort=False),)
+        x.flags.writeable = False  # the levels solved with QPs in the compiled step, best effort included
+        iters, codes = values[i0 : i0 + K].tolist(), values[c0 : c0 + K].tolist()
+        levels = tuple(
+            LevelResult(name=name, status=level_status(int(c)), residual=r,
+                        solve_time=0.0 if c == LEVEL_NOT_RUN else share, iterations=int(it), damping=e,
+                        used_qp=bool(u), feasible=bool(values[k0 + k]))
+            for k, (name, r, e, u, it, c) in enumerate(zip(names, res, eps, used.tolist(), iters, codes, strict=True)))
+        return (StackSolution(x=x, levels=levels, feasible=not best, best_effort=best,
+                              softened=softened_bounds(values, at["soft"], at["xstar"], at["lbub"], n)),)
 
     layout = DiagnosticsLayout(errors, extras, template, objects)
-    offs = np.array([at[k] for k in ("err", "ferr", "gval", "qdd", "eps", "res", "used", "iters")], dtype=np.int64)
+    offs = np.array([at[k] for k in ("err", "ferr", "gval", "qdd", "eps", "res", "used", "iters", "solved", "codes",
+                                     "flags", "soft", "xstar", "lbub", "feas")], dtype=np.int64)
     more = {key: at[f"+{key}"] for key, size in (*more_errors, *more_extras) if size is not None}
     return layout, offs, (at["time"], at["share"]), more
 
@@ -360,9 +387,11 @@ class AHIC(ControllerBase):
             G_c, l_c, _ = stack.collision_rows(q, v, t)  # type: ignore[misc]
             status = _ahic_kernel.ahic_step(state, target, consts, (*stack_args, (G_c, l_c, no_bounds)),
                                             (tau, values, plan.out, ar))
-        elif status == FALLBACK and bounded is None and solver.compiled_levels:  # the QP levels, compiled here
+        elif status == FALLBACK and bounded is None and solver.compiled_levels:  # the QP stack, compiled here
             limits = stack_args[2]
-            qp = solver.level_qp_params(self.robot.nv if limits[3] else 0, bool(limits[0]))
+            n_in = self.robot.nv if limits[3] else 0
+            qp = (solver.level_qp_params(n_in, bool(limits[0])), solver.best_effort_params(n_in), solver.soft_buffer,
+                  solver.best_effort_settings)
             status = _ahic_kernel.ahic_step(state, target, consts, (*stack_args, clearance),
                                             (tau, values, plan.out, ar), qp)
         k1 = time.perf_counter()
@@ -386,7 +415,15 @@ class AHIC(ControllerBase):
         k = forces.shape[0]
         fd = args.force_rows if args.force_rows is not None and k == args.force_rows.shape[0] else (
             self._force_desired_rows(t, k, ()))
-        self._last = ControlStep.packed(t, tau, plan.layout, values, fd)
+        events: tuple[str, ...] = ()
+        f_at = plan.out[10]
+        if values[f_at + 1] == 1.0:  # best effort in the compiled step: the reference path's events
+            o = plan.out
+            events = (f"QP best effort at t = {t:.4f} s",)
+            soft = softened_bounds(values, o[11], o[12], o[13], self.robot.nv)
+            if soft:
+                events += (stack.softened_event(t, soft),)
+        self._last = ControlStep.packed(t, tau, plan.layout, values, fd, events)
         return tau
 
     def _constant_args(self) -> tuple:

@@ -131,6 +131,9 @@ from . import _backend
 from . import kernels as kern
 from ._backend import BACKENDS, EPS_ABS, MAX_ITER, QPCache
 from .results import AutoDamping, LevelResult, LevelRows, LevelSpec, SoftenedBound, StackSolution
+from .stack_kernel import NON_FINITE as LEVEL_NON_FINITE
+from .stack_kernel import NOT_RUN as LEVEL_NOT_RUN
+from .stack_kernel import SOLVED as LEVEL_SOLVED
 
 __all__ = ["PriorityQP"]
 
@@ -957,6 +960,17 @@ class PriorityQP(Revisioned):
             p = self._best_effort_tables[n_in] = sk.best_effort_table(self._n, n_in)
         return p
 
+    @property
+    def soft_buffer(self) -> np.ndarray:
+        """The (n, 3) int8 buffer the compiled best effort marks softened bounds in (``stack_kernel.soften_box``)."""
+        return self._soft_buf
+
+    @property
+    def best_effort_settings(self) -> tuple[float, float, float]:
+        """(μ of the least-violation QPs, pad of a relaxed bound, 1.0 when ``on_infeasible="raise"``) as the
+        compiled best effort takes them."""
+        return PHASE1_MU, RELAX_PAD, 1.0 if self.on_infeasible == "raise" else 0.0
+
     def _compiled_inputs(self, data, L, Wm, cons: _Constraints) -> tuple:
         """(rows, metric, limits) of the compiled levels: the levels' rows stacked (A, b, √w, offsets), (L, has_L,
         W) and (has_box, lb, ub, G, l, u) with empty arrays where there are none."""
@@ -993,7 +1007,7 @@ class PriorityQP(Revisioned):
         warm, bufs, records, lev = self.level_qp_params(m, cons.box)
         s_warm, s_bufs, p_warm, p_bufs = self.best_effort_params(m)
         outer = (cons.outer is not None, *(cons.outer if cons.outer is not None else (self._no_box, self._no_box)))
-        settings = (*lev, PHASE1_MU, RELAX_PAD, 1.0 if self.on_infeasible == "raise" else 0.0)
+        settings = (*lev, *self.best_effort_settings)
         soft = self._soft_buf
         x, outcome, x_star = sk.solve_levels(rows, metric, limits, outer, settings,
                                              (self._dkind, self._dthr, self._dmax),
@@ -1001,12 +1015,12 @@ class PriorityQP(Revisioned):
         if outcome == sk.MUST_RAISE:
             return None
         recs = []
-        run = sum(1 for k in range(K) if records[k, 0] != sk.NOT_RUN)
+        run = sum(1 for k in range(K) if records[k, 0] != LEVEL_NOT_RUN)
         share = (time.perf_counter() - t0) / max(run, 1)
         for k in range(K):
             st, it, eps, used, feas = records[k]
             code = int(st)
-            recs.append([_level_status(code), 0.0 if code == sk.NOT_RUN else share, int(it), float(eps), bool(used),
+            recs.append([level_status(code), 0.0 if code == LEVEL_NOT_RUN else share, int(it), float(eps), bool(used),
                          bool(feas)])
         softened: tuple[SoftenedBound, ...] = ()
         if soft.any():
@@ -1035,8 +1049,8 @@ class PriorityQP(Revisioned):
         recs = []
         for k in range(run):
             st, it, eps, used, feas = records[k]
-            recs.append([_level_status(int(st)), share, int(it), float(eps), bool(used), bool(feas)])
-        return _Outcome(x, recs, None if fail < 0 else int(fail), _level_status(int(flag)) if fail >= 0 else "",
+            recs.append([level_status(int(st)), share, int(it), float(eps), bool(used), bool(feas)])
+        return _Outcome(x, recs, None if fail < 0 else int(fail), level_status(int(flag)) if fail >= 0 else "",
                         bool(x_ok))
 
     def _active_rows(self, x, cons: _Constraints, z: np.ndarray | None = None) -> np.ndarray | None:
@@ -1152,13 +1166,14 @@ def _daqp_available() -> bool:
     return _daqp_c.AVAILABLE
 
 
-def _level_status(code: int) -> str:
-    """A compiled level record's status (``qp.stack_kernel``): solved, or the name of DAQP's exit flag."""
-    if code == 100:  # stack_kernel.SOLVED
+def level_status(code: int) -> str:
+    """A compiled level record's status (``qp.stack_kernel``): solved, not run, non-finite, or the name of DAQP's
+    exit flag."""
+    if code == LEVEL_SOLVED:
         return "solved"
-    if code == -100:  # stack_kernel.NON_FINITE
+    if code == LEVEL_NON_FINITE:
         return "non_finite"
-    if code == 101:  # stack_kernel.NOT_RUN
+    if code == LEVEL_NOT_RUN:
         return "not_run"
     return _backend.DAQP_STATUS.get(code, f"daqp_{code}")
 

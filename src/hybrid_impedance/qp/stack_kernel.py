@@ -24,9 +24,9 @@ from ._daqp_c import slot_solve
 
 _JIT = {"cache": True, "nogil": True}
 
-#: A level's record status: solved (otherwise DAQP's exit flag; :data:`NON_FINITE` a solved QP with a
-#: non-finite solution).
-SOLVED, NON_FINITE = 100, -100
+#: A level's record status: solved, not run (best effort stopped above it), or DAQP's exit flag (:data:`NON_FINITE`:
+#: a solved QP with a non-finite solution); ``qp.solver.level_status`` names them.
+SOLVED, NOT_RUN, NON_FINITE = 100, 101, -100
 #: Columns of a level's record: status, iterations, ε, used a QP (0/1), feasible (0/1).
 R_STATUS, R_ITERS, R_EPS, R_USED_QP, R_FEASIBLE = range(5)
 
@@ -288,8 +288,6 @@ def stack_levels(data, metric, cons, start, settings, damping, warm, bufs, recor
     return x, run, -1, 0, x_ok
 
 
-#: A level's record status: not run (best effort stopped above it).
-NOT_RUN = 101
 #: Outcomes of :func:`solve_levels`: every level solved; best effort; infeasible with ``on_infeasible="raise"``
 #: (the caller raises through the Python reference).
 FEASIBLE, BEST_EFFORT, MUST_RAISE = 0, 1, 2
