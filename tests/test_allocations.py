@@ -5,9 +5,9 @@ walk of states. After a warm-up (the first steps size each controller's arena,
 ``hybrid_impedance.linalg``), every call a controller makes to one of its kernels is measured with
 numba's runtime allocation statistics: the allocations of the call, less those of a do-nothing
 compiled function given the same arguments (numba allocates a small record for each NumPy array
-it receives from Python, which is the boundary's cost, not the kernel's). AHIC's step called with the
-QP levels (a bounded step the closed form cannot solve, ``qp.stack_kernel.stack_levels``) allocates
-and is counted apart.
+it receives from Python, which is the boundary's cost, not the kernel's). A step that ran the QP
+levels (a bounded step the closed form cannot solve, ``qp.stack_kernel.solve_levels``: AHIC's, and
+the self-motion steps') allocates and is counted apart.
 """
 
 from __future__ import annotations
@@ -56,12 +56,26 @@ class _Meter:
         a1 = _allocations()
         out = self.fn(*args)
         a2 = _allocations()
-        # AHIC's step given the QP levels (its ``qp`` argument: a bounded step the closed form cannot solve) runs
-        # qp.stack_kernel.stack_levels, which allocates: counted apart, not part of the no-allocation guarantee
-        name = f"{self.name} (QP levels)" if self.name == "ahic_step" and len(args) > 5 and args[5] is not None \
-            else self.name
+        # a step that ran the QP levels (a bounded step the closed form cannot solve: qp.stack_kernel.solve_levels)
+        # allocates: counted apart, not part of the no-allocation guarantee
+        name = f"{self.name} (QP levels)" if _ran_qp_levels(self.name, args) else self.name
         self.calls.append((name, (a2 - a1) - (a1 - a0)))
         return out
+
+
+def _ran_qp_levels(name: str, args: tuple) -> bool:
+    """Whether a kernel call ran the QP levels: AHIC's step when given its ``qp`` argument (only where the closed
+    form declined); the self-motion kernels when given the steps' QP bundle and their diagnostics then say that a
+    level used a QP, the velocity stack did (``velocity_qp``) or best effort ran."""
+    if name == "ahic_step":
+        return len(args) > 5 and args[5] is not None
+    qp = {"self_motion_task_step": lambda: args[9][7], "adaptive_stage": lambda: args[9][4],
+          "self_motion_task_front": lambda: args[10] if len(args) > 10 else None,
+          "acceleration_stage_after": lambda: args[10] if len(args) > 10 else None}.get(name, lambda: None)()
+    if qp is None:
+        return False
+    values, o, slot = qp[2], qp[3], qp[4]
+    return bool(values[o[6] : o[7]].any() or values[slot] == 1.0 or values[o[10] + 1] == 1.0)
 
 
 def _meter_kernels(monkeypatch, calls) -> None:

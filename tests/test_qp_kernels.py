@@ -714,8 +714,9 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
     """AHICSelfMotion's whole step in one compiled call
     (``controllers._self_motion_kernel.self_motion_task_step``: task rows, integrated target,
     both stacks, law) gives the reference path's torques, references, level results, errors and
-    extras step after step, and declines exactly where that path leaves the closed form (and on
-    the first step, which has no self-motion basis to align to)."""
+    extras step after step, the first one included (its self-motion basis aligned to the canonical one), and
+    finishes every step itself: where the reference path leaves the closed form, the kernel runs DAQP's QP levels
+    (with ProxQP, which has none, it declines exactly there)."""
     import copy
 
     import hybrid_impedance as hi
@@ -751,8 +752,15 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
     _spy_on_kernels(monkeypatch, "self_motion", "_self_motion_kernel", **{
         name: counted, "acceleration_stage": counted_stage,
         "self_motion_step": lambda *a: staged.append(in_fast[0]) or stages(*a)})
-    n = R.nv
-    used_qp = []
+    used_qp, finished = [], []
+    compute_fused = fast._compute_fused
+
+    def fused(*a, **k):  # whether the compiled step finished the step (else the reference path ran)
+        out = compute_fused(*a, **k)
+        finished.append(out is not None)
+        return out
+
+    fast._compute_fused = fused
     for t, q, v in _walk(q0, 5):
         in_fast[0] = True
         tau_f = fast.compute(t, q, v, F)
@@ -783,11 +791,11 @@ def test_compiled_self_motion_task_step_equals_reference_path(variant, monkeypat
         if adaptive:
             np.testing.assert_allclose(fast.estimates, ref.estimates, rtol=tol, atol=1e-12)
             np.testing.assert_array_equal(ef["a_hat"], fast.estimates)
-    first = int(n > main.m)  # with self-motion the first step has no basis: the reference path, untried
-    assert len(statuses) == 40 - first
+    assert len(statuses) == 40
     assert not any(staged)
-    assert [s != kern.OK for s in statuses] == used_qp[first:]
-    assert 40 - sum(used_qp) >= 5  # the compiled step ran
+    in_step = fast._vel_solver.compiled_levels and fast._acc_solver.compiled_levels
+    assert [not f for f in finished] == ([False] * 40 if in_step else used_qp)
+    assert 40 - sum(used_qp) >= 5  # the closed form ran
     if variant == "panda tight torques":
         assert sum(used_qp) > 0
 
@@ -1088,3 +1096,62 @@ def test_compiled_ahic_step_runs_best_effort_itself():
         best += sf.best_effort
         softened += bool(sf.softened)
     assert sum(qp for qp, _ in calls) >= 40 and best >= 16 and softened >= 16, (len(calls), best, softened)
+
+
+@pytest.mark.parametrize("family", ["AHICSelfMotion", "AdaptiveAHIC"])
+def test_compiled_self_motion_steps_solve_bounded_states_themselves(family):
+    """The whole compiled steps of AHICSelfMotion and AdaptiveAHIC solve the bounded states of the benchmarks
+    (``benchmarks.cases.bound_states``) themselves — the velocity stack's QP levels, the acceleration stack's QP
+    levels and best effort inside the kernel — from a reset (the self-motion basis aligned to the canonical one)
+    and one step after another state, plus plain states from a reset; and they report what the reference path
+    does: torques, every float and float-array extra (``velocity_qp``, the levels, the estimates), the
+    solution's levels (status, QP use, feasibility), its flags and softened bounds, and the events."""
+    from benchmarks import cases as C
+
+    import hybrid_impedance as hi
+
+    s = C.setup("panda")
+    cls = getattr(hi, family)
+    fast, ref = (cls(s.robot, C._main_task(s), [[hi.tasks.PostureTask(s.q0)]]) for _ in range(2))
+    ref._use_compiled = False
+    finished = []
+    compute_fused = fast._compute_fused
+
+    def spy(*a, **k):
+        out = compute_fused(*a, **k)
+        finished.append(out is not None)
+        return out
+
+    fast._compute_fused = spy
+    cyc = C.StateCycle(s)
+    plain = [cyc.next() for _ in range(8)]
+    runs = [[(t, q, v, F)] for _, t, q, v, F in C.bound_states(s)]
+    runs += [[(t - 1e-3, q, np.zeros_like(v), F), (t, q, v, F)] for _, t, q, v, F in C.bound_states(s)[::2]]
+    runs += [[state] for state in plain]
+    counts = {"velocity_qp": 0, "best": 0, "softened": 0}
+    for run in runs:
+        fast.reset()
+        ref.reset()
+        for t, q, v, F in run:
+            tau_f, tau_r = fast.compute(t, q, v, F), ref.compute(t, q, v, F)
+        assert finished[-1]  # the compiled step finished the step
+        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
+        ef, er = fast.last.extras, ref.last.extras
+        assert ef.keys() == er.keys()
+        for key, val in er.items():
+            if "time" in key:
+                continue
+            if isinstance(val, float):
+                assert ef[key] == pytest.approx(val, rel=1e-8, abs=1e-8), key
+            elif isinstance(val, np.ndarray):
+                np.testing.assert_allclose(ef[key], val, rtol=1e-8, atol=1e-8 * (1 + np.abs(val).max()), err_msg=key)
+        sf, sr = ef["solution"], er["solution"]
+        assert [(lev.status, lev.used_qp, lev.feasible) for lev in sf.levels] == [
+            (lev.status, lev.used_qp, lev.feasible) for lev in sr.levels]
+        assert (sf.feasible, sf.best_effort) == (sr.feasible, sr.best_effort)
+        assert [(b.index, b.side, b.box) for b in sf.softened] == [(b.index, b.side, b.box) for b in sr.softened]
+        assert fast.last.events == ref.last.events
+        counts["velocity_qp"] += ef["velocity_qp"] == 1.0
+        counts["best"] += sf.best_effort
+        counts["softened"] += bool(sf.softened)
+    assert counts["velocity_qp"] >= 30 and counts["best"] >= 40 and counts["softened"] >= 40, counts

@@ -364,6 +364,22 @@ def cholesky_lower(A, ar=None):
 
 
 @njit(**_JIT)
+def factor_product(L, ar=None):
+    """W = L Lᵀ (n, n), symmetric, from a lower factor L (its lower triangle read): the metric a Cholesky factor
+    stands for."""
+    n = L.shape[0]
+    W = take2(ar, n, n)
+    for i in range(n):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(j + 1):
+                s += L[i, k] * L[j, k]
+            W[i, j] = s
+            W[j, i] = s
+    return W
+
+
+@njit(**_JIT)
 def upper_inverse(R, ar=None):
     """R⁻¹ of an upper-triangular R (b, b), and ok (False: exactly or numerically singular)."""
     b = R.shape[0]

@@ -258,15 +258,16 @@ def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, 
         model = (H_hat (n, n), Y4, Y0 (n, p_b), est (p,) the estimates (body parameters first, p_b of
             them, then 2n friction ones when ``has_friction``), has_friction).
         law = (v (n,), KD, kd): K_D = kd H with the record's nominal inertia H when kd > 0, else KD (n, n).
-        torque = (tau_hi (n,), has_tau); outs = (S_out (n, p_b), qdd_out, tau_out (n,), V_out (n, r)).
+        torque = (tau_hi (n,), has_tau); outs = (S_out (n, p_b), qdd_out, tau_out (n,), V_out (n, r), qp): qp
+        the steps' QP bundle or ``None`` (``_self_motion_kernel.self_motion_task_step``).
 
     Returns :data:`OK` or what :func:`acceleration_stage` returns.
     """
-    H, L, rows, J, Jd, ff, lb, ub = front_parts(front)
+    H, L, rows, J, Jd, ff, lb, ub, lbv, ubv = front_parts(front)
     has_L, C = level
     H_hat, Y4, Y0, est, has_friction = model
     v, KD, kd = law
-    S_out, qdd_out, tau_out, V_out = outs
+    S_out, qdd_out, tau_out, V_out, qp = outs
     n, pb = Y4.shape
     slotine_li_velocity_part(Y4, Y0, S_out)
     c = mv(S_out, est[:pb], ar)
@@ -277,8 +278,8 @@ def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, 
     for i in range(n):
         c[i] = c[i] - damp[i] + ff[i]
     G = symmetrize_upper(H_hat, ar)
-    st = acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub),
-                            (G, c, torque[0], torque[1]), (qdd_out, V_out), caches, ar)
+    st = acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub, lbv, ubv),
+                            (G, c, torque[0], torque[1]), (qdd_out, V_out), caches, ar, qp)
     if st != OK:
         return st
     mv_to(G, qdd_out, tau_out)

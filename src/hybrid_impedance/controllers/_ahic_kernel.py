@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..linalg import arena_reset, cholesky_lower, mv, mv_to, symmetrize_upper, take, take2
+from ..linalg import arena_reset, cholesky_lower, factor_product, mv, mv_to, symmetrize_upper, take, take2, zeros2
 from ..qp.kernels import (
     certified_clearance_rows,
     closed_form_stack,
@@ -158,8 +158,8 @@ def ahic_step(state, target, task, stack, ws, qp=None):
         lbv, ubv = take(ar, n), take(ar, n)
         if has_box:
             velocity_bounds(v, bounds[2], horizon, lbv, ubv)
-        st = _levels(qp, (A, b, w, offs), (L, metric_H, H), damping, (has_box, lb, ub, G, lo, up), (has_box, lbv, ubv),
-                     (qdd_out, eps_out, res_out, out, o))
+        st = qp_levels(qp, (A, b, w, offs), (L, metric_H), damping, (has_box, lb, ub, G, lo, up), (has_box, lbv, ubv),
+                       (qdd_out, eps_out, res_out, out, o), ar)
     if st != OK:
         return st
     computed_torque(H, qdd_out, nle, ff, tau_out)
@@ -167,20 +167,30 @@ def ahic_step(state, target, task, stack, ws, qp=None):
 
 
 @njit(cache=True, nogil=True)
-def _levels(qp, rows, metric, damping, cons, outer, out):
-    """The reference stack on the step's rows (``PriorityQP._solve_checked``, compiled: the QP levels, then best
-    effort where they fail): :data:`OK` with q̈, each level's ε, residual ‖A_k q̈ − b_k‖, QP use, iterations,
-    solved flag and status code, the feasible and best-effort flags and the softened bounds (per joint: lower,
-    upper, within the outer box; the point x* and (lb, ub)) and each level's feasible flag in the step's ``out`` at
-    the offsets ``o`` (6 to 14);
-    :data:`FALLBACK` where a level is infeasible and the solver raises then."""
+def qp_levels(qp, rows, metric, damping, cons, outer, out, ar):
+    """The reference stack on a step's stacked rows (``PriorityQP._solve_checked``, compiled: the QP levels, then
+    best effort where they fail), for AHIC's step and both stacks of the self-motion steps.
+
+    qp: the solver's tables as ``ahic_step`` takes them; rows (A, b, w, offs); metric (L, metric_H): W = L Lᵀ
+    (symmetrised, as ``PriorityQP.solve_trusted`` makes it) or I; damping: the solver's; cons (has_box, lb, ub, G,
+    l, u); outer (has_outer, lb, ub) the box best effort gives up last; out = (x (n,), eps, res (K,), vals, o).
+    Writes x, each level's ε and residual ‖A_k x − b_k‖ and, when ``vals`` is not empty, at the offsets ``o`` (6 to
+    14) each level's QP use, iterations, solved flag and status code, the feasible and best-effort flags, the
+    softened bounds (per joint: lower, upper, within the outer box; the point x* and (lb, ub)) and each level's
+    feasible flag. Returns :data:`OK`, or :data:`FALLBACK` where a level is infeasible and the solver raises then.
+    """
     A, b, w, offs = rows
     (warm, bufs, records, lev), (s_warm, s_bufs, p_warm, p_bufs), soft, more = qp
     qdd, eps, res, vals, o = out
-    L, metric_H, H = metric
+    L, metric_H = metric
     n = A.shape[1]
     K = offs.shape[0] - 1
-    W = H if metric_H else np.eye(n)
+    if metric_H:
+        W = factor_product(L, ar)
+    else:
+        W = zeros2(ar, n, n)
+        for i in range(n):
+            W[i, i] = 1.0
     settings = (lev[0], lev[1], lev[2], lev[3], lev[4], more[0], more[1], more[2])
     x, outcome, x_star = solve_levels((A, b, np.sqrt(w), offs), (L, metric_H, W), cons, outer, settings, damping,
                                       (warm, bufs, s_warm, s_bufs, p_warm, p_bufs), records, soft)
@@ -197,6 +207,9 @@ def _levels(qp, rows, metric, damping, cons, outer, out):
             r += e * e
         res[k] = math.sqrt(r)
         eps[k] = records[k, R_EPS]
+    if vals.shape[0] == 0:
+        return OK
+    for k in range(K):
         vals[o[6] + k], vals[o[7] + k] = records[k, R_USED_QP], records[k, R_ITERS]
         vals[o[8] + k] = 1.0 if records[k, R_STATUS] == SOLVED else 0.0
         vals[o[9] + k] = records[k, R_STATUS]

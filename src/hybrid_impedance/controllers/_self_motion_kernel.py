@@ -28,7 +28,7 @@ from ..linalg import (
     carve,
     carve1,
     cholesky_lower,
-    mm,
+    factor_product,
     mv,
     mv_to,
     symmetrize_upper,
@@ -39,8 +39,9 @@ from ..linalg import (
     zeros2,
 )
 from ..model.kernels import inertia_rate
-from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows
-from ..status import ACCELERATION_DECLINED, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
+from ..qp.kernels import closed_form_stack, joint_bounds, torque_rows, velocity_bounds
+from ..qp.stack_kernel import R_USED_QP
+from ..status import ACCELERATION_DECLINED, FALLBACK, NOT_POSITIVE_DEFINITE, OK, SELF_MOTION_FAILED, VELOCITY_DECLINED
 from ..subspaces.kernels import (
     damped_factor,
     damping_from_sigma,
@@ -52,6 +53,7 @@ from ..subspaces.kernels import (
 )
 from ..subspaces.nullspace import RANK_TOL
 from ..tasks.kernels import force_terms, gradient_rows, hybrid_target, hybrid_target_step, main_terms
+from ._ahic_kernel import qp_levels
 
 
 @njit(cache=True, nogil=True)
@@ -106,14 +108,7 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
     Vdot, okT = transport_from_factor(FJ if lam == 0.0 else damped_factor(Jt, lam, ar), Jdot, V, ar)
     if not okT:
         return False
-    W = L
-    if has_L:  # W = L Lᵀ
-        W = mm(L, L.T, ar)
-        for i in range(n):
-            for j in range(i + 1, n):
-                a = 0.5 * (W[i, j] + W[j, i])
-                W[i, j] = a
-                W[j, i] = a
+    W = factor_product(L, ar) if has_L else L
     h = null_drift(V, Vdot, mv(JN, qd_r, ar), qd_r, W, not has_L, Wdot, has_Wdot, R_V_inv, ar)
     V_out[:, :] = V
     JN_out[:, :] = JN
@@ -123,7 +118,7 @@ def self_motion_level(J, Jdot, metric, qd_r, V_prev, sm, outs, caches, ar):
 
 
 @njit(cache=True, nogil=True)
-def acceleration_stage(qd_r, rows, level, sm, solver, box, torque, outs, caches, ar):
+def acceleration_stage(qd_r, rows, level, sm, solver, box, torque, outs, caches, ar, qp=None):
     r"""The acceleration stack of :class:`~hybrid_impedance.controllers.AHICSelfMotion` (docs/theory.md §6.6)
     given q̇_r: the levels' rows with b = ba − D_h q̇_r (D_h: the hybrid tasks' J̇ rows, zero
     elsewhere, so their drift is taken at q̇_r), the self-motion level
@@ -133,9 +128,12 @@ def acceleration_stage(qd_r, rows, level, sm, solver, box, torque, outs, caches,
 
     Args:
         qd_r (n,); rows, level, sm, solver (the acceleration stack's, K+1 levels), caches, ar: the
-        bundles of the module docstring (r = n − m_e may be 0); box = (has_box, lb (n,), ub (n,));
-        torque = (G (n, n), c (n,), tau_hi (n,), has_tau). outs = (x_out (n,) q̈_r, V_out (n, r)
-        the new basis); each level's ε and residual go to the solver's buffers.
+        bundles of the module docstring (r = n − m_e may be 0); box = (has_box, lb (n,), ub (n,)) and, with
+        ``qp``, the velocity part (lb_v, ub_v) of the box; torque = (G (n, n), c (n,), tau_hi (n,), has_tau).
+        outs = (x_out (n,) q̈_r, V_out (n, r) the new basis); each level's ε and residual go to the solver's
+        buffers. qp: ``None`` (the closed form alone) or the steps' QP bundle (:func:`self_motion_task_step`):
+        where the closed form needs a QP, the reference stack runs here (``_ahic_kernel.qp_levels``, best effort
+        included, the velocity bounds as its outer box), its diagnostics into the step's vector.
 
     Returns:
         :data:`OK`, :data:`FALLBACK`, :data:`INCONSISTENT` or :data:`SELF_MOTION_FAILED`.
@@ -176,9 +174,13 @@ def acceleration_stage(qd_r, rows, level, sm, solver, box, torque, outs, caches,
         of[k] = offs[k]
     of[K] = m + r
     Gm, lo, up = torque_rows(G, c, tau_hi, has_tau, ar)
-    return closed_form_stack((Af, bf, wf, of), (L, has_L), damping,
-                             (box[0], box[1], box[2], Gm, lo, up, zeros2(ar, 0, n), zeros(ar, 0)), settings,
-                             (x_out, bufs[0], bufs[1]), caches[0], ar)
+    st = closed_form_stack((Af, bf, wf, of), (L, has_L), damping,
+                           (box[0], box[1], box[2], Gm, lo, up, zeros2(ar, 0, n), zeros(ar, 0)), settings,
+                           (x_out, bufs[0], bufs[1]), caches[0], ar)
+    if qp is not None and st == FALLBACK:
+        st = qp_levels(qp[1], (Af, bf, wf, of), (L, has_L), damping, (box[0], box[1], box[2], Gm, lo, up),
+                       (box[0], box[3], box[4]), (x_out, bufs[0], bufs[1], qp[2], qp[3]), ar)
+    return st
 
 
 @njit(cache=True, nogil=True)
@@ -270,7 +272,7 @@ def slotine_li_torque(H, Cq, g, qdd_r, fric, damp, ff, out):
 
 
 @njit(cache=True, nogil=True)
-def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, ar):
+def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, ar, qp=None):
     """:func:`self_motion_step` after the velocity stack (q̇_r in outs[0]): the acceleration stage with
     G = H and its c, then the law. Returns :data:`OK` or :data:`ACCELERATION_DECLINED`."""
     H, C, g, v = dyn
@@ -282,7 +284,8 @@ def _self_motion_law(rows, dyn, level, sm, acc, box, law, torque, outs, caches, 
     fric = friction_torque(friction, has_friction, v, take(ar, n))
     Cq = mv(C, qd_r, ar)  # C q̇_r, once: c and τ both read it
     c = torque_offset(Cq, g, fric, damp, ff, take(ar, n))
-    st = acceleration_stage(qd_r, rows, level, sm, acc, box, (H, c, tau_hi, has_tau), (qdd_out, V_out), caches, ar)
+    st = acceleration_stage(qd_r, rows, level, sm, acc, box, (H, c, tau_hi, has_tau), (qdd_out, V_out), caches, ar,
+                            qp)
     if st != OK:
         return ACCELERATION_DECLINED
     slotine_li_torque(H, Cq, g, qdd_out, fric, damp, ff, tau_out)
@@ -362,13 +365,15 @@ def _self_motion_rows(state, main, target, grads, errs, ar):
 
 
 @njit(cache=True, nogil=True)
-def _task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar):
+def _task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar, qp=None):
     r""":func:`self_motion_task_step` up to q̇_r: the task rows and the velocity stack; the arguments as
-    there (outs = (qd_out, err_out, ferr_out, gval_out)). Rewinds the arena.
+    there (outs = (qd_out, err_out, ferr_out, gval_out)). Rewinds the arena. With ``qp`` (the steps' QP
+    bundle, :func:`self_motion_task_step`), the velocity stack runs its QP levels where the closed form needs
+    them (``_ahic_kernel.qp_levels``), and their QP use goes to the step's ``velocity_qp`` entry.
 
-    Returns (status, H symmetrised, L, rows, J, J̇, J_eᵀ f₀, lb, ub): the acceleration stage's inputs
-    (with the joint box lb ≤ q̈ ≤ ub; all views of the arena); status :data:`OK`,
-    :data:`VELOCITY_DECLINED` or :data:`NOT_POSITIVE_DEFINITE`.
+    Returns (status, H symmetrised, L, rows, J, J̇, J_eᵀ f₀, lb, ub, lb_v, ub_v): the acceleration stage's
+    inputs (with the joint box lb ≤ q̈ ≤ ub and its velocity part; all views of the arena); status
+    :data:`OK`, :data:`VELOCITY_DECLINED` or :data:`NOT_POSITIVE_DEFINITE`.
     """
     arena_reset(ar)
     q, v = state[5], state[6]
@@ -379,10 +384,13 @@ def _task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar
     n = v.shape[0]
     lb = take(ar, n)
     ub = take(ar, n)
+    lbv = take(ar, n)
+    ubv = take(ar, n)
     if not ok:
-        return NOT_POSITIVE_DEFINITE, H, L, rows, J, Jd, ff, lb, ub
+        return NOT_POSITIVE_DEFINITE, H, L, rows, J, Jd, ff, lb, ub, lbv, ubv
     if has_box:
         joint_bounds(q, v, bounds[0], bounds[1], bounds[2], bounds[3], horizon, horizon, lb, ub)
+        velocity_bounds(v, bounds[2], horizon, lbv, ubv)
     lo = take(ar, n)
     for i in range(n):
         lo[i] = -vmax[i]
@@ -392,14 +400,22 @@ def _task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar
                            (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0), zeros2(ar, 0, n),
                             zeros(ar, 0)), settings,
                            (qd_out, vbufs[0], vbufs[1]), caches[0], ar)
-    return (OK if st == OK else VELOCITY_DECLINED), H, L, rows, J, Jd, ff, lb, ub
+    if qp is not None and st == FALLBACK:
+        st = qp_levels(qp[0], (A, bv, w, offs), (L, has_L), vsolver[0],
+                       (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)), (False, lo, vmax),
+                       (qd_out, vbufs[0], vbufs[1], zeros(ar, 0), qp[3]), ar)
+        records = qp[0][0][2]
+        for k in range(offs.shape[0] - 1):
+            if records[k, R_USED_QP] != 0.0:
+                qp[2][qp[4]] = 1.0
+    return (OK if st == OK else VELOCITY_DECLINED), H, L, rows, J, Jd, ff, lb, ub, lbv, ubv
 
 
 @njit(cache=True, nogil=True)
 def front_starts(n, M, m):
     """Where the arrays of a front record (:func:`self_motion_task_front`) start, for n joints, M stacked
     rows and m main-task rows: H, L (n, n), A (M, n), bv, ba (M,), Dh (M, n), w (M,), J, J̇ (m, n),
-    J_eᵀ f₀, lb, ub (n,), each flat and row-major after the head (n, M, m), then the record's length."""
+    J_eᵀ f₀, lb, ub, lb_v, ub_v (n,), each flat and row-major after the head (n, M, m), then the record's length."""
     s0 = 3
     s1 = s0 + n * n
     s2 = s1 + n * n
@@ -412,7 +428,9 @@ def front_starts(n, M, m):
     s9 = s8 + m * n
     s10 = s9 + n
     s11 = s10 + n
-    return (s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s11 + n)
+    s12 = s11 + n
+    s13 = s12 + n
+    return (s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12, s13, s13 + n)
 
 
 @njit(cache=True, nogil=True)
@@ -427,7 +445,7 @@ def _put(blk, start, X):
 
 @njit(cache=True, nogil=True)
 def front_parts(front):
-    """(H, L, rows, J, J̇, J_eᵀ f₀, lb, ub) of a front record: front = (record, offs (K+1,) int64 of the
+    """(H, L, rows, J, J̇, J_eᵀ f₀, lb, ub, lb_v, ub_v) of a front record: front = (record, offs (K+1,) int64 of the
     rows); views of the record (:func:`~hybrid_impedance.linalg.carve`)."""
     blk, offs = front
     n, M, m = int(blk[0]), int(blk[1]), int(blk[2])
@@ -435,27 +453,29 @@ def front_parts(front):
     rows = (carve(blk, s[2], M, n), carve1(blk, s[3], M), carve1(blk, s[4], M), carve(blk, s[5], M, n),
             carve1(blk, s[6], M), offs)
     return (carve(blk, s[0], n, n), carve(blk, s[1], n, n), rows, carve(blk, s[7], m, n), carve(blk, s[8], m, n),
-            carve1(blk, s[9], n), carve1(blk, s[10], n), carve1(blk, s[11], n))
+            carve1(blk, s[9], n), carve1(blk, s[10], n), carve1(blk, s[11], n), carve1(blk, s[12], n),
+            carve1(blk, s[13], n))
 
 
 @njit(cache=True, nogil=True)
-def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar):
+def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar, qp=None):
     r""":func:`self_motion_task_step` up to q̇_r, for a torque model computed between the stages (as
     :class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s): the task rows and the velocity stack; the
     arguments as there (outs = (qd_out, err_out, ferr_out, gval_out)). Rewinds the arena: the stage
     that follows (:func:`acceleration_stage_after`, ``_adaptive_kernel.adaptive_stage``) continues on it.
+    qp: as in :func:`self_motion_task_step`'s ``outs`` (the velocity stack's QP levels where needed).
 
     Returns (status, record): status :data:`OK`, :data:`VELOCITY_DECLINED` or
     :data:`NOT_POSITIVE_DEFINITE`; the record, one vector of the arena holding the stage's inputs
     (:func:`front_starts`, read back by :func:`front_parts`): one array crosses into Python instead of
     thirteen (each array returned to Python costs about half a microsecond).
     """
-    st, H, L, rows, J, Jd, ff, lb, ub = _task_front(state, main, target, grads, vel, limits, has_L, outs, caches,
-                                                     ar)
+    st, H, L, rows, J, Jd, ff, lb, ub, lbv, ubv = _task_front(state, main, target, grads, vel, limits, has_L, outs,
+                                                               caches, ar, qp)
     A, bv, ba, Dh, w, _ = rows
     n, M, m = H.shape[0], A.shape[0], J.shape[0]
     s = front_starts(n, M, m)
-    blk = take(ar, s[12])
+    blk = take(ar, s[14])
     blk[0], blk[1], blk[2] = n, M, m
     _put(blk, s[0], H)
     _put(blk, s[1], L)
@@ -469,18 +489,20 @@ def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs,
     blk[s[9]: s[10]] = ff
     blk[s[10]: s[11]] = lb
     blk[s[11]: s[12]] = ub
+    blk[s[12]: s[13]] = lbv
+    blk[s[13]: s[14]] = ubv
     return st, blk
 
 
 @njit(cache=True, nogil=True)
-def acceleration_stage_after(front, qd_r, level, sm, solver, has_box, torque, outs, caches, ar):
+def acceleration_stage_after(front, qd_r, level, sm, solver, has_box, torque, outs, caches, ar, qp=None):
     """:func:`acceleration_stage` on a front record (:func:`front_parts`: front = (record, offs)); level =
     (has_L, C) (Ẇ = C + Cᵀ when has_L), has_box: whether the record's box lb ≤ q̈ ≤ ub applies; the
-    rest as there."""
-    _, L, rows, J, Jd, _, lb, ub = front_parts(front)
+    rest as there (qp: the steps' QP bundle or ``None``)."""
+    _, L, rows, J, Jd, _, lb, ub, lbv, ubv = front_parts(front)
     has_L, C = level
-    return acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub), torque, outs,
-                              caches, ar)
+    return acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub, lbv, ubv),
+                              torque, outs, caches, ar, qp)
 
 
 @njit(cache=True, nogil=True)
@@ -500,7 +522,12 @@ def self_motion_task_step(state, main, target, grads, vel, acc, limits, law, sm,
         limits: :meth:`~hybrid_impedance.tasks.TaskStack.kernel_limits` (has_box, bounds, horizon, has_tau, τ_hi).
         law: (KD, kd, friction, has_friction) as :func:`self_motion_step` (without ff).
         sm: (has_L, V_prev, params) the metric and the self-motion level.
-        outs: (qd_out, qdd_out, tau_out (n,), err_out, ferr_out (m,), gval_out (P,), V_out (n, r)).
+        outs: (qd_out, qdd_out, tau_out (n,), err_out, ferr_out (m,), gval_out (P,), V_out (n, r), qp): qp
+            ``None`` (both stacks by the closed form alone) or the QP bundle (the velocity solver's tables, the
+            acceleration solver's, each as ``_ahic_kernel.ahic_step`` takes them, the step's diagnostics vector,
+            its offsets (15,) as ``ahic_step``'s and the index of its ``velocity_qp`` entry): where a stack's
+            closed form needs a QP, its QP levels run here (the acceleration stack's best effort too), and their
+            diagnostics go to the vector.
         caches, ar: as the module docstring.
 
     Returns:
@@ -508,13 +535,13 @@ def self_motion_task_step(state, main, target, grads, vel, acc, limits, law, sm,
         :data:`NOT_POSITIVE_DEFINITE`.
     """
     has_L, V_prev, params = sm
-    qd_out, qdd_out, tau_out, err_out, ferr_out, gval_out, V_out = outs
-    st, H, L, rows, J, Jd, ff, lb, ub = _task_front(
-        state, main, target, grads, vel, limits, has_L, (qd_out, err_out, ferr_out, gval_out), caches, ar)
+    qd_out, qdd_out, tau_out, err_out, ferr_out, gval_out, V_out, qp = outs
+    st, H, L, rows, J, Jd, ff, lb, ub, lbv, ubv = _task_front(
+        state, main, target, grads, vel, limits, has_L, (qd_out, err_out, ferr_out, gval_out), caches, ar, qp)
     if st != OK:
         return st
     KD, kd, friction, has_friction = law
     C, g, v = state[1], state[2], state[6]
     return _self_motion_law(rows, (H, C, g, v), (J, Jd, L, has_L, C, has_L), (V_prev, params), acc,
-                            (limits[0], lb, ub), (KD, kd, ff, friction, has_friction), (limits[4], limits[3]),
-                            (qd_out, qdd_out, tau_out, V_out), caches, ar)
+                            (limits[0], lb, ub, lbv, ubv), (KD, kd, ff, friction, has_friction),
+                            (limits[4], limits[3]), (qd_out, qdd_out, tau_out, V_out), caches, ar, qp)

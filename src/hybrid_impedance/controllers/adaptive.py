@@ -292,7 +292,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         G = H(â) by CRBA, c from S = Y_SL(q̇_r, 0) (two regressors, kept for :meth:`_fused_law`), τ."""
         if st is not None:
             return super()._fused_stage(st, q, v, C, qd_r, front, stage)
-        has_L, prev, has_box, tau_hi, has_tau, qdd_r, V = stage
+        has_L, prev, has_box, tau_hi, has_tau, qdd_r, V, qp = stage
         model, data = self._hat()
         H_hat = pin.crba(model, data, q)
         reg = pin.computeJointTorqueRegressor
@@ -304,7 +304,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         status = _adaptive_kernel.adaptive_stage(
             front, qd_r, (has_L, C), (prev, self._sm_params), self._acc_solver.kernel_params(), has_box,
             (H_hat, Y4, Y0, self.estimates, self.estimate_friction), (v, K_D, kd), (tau_hi, has_tau),
-            (S, qdd_r, tau, V), self._caches, self._arena)
+            (S, qdd_r, tau, V, qp), self._caches, self._arena)
         return status, tau
 
     def _fused_law(self, st, q, v, qd_r, qdd_r, solution, s, tau):

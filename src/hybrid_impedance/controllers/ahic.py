@@ -149,21 +149,34 @@ def softened_bounds(values: np.ndarray, soft: int, xstar: int, lbub: int, n: int
     return tuple(sorted(out))
 
 
+def best_effort_events(t: float, values: np.ndarray, o: np.ndarray, stack: TaskStack) -> tuple[str, ...]:
+    """The events of a compiled step whose QP levels ended in best effort (:meth:`AHIC._step_record`'s): from its
+    diagnostics vector ``values`` at the offsets ``o`` of :func:`_stack_layout`; none otherwise."""
+    if values[o[10] + 1] != 1.0:
+        return ()
+    events: tuple[str, ...] = (f"QP best effort at t = {t:.4f} s",)
+    soft = softened_bounds(values, o[11], o[12], o[13], stack.robot.nv)
+    if soft:
+        events += (stack.softened_event(t, soft),)
+    return events
+
+
 def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list[str],
                   more_errors: tuple[tuple[str, int], ...] = (),
-                  more_extras: tuple[tuple[str, int | None], ...] = ()) -> tuple:
+                  more_extras: tuple[tuple[str, int | str | None], ...] = ()) -> tuple:
     """(layout, kernel offsets (6,) int64, (solve-time entry, time-share entry), the starts of the further
     items) of the packed :class:`ControlStep` of a closed-form AHIC step: the entries of
     :meth:`AHIC._step_record` for a main task of m rows, the gradient tasks' ``keys`` and the levels
     ``names`` (n joints); then a subclass's ``more_errors`` (key, size) arrays and ``more_extras``
-    (key, size) arrays or (key, ``None``) constant zeros, before ``safe_mode``."""
+    (key, size) arrays, (key, ``"float"``) floats (zero unless written) or (key, ``None``) constant zeros, before
+    ``safe_mode``."""
     P, K = len(keys), len(names)
     sizes = {"err": m, "ferr": m, "gval": P, "qdd": n, "eps": K, "res": K, "used": K, "iters": K, "solved": K,
              "codes": K, "flags": 2, "soft": 3 * n, "xstar": n, "lbub": 2 * n, "feas": K, "time": 1, "share": 1,
              "safe": 1, "one": 1, "zero": 1}
     for key, size in (*more_errors, *more_extras):
         if size is not None:
-            sizes[f"+{key}"] = size
+            sizes[f"+{key}"] = 1 if size == "float" else size
     at, pos = {}, 0
     for name, size in sizes.items():
         at[name], pos = pos, pos + size
@@ -185,8 +198,8 @@ def _stack_layout(m: int, n: int, keys: tuple[tuple[str, str], ...], names: list
     for k in range(K):
         extras += [(f"level{k}_residual", at["res"] + k, (), "float"), (f"level{k}_time", at["share"], (), "float")]
     errors += [(key, at[f"+{key}"], (size,), "array") for key, size in more_errors]
-    extras += [(key, zero, (), "float") if size is None else (key, at[f"+{key}"], (size,), "array")
-               for key, size in more_extras]
+    extras += [(key, zero, (), "float") if size is None else (key, at[f"+{key}"], (), "float") if size == "float"
+               else (key, at[f"+{key}"], (size,), "array") for key, size in more_extras]
     extras.append(("safe_mode", at["safe"], (), "float"))
     q0, r0, e0, s0, u0, i0 = at["qdd"], at["res"], at["eps"], at["share"], at["used"], at["iters"]
     c0, f0, k0 = at["codes"], at["flags"], at["feas"]
@@ -415,15 +428,7 @@ class AHIC(ControllerBase):
         k = forces.shape[0]
         fd = args.force_rows if args.force_rows is not None and k == args.force_rows.shape[0] else (
             self._force_desired_rows(t, k, ()))
-        events: tuple[str, ...] = ()
-        f_at = plan.out[10]
-        if values[f_at + 1] == 1.0:  # best effort in the compiled step: the reference path's events
-            o = plan.out
-            events = (f"QP best effort at t = {t:.4f} s",)
-            soft = softened_bounds(values, o[11], o[12], o[13], self.robot.nv)
-            if soft:
-                events += (stack.softened_event(t, soft),)
-        self._last = ControlStep.packed(t, tau, plan.layout, values, fd, events)
+        self._last = ControlStep.packed(t, tau, plan.layout, values, fd, best_effort_events(t, values, plan.out, stack))
         return tau
 
     def _constant_args(self) -> tuple:

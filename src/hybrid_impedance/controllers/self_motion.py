@@ -36,6 +36,7 @@ from ..status import OK
 from ..subspaces import (
     Metric,
     NullSpaceBasis,
+    canonical_null_space_basis,
     compute_drifts,
     compute_extended_task_space,
     compute_null_space_basis,
@@ -46,7 +47,7 @@ from ..tasks import GradientTask, HybridTask, Task, TaskContext, TaskKinematics,
 from ..tasks import kernels as task_kernels
 from ..tasks.stack import DEFAULT_LIMITS, Limits
 from . import _self_motion_kernel
-from .ahic import _NO_FORCE, AHIC, _stack_layout
+from .ahic import _NO_FORCE, AHIC, _stack_layout, best_effort_events
 from .base import ControlStep
 
 __all__ = ["AHICSelfMotion", "JointReference", "References", "TargetState"]
@@ -495,13 +496,14 @@ class AHICSelfMotion(AHIC):
                        ) -> np.ndarray | None:
         """:meth:`_compute` in one compiled call (``_self_motion_kernel.self_motion_task_step``) for the library's
         own tasks (:meth:`AHIC._compiled_plan`): the rows, integrated target, both stacks and the law of
-        the reference path, which runs instead (``None`` returned, nothing changed) on the first step
-        after a reset, when the main task's M is not diagonal or a stack needs ProxQP."""
+        the reference path, which runs instead (``None`` returned, nothing changed) when the main task's M is
+        not diagonal or a stack needs ProxQP. On the first step after a reset the self-motion level's basis is
+        aligned to the canonical one (``subspaces.canonical_null_space_basis``, the reference path's first)."""
         vs, acs = self._vel_solver, self._acc_solver
         main, stack = self.main, self.stack
         n, m = self.robot.nv, main.m
         prev = self._V_sm if n > m else self._no_basis
-        if prev is None or prev.shape != (n, n - m) or not (vs.compiled and acs.compiled):
+        if (prev is not None and prev.shape != (n, n - m)) or not (vs.compiled and acs.compiled):
             return None
         args, needs_state = self._step_args(plan, q, v), self._fused_needs_state()
         if args.ready and not needs_state:  # the Pinocchio terms, no state
@@ -511,6 +513,8 @@ class AHICSelfMotion(AHIC):
             if terms is None:
                 return None
             st, (x, R, J6, dJ6, H, C, g) = terms
+        if prev is None:  # after a reset: the canonical basis, as the reference path's first
+            prev = canonical_null_space_basis(main.rows_of(J6, dJ6)[0])
         if args.ready:  # the constants of args
             grad = args.gradient_rows()
             main_params, limits, (R_d, theta_d) = args.consts[0], args.stack[2], args.orientation
@@ -554,19 +558,21 @@ class AHICSelfMotion(AHIC):
             fr = self._friction_pack
             if self.friction is not None:
                 fr[0], fr[1] = self.friction
+            qp = None if packed is None else self._qp_bundle(limits, values, packed)
             status = _self_motion_kernel.self_motion_task_step(
                 state, main_params, target, grads, vel, aparams, limits,
                 (K_D, kd, fr, self.friction is not None), (has_L, prev, self._sm_params),
-                (qd_r, qdd_r, tau, err, ferr, gval, V), self._caches, ar)
+                (qd_r, qdd_r, tau, err, ferr, gval, V, qp), self._caches, ar)
         else:  # a torque model of its own (AdaptiveAHIC): from Python between the stages
+            qp = None if packed is None else self._qp_bundle(limits, values, packed)
             status, record = _self_motion_kernel.self_motion_task_front(
                 state, main_params, target, grads, vel, limits, has_L, (qd_r, err, ferr, gval), self._caches,
-                ar)
+                ar, qp)
             front = (record, plan.offs)
             if status == OK:
                 self._forces = forces
                 status, tau = self._fused_stage(st, q, v, C, qd_r, front, (
-                    has_L, prev, limits[0], limits[4], limits[3], qdd_r, V))
+                    has_L, prev, limits[0], limits[4], limits[3], qdd_r, V, qp))
         if ar[1] > ar.shape[0]:
             self._arena = fit_arena(ar)
         if status != OK:
@@ -601,6 +607,21 @@ class AHICSelfMotion(AHIC):
         self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
 
+    def _qp_bundle(self, limits: tuple, values: np.ndarray, packed: tuple) -> tuple | None:
+        """The QP bundle of a whole compiled step (``_self_motion_kernel.self_motion_task_step``'s ``outs``): both
+        solvers' QP tables (:meth:`~hybrid_impedance.qp.PriorityQP.level_qp_params` for the velocity box and for
+        the acceleration stack's box and torque rows, the best-effort tables, the softened-bounds buffer and
+        settings), the step's diagnostics vector, its offsets and the index of ``velocity_qp``; ``None`` where a
+        solver has no compiled levels (the reference path then solves a stack that needs a QP)."""
+        vs, acs = self._vel_solver, self._acc_solver
+        if not (vs.compiled_levels and acs.compiled_levels):
+            return None
+        n = self.robot.nv
+        n_in = n if limits[3] else 0
+        return ((vs.level_qp_params(0, True), vs.best_effort_params(0), vs.soft_buffer, vs.best_effort_settings),
+                (acs.level_qp_params(n_in, bool(limits[0])), acs.best_effort_params(n_in), acs.soft_buffer,
+                 acs.best_effort_settings), values, packed[1], packed[3]["velocity_qp"])
+
     def _packed_layout(self, plan) -> tuple | None:
         """(layout, kernel offsets, (time, share) entries, the further items' starts) of this plan's
         packed steps (``ahic._stack_layout`` over the acceleration stack's levels, with ``s``, ``qd_r``,
@@ -616,7 +637,7 @@ class AHICSelfMotion(AHIC):
             n = self.robot.nv
             layout, o, slots, more = _stack_layout(
                 self.main.m, n, plan.keys, list(self._acc_solver.names), more_errors=(("s", n),),
-                more_extras=(("qd_r", n), ("qdd_r", n), ("velocity_qp", None), *self._packed_extras()))
+                more_extras=(("qd_r", n), ("qdd_r", n), ("velocity_qp", "float"), *self._packed_extras()))
             out = (layout, o, slots, more)
         self._packed_cache = (plan, out)
         return out
@@ -652,7 +673,8 @@ class AHICSelfMotion(AHIC):
         self._fill_packed_extras(values, more)
         values[s_share] = share
         values[s_time] = time.perf_counter() - t0
-        self._last = ControlStep.packed(t, tau, layout, values, self._force_desired_rows(t, forces.shape[0], ()))
+        self._last = ControlStep.packed(t, tau, layout, values, self._force_desired_rows(t, forces.shape[0], ()),
+                                        best_effort_events(t, values, o, self.stack))
         return tau  # type: ignore[return-value]
 
     def _fused_stage(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, C: np.ndarray, qd_r: np.ndarray,
@@ -661,15 +683,16 @@ class AHICSelfMotion(AHIC):
         (``front`` = (its record, the rows' offsets)) for a torque model of the controller's own: (G, c) of
         :meth:`_torque_affine` (``st`` a :class:`RobotState`), the stack by
         ``_self_motion_kernel.acceleration_stage_after``. ``stage``: (has_L, previous basis, has_box, τ_hi,
-        has_tau, q̈_r out, basis out). Returns (status, τ or ``None``: by :meth:`_fused_law`)."""
-        has_L, prev, has_box, tau_hi, has_tau, qdd_r, V = stage
+        has_tau, q̈_r out, basis out, the QP bundle or ``None``). Returns (status, τ or ``None``: by
+        :meth:`_fused_law`)."""
+        has_L, prev, has_box, tau_hi, has_tau, qdd_r, V, qp = stage
         record = front[0]
         at = _self_motion_kernel.front_starts(int(record[0]), int(record[1]), int(record[2]))
         self._ff = record[at[9] : at[10]].copy()  # J_eᵀ f₀ (the record is a view of the arena)
         G, c = self._torque_affine(st, qd_r)
         status = _self_motion_kernel.acceleration_stage_after(
             front, qd_r, (has_L, C), (prev, self._sm_params), self._acc_solver.kernel_params(), has_box,
-            (G, c, tau_hi, has_tau), (qdd_r, V), self._caches, self._arena)
+            (G, c, tau_hi, has_tau), (qdd_r, V), self._caches, self._arena, qp)
         return status, None
 
     def _fused_law(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, qd_r: np.ndarray, qdd_r: np.ndarray,
