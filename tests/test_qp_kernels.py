@@ -1050,6 +1050,30 @@ def test_reset_keeps_daqp_slots_and_solves_as_a_new_solver():
     assert [lev.iterations for lev in again.levels] == [lev.iterations for lev in fresh.levels]
 
 
+
+def _assert_same_report(fast, ref, tau_f, tau_r, tol: float, arrays: bool):
+    """A compiled step reports what the reference path does: τ (to 1e-9 relative), every float extra (and with
+    ``arrays`` every float-array extra) to ``tol``, the solution's levels (status, QP use, feasibility), flags and
+    softened bounds, and the events. Returns the compiled step's solution."""
+    np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
+    ef, er = fast.last.extras, ref.last.extras
+    assert ef.keys() == er.keys()
+    for key, val in er.items():
+        if "time" in key:
+            continue
+        if isinstance(val, float):
+            assert ef[key] == pytest.approx(val, rel=tol, abs=tol), key
+        elif arrays and isinstance(val, np.ndarray):
+            np.testing.assert_allclose(ef[key], val, rtol=tol, atol=tol * (1 + np.abs(val).max()), err_msg=key)
+    sf, sr = ef["solution"], er["solution"]
+    assert [(lev.status, lev.used_qp, lev.feasible) for lev in sf.levels] == [
+        (lev.status, lev.used_qp, lev.feasible) for lev in sr.levels]
+    assert (sf.feasible, sf.best_effort) == (sr.feasible, sr.best_effort)
+    assert [(b.index, b.side, b.box) for b in sf.softened] == [(b.index, b.side, b.box) for b in sr.softened]
+    assert fast.last.events == ref.last.events
+    return sf
+
+
 def test_compiled_ahic_step_runs_best_effort_itself():
     """On the bounded states of the benchmarks (``benchmarks.cases.bound_states``: one bound, several, the torque
     rows, an infeasible level), each from a reset, AHIC's compiled step solves every state itself — the QP levels
@@ -1081,18 +1105,7 @@ def test_compiled_ahic_step_runs_best_effort_itself():
             _ahic_kernel.ahic_step = original
         tau_r = ref.compute(t, q, v, F)
         assert calls[-1] == (calls[-1][0], kern.OK)  # the compiled step finished the step
-        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
-        ef, er = fast.last.extras, ref.last.extras
-        assert ef.keys() == er.keys()
-        for key, val in er.items():
-            if isinstance(val, float) and "time" not in key:
-                assert ef[key] == pytest.approx(val, rel=1e-9, abs=1e-9), key
-        sf, sr = ef["solution"], er["solution"]
-        assert [(lev.status, lev.used_qp, lev.feasible) for lev in sf.levels] == [
-            (lev.status, lev.used_qp, lev.feasible) for lev in sr.levels]
-        assert (sf.feasible, sf.best_effort) == (sr.feasible, sr.best_effort)
-        assert [(b.index, b.side, b.box) for b in sf.softened] == [(b.index, b.side, b.box) for b in sr.softened]
-        assert fast.last.events == ref.last.events
+        sf = _assert_same_report(fast, ref, tau_f, tau_r, 1e-9, arrays=False)
         best += sf.best_effort
         softened += bool(sf.softened)
     assert sum(qp for qp, _ in calls) >= 40 and best >= 16 and softened >= 16, (len(calls), best, softened)
@@ -1135,23 +1148,8 @@ def test_compiled_self_motion_steps_solve_bounded_states_themselves(family):
         for t, q, v, F in run:
             tau_f, tau_r = fast.compute(t, q, v, F), ref.compute(t, q, v, F)
         assert finished[-1]  # the compiled step finished the step
-        np.testing.assert_allclose(tau_f, tau_r, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau_r).max()))
-        ef, er = fast.last.extras, ref.last.extras
-        assert ef.keys() == er.keys()
-        for key, val in er.items():
-            if "time" in key:
-                continue
-            if isinstance(val, float):
-                assert ef[key] == pytest.approx(val, rel=1e-8, abs=1e-8), key
-            elif isinstance(val, np.ndarray):
-                np.testing.assert_allclose(ef[key], val, rtol=1e-8, atol=1e-8 * (1 + np.abs(val).max()), err_msg=key)
-        sf, sr = ef["solution"], er["solution"]
-        assert [(lev.status, lev.used_qp, lev.feasible) for lev in sf.levels] == [
-            (lev.status, lev.used_qp, lev.feasible) for lev in sr.levels]
-        assert (sf.feasible, sf.best_effort) == (sr.feasible, sr.best_effort)
-        assert [(b.index, b.side, b.box) for b in sf.softened] == [(b.index, b.side, b.box) for b in sr.softened]
-        assert fast.last.events == ref.last.events
-        counts["velocity_qp"] += ef["velocity_qp"] == 1.0
+        sf = _assert_same_report(fast, ref, tau_f, tau_r, 1e-8, arrays=True)
+        counts["velocity_qp"] += fast.last.extras["velocity_qp"] == 1.0
         counts["best"] += sf.best_effort
         counts["softened"] += bool(sf.softened)
     assert counts["velocity_qp"] >= 30 and counts["best"] >= 40 and counts["softened"] >= 40, counts
