@@ -13,15 +13,19 @@ the self-motion steps') allocates and is counted apart.
 from __future__ import annotations
 
 import importlib
+import sys
 
 import numpy as np
 import pytest
 from numba import njit
+from numba._dispatcher import compute_fingerprint
 from numba.core.runtime import _nrt_python, rtsys
 
+import hybrid_impedance as hi
 import test_determinism as td
 import test_qp_kernels as tq
 from hybrid_impedance import linalg
+from hybrid_impedance.bundle import Bundle, bundle
 
 #: The kernels each controller module calls: (controller module, name it uses, functions).
 _ENTRY_POINTS = (
@@ -45,12 +49,15 @@ def _allocations() -> int:
 
 
 class _Meter:
-    """Wraps one kernel: records (name, allocations of the call − those of the boundary) per call."""
+    """Wraps one kernel: records (name, allocations of the call − those of the boundary) per call, and shows
+    each call's arguments to ``look(name, args)`` when given."""
 
-    def __init__(self, name, fn, calls):
-        self.name, self.fn, self.calls = name, fn, calls
+    def __init__(self, name, fn, calls, look=None):
+        self.name, self.fn, self.calls, self.look = name, fn, calls, look
 
     def __call__(self, *args):
+        if self.look is not None:
+            self.look(self.name, args)
         a0 = _allocations()
         _boundary(*args)
         a1 = _allocations()
@@ -69,25 +76,25 @@ def _ran_qp_levels(name: str, args: tuple) -> bool:
     level used a QP, the velocity stack did (``velocity_qp``) or best effort ran."""
     if name == "ahic_step":
         return len(args) > 5 and args[5] is not None
-    qp = {"self_motion_task_step": lambda: args[9][7], "adaptive_stage": lambda: args[9][4],
-          "self_motion_task_front": lambda: args[10] if len(args) > 10 else None,
-          "acceleration_stage_after": lambda: args[10] if len(args) > 10 else None}.get(name, lambda: None)()
-    if qp is None:
+    diag = {"self_motion_task_step": lambda: args[9][7], "adaptive_stage": lambda: args[9][4],
+            "self_motion_task_front": lambda: args[7][4],
+            "acceleration_stage_after": lambda: args[7][2]}.get(name, lambda: None)()
+    if diag is None:
         return False
-    values, o, slot = qp[2], qp[3], qp[4]
+    values, o, slot = diag
     return bool(values[o[6] : o[7]].any() or values[slot] == 1.0 or values[o[10] + 1] == 1.0)
 
 
-def _meter_kernels(monkeypatch, calls) -> None:
+def _meter_kernels(monkeypatch, calls, look=None) -> None:
     """Replace, in each controller module only, its reference to the kernels by meters."""
     for controller, attr, names in _ENTRY_POINTS:
         module = importlib.import_module(f"hybrid_impedance.controllers.{controller}")
         if attr is None:
             for name in names:
-                monkeypatch.setattr(module, name, _Meter(name, getattr(module, name), calls))
+                monkeypatch.setattr(module, name, _Meter(name, getattr(module, name), calls, look))
         else:
             kernels = getattr(module, attr)
-            meters = {name: _Meter(name, getattr(kernels, name), calls) for name in names}
+            meters = {name: _Meter(name, getattr(kernels, name), calls, look) for name in names}
             monkeypatch.setattr(module, attr, tq._KernelSpy(kernels, **meters))
 
 
@@ -114,6 +121,77 @@ def test_a_warm_compiled_step_allocates_nothing(name, monkeypatch):
     assert calls, "no compiled kernel ran"
     allocating = [(kernel, count) for kernel, count in calls if count != 0 and not kernel.endswith("(QP levels)")]
     assert not allocating, f"{len(allocating)} of {len(calls)} kernel calls allocated: {allocating[:5]}"
+
+
+def _typed_fast(arg) -> bool:
+    """Whether numba types ``arg`` from Python without going back to the interpreter: it has a type fingerprint
+    (arrays, numbers, None and tuples of them), or it is a :class:`~hybrid_impedance.bundle.Bundle` (typed from its
+    own attribute). A tuple holding a bundle has neither: numba then types the whole tuple in Python, which costs
+    milliseconds for a step's arguments."""
+    if isinstance(arg, Bundle):
+        return True
+    try:
+        compute_fingerprint(arg)
+    except NotImplementedError:
+        return False
+    return True
+
+
+def _slow_arguments(ctrl, states, monkeypatch) -> tuple[int, list[tuple[str, int]]]:
+    """(kernel calls, sorted (kernel, argument position) numba typed in Python) over ``ctrl.compute`` of
+    each (t, q, v, F) of ``states``, each run from a reset when ``reset``."""
+    calls: list[tuple[str, int]] = []
+    slow: set[tuple[str, int]] = set()
+    _meter_kernels(monkeypatch, calls, lambda kernel, args: slow.update(
+        (kernel, i) for i, a in enumerate(args) if not _typed_fast(a)))
+    for reset, t, q, v, F in states:
+        if reset:
+            ctrl.reset()
+        ctrl.compute(t, q, v, F)
+    return len(calls), sorted(slow)
+
+
+@pytest.mark.parametrize("name", sorted(td._cases()))
+def test_every_kernel_argument_is_typed_without_the_interpreter(name, monkeypatch):
+    """Each kernel call of a warm compiled step along the walk passes arguments numba types on its fast path."""
+    build, q0, F = td._cases()[name]
+    walk = td._walk(q0)
+    ctrl = build()
+    for t, q, v in walk[:10]:
+        ctrl.compute(t, q, v, F)
+    calls, slow = _slow_arguments(ctrl, [(False, t, q, v, F) for t, q, v in walk[10:]], monkeypatch)
+    assert calls, "no compiled kernel ran"
+    assert not slow, f"arguments typed in Python (kernel, position): {slow}"
+
+
+@pytest.mark.parametrize("family", ["AHIC", "AHICSelfMotion", "AdaptiveAHIC"])
+def test_bounded_steps_pass_their_qp_tables_typed_without_the_interpreter(family, monkeypatch):
+    """The same on the benchmarks' bounded states from a reset (``benchmarks.cases.bound_states``), where the
+    kernels take the QP tables' bundles and run the QP levels."""
+    from benchmarks import cases as C
+
+    s = C.setup("panda")
+    ctrl = getattr(hi, family)(s.robot, C._main_task(s), [[hi.tasks.PostureTask(s.q0)]])
+    states = [(True, t, q, v, F) for _, t, q, v, F in C.bound_states(s)]
+    qp_runs = []
+    _ran = _ran_qp_levels
+
+    def ran(name, args):
+        out = _ran(name, args)
+        qp_runs.append(out)
+        return out
+
+    monkeypatch.setattr(sys.modules[__name__], "_ran_qp_levels", ran)
+    calls, slow = _slow_arguments(ctrl, states, monkeypatch)
+    assert calls and sum(qp_runs) >= 20, (calls, sum(qp_runs))  # the QP levels ran, with the tables
+    assert not slow, f"arguments typed in Python (kernel, position): {slow}"
+
+
+def test_a_bundle_inside_a_tuple_is_typed_in_python():
+    """The check above bites: a bundle is fast as an argument of its own and slow inside a tuple."""
+    b = bundle((np.zeros(3),))
+    assert _typed_fast(b) and _typed_fast((np.zeros(2), 1.0, None))
+    assert not _typed_fast((np.zeros(2), b))
 
 
 def test_the_meter_sees_an_allocation():

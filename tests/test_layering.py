@@ -2,7 +2,7 @@
 
 Layers, bottom to top (a module may import its own layer and those below, never above)::
 
-    base (errors, _validation, _atomic, _blas, _version, _revision, linalg, geometry, status, trajectories)
+    base (errors, _validation, _atomic, _blas, _version, _revision, linalg, bundle, geometry, status, trajectories)
       → model → subspaces → qp → tasks → controllers → sim, viz → scenarios → study → cli
 
 and no module imports another package's underscore module or underscore name (``qp._backend``
@@ -28,7 +28,7 @@ ROOT = "hybrid_impedance"
 #: Rank of each top-level module or subpackage of the library (higher imports lower).
 LAYERS: dict[str, int] = {
     "errors": 0, "_validation": 0, "_atomic": 0, "_blas": 0, "_version": 0, "_revision": 0,
-    "linalg": 0, "geometry": 0, "status": 0, "trajectories": 0,
+    "linalg": 0, "bundle": 0, "geometry": 0, "status": 0, "trajectories": 0,
     "model": 1,
     "subspaces": 2,
     "qp": 3,

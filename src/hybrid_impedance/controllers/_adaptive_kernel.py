@@ -10,6 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ..bundle import joined
 from ..linalg import cholesky_lower, eigh_jacobi, mv, mv_to, symmetrize_upper, take, take2, zeros2
 from ..model.kernels import slotine_li_velocity_part
 from ..status import OK
@@ -245,7 +246,7 @@ def bound_bodies(pi, bounds, ar=None):
 
 
 @njit(cache=True, nogil=True)
-def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, outs, caches, ar):
+def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, outs, ws, tables=None):
     r""":class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s acceleration stage and law given q̇_r
     (docs/theory.md §7.2): S = Y_SL(q̇_r, 0) = ¼[Y_4g(q̇ + q̇_r, 0) − Y_0(q̇ − q̇_r, 0)] into S_out
     (n, p_b) from the two regressors Y4, Y0; c = S â_b [+ F_v q̇ + F_c sign q̇] − K_D s + J_eᵀF_e;
@@ -253,13 +254,13 @@ def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, 
     triangle read); τ = H(â) q̈_r + c (= Y_SL(q̇_r, q̈_r) â − K_D s + J_eᵀF_e).
 
     Args:
-        front, qd_r, level, sm, solver, has_box, caches, ar: as ``_self_motion_kernel.acceleration_stage_after``
+        front, qd_r, level, sm, solver, has_box, ws, tables: as ``_self_motion_kernel.acceleration_stage_after``
             (the front record of ``self_motion_task_front`` holds the rows, H, L, J_eᵀF_e and the box).
         model = (H_hat (n, n), Y4, Y0 (n, p_b), est (p,) the estimates (body parameters first, p_b of
             them, then 2n friction ones when ``has_friction``), has_friction).
         law = (v (n,), KD, kd): K_D = kd H with the record's nominal inertia H when kd > 0, else KD (n, n).
-        torque = (tau_hi (n,), has_tau); outs = (S_out (n, p_b), qdd_out, tau_out (n,), V_out (n, r), qp): qp
-        the steps' QP bundle or ``None`` (``_self_motion_kernel.self_motion_task_step``).
+        torque = (tau_hi (n,), has_tau); outs = (S_out (n, p_b), qdd_out, tau_out (n,), V_out (n, r), diag): diag
+        the diagnostics part of the steps' QP bundle or ``None`` (``_self_motion_kernel.self_motion_task_step``).
 
     Returns :data:`OK` or what :func:`acceleration_stage` returns.
     """
@@ -267,7 +268,8 @@ def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, 
     has_L, C = level
     H_hat, Y4, Y0, est, has_friction = model
     v, KD, kd = law
-    S_out, qdd_out, tau_out, V_out, qp = outs
+    S_out, qdd_out, tau_out, V_out, diag = outs
+    caches, ar = ws
     n, pb = Y4.shape
     slotine_li_velocity_part(Y4, Y0, S_out)
     c = mv(S_out, est[:pb], ar)
@@ -279,7 +281,7 @@ def adaptive_stage(front, qd_r, level, sm, solver, has_box, model, law, torque, 
         c[i] = c[i] - damp[i] + ff[i]
     G = symmetrize_upper(H_hat, ar)
     st = acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub, lbv, ubv),
-                            (G, c, torque[0], torque[1]), (qdd_out, V_out), caches, ar, qp)
+                            (G, c, torque[0], torque[1]), (qdd_out, V_out), caches, ar, joined(tables, diag))
     if st != OK:
         return st
     mv_to(G, qdd_out, tau_out)

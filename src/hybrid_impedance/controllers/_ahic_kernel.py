@@ -86,11 +86,9 @@ def ahic_step(state, target, task, stack, ws, qp=None):
             bounds (3n,), x* (n,), (lb, ub) (2n,) and each level's feasible flag (K,)
             (:func:`~hybrid_impedance.qp.stack_kernel.solve_levels`);
             ``ar`` the arena (:mod:`hybrid_impedance.linalg`) of every intermediate array.
-        qp: ``None`` (the closed form alone), or (the solver's
-            :meth:`~hybrid_impedance.qp.PriorityQP.level_qp_params` for the step's rows and box, its
-            :meth:`~hybrid_impedance.qp.PriorityQP.best_effort_params`, the (n, 3) int8 softened-bounds buffer,
-            (μ, pad, raise) of best effort): where the closed form needs a QP (:data:`FALLBACK`) and no collision
-            rows are in play, the reference stack runs here
+        qp: ``None`` (the closed form alone), or a :class:`~hybrid_impedance.bundle.Bundle` of the solver's
+            :meth:`~hybrid_impedance.qp.PriorityQP.qp_tables` for the step's rows and box: where the closed form
+            needs a QP (:data:`FALLBACK`) and no collision rows are in play, the reference stack runs here
             (:func:`~hybrid_impedance.qp.stack_kernel.solve_levels`, DAQP per QP, best effort included), with the
             velocity box as best effort's outer box; :data:`FALLBACK` only where the solver must raise.
 
@@ -158,8 +156,8 @@ def ahic_step(state, target, task, stack, ws, qp=None):
         lbv, ubv = take(ar, n), take(ar, n)
         if has_box:
             velocity_bounds(v, bounds[2], horizon, lbv, ubv)
-        st = qp_levels(qp, (A, b, w, offs), (L, metric_H), damping, (has_box, lb, ub, G, lo, up), (has_box, lbv, ubv),
-                       (qdd_out, eps_out, res_out, out, o), ar)
+        st = qp_levels(qp.items, (A, b, w, offs), (L, metric_H), damping, (has_box, lb, ub, G, lo, up),
+                       (has_box, lbv, ubv), (qdd_out, eps_out, res_out, out, o), ar)
     if st != OK:
         return st
     computed_torque(H, qdd_out, nle, ff, tau_out)
@@ -171,13 +169,14 @@ def qp_levels(qp, rows, metric, damping, cons, outer, out, ar):
     """The reference stack on a step's stacked rows (``PriorityQP._solve_checked``, compiled: the QP levels, then
     best effort where they fail), for AHIC's step and both stacks of the self-motion steps.
 
-    qp: the solver's tables as ``ahic_step`` takes them; rows (A, b, w, offs); metric (L, metric_H): W = L Lᵀ
-    (symmetrised, as ``PriorityQP.solve_trusted`` makes it) or I; damping: the solver's; cons (has_box, lb, ub, G,
-    l, u); outer (has_outer, lb, ub) the box best effort gives up last; out = (x (n,), eps, res (K,), vals, o).
-    Writes x, each level's ε and residual ‖A_k x − b_k‖ and, when ``vals`` is not empty, at the offsets ``o`` (6 to
-    14) each level's QP use, iterations, solved flag and status code, the feasible and best-effort flags, the
-    softened bounds (per joint: lower, upper, within the outer box; the point x* and (lb, ub)) and each level's
-    feasible flag. Returns :data:`OK`, or :data:`FALLBACK` where a level is infeasible and the solver raises then.
+    qp: the solver's :meth:`~hybrid_impedance.qp.PriorityQP.qp_tables` (the tuple, not a bundle); rows (A, b, w,
+    offs); metric (L, metric_H): W = L Lᵀ (symmetrised, as ``PriorityQP.solve_trusted`` makes it) or I; damping: the
+    solver's; cons (has_box, lb, ub, G, l, u); outer (has_outer, lb, ub) the box best effort gives up last; out = (x
+    (n,), eps, res (K,), vals, o). Writes x, each level's ε and residual ‖A_k x − b_k‖ and, when ``vals`` is not
+    empty, at the offsets ``o`` (6 to 14) each level's QP use, iterations, solved flag and status code, the feasible
+    and best-effort flags, the softened bounds (per joint: lower, upper, within the outer box; the point x* and (lb,
+    ub)) and each level's feasible flag. Returns :data:`OK`, or :data:`FALLBACK` where a level is infeasible and the
+    solver raises then.
     """
     A, b, w, offs = rows
     (warm, bufs, records, lev), (s_warm, s_bufs, p_warm, p_bufs), soft, more = qp

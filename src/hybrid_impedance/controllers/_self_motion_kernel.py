@@ -15,7 +15,13 @@ The kernels share named bundles (tuples) of their inputs:
   a scratch for the row offsets);
 * ``caches`` = (the stacks' SVD cache, the SVD cache of J), as :func:`~hybrid_impedance.linalg.svd_cached`;
 * ``ar``: the arena (:mod:`hybrid_impedance.linalg`). The kernels that start a step rewind it; the
-  stage kernels (:func:`self_motion_level`, :func:`acceleration_stage`) continue on it.
+  stage kernels (:func:`self_motion_level`, :func:`acceleration_stage`) continue on it;
+* ``qp``: ``None`` (the closed form alone) or the steps' QP bundle (a :class:`~hybrid_impedance.bundle.Bundle` of
+  (the velocity solver's, the acceleration solver's) :meth:`~hybrid_impedance.qp.PriorityQP.qp_tables`, the
+  step's diagnostics vector, its offsets (15,) as ``ahic_step``'s and the index of its ``velocity_qp`` entry).
+  The entry points from Python take ``ws`` = (caches, ar), the diagnostics part ``diag`` = (vector, offsets,
+  index) in their ``outs`` and the bundle as their own last argument ``tables`` (a bundle inside a tuple would
+  make numba type the whole tuple in Python: :mod:`hybrid_impedance.bundle`).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..bundle import joined
 from ..linalg import (
     arena_reset,
     carve,
@@ -178,8 +185,9 @@ def acceleration_stage(qd_r, rows, level, sm, solver, box, torque, outs, caches,
                            (box[0], box[1], box[2], Gm, lo, up, zeros2(ar, 0, n), zeros(ar, 0)), settings,
                            (x_out, bufs[0], bufs[1]), caches[0], ar)
     if qp is not None and st == FALLBACK:
-        st = qp_levels(qp[1], (Af, bf, wf, of), (L, has_L), damping, (box[0], box[1], box[2], Gm, lo, up),
-                       (box[0], box[3], box[4]), (x_out, bufs[0], bufs[1], qp[2], qp[3]), ar)
+        st = qp_levels(qp[0].items[1], (Af, bf, wf, of), (L, has_L), damping,
+                       (box[0], box[1], box[2], Gm, lo, up), (box[0], box[3], box[4]),
+                       (x_out, bufs[0], bufs[1], qp[1], qp[2]), ar)
     return st
 
 
@@ -401,13 +409,14 @@ def _task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar
                             zeros(ar, 0)), settings,
                            (qd_out, vbufs[0], vbufs[1]), caches[0], ar)
     if qp is not None and st == FALLBACK:
-        st = qp_levels(qp[0], (A, bv, w, offs), (L, has_L), vsolver[0],
+        tables = qp[0].items[0]
+        st = qp_levels(tables, (A, bv, w, offs), (L, has_L), vsolver[0],
                        (True, lo, vmax, zeros2(ar, 0, n), zeros(ar, 0), zeros(ar, 0)), (False, lo, vmax),
-                       (qd_out, vbufs[0], vbufs[1], zeros(ar, 0), qp[3]), ar)
-        records = qp[0][0][2]
+                       (qd_out, vbufs[0], vbufs[1], zeros(ar, 0), qp[2]), ar)
+        records = tables[0][2]
         for k in range(offs.shape[0] - 1):
             if records[k, R_USED_QP] != 0.0:
-                qp[2][qp[4]] = 1.0
+                qp[1][qp[3]] = 1.0
     return (OK if st == OK else VELOCITY_DECLINED), H, L, rows, J, Jd, ff, lb, ub, lbv, ubv
 
 
@@ -458,20 +467,23 @@ def front_parts(front):
 
 
 @njit(cache=True, nogil=True)
-def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs, caches, ar, qp=None):
+def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs, ws, tables=None):
     r""":func:`self_motion_task_step` up to q̇_r, for a torque model computed between the stages (as
     :class:`~hybrid_impedance.controllers.AdaptiveAHIC`'s): the task rows and the velocity stack; the
-    arguments as there (outs = (qd_out, err_out, ferr_out, gval_out)). Rewinds the arena: the stage
+    arguments as there (outs = (qd_out, err_out, ferr_out, gval_out, diag)). Rewinds the arena: the stage
     that follows (:func:`acceleration_stage_after`, ``_adaptive_kernel.adaptive_stage``) continues on it.
-    qp: as in :func:`self_motion_task_step`'s ``outs`` (the velocity stack's QP levels where needed).
+    diag and tables: as in :func:`self_motion_task_step` (the velocity stack's QP levels where needed).
 
     Returns (status, record): status :data:`OK`, :data:`VELOCITY_DECLINED` or
     :data:`NOT_POSITIVE_DEFINITE`; the record, one vector of the arena holding the stage's inputs
     (:func:`front_starts`, read back by :func:`front_parts`): one array crosses into Python instead of
     thirteen (each array returned to Python costs about half a microsecond).
     """
-    st, H, L, rows, J, Jd, ff, lb, ub, lbv, ubv = _task_front(state, main, target, grads, vel, limits, has_L, outs,
-                                                               caches, ar, qp)
+    caches, ar = ws
+    qd_out, err_out, ferr_out, gval_out, diag = outs
+    st, H, L, rows, J, Jd, ff, lb, ub, lbv, ubv = _task_front(
+        state, main, target, grads, vel, limits, has_L, (qd_out, err_out, ferr_out, gval_out), caches, ar,
+        joined(tables, diag))
     A, bv, ba, Dh, w, _ = rows
     n, M, m = H.shape[0], A.shape[0], J.shape[0]
     s = front_starts(n, M, m)
@@ -495,18 +507,21 @@ def self_motion_task_front(state, main, target, grads, vel, limits, has_L, outs,
 
 
 @njit(cache=True, nogil=True)
-def acceleration_stage_after(front, qd_r, level, sm, solver, has_box, torque, outs, caches, ar, qp=None):
+def acceleration_stage_after(front, qd_r, level, sm, solver, has_box, torque, outs, ws, tables=None):
     """:func:`acceleration_stage` on a front record (:func:`front_parts`: front = (record, offs)); level =
-    (has_L, C) (Ẇ = C + Cᵀ when has_L), has_box: whether the record's box lb ≤ q̈ ≤ ub applies; the
-    rest as there (qp: the steps' QP bundle or ``None``)."""
+    (has_L, C) (Ẇ = C + Cᵀ when has_L), has_box: whether the record's box lb ≤ q̈ ≤ ub applies; outs =
+    (x_out, V_out, diag), ws = (caches, ar) and tables as :func:`self_motion_task_step`'s; the rest as
+    :func:`acceleration_stage`."""
     _, L, rows, J, Jd, _, lb, ub, lbv, ubv = front_parts(front)
     has_L, C = level
+    caches, ar = ws
+    x_out, V_out, diag = outs
     return acceleration_stage(qd_r, rows, (J, Jd, L, has_L, C, has_L), sm, solver, (has_box, lb, ub, lbv, ubv),
-                              torque, outs, caches, ar, qp)
+                              torque, (x_out, V_out), caches, ar, joined(tables, diag))
 
 
 @njit(cache=True, nogil=True)
-def self_motion_task_step(state, main, target, grads, vel, acc, limits, law, sm, outs, caches, ar):
+def self_motion_task_step(state, main, target, grads, vel, acc, limits, law, sm, outs, ws, tables=None):
     r"""One :class:`~hybrid_impedance.controllers.AHICSelfMotion` step for the library's own tasks
     (docs/theory.md §6, §11): the rows of :func:`_self_motion_rows`, then :func:`self_motion_step`'s stacks and law.
 
@@ -522,20 +537,23 @@ def self_motion_task_step(state, main, target, grads, vel, acc, limits, law, sm,
         limits: :meth:`~hybrid_impedance.tasks.TaskStack.kernel_limits` (has_box, bounds, horizon, has_tau, τ_hi).
         law: (KD, kd, friction, has_friction) as :func:`self_motion_step` (without ff).
         sm: (has_L, V_prev, params) the metric and the self-motion level.
-        outs: (qd_out, qdd_out, tau_out (n,), err_out, ferr_out (m,), gval_out (P,), V_out (n, r), qp): qp
-            ``None`` (both stacks by the closed form alone) or the QP bundle (the velocity solver's tables, the
-            acceleration solver's, each as ``_ahic_kernel.ahic_step`` takes them, the step's diagnostics vector,
-            its offsets (15,) as ``ahic_step``'s and the index of its ``velocity_qp`` entry): where a stack's
-            closed form needs a QP, its QP levels run here (the acceleration stack's best effort too), and their
-            diagnostics go to the vector.
-        caches, ar: as the module docstring.
+        outs: (qd_out, qdd_out, tau_out (n,), err_out, ferr_out (m,), gval_out (P,), V_out (n, r), diag): diag
+            ``None`` or the diagnostics part of the QP bundle (the module docstring's ``qp``: the step's vector,
+            its offsets, the index of ``velocity_qp``).
+        ws: (caches, ar) as the module docstring.
+        tables: ``None`` (both stacks by the closed form alone) or the QP bundle's
+            :class:`~hybrid_impedance.bundle.Bundle` of both solvers' QP tables: where a stack's closed form needs
+            a QP, its QP levels run here (the acceleration stack's best effort too), and their diagnostics go to
+            the vector.
 
     Returns:
         :data:`OK`, :data:`VELOCITY_DECLINED` or :data:`ACCELERATION_DECLINED` (as :func:`self_motion_step`) or
         :data:`NOT_POSITIVE_DEFINITE`.
     """
     has_L, V_prev, params = sm
-    qd_out, qdd_out, tau_out, err_out, ferr_out, gval_out, V_out, qp = outs
+    qd_out, qdd_out, tau_out, err_out, ferr_out, gval_out, V_out, diag = outs
+    caches, ar = ws
+    qp = joined(tables, diag)
     st, H, L, rows, J, Jd, ff, lb, ub, lbv, ubv = _task_front(
         state, main, target, grads, vel, limits, has_L, (qd_out, err_out, ferr_out, gval_out), caches, ar, qp)
     if st != OK:

@@ -304,7 +304,7 @@ class AdaptiveAHIC(AHICSelfMotion):
         status = _adaptive_kernel.adaptive_stage(
             front, qd_r, (has_L, C), (prev, self._sm_params), self._acc_solver.kernel_params(), has_box,
             (H_hat, Y4, Y0, self.estimates, self.estimate_friction), (v, K_D, kd), (tau_hi, has_tau),
-            (S, qdd_r, tau, V, qp), self._caches, self._arena)
+            (S, qdd_r, tau, V, qp[1]), (self._caches, self._arena), qp[0])
         return status, tau
 
     def _fused_law(self, st, q, v, qd_r, qdd_r, solution, s, tau):

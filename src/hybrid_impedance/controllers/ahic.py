@@ -20,6 +20,7 @@ import numpy as np
 
 from .._revision import revision
 from .._validation import all_finite, positive
+from ..bundle import Bundle, bundle
 from ..linalg import cholesky, fit_arena, new_arena
 from ..model import RobotModel, RobotState
 from ..model.state import tip_dynamics, tip_terms
@@ -266,6 +267,7 @@ class AHIC(ControllerBase):
         self._arena = new_arena()  # the compiled step's intermediate arrays (grown to fit by its first step)
         self._extras_template: tuple | None = None
         self._args: _StepArgs | None = None  # the compiled step's constant arguments
+        self._qp_cache: tuple | None = None  # ((revision, n_in, box), the QP tables' Bundle)
 
     def reset(self) -> None:
         super().reset()
@@ -401,12 +403,8 @@ class AHIC(ControllerBase):
             status = _ahic_kernel.ahic_step(state, target, consts, (*stack_args, (G_c, l_c, no_bounds)),
                                             (tau, values, plan.out, ar))
         elif status == FALLBACK and bounded is None and solver.compiled_levels:  # the QP stack, compiled here
-            limits = stack_args[2]
-            n_in = self.robot.nv if limits[3] else 0
-            qp = (solver.level_qp_params(n_in, bool(limits[0])), solver.best_effort_params(n_in), solver.soft_buffer,
-                  solver.best_effort_settings)
             status = _ahic_kernel.ahic_step(state, target, consts, (*stack_args, clearance),
-                                            (tau, values, plan.out, ar), qp)
+                                            (tau, values, plan.out, ar), self._qp_tables(stack_args[2]))
         k1 = time.perf_counter()
         if bounded is not None:  # room for a row per pair, however many come near later
             room = int(ar[1]) + 2 * len(stack.limits.collisions) * (self.robot.nv + 3)  # type: ignore[union-attr]
@@ -430,6 +428,21 @@ class AHIC(ControllerBase):
             self._force_desired_rows(t, k, ()))
         self._last = ControlStep.packed(t, tau, plan.layout, values, fd, best_effort_events(t, values, plan.out, stack))
         return tau
+
+    def _qp_tables(self, limits: tuple) -> Bundle:
+        """The compiled QP levels' tables for the step's ``limits`` (:meth:`~hybrid_impedance.tasks.TaskStack.
+        kernel_limits`: with the torque rows or not, with the box or not), :meth:`_qp_items` in one
+        :class:`~hybrid_impedance.bundle.Bundle` (one argument instead of some 60 arrays: ≈ 2 µs a call instead
+        of ≈ 10), made again only after a configuration change."""
+        n_in, box = (self.robot.nv if limits[3] else 0), bool(limits[0])
+        key, cached = (revision(), n_in, box), self._qp_cache
+        if cached is None or cached[0] != key:
+            cached = self._qp_cache = (key, bundle(self._qp_items(n_in, box)))
+        return cached[1]
+
+    def _qp_items(self, n_in: int, box: bool) -> tuple:
+        """What :meth:`_qp_tables` holds: the stack solver's :meth:`~hybrid_impedance.qp.PriorityQP.qp_tables`."""
+        return self.stack.solver.qp_tables(n_in, box)
 
     def _constant_args(self) -> tuple:
         """A subclass's own constant arguments of its compiled step, gathered with :class:`_StepArgs`

@@ -545,7 +545,7 @@ class AHICSelfMotion(AHIC):
             err, ferr, gval = values[o[0] : o[0] + m], values[o[1] : o[1] + m], values[o[2] : o[2] + P]
             qd_r, qdd_r = values[more["qd_r"] : more["qd_r"] + n], values[o[3] : o[3] + n]
         else:
-            qd_r, qdd_r = np.empty(n), np.empty(n)
+            values, qd_r, qdd_r = None, np.empty(n), np.empty(n)
             err, ferr, gval = np.empty(m), np.empty(m), np.empty(P)
         f0 = forces[0] if forces.size else _NO_FORCE
         state = (H, C, g, J6, dJ6, self.robot.joint_positions(q), v, x, R, f0)  # the joints' coordinates (bounds)
@@ -558,16 +558,16 @@ class AHICSelfMotion(AHIC):
             fr = self._friction_pack
             if self.friction is not None:
                 fr[0], fr[1] = self.friction
-            qp = None if packed is None else self._qp_bundle(limits, values, packed)
+            tables, diag = self._qp_bundle(limits, values, packed)
             status = _self_motion_kernel.self_motion_task_step(
                 state, main_params, target, grads, vel, aparams, limits,
                 (K_D, kd, fr, self.friction is not None), (has_L, prev, self._sm_params),
-                (qd_r, qdd_r, tau, err, ferr, gval, V, qp), self._caches, ar)
+                (qd_r, qdd_r, tau, err, ferr, gval, V, diag), (self._caches, ar), tables)
         else:  # a torque model of its own (AdaptiveAHIC): from Python between the stages
-            qp = None if packed is None else self._qp_bundle(limits, values, packed)
+            qp = self._qp_bundle(limits, values, packed)
             status, record = _self_motion_kernel.self_motion_task_front(
-                state, main_params, target, grads, vel, limits, has_L, (qd_r, err, ferr, gval), self._caches,
-                ar, qp)
+                state, main_params, target, grads, vel, limits, has_L, (qd_r, err, ferr, gval, qp[1]),
+                (self._caches, ar), qp[0])
             front = (record, plan.offs)
             if status == OK:
                 self._forces = forces
@@ -607,20 +607,20 @@ class AHICSelfMotion(AHIC):
         self._last = ControlStep(t, tau, errors, self._force_desired_rows(t, forces.shape[0], ()), extras, ())
         return tau
 
-    def _qp_bundle(self, limits: tuple, values: np.ndarray, packed: tuple) -> tuple | None:
-        """The QP bundle of a whole compiled step (``_self_motion_kernel.self_motion_task_step``'s ``outs``): both
-        solvers' QP tables (:meth:`~hybrid_impedance.qp.PriorityQP.level_qp_params` for the velocity box and for
-        the acceleration stack's box and torque rows, the best-effort tables, the softened-bounds buffer and
-        settings), the step's diagnostics vector, its offsets and the index of ``velocity_qp``; ``None`` where a
-        solver has no compiled levels (the reference path then solves a stack that needs a QP)."""
-        vs, acs = self._vel_solver, self._acc_solver
-        if not (vs.compiled_levels and acs.compiled_levels):
-            return None
-        n = self.robot.nv
-        n_in = n if limits[3] else 0
-        return ((vs.level_qp_params(0, True), vs.best_effort_params(0), vs.soft_buffer, vs.best_effort_settings),
-                (acs.level_qp_params(n_in, bool(limits[0])), acs.best_effort_params(n_in), acs.soft_buffer,
-                 acs.best_effort_settings), values, packed[1], packed[3]["velocity_qp"])
+    def _qp_bundle(self, limits: tuple, values: np.ndarray | None, packed: tuple | None) -> tuple:
+        """The QP bundle of a whole compiled step as its kernels take it (``_self_motion_kernel``'s ``qp``):
+        (both solvers' QP tables in one :class:`~hybrid_impedance.bundle.Bundle` (:meth:`_qp_items`), (the step's
+        diagnostics vector, its offsets, the index of ``velocity_qp``)); (``None``, ``None``) for a step without
+        packed diagnostics or where a solver has no compiled levels (the reference path then solves a stack that
+        needs a QP)."""
+        if packed is None or not (self._vel_solver.compiled_levels and self._acc_solver.compiled_levels):
+            return None, None
+        return self._qp_tables(limits), (values, packed[1], packed[3]["velocity_qp"])
+
+    def _qp_items(self, n_in: int, box: bool) -> tuple:
+        """(the velocity solver's QP tables for its box, the acceleration solver's for n_in torque rows and the
+        box or not), each :meth:`~hybrid_impedance.qp.PriorityQP.qp_tables`."""
+        return self._vel_solver.qp_tables(0, True), self._acc_solver.qp_tables(n_in, box)
 
     def _packed_layout(self, plan) -> tuple | None:
         """(layout, kernel offsets, (time, share) entries, the further items' starts) of this plan's
@@ -683,8 +683,8 @@ class AHICSelfMotion(AHIC):
         (``front`` = (its record, the rows' offsets)) for a torque model of the controller's own: (G, c) of
         :meth:`_torque_affine` (``st`` a :class:`RobotState`), the stack by
         ``_self_motion_kernel.acceleration_stage_after``. ``stage``: (has_L, previous basis, has_box, τ_hi,
-        has_tau, q̈_r out, basis out, the QP bundle or ``None``). Returns (status, τ or ``None``: by
-        :meth:`_fused_law`)."""
+        has_tau, q̈_r out, basis out, the QP bundle (tables, diag), each ``None`` without). Returns (status, τ or
+        ``None``: by :meth:`_fused_law`)."""
         has_L, prev, has_box, tau_hi, has_tau, qdd_r, V, qp = stage
         record = front[0]
         at = _self_motion_kernel.front_starts(int(record[0]), int(record[1]), int(record[2]))
@@ -692,7 +692,7 @@ class AHICSelfMotion(AHIC):
         G, c = self._torque_affine(st, qd_r)
         status = _self_motion_kernel.acceleration_stage_after(
             front, qd_r, (has_L, C), (prev, self._sm_params), self._acc_solver.kernel_params(), has_box,
-            (G, c, tau_hi, has_tau), (qdd_r, V), self._caches, self._arena, qp)
+            (G, c, tau_hi, has_tau), (qdd_r, V, qp[1]), (self._caches, self._arena), qp[0])
         return status, None
 
     def _fused_law(self, st: RobotState | None, q: np.ndarray, v: np.ndarray, qd_r: np.ndarray, qdd_r: np.ndarray,

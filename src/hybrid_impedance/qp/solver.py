@@ -971,6 +971,14 @@ class PriorityQP(Revisioned):
         compiled best effort takes them."""
         return PHASE1_MU, RELAX_PAD, 1.0 if self.on_infeasible == "raise" else 0.0
 
+    def qp_tables(self, n_in: int, box: bool) -> tuple:
+        """Everything the compiled QP levels take of this solver for n_in rows with or without the box
+        (``controllers._ahic_kernel.qp_levels``): (:meth:`level_qp_params`, :meth:`best_effort_params`,
+        :attr:`soft_buffer`, :attr:`best_effort_settings`). The same arrays while the configuration stays
+        (:func:`~hybrid_impedance._revision.revision`), so a step may hold them in one
+        :class:`~hybrid_impedance.bundle.Bundle`."""
+        return self.level_qp_params(n_in, box), self.best_effort_params(n_in), self._soft_buf, self.best_effort_settings
+
     def _compiled_inputs(self, data, L, Wm, cons: _Constraints) -> tuple:
         """(rows, metric, limits) of the compiled levels: the levels' rows stacked (A, b, √w, offsets), (L, has_L,
         W) and (has_box, lb, ub, G, l, u) with empty arrays where there are none."""
