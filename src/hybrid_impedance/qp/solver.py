@@ -1168,10 +1168,15 @@ def _near(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return (np.abs(v - hi) <= tol) | (np.abs(v - lo) <= tol)
 
 
-def _daqp_available() -> bool:
-    from . import _daqp_c
+_DAQP_C: list = []  # the qp._daqp_c module, imported on first use (it loads DAQP's C library)
 
-    return _daqp_c.AVAILABLE
+
+def _daqp_available() -> bool:
+    if not _DAQP_C:  # (an import statement costs about a microsecond even when the module is loaded)
+        from . import _daqp_c
+
+        _DAQP_C.append(_daqp_c)
+    return _DAQP_C[0].AVAILABLE
 
 
 def level_status(code: int) -> str:
