@@ -150,6 +150,15 @@ def softened_bounds(values: np.ndarray, soft: int, xstar: int, lbub: int, n: int
     return tuple(sorted(out))
 
 
+def _same_items(a: object, b: object) -> bool:
+    """Whether two nested tuples hold the same objects (arrays and tuples by identity, numbers by value)."""
+    if a is b:
+        return True
+    if isinstance(a, tuple) and isinstance(b, tuple):
+        return len(a) == len(b) and all(_same_items(x, y) for x, y in zip(a, b, strict=True))
+    return isinstance(a, (bool, int, float)) and type(a) is type(b) and a == b
+
+
 def best_effort_events(t: float, values: np.ndarray, o: np.ndarray, stack: TaskStack) -> tuple[str, ...]:
     """The events of a compiled step whose QP levels ended in best effort (:meth:`AHIC._step_record`'s): from its
     diagnostics vector ``values`` at the offsets ``o`` of :func:`_stack_layout`; none otherwise."""
@@ -267,7 +276,7 @@ class AHIC(ControllerBase):
         self._arena = new_arena()  # the compiled step's intermediate arrays (grown to fit by its first step)
         self._extras_template: tuple | None = None
         self._args: _StepArgs | None = None  # the compiled step's constant arguments
-        self._qp_cache: tuple | None = None  # ((revision, n_in, box), the QP tables' Bundle)
+        self._qp_cache: tuple | None = None  # ((revision, n_in, box), the QP tables' Bundle, what it holds)
 
     def reset(self) -> None:
         super().reset()
@@ -437,7 +446,9 @@ class AHIC(ControllerBase):
         n_in, box = (self.robot.nv if limits[3] else 0), bool(limits[0])
         key, cached = (revision(), n_in, box), self._qp_cache
         if cached is None or cached[0] != key:
-            cached = self._qp_cache = (key, bundle(self._qp_items(n_in, box)))
+            items = self._qp_items(n_in, box)  # (a reset moves the revision on, and keeps the same tables)
+            same = cached is not None and cached[0][1:] == key[1:] and _same_items(cached[2], items)
+            cached = self._qp_cache = (key, cached[1] if same else bundle(items), items)
         return cached[1]
 
     def _qp_items(self, n_in: int, box: bool) -> tuple:
