@@ -272,6 +272,27 @@ def test_canonical_basis_depends_only_on_the_null_space():
     assert np.allclose(basis.compute(T @ J), V1, atol=1e-12)
 
 
+@pytest.mark.parametrize("shape", [(3, 7), (6, 7), (1, 7), (2, 3), (5, 12)])
+def test_canonical_basis_is_the_pivoted_qr_construction_bit_for_bit(shape):
+    """The canonical basis (the axes chosen by LAPACK's column-pivoted QR of Qᵀ, then polar) equals the same
+    construction through ``scipy.linalg.qr(pivoting=True)``, bit for bit, for full-rank and rank-deficient A."""
+    from scipy.linalg import qr
+
+    from hybrid_impedance.linalg import polar
+    from hybrid_impedance.subspaces.nullspace import _any_null_basis
+
+    rng = np.random.default_rng(40 + shape[0] * shape[1])
+    for rank_deficient in (False, True):
+        J = random_jacobian(rng, *shape)
+        if rank_deficient and shape[0] > 1:
+            J[-1] = J[0] * 0.5  # a repeated row
+        Q = _any_null_basis(J)
+        r = Q.shape[1]
+        _, piv = qr(Q.T, mode="r", pivoting=True, check_finite=False)
+        oracle = Q @ polar(Q[np.sort(piv[:r]), :].T)
+        assert np.array_equal(canonical_null_space_basis(J), oracle)
+
+
 def test_canonical_motion_basis_of_an_axis_aligned_selection_is_the_axes():
     N = compute_motion_basis(np.array([[0.0, 1.0, 0.0]]))  # force along y
     assert np.allclose(N, np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]]), atol=1e-15)

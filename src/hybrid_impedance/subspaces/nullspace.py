@@ -62,7 +62,7 @@ gives N = [e_x e_z]).
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import qr
+from scipy.linalg.lapack import dgeqp3
 
 from .._validation import as_matrix, positive
 from ..errors import DimensionError, InvalidParameter
@@ -107,8 +107,12 @@ def _canonical(Q: np.ndarray) -> np.ndarray:
         return Q
     if r == n:
         return np.eye(n)
-    _, piv = qr(Q.T, mode="r", pivoting=True, check_finite=False)
-    axes = np.sort(piv[:r])
+    # LAPACK's column-pivoted QR of Qᵀ (the routine scipy.linalg.qr(pivoting=True) calls, without its
+    # wrapper's ≈ 20 µs); its pivots (1-based) pick the axes
+    _, piv, _, _, info = dgeqp3(Q.T)
+    if info != 0:  # pragma: no cover - an illegal argument: never for a finite (r, n) array
+        raise np.linalg.LinAlgError(f"dgeqp3 failed (info = {info})")
+    axes = np.sort(piv[:r] - 1)
     return Q @ polar(Q[axes, :].T)
 
 
