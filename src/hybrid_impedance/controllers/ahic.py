@@ -151,7 +151,8 @@ def softened_bounds(values: np.ndarray, soft: int, xstar: int, lbub: int, n: int
 
 
 def _same_items(a: object, b: object) -> bool:
-    """Whether two nested tuples hold the same objects (arrays and tuples by identity, numbers by value)."""
+    """Whether two nested tuples hold the same objects: arrays by identity, tuples element by element (the same
+    tuple object at once), numbers by value."""
     if a is b:
         return True
     if isinstance(a, tuple) and isinstance(b, tuple):
