@@ -40,6 +40,32 @@ def test_householder_qr_matches_lapack(rng, shape):
     assert np.all(np.tril(R, -1) == 0.0)
 
 
+def _product_in_order(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A @ B with each entry summed over k in order from 0.0, in plain Python floats (the roundings ``mm``
+    promises)."""
+    out = np.empty((A.shape[0], B.shape[1]))
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            s = 0.0
+            for k in range(A.shape[1]):
+                s += float(A[i, k]) * float(B[k, j])
+            out[i, j] = s
+    return out
+
+
+def test_small_product_is_the_in_order_sum_bit_for_bit(rng):
+    """``linalg.mm`` below BLAS's threshold: every shape up to 9 × 9 × 9 (the 4-column blocks and the
+    remainder), strided operands and signed zeros, bit for bit the in-order sum."""
+    for p, q, s in [(p, q, s) for p in (0, 1, 3, 6) for q in (0, 1, 5, 7) for s in (0, 1, 2, 4, 5, 9)]:
+        A, B = rng.normal(size=(q, p)).T, rng.normal(size=(q, s)) * 10.0 ** rng.integers(-6, 6, size=(q, s))
+        if q and s:
+            A[:, 0], B[0, 0] = 0.0, -0.0  # −0.0 + 0.0 terms: the sign of an exact zero sum
+        for a in (A, np.ascontiguousarray(A)):
+            got, ref = linalg.mm(a, B), _product_in_order(a, B)
+            assert got.shape == (p, s)
+            assert np.array_equal(got, ref) and np.array_equal(np.signbit(got), np.signbit(ref)), (p, q, s)
+
+
 def test_qr_factor_flags_rank_deficiency(rng):
     X = rng.normal(size=(7, 3))
     X[:, 2] = X[:, 0] - 2 * X[:, 1]

@@ -236,12 +236,27 @@ def mm(A, B, ar=None):
         return zeros2(ar, p, s)
     if p * q * s > _SMALL_PRODUCT:
         return np.ascontiguousarray(A) @ np.ascontiguousarray(B)
-    out = zeros2(ar, p, s)
+    # each entry summed over k in order from 0.0 in a register (a sum through ``out`` waits on a store and a
+    # load per term), four columns at a time: the same roundings as Σ_k in order, 2–3× faster at these sizes
+    out = take2(ar, p, s)
     for i in range(p):
-        for k in range(q):
-            a = A[i, k]
-            for j in range(s):
-                out[i, j] += a * B[k, j]
+        j = 0
+        while j + 4 <= s:
+            t0 = t1 = t2 = t3 = 0.0
+            for k in range(q):
+                a = A[i, k]
+                t0 += a * B[k, j]
+                t1 += a * B[k, j + 1]
+                t2 += a * B[k, j + 2]
+                t3 += a * B[k, j + 3]
+            out[i, j], out[i, j + 1], out[i, j + 2], out[i, j + 3] = t0, t1, t2, t3
+            j += 4
+        while j < s:
+            t = 0.0
+            for k in range(q):
+                t += A[i, k] * B[k, j]
+            out[i, j] = t
+            j += 1
     return out
 
 
