@@ -54,7 +54,7 @@ def _product_in_order(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 def test_small_product_is_the_in_order_sum_bit_for_bit(rng):
-    """``linalg.mm`` below BLAS's threshold: every shape up to 9 × 9 × 9 (the 4-column blocks and the
+    """``linalg.mm`` below BLAS's threshold: 96 shapes with p ≤ 6, q ≤ 7, s ≤ 9 (the 4-column blocks and the
     remainder), strided operands and signed zeros, bit for bit the in-order sum."""
     for p, q, s in [(p, q, s) for p in (0, 1, 3, 6) for q in (0, 1, 5, 7) for s in (0, 1, 2, 4, 5, 9)]:
         A, B = rng.normal(size=(q, p)).T, rng.normal(size=(q, s)) * 10.0 ** rng.integers(-6, 6, size=(q, s))

@@ -237,7 +237,7 @@ def mm(A, B, ar=None):
     if p * q * s > _SMALL_PRODUCT:
         return np.ascontiguousarray(A) @ np.ascontiguousarray(B)
     # each entry summed over k in order from 0.0 in a register (a sum through ``out`` waits on a store and a
-    # load per term), four columns at a time: the same roundings as Σ_k in order, 2–3× faster at these sizes
+    # load per term), four columns at a time: the same roundings as Σ_k in order, 1.3–2.8× fewer cycles at 6×7 sizes
     out = take2(ar, p, s)
     for i in range(p):
         j = 0
